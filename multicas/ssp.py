@@ -1,0 +1,114 @@
+"""Sparse stochastic shortest-path problems (SSPs) and their validation.
+
+An SSP ``<S, A, T, C, s0, goals>`` is stored as a CSR matrix with one row per state-action pair
+(row ``s * n_actions + a``) and one column per successor state, so that one sparse matrix-vector
+product evaluates every action's expected successor value at once.
+
+>>> import numpy as np, scipy.sparse as sp
+>>> T = sp.csr_matrix(np.array([[0.0, 1.0], [0.0, 1.0]]))   # 2 states, 1 action: 0 -> 1, 1 absorbing
+>>> ssp = SSP(transitions=T, costs=np.array([[1.0], [0.0]]), goals=np.array([1]), start=0)
+>>> ssp.validate()
+>>> ssp.n_states, ssp.n_actions
+(2, 1)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import breadth_first_order
+
+from multicas.errors import ModelError
+
+ROW_SUM_TOLERANCE = 1e-9
+
+
+@dataclass(eq=False)
+class SSP:
+    """A sparse SSP.
+
+    Attributes:
+        transitions: CSR matrix, shape ``(n_states * n_actions, n_states)``; row ``s * n_actions + a``
+            is the successor distribution T(s, a, .). Rows of disallowed actions may be empty.
+        costs: immediate costs C(s, a), shape ``(n_states, n_actions)``, non-negative.
+        goals: indices of absorbing goal states (value 0).
+        start: index of the start state s0.
+        allowed: boolean mask ``(n_states, n_actions)`` of actions the policy may use (all by default).
+    """
+
+    transitions: sp.csr_matrix
+    costs: np.ndarray
+    goals: np.ndarray
+    start: int
+    allowed: np.ndarray | None = None
+    _reach: np.ndarray | None = field(default=None, init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self.transitions = sp.csr_matrix(self.transitions)
+        self.costs = np.asarray(self.costs, dtype=float)
+        self.goals = np.atleast_1d(np.asarray(self.goals, dtype=np.int64))
+        if self.allowed is None:
+            self.allowed = np.ones(self.costs.shape, dtype=bool)
+
+    @property
+    def n_states(self) -> int:
+        """Number of states."""
+        return int(self.costs.shape[0])
+
+    @property
+    def n_actions(self) -> int:
+        """Number of actions."""
+        return int(self.costs.shape[1])
+
+    def validate(self) -> None:
+        """Check shapes, probabilities and that the goal can be reached from the start.
+
+        Raises:
+            ModelError: describing the first problem found.
+        """
+        n_s, n_a = self.n_states, self.n_actions
+        if self.transitions.shape != (n_s * n_a, n_s):
+            raise ModelError(f"transitions have shape {self.transitions.shape}, expected {(n_s * n_a, n_s)}")
+        if self.allowed is None or self.allowed.shape != (n_s, n_a):
+            raise ModelError("allowed mask must have shape (n_states, n_actions)")
+        if not np.isfinite(self.costs).all() or (self.costs < 0).any():
+            raise ModelError("costs must be finite and non-negative")
+        if self.transitions.nnz and (self.transitions.data < -ROW_SUM_TOLERANCE).any():
+            raise ModelError("negative transition probability")
+        sums = np.asarray(self.transitions.sum(axis=1)).ravel().reshape(n_s, n_a)
+        bad = self.allowed & (np.abs(sums - 1.0) > 1e-6)
+        if bad.any():
+            s, a = map(int, np.argwhere(bad)[0])
+            raise ModelError(f"transition row of state {s}, action {a} sums to {sums[s, a]:.9g}, not 1")
+        if not self.allowed.any(axis=1).all():
+            s = int(np.flatnonzero(~self.allowed.any(axis=1))[0])
+            raise ModelError(f"state {s} has no allowed action")
+        if not (0 <= self.start < n_s) or ((self.goals < 0) | (self.goals >= n_s)).any():
+            raise ModelError("start or goal index out of range")
+        if not self.can_reach_goal()[self.start]:
+            raise ModelError(f"no goal state is reachable from the start state {self.start}")
+
+    def can_reach_goal(self) -> np.ndarray:
+        """Boolean mask of the states from which some allowed policy reaches a goal with positive probability."""
+        if self._reach is None:
+            n_s, n_a = self.n_states, self.n_actions
+            rows = self.transitions.tocoo()
+            keep = self.allowed.ravel()[rows.row] & (rows.data > 0)
+            src = rows.row[keep] // n_a
+            dst = rows.col[keep]
+            # Reverse graph plus a virtual node linked to every goal: BFS from it finds the predecessors.
+            virtual = n_s
+            graph = sp.csr_matrix(
+                (
+                    np.ones(len(src) + len(self.goals)),
+                    (np.concatenate([dst, np.full(len(self.goals), virtual)]), np.concatenate([src, self.goals])),
+                ),
+                shape=(n_s + 1, n_s + 1),
+            )
+            order = breadth_first_order(graph, virtual, directed=True, return_predecessors=False)
+            mask = np.zeros(n_s + 1, dtype=bool)
+            mask[order] = True
+            self._reach = mask[:n_s]
+        return self._reach
