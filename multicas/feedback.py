@@ -1,0 +1,286 @@
+"""Feedback records, the columnar feedback table, and feedback profiles lambda.
+
+A :class:`FeedbackRecord` is one signal a human gave: who asked (robot), who answered (operator), when,
+for which action at which level, and the COMPLETE feature values the robot sensed at that moment (its
+sensors give every feature; the profile uses only the active ones). The feedback profile lambda is
+learned per obstacle action (``open`` at doors, ``cross`` at crosswalks).
+
+Every profile here predicts a *binary* outcome, "yes" = approve at level 1 / no override at level 2,
+with the level as an input. One model per action therefore covers both levels, and the level-1 answers
+(which come first, while kappa is still {0, 1}) inform the level-2 estimate that decides whether level 3
+may be unlocked; see :class:`CountsProfile` and :mod:`multicas.ga2m` for the two model families.
+"""
+
+from __future__ import annotations
+
+import uuid
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from multicas.campus import Campus
+from multicas.domain import DomainModel
+from multicas.errors import ConfigError, NotFittedError
+from multicas.types import ACTION_INDEX, OBSTACLE_ACTION, Signal
+
+KIND_OF_ACTION: dict[str, str] = {action: kind for kind, action in OBSTACLE_ACTION.items()}
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class FeedbackRecord:
+    """One feedback signal. ``record_id`` makes storing it idempotent."""
+
+    record_id: str
+    robot: str
+    operator: str
+    episode: int
+    step: int
+    action: str
+    level: int
+    signal: str
+    features: Mapping[str, str]
+    run: str = ""
+
+    def __post_init__(self) -> None:
+        if self.level not in (1, 2):
+            raise ConfigError(f"feedback record {self.record_id}: level must be 1 or 2, got {self.level!r}")
+        if self.signal not in {s.value for s in Signal}:
+            raise ConfigError(f"feedback record {self.record_id}: unknown signal {self.signal!r}")
+
+    @property
+    def yes(self) -> bool:
+        """Approve (level 1) or no override (level 2)."""
+        return Signal(self.signal).is_yes
+
+    def to_dict(self) -> dict[str, object]:
+        """A JSON-ready dict."""
+        out = asdict(self)
+        out["features"] = dict(self.features)
+        return out
+
+    @staticmethod
+    def new_id(run: str, robot: str, episode: int, step: int) -> str:
+        """A deterministic id for the signal a robot got at (episode, step) of a run."""
+        return str(uuid.uuid5(uuid.NAMESPACE_URL, f"multicas:{run}:{robot}:{episode}:{step}"))
+
+
+@dataclass(eq=False)
+class FeedbackTable:
+    """The feedback rows of one action as integer codes (campus value order; -1 = unknown value).
+
+    Attributes:
+        action: the obstacle action.
+        columns: the complete feature names of the action's obstacle kind (kind features, then globals).
+        cardinality: number of values per column.
+        codes: int16 array (n_rows, n_columns).
+        level: int8 array (n_rows,), 1 or 2.
+        yes: bool array (n_rows,).
+        robot / operator / episode: per-row provenance (for per-robot or per-operator views).
+    """
+
+    action: str
+    columns: tuple[str, ...]
+    cardinality: tuple[int, ...]
+    codes: np.ndarray
+    level: np.ndarray
+    yes: np.ndarray
+    robot: np.ndarray
+    operator: np.ndarray
+    episode: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.yes)
+
+    def column_indices(self, names: Sequence[str]) -> list[int]:
+        """Positions of ``names`` in :attr:`columns`."""
+        return [self.columns.index(n) for n in names]
+
+    def subset(self, rows: np.ndarray) -> FeedbackTable:
+        """The rows selected by an index or boolean array."""
+        return FeedbackTable(
+            self.action, self.columns, self.cardinality, self.codes[rows], self.level[rows], self.yes[rows],
+            self.robot[rows], self.operator[rows], self.episode[rows],
+        )
+
+
+@dataclass(eq=False)
+class FeedbackLog:
+    """All feedback records a learner has seen, idempotent by record id, with cached columnar tables."""
+
+    campus: Campus
+    _records: dict[str, FeedbackRecord] = field(default_factory=dict)
+    _by_action: dict[str, list[FeedbackRecord]] = field(default_factory=dict)
+    _tables: dict[str, FeedbackTable] = field(default_factory=dict)
+    _value_codes: dict[str, dict[str, dict[str, int]]] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self._records)
+
+    def add(self, record: FeedbackRecord) -> bool:
+        """Add a record; returns False (and changes nothing) if its id was seen before."""
+        if record.record_id in self._records:
+            return False
+        if record.action not in KIND_OF_ACTION:
+            raise ConfigError(f"feedback record {record.record_id}: {record.action!r} is not an obstacle action")
+        self._records[record.record_id] = record
+        self._by_action.setdefault(record.action, []).append(record)
+        self._tables.pop(record.action, None)
+        return True
+
+    def extend(self, records: Iterable[FeedbackRecord]) -> int:
+        """Add many records; returns how many were new."""
+        return sum(self.add(r) for r in records)
+
+    def records(self) -> list[FeedbackRecord]:
+        """Every record, in arrival order."""
+        return list(self._records.values())
+
+    def columns(self, action: str) -> tuple[str, ...]:
+        """The complete feature names for ``action``."""
+        return self.campus.kind_features(KIND_OF_ACTION[action])
+
+    def table(self, action: str) -> FeedbackTable:
+        """The columnar table of ``action`` (rebuilt only when new records arrived)."""
+        cached = self._tables.get(action)
+        if cached is not None:
+            return cached
+        kind = KIND_OF_ACTION[action]
+        columns = self.columns(action)
+        values = [self.campus.feature_values(kind, f) for f in columns]
+        lookup = self._value_codes.setdefault(
+            action, {f: {v: i for i, v in enumerate(vs)} for f, vs in zip(columns, values, strict=True)}
+        )
+        rows = self._by_action.get(action, [])
+        codes = np.array(
+            [[lookup[f].get(r.features.get(f, ""), -1) for f in columns] for r in rows], dtype=np.int16
+        ).reshape(len(rows), len(columns))
+        table = FeedbackTable(
+            action=action,
+            columns=columns,
+            cardinality=tuple(len(v) for v in values),
+            codes=codes,
+            level=np.array([r.level for r in rows], dtype=np.int8),
+            yes=np.array([r.yes for r in rows], dtype=bool),
+            robot=np.array([r.robot for r in rows], dtype=object),
+            operator=np.array([r.operator for r in rows], dtype=object),
+            episode=np.array([r.episode for r in rows], dtype=np.int64),
+        )
+        self._tables[action] = table
+        return table
+
+
+@runtime_checkable
+class FeedbackProfile(Protocol):
+    """lambda for one obstacle action: P(yes | active features, level)."""
+
+    features: tuple[str, ...]
+
+    def fit(self, table: FeedbackTable, features: Sequence[str]) -> FeedbackProfile:
+        """Learn from ``table`` using only ``features``; returns self."""
+        ...
+
+    def predict_yes(self, codes: np.ndarray, levels: np.ndarray) -> np.ndarray:
+        """P(yes) for rows of codes over :attr:`features` (shape (n, len(features))) at ``levels`` (n,)."""
+        ...
+
+
+def _mixed_radix(codes: np.ndarray, cardinality: Sequence[int]) -> np.ndarray:
+    """One integer per row for a tuple of codes (unknown values -1 map to their own digit)."""
+    key = np.zeros(len(codes), dtype=np.int64)
+    for j, card in enumerate(cardinality):
+        key = key * (card + 1) + (codes[:, j].astype(np.int64) + 1)
+    return key
+
+
+@dataclass(eq=False)
+class CountsProfile:
+    """Posterior-mean (Dirichlet) counts over the active-feature context, backed off across levels.
+
+    ``P(yes | ctx) = (n_yes(ctx) + prior_strength / 2) / (n(ctx) + prior_strength)``, a uniform prior, then
+    ``P(yes | ctx, l) = (n_yes(ctx, l) + prior_strength P(yes | ctx)) / (n(ctx, l) + prior_strength)``,
+    so answers at one level inform the other until the level has data of its own.
+    With no data every probability is 0.5 (the paper's uniform prior).
+    """
+
+    prior_strength: float = 2.0
+    features: tuple[str, ...] = ()
+    _cardinality: tuple[int, ...] = ()
+    _keys: np.ndarray | None = None
+    _stats: np.ndarray | None = None  # (n_keys, 3 [any, l1, l2], 2 [n, n_yes])
+
+    def fit(self, table: FeedbackTable, features: Sequence[str]) -> CountsProfile:
+        """Count the rows of ``table`` per active-feature context and level."""
+        self.features = tuple(features)
+        idx = table.column_indices(self.features)
+        self._cardinality = tuple(table.cardinality[i] for i in idx)
+        keys = _mixed_radix(table.codes[:, idx], self._cardinality)
+        uniq, inverse = np.unique(keys, return_inverse=True)
+        stats = np.zeros((len(uniq), 3, 2))
+        yes = table.yes.astype(float)
+        for slot, rows in ((0, slice(None)), (1, table.level == 1), (2, table.level == 2)):
+            stats[:, slot, 0] = np.bincount(inverse[rows], minlength=len(uniq))
+            stats[:, slot, 1] = np.bincount(inverse[rows], weights=yes[rows], minlength=len(uniq))
+        self._keys, self._stats = uniq, stats
+        return self
+
+    def predict_yes(self, codes: np.ndarray, levels: np.ndarray) -> np.ndarray:
+        """Posterior mean P(yes); unseen contexts get the prior 0.5."""
+        if self._keys is None or self._stats is None:
+            raise NotFittedError("CountsProfile.predict_yes called before fit")
+        keys = _mixed_radix(np.asarray(codes), self._cardinality)
+        pos = np.searchsorted(self._keys, keys)
+        pos = np.clip(pos, 0, max(len(self._keys) - 1, 0))
+        found = (self._keys[pos] == keys) if len(self._keys) else np.zeros(len(keys), dtype=bool)
+        stats = np.where(found[:, None, None], self._stats[pos] if len(self._keys) else 0.0, 0.0)
+        beta = self.prior_strength
+        p_ctx = (stats[:, 0, 1] + beta / 2) / (stats[:, 0, 0] + beta)
+        lvl = np.asarray(levels, dtype=np.int64)
+        n = stats[np.arange(len(keys)), lvl, 0]
+        n_yes = stats[np.arange(len(keys)), lvl, 1]
+        return (n_yes + beta * p_ctx) / (n + beta)
+
+    def context_counts(self, codes: np.ndarray) -> np.ndarray:
+        """Number of rows (all levels) seen for each row's context."""
+        if self._keys is None or self._stats is None:
+            raise NotFittedError("CountsProfile.context_counts called before fit")
+        keys = _mixed_radix(np.asarray(codes), self._cardinality)
+        if not len(self._keys):
+            return np.zeros(len(keys))
+        pos = np.clip(np.searchsorted(self._keys, keys), 0, len(self._keys) - 1)
+        return np.where(self._keys[pos] == keys, self._stats[pos, 0, 0], 0.0)
+
+
+def state_codes(domain: DomainModel, features: Sequence[str], states: np.ndarray, kind: str) -> np.ndarray:
+    """Codes of ``features`` (a subset of the domain's active features) in each of ``states``."""
+    campus = domain.campus
+    lookups = [{v: i for i, v in enumerate(campus.feature_values(kind, f))} for f in features]
+    out = np.empty((len(states), len(features)), dtype=np.int16)
+    for i, s in enumerate(states):
+        values = domain.features(int(s))
+        for j, f in enumerate(features):
+            out[i, j] = lookups[j].get(values[f], -1)
+    return out
+
+
+def feedback_array(domain: DomainModel, profiles: Mapping[str, FeedbackProfile]) -> np.ndarray:
+    """lambda as the CAS needs it: P(approve | l1), P(no override | l2) for every state-action.
+
+    Obstacle state-actions are predicted by the profile of their action (0.5 if none is fitted yet);
+    every other state-action is 1 (nobody weighs in).
+    """
+    out = np.ones((domain.n_states, len(ACTION_INDEX), 2))
+    for action, kind in KIND_OF_ACTION.items():
+        a = ACTION_INDEX[action]
+        states = np.flatnonzero(domain.obstacle_action == a)
+        if states.size == 0:
+            continue
+        profile = profiles.get(action)
+        if profile is None:
+            out[states, a, :] = 0.5
+            continue
+        codes = state_codes(domain, profile.features, states, kind)
+        for slot, level in ((0, 1), (1, 2)):
+            out[states, a, slot] = profile.predict_yes(codes, np.full(len(states), level))
+    return out

@@ -1,0 +1,227 @@
+"""Messages between robots, operators and the discovery service, and the authority interface.
+
+Every message is JSON with a ``schema`` version field and is validated on receipt: a payload that is
+not valid JSON, has the wrong schema version, misses a field or has a field of the wrong type raises
+:class:`~multicas.errors.TransportError` with a one-line reason, which services send back (``reply_err``)
+or log and count; they never crash on it.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field
+from typing import Any, Protocol, runtime_checkable
+
+from multicas.errors import TransportError
+from multicas.feedback import FeedbackRecord
+
+SCHEMA_VERSION = 1
+MAX_PAYLOAD_BYTES = 64 * 1024
+
+#: Answer statuses: ``ok`` (an operator answered), ``busy`` (every operator is busy: the robot waits
+#: this step), ``timeout`` (nobody answered in time: counts as no approval), ``error``.
+ANSWER_STATUSES = ("ok", "busy", "timeout", "error")
+
+
+def _decode(payload: bytes | str, kind: str) -> dict[str, Any]:
+    if isinstance(payload, bytes | bytearray | memoryview):
+        if len(payload) > MAX_PAYLOAD_BYTES:
+            raise TransportError(f"{kind}: payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
+        try:
+            payload = bytes(payload).decode("utf-8")
+        except UnicodeDecodeError as err:
+            raise TransportError(f"{kind}: payload is not UTF-8") from err
+    elif len(payload) > MAX_PAYLOAD_BYTES:
+        raise TransportError(f"{kind}: payload of {len(payload)} characters exceeds {MAX_PAYLOAD_BYTES}")
+    try:
+        data = json.loads(payload)
+    except json.JSONDecodeError as err:
+        raise TransportError(f"{kind}: not JSON ({err.msg} at char {err.pos})") from err
+    if not isinstance(data, dict):
+        raise TransportError(f"{kind}: expected a JSON object")
+    if data.get("schema") != SCHEMA_VERSION:
+        raise TransportError(f"{kind}: unsupported schema {data.get('schema')!r} (expected {SCHEMA_VERSION})")
+    if data.get("type") != kind:
+        raise TransportError(f"{kind}: message type is {data.get('type')!r}")
+    return data
+
+
+def _field(data: Mapping[str, Any], kind: str, name: str, types: type | tuple[type, ...]) -> Any:
+    if name not in data:
+        raise TransportError(f"{kind}: missing field {name!r}")
+    value = data[name]
+    if isinstance(value, bool) and bool not in (types if isinstance(types, tuple) else (types,)):
+        raise TransportError(f"{kind}: field {name!r} has the wrong type bool")
+    if not isinstance(value, types):
+        raise TransportError(f"{kind}: field {name!r} has the wrong type {type(value).__name__}")
+    return value
+
+
+def _features(data: Mapping[str, Any], kind: str) -> dict[str, str]:
+    features = _field(data, kind, "features", dict)
+    if not all(isinstance(k, str) and isinstance(v, str) for k, v in features.items()):
+        raise TransportError(f"{kind}: features must map strings to strings")
+    return features
+
+
+def _encode(kind: str, body: Mapping[str, Any]) -> bytes:
+    return json.dumps({"schema": SCHEMA_VERSION, "type": kind, **body}, separators=(",", ":")).encode("utf-8")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class FeedbackQuery:
+    """What a robot asks a human: may I do ``action`` at ``level`` in this situation?"""
+
+    run: str
+    robot: str
+    robot_index: int
+    episode: int
+    step: int
+    action: str
+    level: int
+    features: Mapping[str, str] = field(default_factory=dict)
+
+    KIND = "feedback_query"
+
+    def to_json(self) -> bytes:
+        """Encode as JSON bytes."""
+        body = asdict(self)
+        body["features"] = dict(self.features)
+        return _encode(self.KIND, body)
+
+    @classmethod
+    def from_json(cls, payload: bytes | str) -> FeedbackQuery:
+        """Decode and validate; raises TransportError with the reason."""
+        data = _decode(payload, cls.KIND)
+        level = _field(data, cls.KIND, "level", int)
+        if level not in (0, 1, 2):
+            raise TransportError(f"{cls.KIND}: level must be 0, 1 or 2, got {level}")
+        return cls(
+            run=_field(data, cls.KIND, "run", str),
+            robot=_field(data, cls.KIND, "robot", str),
+            robot_index=_field(data, cls.KIND, "robot_index", int),
+            episode=_field(data, cls.KIND, "episode", int),
+            step=_field(data, cls.KIND, "step", int),
+            action=_field(data, cls.KIND, "action", str),
+            level=level,
+            features=_features(data, cls.KIND),
+        )
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class FeedbackAnswer:
+    """An authority's answer: a signal (None at level 0) and who gave it, or why there is none."""
+
+    status: str
+    signal: str | None = None
+    operator: str | None = None
+    reason: str = ""
+
+    KIND = "feedback_answer"
+
+    def __post_init__(self) -> None:
+        if self.status not in ANSWER_STATUSES:
+            raise TransportError(f"{self.KIND}: unknown status {self.status!r}")
+
+    def to_json(self) -> bytes:
+        """Encode as JSON bytes."""
+        return _encode(self.KIND, asdict(self))
+
+    @classmethod
+    def from_json(cls, payload: bytes | str) -> FeedbackAnswer:
+        """Decode and validate; raises TransportError with the reason."""
+        data = _decode(payload, cls.KIND)
+        signal = data.get("signal")
+        operator = data.get("operator")
+        if signal is not None and not isinstance(signal, str):
+            raise TransportError(f"{cls.KIND}: field 'signal' must be a string or null")
+        if operator is not None and not isinstance(operator, str):
+            raise TransportError(f"{cls.KIND}: field 'operator' must be a string or null")
+        return cls(
+            status=_field(data, cls.KIND, "status", str), signal=signal, operator=operator,
+            reason=str(data.get("reason", "")),
+        )
+
+
+def record_to_json(record: FeedbackRecord) -> bytes:
+    """Encode a feedback record as JSON bytes."""
+    return _encode("feedback_record", record.to_dict())
+
+
+def record_from_json(payload: bytes | str) -> FeedbackRecord:
+    """Decode and validate a feedback record; raises TransportError with the reason."""
+    kind = "feedback_record"
+    data = _decode(payload, kind)
+    try:
+        return FeedbackRecord(
+            record_id=_field(data, kind, "record_id", str),
+            robot=_field(data, kind, "robot", str),
+            operator=_field(data, kind, "operator", str),
+            episode=_field(data, kind, "episode", int),
+            step=_field(data, kind, "step", int),
+            action=_field(data, kind, "action", str),
+            level=_field(data, kind, "level", int),
+            signal=_field(data, kind, "signal", str),
+            features=_features(data, kind),
+            run=str(data.get("run", "")),
+        )
+    except ValueError as err:  # ConfigError from the record's own validation
+        raise TransportError(f"{kind}: {err}") from err
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class FeatureUpdate:
+    """A versioned set of active features, published by a discovery service.
+
+    Attributes:
+        version: increases by one with every accepted discriminator.
+        active: kind ("door", "crosswalk", "global") -> active feature names.
+        scope: "shared" or the robot id it applies to.
+        episode: the episode after which the update was made.
+        added: the features the last accepted discriminator added.
+    """
+
+    version: int
+    active: Mapping[str, tuple[str, ...]]
+    scope: str = "shared"
+    episode: int = -1
+    added: tuple[str, ...] = ()
+
+    KIND = "feature_update"
+
+    def to_json(self) -> bytes:
+        """Encode as JSON bytes."""
+        return _encode(
+            self.KIND,
+            {"version": self.version, "active": {k: list(v) for k, v in self.active.items()}, "scope": self.scope,
+             "episode": self.episode, "added": list(self.added)},
+        )
+
+    @classmethod
+    def from_json(cls, payload: bytes | str) -> FeatureUpdate:
+        """Decode and validate; raises TransportError with the reason."""
+        data = _decode(payload, cls.KIND)
+        active = _field(data, cls.KIND, "active", dict)
+        if not all(isinstance(v, list) and all(isinstance(x, str) for x in v) for v in active.values()):
+            raise TransportError(f"{cls.KIND}: active must map kinds to lists of names")
+        return cls(
+            version=_field(data, cls.KIND, "version", int),
+            active={k: tuple(v) for k, v in active.items()},
+            scope=_field(data, cls.KIND, "scope", str),
+            episode=_field(data, cls.KIND, "episode", int),
+            added=tuple(_field(data, cls.KIND, "added", list)),
+        )
+
+
+@runtime_checkable
+class Authority(Protocol):
+    """Who answers feedback queries: a pool of operators, in process or over a transport."""
+
+    def request(self, query: FeedbackQuery) -> FeedbackAnswer:
+        """Answer ``query`` (status ``ok``, ``busy``, ``timeout`` or ``error``)."""
+        ...
+
+    def reset(self) -> None:
+        """Forget who is busy (a new episode starts)."""
+        ...
