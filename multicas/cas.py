@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from multicas.autonomy import CostModel, level_mask
+from multicas.autonomy import CostModel
 from multicas.domain import DomainModel
 from multicas.planning import DEFAULT_TOLERANCE, Solution, solve
 from multicas.ssp import SSP

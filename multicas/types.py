@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from enum import Enum, IntEnum
+from enum import IntEnum, StrEnum
 
 
 class Level(IntEnum):
@@ -18,7 +18,7 @@ LEVELS: tuple[Level, ...] = tuple(Level)
 N_LEVELS = len(LEVELS)
 
 
-class Signal(str, Enum):
+class Signal(StrEnum):
     """Feedback signals Sigma: approve/disapprove only at level 1, override/none only at level 2."""
 
     APPROVE = "approve"

@@ -1,0 +1,253 @@
+"""One robot's competence-aware agent: observe, plan, pick (action, level), learn from feedback.
+
+The agent owns its CAS: the domain model over its active features, kappa (allowed levels), the
+feedback profiles (one per obstacle action) and its plan. It learns only from the signals it received
+(and from feature updates a discovery service sends); it never sees an operator's rules.
+
+Within an episode a disapproval (or an unanswered request) at (s, a) forbids levels 1-3 of that
+state-action for the rest of the episode and triggers a warm-started replan, so the robot either
+lets the human do it (level 0) or goes around (pyCAS did the same).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from multicas.autonomy import CostModel, KappaUpdate, initial_allowed_levels, level_mask, update_allowed_levels
+from multicas.campus import GLOBAL, KINDS, Campus
+from multicas.cas import Plan, all_level_q, build_cas, plan
+from multicas.domain import DomainModel, build_domain, normalise_features
+from multicas.errors import ConfigError
+from multicas.feedback import KIND_OF_ACTION, FeedbackLog, FeedbackProfile, FeedbackRecord, feedback_array
+from multicas.ssp import SSP
+from multicas.types import N_ACTIONS, N_LEVELS, OBSTACLE_ACTION
+
+log = logging.getLogger(__name__)
+
+ProfileFactory = Callable[[], FeedbackProfile]
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class AgentSettings:
+    """How an agent plans and learns.
+
+    Attributes:
+        costs: the linear cost model (rho, mu, override cost).
+        kappa: the gated kappa-update settings.
+        tolerance: value-iteration tolerance.
+    """
+
+    costs: CostModel = field(default_factory=CostModel)
+    kappa: KappaUpdate = field(default_factory=KappaUpdate)
+    tolerance: float = 1e-9
+
+    def __post_init__(self) -> None:
+        if not self.tolerance > 0:
+            raise ConfigError(f"tolerance must be > 0, got {self.tolerance!r}")
+
+
+@dataclass(slots=True)
+class EpisodeStats:
+    """What one agent did in one episode."""
+
+    expected_cost: float = float("nan")
+    incurred_cost: float = 0.0
+    signals: int = 0
+    steps: int = 0
+    wait_steps: int = 0
+    reached_goal: bool = False
+
+
+def format_features(active: Mapping[str, tuple[str, ...]]) -> str:
+    """``door:region+state;crosswalk:region+traffic;global:`` - the active features as one CSV-friendly string."""
+    return ";".join(f"{kind}:{'+'.join(active.get(kind, ()))}" for kind in (*KINDS, GLOBAL))
+
+
+class CASAgent:
+    """A competence-aware robot (its own CAS over its own active features)."""
+
+    def __init__(
+        self,
+        name: str,
+        index: int,
+        campus: Campus,
+        *,
+        profile_factory: ProfileFactory,
+        rng: np.random.Generator,
+        settings: AgentSettings | None = None,
+        run: str = "",
+    ) -> None:
+        self.name = name
+        self.index = index
+        self.campus = campus
+        self.run = run
+        self.settings = settings or AgentSettings()
+        self.rng = rng
+        self.profile_factory = profile_factory
+        self.log = FeedbackLog(campus)
+        self.active = normalise_features(campus, campus.active)
+        self.feature_version = 0
+        self.signals_total = 0
+        self.domain: DomainModel = build_domain(campus, self.active)
+        self.allowed_levels = initial_allowed_levels(self.domain.flagged)
+        self.profiles: dict[str, FeedbackProfile] = {}
+        self._fitted_rows: dict[str, int] = {}
+        self.feedback = feedback_array(self.domain, self.profiles)
+        self.episode = -1
+        self.stats = EpisodeStats()
+        self.goals = np.zeros(0, dtype=np.int64)
+        self.current_plan: Plan | None = None
+        self._ban = np.zeros((self.domain.n_states, N_ACTIONS, N_LEVELS), dtype=bool)
+        self._last: tuple[int, int, int] | None = None
+
+    # ------------------------------------------------------------------ learning state
+    def profile_features(self, action: str) -> tuple[str, ...]:
+        """The active features the profile of ``action`` uses (its kind's, then the global ones)."""
+        kind = KIND_OF_ACTION[action]
+        return (*self.active[kind], *self.active[GLOBAL])
+
+    def refit(self) -> bool:
+        """Refit every profile whose data or features changed; returns True if anything changed."""
+        changed = False
+        for action in OBSTACLE_ACTION.values():
+            table = self.log.table(action)
+            features = self.profile_features(action)
+            profile = self.profiles.get(action)
+            if len(table) == 0:
+                continue
+            if profile is not None and self._fitted_rows.get(action) == len(table) and profile.features == features:
+                continue
+            if profile is None:
+                profile = self.profile_factory()
+                self.profiles[action] = profile
+            profile.fit(table, features)
+            self._fitted_rows[action] = len(table)
+            changed = True
+        if changed:
+            self.feedback = feedback_array(self.domain, self.profiles)
+        return changed
+
+    def set_active_features(self, active: Mapping[str, tuple[str, ...]], version: int | None = None) -> bool:
+        """Adopt a new active feature set; rebuild the states, carry kappa over, refit and forget the plan.
+
+        Returns False (and does nothing) if the set is unchanged or not newer than the current version.
+        """
+        new_active = normalise_features(self.campus, active)
+        if version is not None and version <= self.feature_version:
+            return False
+        if version is not None:
+            self.feature_version = version
+        if new_active == self.active:
+            return False
+        old_domain, old_kappa = self.domain, self.allowed_levels
+        merged_globals = set(old_domain.active[GLOBAL]) | set(new_active[GLOBAL])
+        if merged_globals != set(new_active[GLOBAL]):
+            raise ConfigError(f"{self.name}: a feature update may not remove global features")
+        self.active = new_active
+        self.domain = build_domain(self.campus, new_active)
+        # Every new state refines exactly one old state (only globals add states): keep its learned kappa.
+        self.allowed_levels = old_kappa[old_domain.project(self.domain)].copy()
+        self._ban = np.zeros((self.domain.n_states, *self._ban.shape[1:]), dtype=bool)
+        self._fitted_rows.clear()
+        self.feedback = feedback_array(self.domain, {})
+        self.refit()
+        self.current_plan = None
+        log.info("%s: active features now %s", self.name, format_features(new_active))
+        return True
+
+    # ------------------------------------------------------------------ planning
+    def _ssp(self, start: int, bans: bool = True) -> SSP:
+        allowed = level_mask(self.allowed_levels)
+        if bans:
+            allowed &= ~self._ban
+        return build_cas(self.domain, self.feedback, allowed, self.goals, start, self.settings.costs)
+
+    def replan(self, start: int, *, warm: bool = True) -> Plan:
+        """Solve the CAS from scratch or warm-started from the current plan's values."""
+        warm_start = self.current_plan.values if (warm and self.current_plan is not None) else None
+        ssp = self._ssp(start)
+        self.current_plan = plan(ssp, warm_start=warm_start, tolerance=self.settings.tolerance)
+        return self.current_plan
+
+    def state_of(self, pose: tuple[int, int, int, str], globals_: Mapping[str, str]) -> int:
+        """The robot's model state for a world pose."""
+        row, col, heading, dyn = pose
+        return self.domain.state_at(row, col, heading, dyn, globals_)
+
+    def begin_episode(
+        self, episode: int, pose: tuple[int, int, int, str], goal: tuple[int, int], globals_: Mapping[str, str]
+    ) -> Plan:
+        """Start an episode: set the goal, clear the bans, plan from scratch and record the expected cost."""
+        self.episode = episode
+        self.stats = EpisodeStats()
+        self._ban[:] = False
+        ctx = tuple(globals_[f] for f in self.active[GLOBAL])
+        self.goals = np.array([self.domain.cell_state(*goal, ctx)], dtype=np.int64)
+        self.globals = dict(globals_)
+        start = self.state_of(pose, globals_)
+        result = self.replan(start, warm=False)
+        self.stats.expected_cost = float(result.values[start])
+        return result
+
+    def act(self, pose: tuple[int, int, int, str]) -> int:
+        """The env action (domain action x 4 + level) the plan picks for ``pose``."""
+        if self.current_plan is None:
+            raise ConfigError(f"{self.name}: act() called before begin_episode()")
+        s = self.state_of(pose, self.globals)
+        a, lvl = int(self.current_plan.action[s]), int(self.current_plan.level[s])
+        self._last = (s, a, lvl)
+        return a * N_LEVELS + lvl
+
+    def observe(self, info: Mapping[str, object], reward: float) -> FeedbackRecord | None:
+        """Take in the outcome of the last action; returns the feedback record it produced, if any."""
+        self.stats.incurred_cost -= reward
+        self.stats.steps += 1
+        if info.get("waited"):
+            self.stats.wait_steps += 1
+        if info.get("at_goal"):
+            self.stats.reached_goal = True
+        if self._last is None:
+            return None
+        s, a, lvl = self._last
+        status, signal = info.get("status"), info.get("signal")
+        record = None
+        if status == "ok" and lvl in (1, 2) and isinstance(signal, str):
+            record = FeedbackRecord(
+                record_id=FeedbackRecord.new_id(self.run, self.name, self.episode, int(info.get("step", -1))),
+                robot=self.name,
+                operator=str(info.get("operator") or ""),
+                episode=self.episode,
+                step=int(info.get("step", -1)),
+                action=str(info.get("action")),
+                level=lvl,
+                signal=signal,
+                features=dict(info.get("features") or {}),  # type: ignore[call-overload]
+                run=self.run,
+            )
+            if record.action in KIND_OF_ACTION:
+                self.log.add(record)
+            self.stats.signals += 1
+            self.signals_total += 1
+        refused = (status == "ok" and signal == "disapprove") or status in ("timeout", "error")
+        if refused and lvl > 0:
+            self._ban[s, a, 1:] = True
+            self.replan(s)
+        return record
+
+    def end_episode(self) -> None:
+        """After an episode: refit the profiles on new data and update kappa (gated, no oracle)."""
+        self.refit()
+        if self.goals.size == 0:
+            return
+        start = int(self.goals[0])
+        ssp = self._ssp(start, bans=False)
+        solved = plan(ssp, warm_start=None if self.current_plan is None else self.current_plan.values,
+                      tolerance=self.settings.tolerance)
+        q = all_level_q(ssp, solved.values)
+        self.allowed_levels = update_allowed_levels(
+            self.allowed_levels, self.domain.flagged, self.feedback, q, self.rng, self.settings.kappa
+        )
