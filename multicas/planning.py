@@ -100,9 +100,11 @@ def solve(
             np.add(prep.numerator_cost, prep.off_diagonal @ values, out=q)
             q *= prep.inverse_escape
             new = q.reshape(n_s, n_a).min(axis=1)
-            delta = np.abs(new[live] - values[live])
+            new_live, old_live = new[live], values[live]
+            # Equal values (also inf == inf: a state that falls into a dead end) have not changed.
+            delta = np.where(new_live == old_live, 0.0, np.abs(new_live - old_live))
             residual = float(delta.max()) if delta.size else 0.0
-            values[live] = new[live]
+            values[live] = new_live
             if residual <= tolerance:
                 break
         else:
