@@ -1,0 +1,295 @@
+"""Tests of multicas.campus: a hand-written campus loads as written; broken files fail with one-line errors.
+
+Every loader error must be a :class:`~multicas.errors.ConfigError` whose message is a single line of the
+form ``file: key or line: reason``, naming the place of the problem.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from multicas.campus import BUILTIN_CAMPUSES, DEFAULT_TRAFFIC_MATRIX, load_campus
+from multicas.domain import build_domain
+from multicas.errors import ConfigError
+from multicas.planning import solve
+from multicas.ssp import SSP
+
+#: A road (column 3) crossable at one crosswalk, an office behind a door on either side:
+#: a -> door -> street -> crosswalk -> street -> door -> b takes 10 actions.
+ROAD_CAMPUS = '''
+name = "road"
+description = "two offices on either side of a road"
+grid = """
+X a X X X X X
+X D X X X X X
+. . . C . . .
+X X X X X D X
+X X X X X b X
+"""
+[features.door]
+region = ["b1", "b2"]
+size = ["small", "large"]
+state = ["closed", "open"]
+[features.crosswalk]
+region = ["r1"]
+visibility = ["low", "high"]
+traffic = ["empty", "light", "busy"]
+[features.global]
+time_of_day = ["morning", "afternoon"]
+[active]
+door = ["region", "state"]
+crosswalk = ["region", "traffic"]
+global = []
+[[obstacle]]
+at = [1, 1]
+region = "b1"
+size = "small"
+[[obstacle]]
+at = [3, 5]
+region = "b2"
+size = "large"
+[[obstacle]]
+at = [2, 3]
+region = "r1"
+visibility = "high"
+'''
+
+
+def write(tmp_path: Path, text: str, name: str = "campus.toml") -> Path:
+    """Write ``text`` to ``tmp_path / name``."""
+    path = tmp_path / name
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+def broken(tmp_path: Path, old: str, new: str) -> Path:
+    """ROAD_CAMPUS with the single occurrence of ``old`` replaced by ``new``, written to a file."""
+    assert ROAD_CAMPUS.count(old) == 1, f"test set-up: {old!r} must occur exactly once"
+    return write(tmp_path, ROAD_CAMPUS.replace(old, new))
+
+
+def load_error(path: Path) -> str:
+    """Load ``path``, expect a ConfigError and return its message (checked to be one line naming the file)."""
+    with pytest.raises(ConfigError) as info:
+        load_campus(path)
+    message = str(info.value)
+    assert "\n" not in message, f"error message spans lines: {message!r}"
+    assert message.startswith(f"{path}: "), message
+    return message
+
+
+# --- the positive case ---------------------------------------------------------------------------
+
+
+def test_road_campus_loads_as_written(tmp_path: Path) -> None:
+    campus = load_campus(write(tmp_path, ROAD_CAMPUS))
+    assert campus.name == "road"
+    assert campus.description == "two offices on either side of a road"
+    assert (campus.height, campus.width) == (5, 7)
+    assert dict(campus.offices) == {"a": (0, 1), "b": (4, 5)}
+    assert {at: o.kind for at, o in campus.obstacles.items()} == {
+        (1, 1): "door",
+        (3, 5): "door",
+        (2, 3): "crosswalk",
+    }
+    assert dict(campus.obstacles[(3, 5)].features) == {"region": "b2", "size": "large"}
+    assert dict(campus.obstacles[(2, 3)].features) == {"region": "r1", "visibility": "high"}
+    assert campus.kind_features("door") == ("region", "size", "state", "time_of_day")
+    assert campus.active_features("crosswalk") == ("region", "traffic")
+    assert campus.feature_values("door", "time_of_day") == ("morning", "afternoon")
+    np.testing.assert_allclose(campus.traffic_matrix, DEFAULT_TRAFFIC_MATRIX)
+    np.testing.assert_allclose(campus.traffic_entry, [1 / 3] * 3)
+    assert campus.door_hold_steps == 3
+
+
+def test_road_campus_domain_states_and_shortest_path(tmp_path: Path) -> None:
+    campus = load_campus(write(tmp_path, ROAD_CAMPUS))
+    domain = build_domain(campus)
+    # 6 free cells + 2 offices + 8 per door + 12 per crosswalk.
+    assert domain.n_states == 6 + 2 + 2 * 8 + 12
+    # Closed doors (4 headings each) and crosswalk states (4 headings x 3 traffic values).
+    assert len(domain.obstacle_states) == 2 * 4 + 12
+    for start, goal in (("a", "b"), ("b", "a")):
+        ssp = SSP(
+            transitions=domain.transitions,
+            costs=domain.costs,
+            goals=domain.goal_states(*campus.offices[goal]),
+            start=domain.cell_state(*campus.offices[start]),
+        )
+        ssp.validate()
+        # move, open, move, move, move (onto C), cross, move, move (onto D), open, move.
+        assert solve(ssp).values[ssp.start] == pytest.approx(10.0)
+
+
+def test_builtin_names_load() -> None:
+    for name in BUILTIN_CAMPUSES:
+        campus = load_campus(name)
+        assert campus.source == f"{name}.toml"
+        assert campus.name == name
+
+
+# --- loader errors: each names the file, the key or grid line, and the reason ---------------------
+
+
+def test_unknown_grid_token(tmp_path: Path) -> None:
+    path = broken(tmp_path, ". . . C . . .", ". . . C . Z .")
+    message = load_error(path)
+    assert re.fullmatch(rf"{re.escape(str(path))}: grid line 3: unknown token 'Z' .*", message), message
+
+
+def test_ragged_grid(tmp_path: Path) -> None:
+    path = broken(tmp_path, "X D X X X X X", "X D X X X X")
+    message = load_error(path)
+    assert message.startswith(f"{path}: grid line 2: ragged grid: 6 cells, expected 7"), message
+
+
+def test_empty_grid(tmp_path: Path) -> None:
+    start, end = ROAD_CAMPUS.index('grid = """'), ROAD_CAMPUS.index('"""\n[features.door]')
+    path = write(tmp_path, ROAD_CAMPUS[:start] + 'grid = """\n\n' + ROAD_CAMPUS[end:])
+    assert load_error(path) == f"{path}: grid: the grid is empty"
+
+
+def test_obstacle_on_a_plain_cell(tmp_path: Path) -> None:
+    path = broken(tmp_path, "at = [2, 3]", "at = [2, 4]")
+    message = load_error(path)
+    assert message == f"{path}: obstacle at [2, 4]: cell is '.', not a C or D cell", message
+
+
+def test_obstacle_outside_the_grid(tmp_path: Path) -> None:
+    path = broken(tmp_path, "at = [2, 3]", "at = [9, 3]")
+    assert load_error(path) == f"{path}: obstacle at [9, 3]: outside the grid"
+
+
+def test_obstacle_given_twice(tmp_path: Path) -> None:
+    path = write(tmp_path, ROAD_CAMPUS + '[[obstacle]]\nat = [1, 1]\nregion = "b2"\nsize = "large"\n')
+    assert load_error(path) == f"{path}: obstacle at [1, 1]: given twice"
+
+
+def test_unknown_obstacle_feature(tmp_path: Path) -> None:
+    path = broken(tmp_path, 'size = "large"', 'size = "large"\nweight = "heavy"')
+    message = load_error(path)
+    assert message == f"{path}: obstacle at [3, 5].weight: unknown door feature 'weight'", message
+
+
+def test_crosswalk_feature_on_a_door(tmp_path: Path) -> None:
+    path = broken(tmp_path, 'size = "small"', 'size = "small"\nvisibility = "low"')
+    message = load_error(path)
+    assert message == f"{path}: obstacle at [1, 1].visibility: unknown door feature 'visibility'", message
+
+
+def test_unknown_obstacle_value(tmp_path: Path) -> None:
+    path = broken(tmp_path, 'size = "large"', 'size = "huge"')
+    message = load_error(path)
+    assert message.startswith(f"{path}: obstacle at [3, 5].size: unknown value 'huge' (allowed: "), message
+
+
+def test_missing_obstacle_value(tmp_path: Path) -> None:
+    path = broken(tmp_path, 'visibility = "high"\n', "")
+    assert load_error(path) == f"{path}: obstacle at [2, 3]: missing value for 'visibility'"
+
+
+def test_unknown_active_feature(tmp_path: Path) -> None:
+    path = broken(tmp_path, 'door = ["region", "state"]', 'door = ["region", "state", "colour"]')
+    assert load_error(path) == f"{path}: active.door: unknown feature 'colour'"
+
+
+def test_fewer_than_two_offices(tmp_path: Path) -> None:
+    path = broken(tmp_path, "X X X X X b X", "X X X X X . X")
+    message = load_error(path)
+    assert message.startswith(f"{path}: grid: needs at least two offices"), message
+
+
+def test_no_office_at_all(tmp_path: Path) -> None:
+    path = broken(tmp_path, "X a X X X X X", "X . X X X X X")
+    path = write(tmp_path, path.read_text(encoding="utf-8").replace("X X X X X b X", "X X X X X . X"))
+    assert load_error(path).startswith(f"{path}: grid: needs at least two offices")
+
+
+def test_office_letter_twice(tmp_path: Path) -> None:
+    path = broken(tmp_path, "X X X X X b X", "X X X X X a X")
+    assert load_error(path) == f"{path}: grid line 5: office 'a' appears twice"
+
+
+def test_door_cell_without_obstacle_entry(tmp_path: Path) -> None:
+    path = broken(tmp_path, ". . . C . . .", ". . . C . . D")
+    message = load_error(path)
+    assert message == f"{path}: grid line 3: D cell at [2, 6] has no [[obstacle]] entry", message
+
+
+def test_crosswalk_cell_without_obstacle_entry(tmp_path: Path) -> None:
+    path = broken(tmp_path, "X X X X X D X\n", "X X X X X D C\n")
+    assert load_error(path) == f"{path}: grid line 4: C cell at [3, 6] has no [[obstacle]] entry"
+
+
+def test_missing_door_state_feature(tmp_path: Path) -> None:
+    text = ROAD_CAMPUS.replace('state = ["closed", "open"]\n', "").replace(
+        'door = ["region", "state"]', 'door = ["region"]'
+    )
+    path = write(tmp_path, text)
+    assert load_error(path) == f"{path}: features.door: the dynamic feature 'state' must be declared"
+
+
+def test_door_state_not_active(tmp_path: Path) -> None:
+    path = broken(tmp_path, 'door = ["region", "state"]', 'door = ["region"]')
+    assert load_error(path) == f"{path}: active.door: the dynamic feature 'state' must be active"
+
+
+def test_missing_crosswalk_traffic_feature(tmp_path: Path) -> None:
+    text = ROAD_CAMPUS.replace('traffic = ["empty", "light", "busy"]\n', "").replace(
+        'crosswalk = ["region", "traffic"]', 'crosswalk = ["region"]'
+    )
+    path = write(tmp_path, text)
+    assert load_error(path) == f"{path}: features.crosswalk: the dynamic feature 'traffic' must be declared"
+
+
+def test_door_state_values_are_fixed(tmp_path: Path) -> None:
+    path = broken(tmp_path, 'state = ["closed", "open"]', 'state = ["shut", "open"]')
+    assert load_error(path) == f'{path}: features.door.state: must be exactly ["closed", "open"]'
+
+
+def test_repeated_feature_values(tmp_path: Path) -> None:
+    path = broken(tmp_path, 'size = ["small", "large"]', 'size = ["small", "small"]')
+    assert load_error(path) == f"{path}: features.door.size: values repeat"
+
+
+def test_global_feature_clashing_with_a_kind_feature(tmp_path: Path) -> None:
+    path = broken(tmp_path, 'time_of_day = ["morning", "afternoon"]', 'size = ["small", "large"]')
+    assert load_error(path) == f"{path}: features.global.size: also declared for doors"
+
+
+def test_toml_syntax_error(tmp_path: Path) -> None:
+    path = broken(tmp_path, 'name = "road"', 'name = "road')
+    message = load_error(path)
+    assert "line 2" in message, message
+
+
+def test_unknown_top_level_key(tmp_path: Path) -> None:
+    path = write(tmp_path, "colour_scheme = 1\n" + ROAD_CAMPUS)
+    message = load_error(path)
+    assert message.startswith(f"{path}: top level: unknown key 'colour_scheme' (allowed: "), message
+
+
+def test_unknown_feature_kind(tmp_path: Path) -> None:
+    path = write(tmp_path, ROAD_CAMPUS.replace("[features.global]", "[features.window]"))
+    assert load_error(path).startswith(f"{path}: features: unknown key 'window'")
+
+
+def test_bad_traffic_matrix(tmp_path: Path) -> None:
+    dynamics = "[dynamics]\ntraffic_matrix = [[1, 0]]\n[[obstacle]]"
+    path = write(tmp_path, ROAD_CAMPUS.replace("[[obstacle]]", dynamics, 1))
+    assert load_error(path) == f"{path}: dynamics.traffic_matrix: expected shape (3, 3), got (1, 2)"
+
+
+def test_non_existent_file(tmp_path: Path) -> None:
+    path = tmp_path / "nowhere.toml"
+    message = load_error(path)
+    assert message.startswith(f"{path}: no such campus file (built-in campuses: small, large, reference)")
+
+
+def test_unknown_builtin_name_is_treated_as_a_missing_file() -> None:
+    with pytest.raises(ConfigError, match=r"^medium: no such campus file"):
+        load_campus("medium")
