@@ -232,8 +232,10 @@ class CountsProfile:
         keys = _mixed_radix(np.asarray(codes), self._cardinality)
         pos = np.searchsorted(self._keys, keys)
         pos = np.clip(pos, 0, max(len(self._keys) - 1, 0))
-        found = (self._keys[pos] == keys) if len(self._keys) else np.zeros(len(keys), dtype=bool)
-        stats = np.where(found[:, None, None], self._stats[pos] if len(self._keys) else 0.0, 0.0)
+        if len(self._keys):
+            stats = np.where((self._keys[pos] == keys)[:, None, None], self._stats[pos], 0.0)
+        else:  # fitted on no rows: every context is unseen
+            stats = np.zeros((len(keys), 3, 2))
         beta = self.prior_strength
         p_ctx = (stats[:, 0, 1] + beta / 2) / (stats[:, 0, 0] + beta)
         lvl = np.asarray(levels, dtype=np.int64)

@@ -61,10 +61,10 @@ def write_campus(directory: Path, text: str, name: str = "campus.toml") -> Path:
     return path
 
 
-@pytest.fixture
-def tiny_campus(tmp_path: Path) -> Campus:
-    """The tiny campus above, loaded from a file like a user's campus."""
-    return load_campus(write_campus(tmp_path, TINY_CAMPUS))
+@pytest.fixture(scope="session")
+def tiny_campus(tmp_path_factory: pytest.TempPathFactory) -> Campus:
+    """The tiny campus above, loaded from a file like a user's campus (immutable, so shared)."""
+    return load_campus(write_campus(tmp_path_factory.mktemp("tiny"), TINY_CAMPUS))
 
 
 @pytest.fixture(scope="session")
