@@ -1,0 +1,348 @@
+"""The GA2M feedback profile lambda: InterpretML's Explainable Boosting Machine with pairwise terms.
+
+:class:`GA2MProfile` implements :class:`multicas.feedback.FeedbackProfile`: one binary model per obstacle
+action that predicts P(yes | active features, level), "yes" being approve at level 1 / no override at
+level 2. Every input is nominal (the integer codes of :class:`~multicas.feedback.FeedbackTable`, the level
+included), so EBM bins are exactly the categories.
+
+Costs are kept small because the profile is refitted during a run: the fast settings of ecosystem.md
+section 4 (one outer bag, one worker, a modest round budget with early stopping), a fit cache keyed on
+(features, number of rows, a digest of the rows, hyperparameters) so refitting on unchanged data is free,
+an optional one-off hyperparameter search (the paper grid-searched its GAM) whose result is kept for every
+later refit, and a prediction cache per fitted model so the ~200 states x 2 levels asked at every replan
+cost a few array operations.
+
+With too little data (fewer than ``min_rows`` rows, or one class only) the profile falls back to the
+Dirichlet counts of :class:`~multicas.feedback.CountsProfile` (0.5 with no data), without error.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+from collections import OrderedDict
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Any
+
+import numpy as np
+
+from multicas.errors import ConfigError, NotFittedError
+from multicas.feedback import CountsProfile, FeedbackTable
+
+logger = logging.getLogger(__name__)
+
+#: EBM constructor arguments a search grid or a ``params`` override may set.
+TUNABLE: frozenset[str] = frozenset({
+    "interactions", "learning_rate", "max_rounds", "early_stopping_rounds", "early_stopping_tolerance",
+    "max_leaves", "min_samples_leaf", "smoothing_rounds", "greedy_ratio", "inner_bags", "outer_bags",
+    "validation_size", "max_interaction_bins",
+})
+
+_DEFAULT_GRID: Mapping[str, tuple[Any, ...]] = MappingProxyType(
+    {"interactions": (0, 3), "learning_rate": (0.02, 0.05)}
+)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class GA2MSettings:
+    """How :class:`GA2MProfile` fits its EBM.
+
+    Attributes:
+        interactions: pairwise terms (an int, or a string such as ``"3x"`` = 3 x number of inputs).
+        learning_rate, max_rounds, early_stopping_rounds: the boosting budget (fast defaults).
+        outer_bags: EBM outer bags (1 = fast; EBM's default is 14).
+        n_jobs: EBM workers (1 keeps fits predictable on the 2-core CI machine).
+        min_rows: below this many rows the counts fallback is used.
+        eps: predictions are clipped to ``[eps, 1 - eps]``.
+        prior_strength: Dirichlet prior of the counts fallback.
+        search: run a one-off hyperparameter search once the data reach ``search_min_rows`` rows.
+        search_min_rows: the data size that triggers the search.
+        search_grid: EBM argument -> values to try (keys from :data:`TUNABLE`).
+        search_folds: cross-validation folds of the search (stratified, seeded).
+        cache_size: fitted models kept (least recently used dropped first).
+    """
+
+    interactions: int | str = 3
+    learning_rate: float = 0.05
+    max_rounds: int = 300
+    early_stopping_rounds: int = 20
+    outer_bags: int = 1
+    n_jobs: int = 1
+    min_rows: int = 10
+    eps: float = 1e-3
+    prior_strength: float = 2.0
+    search: bool = False
+    search_min_rows: int = 500
+    search_grid: Mapping[str, tuple[Any, ...]] = field(default_factory=lambda: _DEFAULT_GRID)
+    search_folds: int = 3
+    cache_size: int = 4
+
+    def __post_init__(self) -> None:
+        if isinstance(self.interactions, bool) or not isinstance(self.interactions, int | str):
+            raise ConfigError(f"GA2MSettings.interactions: expected an int or a string like '3x', "
+                              f"got {self.interactions!r}")
+        if isinstance(self.interactions, int) and self.interactions < 0:
+            raise ConfigError("GA2MSettings.interactions: must be >= 0")
+        if not 0.0 < self.learning_rate <= 1.0:
+            raise ConfigError(f"GA2MSettings.learning_rate: must lie in (0, 1], got {self.learning_rate!r}")
+        for name in ("max_rounds", "early_stopping_rounds", "outer_bags", "min_rows", "search_min_rows",
+                     "cache_size"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ConfigError(f"GA2MSettings.{name}: expected an integer >= 1, got {value!r}")
+        if not isinstance(self.n_jobs, int) or self.n_jobs == 0:
+            raise ConfigError(f"GA2MSettings.n_jobs: expected a non-zero integer, got {self.n_jobs!r}")
+        if not 0.0 <= self.eps < 0.5:
+            raise ConfigError(f"GA2MSettings.eps: must lie in [0, 0.5), got {self.eps!r}")
+        if self.prior_strength <= 0:
+            raise ConfigError("GA2MSettings.prior_strength: must be > 0")
+        if not isinstance(self.search_folds, int) or self.search_folds < 2:
+            raise ConfigError("GA2MSettings.search_folds: expected an integer >= 2")
+        unknown = sorted(set(self.search_grid) - TUNABLE)
+        if unknown:
+            raise ConfigError(f"GA2MSettings.search_grid: {unknown[0]!r} is not a tunable EBM argument "
+                              f"(allowed: {', '.join(sorted(TUNABLE))})")
+        for key, values in self.search_grid.items():
+            if not isinstance(values, tuple | list) or not values:
+                raise ConfigError(f"GA2MSettings.search_grid.{key}: expected a non-empty list of values")
+
+    def ebm_params(self) -> dict[str, Any]:
+        """The tunable EBM arguments these settings start from."""
+        return {
+            "interactions": self.interactions,
+            "learning_rate": self.learning_rate,
+            "max_rounds": self.max_rounds,
+            "early_stopping_rounds": self.early_stopping_rounds,
+            "outer_bags": self.outer_bags,
+        }
+
+
+@dataclass(eq=False)
+class _Fitted:
+    """One fitted model (an EBM or the counts fallback) and its prediction cache."""
+
+    model: Any | None
+    fallback: CountsProfile | None
+    pred_keys: np.ndarray = field(default_factory=lambda: np.empty(0, dtype=np.int64))
+    pred_vals: np.ndarray = field(default_factory=lambda: np.empty(0))
+
+
+def _ebm_class() -> Any:
+    """The EBM classifier class (imported lazily: importing interpret takes about a second)."""
+    from interpret.glassbox import ExplainableBoostingClassifier
+
+    return ExplainableBoostingClassifier
+
+
+@dataclass(eq=False)
+class GA2MProfile:
+    """lambda for one obstacle action as a GA2M: an EBM over nominal inputs (features + level) with pairs.
+
+    **Why one binary model per obstacle action, with the level as an input.** The signals at level 1
+    (approve / disapprove) and level 2 (none / override) are disjoint, so a four-class model over the
+    signals would spend capacity on a split that is always known (the level decides which pair is
+    possible) and would couple two binary questions through one softmax. One model per level cannot use
+    the level-1 answers, which come first while kappa is still {0, 1}, for the level-2 estimate that
+    decides whether level 3 may be unlocked. A single binary model "yes" (approve / no override) with the
+    level as one more nominal input shares every feature and pair term across levels, so level-1 data
+    inform level 2; its level main term and level x feature pairs still separate the levels where the
+    human answers them differently. A level never seen in training contributes nothing (EBM scores an
+    unseen category 0), so its prediction is the other level's.
+
+    Args (dataclass fields):
+        settings: fit settings (:class:`GA2MSettings`).
+        seed: the EBM ``random_state`` and the seed of the search's folds.
+        params: hyperparameters chosen elsewhere (e.g. by another profile's search), reused as is;
+            their presence also skips this profile's own search.
+
+    Hyperparameters chosen by a search are kept for every later fit (see :attr:`params`), so a
+    factory for discovery candidates can pass ``params=current.params`` on to new profiles.
+    """
+
+    settings: GA2MSettings = field(default_factory=GA2MSettings)
+    seed: int = 0
+    params: Mapping[str, Any] | None = None
+    features: tuple[str, ...] = ()
+    fit_count: int = 0
+    search_count: int = 0
+    _cardinality: tuple[int, ...] = ()
+    _current: _Fitted | None = None
+    _cache: OrderedDict[tuple[Any, ...], _Fitted] = field(default_factory=OrderedDict)
+
+    def __post_init__(self) -> None:
+        if self.params is not None:
+            unknown = sorted(set(self.params) - TUNABLE)
+            if unknown:
+                raise ConfigError(f"GA2MProfile.params: {unknown[0]!r} is not a tunable EBM argument")
+            self.params = MappingProxyType(dict(self.params))
+
+    # -- fitting -------------------------------------------------------------------------------------
+
+    @property
+    def effective_params(self) -> dict[str, Any]:
+        """The EBM hyperparameters the next fit uses (settings, overridden by :attr:`params`)."""
+        out = self.settings.ebm_params()
+        if self.params is not None:
+            out.update(self.params)
+        return out
+
+    @property
+    def is_fallback(self) -> bool:
+        """True when the last fit used the counts fallback (too little data, or one class only)."""
+        if self._current is None:
+            raise NotFittedError("GA2MProfile.is_fallback read before fit")
+        return self._current.model is None
+
+    def fit(self, table: FeedbackTable, features: Sequence[str]) -> GA2MProfile:
+        """Learn P(yes | features, level) from ``table``; a fit on data seen before is reused.
+
+        Raises:
+            ConfigError: if a feature is not a column of ``table``.
+        """
+        features = tuple(features)
+        missing = [f for f in features if f not in table.columns]
+        if missing:
+            raise ConfigError(f"GA2MProfile.fit: {missing[0]!r} is not a feedback column of "
+                              f"{table.action!r} (columns: {', '.join(table.columns)})")
+        idx = table.column_indices(features)
+        codes = np.ascontiguousarray(table.codes[:, idx], dtype=np.int16)
+        level = np.ascontiguousarray(table.level, dtype=np.int8)
+        yes = np.ascontiguousarray(table.yes, dtype=bool)
+        self.features = features
+        self._cardinality = tuple(table.cardinality[i] for i in idx)
+        n_rows = len(yes)
+        n_yes = int(yes.sum())
+        usable = n_rows >= self.settings.min_rows and 0 < n_yes < n_rows
+        if usable and self.settings.search and self.params is None and n_rows >= self.settings.search_min_rows:
+            self._search(codes, level, yes)
+        params = self.effective_params
+        digest = hashlib.blake2b(codes.tobytes() + level.tobytes() + yes.tobytes(), digest_size=16).hexdigest()
+        key = (features, n_rows, digest, tuple(sorted((k, repr(v)) for k, v in params.items())), usable)
+        cached = self._cache.get(key)
+        if cached is not None:
+            self._cache.move_to_end(key)
+            self._current = cached
+            return self
+        if usable:
+            fitted = _Fitted(model=self._fit_ebm(codes, level, yes, params), fallback=None)
+        else:
+            fallback = CountsProfile(prior_strength=self.settings.prior_strength)
+            fitted = _Fitted(model=None, fallback=fallback.fit(table, features))
+            logger.debug("GA2MProfile(%s): %d rows, %d yes: counts fallback", table.action, n_rows, n_yes)
+        self._cache[key] = fitted
+        while len(self._cache) > self.settings.cache_size:
+            self._cache.popitem(last=False)
+        self._current = fitted
+        return self
+
+    def _design(self, codes: np.ndarray, level: np.ndarray) -> np.ndarray:
+        return np.column_stack([codes.astype(np.int64), level.astype(np.int64)])
+
+    def _names(self) -> list[str]:
+        level_name = "level"
+        while level_name in self.features:
+            level_name += "_"
+        return [*self.features, level_name]
+
+    def _new_ebm(self, params: Mapping[str, Any]) -> Any:
+        return _ebm_class()(
+            feature_names=self._names(),
+            feature_types=["nominal"] * (len(self.features) + 1),
+            n_jobs=self.settings.n_jobs,
+            random_state=self.seed,
+            **params,
+        )
+
+    def _fit_ebm(self, codes: np.ndarray, level: np.ndarray, yes: np.ndarray, params: Mapping[str, Any]) -> Any:
+        model = self._new_ebm(params)
+        model.fit(self._design(codes, level), yes)
+        self.fit_count += 1
+        return model
+
+    def _search(self, codes: np.ndarray, level: np.ndarray, yes: np.ndarray) -> None:
+        """Choose hyperparameters once by a stratified, seeded grid search (scored by log loss)."""
+        folds = self.settings.search_folds
+        minority = int(min(yes.sum(), len(yes) - yes.sum()))
+        if minority < 2 * folds:
+            logger.debug("GA2MProfile: search deferred, only %d rows of the rarer answer", minority)
+            return
+        from sklearn.model_selection import GridSearchCV, StratifiedKFold
+
+        grid = {k: list(v) for k, v in self.settings.search_grid.items()}
+        search = GridSearchCV(
+            self._new_ebm(self.settings.ebm_params()),
+            grid,
+            scoring="neg_log_loss",
+            cv=StratifiedKFold(n_splits=folds, shuffle=True, random_state=self.seed),
+            refit=False,
+            error_score="raise",
+            n_jobs=1,
+        )
+        search.fit(self._design(codes, level), yes)
+        self.search_count += 1
+        self.params = MappingProxyType(dict(search.best_params_))
+        logger.info("GA2MProfile: hyperparameters chosen on %d rows: %s", len(yes), dict(self.params))
+
+    # -- prediction ----------------------------------------------------------------------------------
+
+    def _keys(self, codes: np.ndarray, levels: np.ndarray) -> np.ndarray:
+        """One integer per (codes, level) row; codes outside a column's range count as unknown (-1)."""
+        key = np.zeros(len(levels), dtype=np.int64)
+        for j, card in enumerate(self._cardinality):
+            col = codes[:, j].astype(np.int64)
+            col = np.where((col < -1) | (col >= card), -1, col)
+            key = key * (card + 1) + (col + 1)
+        lvl = np.asarray(levels, dtype=np.int64)
+        return key * 3 + np.clip(lvl, 0, 2)
+
+    def predict_yes(self, codes: np.ndarray, levels: np.ndarray) -> np.ndarray:
+        """P(yes) for rows of codes over :attr:`features` at ``levels``, clipped to [eps, 1 - eps].
+
+        Vectorised: distinct (codes, level) rows are predicted once and cached per fitted model.
+
+        Raises:
+            NotFittedError: before :meth:`fit`.
+            ConfigError: if the shapes do not match :attr:`features`.
+        """
+        fitted = self._current
+        if fitted is None:
+            raise NotFittedError("GA2MProfile.predict_yes called before fit")
+        codes = np.asarray(codes)
+        levels = np.asarray(levels)
+        if codes.ndim != 2 or codes.shape[1] != len(self.features) or levels.shape != (codes.shape[0],):
+            raise ConfigError(f"GA2MProfile.predict_yes: expected codes (n, {len(self.features)}) and levels "
+                              f"(n,), got {codes.shape} and {levels.shape}")
+        eps = self.settings.eps
+        if fitted.fallback is not None:
+            return np.clip(fitted.fallback.predict_yes(codes, levels), eps, 1.0 - eps)
+        keys = self._keys(codes, levels)
+        uniq, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
+        pos = np.clip(np.searchsorted(fitted.pred_keys, uniq), 0, max(len(fitted.pred_keys) - 1, 0))
+        known = (fitted.pred_keys[pos] == uniq) if len(fitted.pred_keys) else np.zeros(len(uniq), dtype=bool)
+        if not known.all():
+            new = ~known
+            rows = first[new]
+            proba = fitted.model.predict_proba(self._design(codes[rows], levels[rows]))
+            yes_col = [bool(c) for c in fitted.model.classes_].index(True)
+            new_vals = np.clip(proba[:, yes_col], eps, 1.0 - eps)
+            all_keys = np.concatenate([fitted.pred_keys, uniq[new]])
+            all_vals = np.concatenate([fitted.pred_vals, new_vals])
+            order = np.argsort(all_keys, kind="stable")
+            fitted.pred_keys, fitted.pred_vals = all_keys[order], all_vals[order]
+            pos = np.searchsorted(fitted.pred_keys, uniq)
+        return fitted.pred_vals[pos][inverse]
+
+    def term_importances(self) -> dict[str, float]:
+        """EBM term importances (mean |score|) by term name; empty for the counts fallback.
+
+        Raises:
+            NotFittedError: before :meth:`fit`.
+        """
+        if self._current is None:
+            raise NotFittedError("GA2MProfile.term_importances called before fit")
+        model = self._current.model
+        if model is None:
+            return {}
+        return {str(n): float(v) for n, v in zip(model.term_names_, model.term_importances(), strict=True)}

@@ -1,0 +1,185 @@
+"""Tests of the GA2M feedback profile (multicas.ga2m)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from multicas.errors import ConfigError, NotFittedError
+from multicas.feedback import FeedbackProfile, FeedbackTable
+from multicas.ga2m import GA2MProfile, GA2MSettings
+
+COLUMNS = ("a", "b", "c")
+CARD = (3, 3, 2)
+
+
+def make_table(codes: np.ndarray, level: np.ndarray, yes: np.ndarray) -> FeedbackTable:
+    n = len(yes)
+    return FeedbackTable(
+        action="open", columns=COLUMNS, cardinality=CARD, codes=np.asarray(codes, dtype=np.int16),
+        level=np.asarray(level, dtype=np.int8), yes=np.asarray(yes, dtype=bool),
+        robot=np.array(["r0"] * n, dtype=object), operator=np.array(["op"] * n, dtype=object),
+        episode=np.zeros(n, dtype=np.int64),
+    )
+
+
+def pair_data(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """yes with probability 0.9 when a == b, else 0.1 (no main effects: only the pair a x b matters)."""
+    codes = np.column_stack([rng.integers(0, 3, n), rng.integers(0, 3, n), rng.integers(0, 2, n)])
+    level = rng.integers(1, 3, n)
+    p = np.where(codes[:, 0] == codes[:, 1], 0.9, 0.1)
+    return codes, level, rng.random(n) < p
+
+
+def test_is_a_feedback_profile() -> None:
+    assert isinstance(GA2MProfile(), FeedbackProfile)
+
+
+def test_learns_a_planted_pair_interaction_near_bayes() -> None:
+    rng = np.random.default_rng(1)
+    table = make_table(*pair_data(3000, rng))
+    fresh_codes, fresh_level, fresh_yes = pair_data(20000, np.random.default_rng(2))
+    profile = GA2MProfile(seed=3).fit(table, COLUMNS)
+    acc = np.mean((profile.predict_yes(fresh_codes, fresh_level) >= 0.5) == fresh_yes)
+    assert acc >= 0.88  # Bayes accuracy is 0.90
+    additive = GA2MProfile(settings=GA2MSettings(interactions=0), seed=3).fit(table, COLUMNS)
+    acc_additive = np.mean((additive.predict_yes(fresh_codes, fresh_level) >= 0.5) == fresh_yes)
+    assert acc_additive < 0.75  # without pairs the best additive guess is "no" everywhere (~0.63)
+    importances = profile.term_importances()
+    top = max(importances, key=importances.__getitem__)
+    assert top == "a & b"
+
+
+def test_level_one_answers_inform_level_two() -> None:
+    rng = np.random.default_rng(4)
+    codes = np.column_stack([rng.integers(0, 3, 800), rng.integers(0, 3, 800), rng.integers(0, 2, 800)])
+    yes = (codes[:, 0] == 0) ^ (rng.random(800) < 0.05)
+    profile = GA2MProfile(seed=0).fit(make_table(codes, np.ones(800), yes), COLUMNS)  # level 1 only
+    probe = np.array([[0, 1, 0], [1, 1, 0], [2, 0, 1]])
+    p2 = profile.predict_yes(probe, np.full(3, 2))
+    assert p2[0] > 0.8
+    assert p2[1] < 0.2
+    assert p2[2] < 0.2
+    np.testing.assert_allclose(p2, profile.predict_yes(probe, np.full(3, 1)))
+
+
+def test_levels_separate_when_the_human_answers_them_differently() -> None:
+    rng = np.random.default_rng(5)
+    n = 2000
+    codes = np.column_stack([rng.integers(0, 3, n), rng.integers(0, 3, n), rng.integers(0, 2, n)])
+    level = rng.integers(1, 3, n)
+    yes = np.where(level == 1, codes[:, 0] == 0, True) ^ (rng.random(n) < 0.05)
+    profile = GA2MProfile(seed=0).fit(make_table(codes, level, yes), COLUMNS)
+    probe = np.array([[1, 0, 0]])
+    assert profile.predict_yes(probe, np.array([1]))[0] < 0.2
+    assert profile.predict_yes(probe, np.array([2]))[0] > 0.8
+
+
+@pytest.mark.parametrize("n_rows", [0, 1, 5, 9])
+def test_tiny_data_falls_back_without_error(n_rows: int) -> None:
+    rng = np.random.default_rng(n_rows)
+    codes, level, yes = pair_data(n_rows, rng)
+    profile = GA2MProfile().fit(make_table(codes.reshape(n_rows, 3), level, yes), COLUMNS)
+    assert profile.is_fallback
+    assert profile.fit_count == 0
+    p = profile.predict_yes(np.array([[0, 0, 0], [2, 1, 1]]), np.array([1, 2]))
+    assert p.shape == (2,)
+    assert np.all((p > 0) & (p < 1))
+    if n_rows == 0:
+        np.testing.assert_allclose(p, 0.5)
+    assert profile.term_importances() == {}
+
+
+def test_one_class_falls_back_to_smoothed_frequency() -> None:
+    rng = np.random.default_rng(6)
+    codes, level, _ = pair_data(200, rng)
+    profile = GA2MProfile(settings=GA2MSettings(eps=0.01)).fit(make_table(codes, level, np.ones(200)), COLUMNS)
+    assert profile.is_fallback
+    p = profile.predict_yes(codes[:10], level[:10])
+    assert np.all(p > 0.5)
+    assert np.all(p <= 0.99)  # clipped to 1 - eps
+
+
+def test_predict_yes_shape_range_cache_and_validation() -> None:
+    rng = np.random.default_rng(7)
+    table = make_table(*pair_data(600, rng))
+    profile = GA2MProfile(settings=GA2MSettings(eps=0.02), seed=1)
+    with pytest.raises(NotFittedError):
+        profile.predict_yes(np.zeros((1, 3)), np.ones(1))
+    profile.fit(table, ("a", "b"))
+    assert profile.features == ("a", "b")
+    codes = rng.integers(0, 3, (400, 2))
+    levels = rng.integers(1, 3, 400)
+    p = profile.predict_yes(codes, levels)
+    assert p.shape == (400,)
+    assert np.all((p >= 0.02) & (p <= 0.98))
+    again = profile.predict_yes(codes[::-1], levels[::-1])  # served from the prediction cache
+    np.testing.assert_array_equal(again, p[::-1])
+    one_by_one = np.array([profile.predict_yes(codes[i:i + 1], levels[i:i + 1])[0] for i in range(0, 400, 37)])
+    np.testing.assert_allclose(one_by_one, p[::37])
+    with pytest.raises(ConfigError):
+        profile.predict_yes(np.zeros((3, 3)), np.ones(3))
+    with pytest.raises(ConfigError):
+        GA2MProfile().fit(table, ("a", "nope"))
+
+
+def test_refit_on_unchanged_data_is_cached() -> None:
+    rng = np.random.default_rng(8)
+    codes, level, yes = pair_data(700, rng)
+    profile = GA2MProfile(seed=2)
+    profile.fit(make_table(codes[:500], level[:500], yes[:500]), COLUMNS)
+    first = profile.predict_yes(codes[:50], level[:50])
+    assert profile.fit_count == 1
+    profile.fit(make_table(codes[:500].copy(), level[:500].copy(), yes[:500].copy()), COLUMNS)
+    assert profile.fit_count == 1  # same rows, a different table object: no refit
+    profile.fit(make_table(codes, level, yes), COLUMNS)
+    assert profile.fit_count == 2  # new rows arrived
+    profile.fit(make_table(codes[:500], level[:500], yes[:500]), COLUMNS)
+    assert profile.fit_count == 2  # still cached
+    np.testing.assert_array_equal(profile.predict_yes(codes[:50], level[:50]), first)
+    profile.fit(make_table(codes[:500], level[:500], yes[:500]), ("a", "b"))
+    assert profile.fit_count == 3  # other features: a new model
+
+
+def test_hyperparameter_search_runs_once_and_is_kept() -> None:
+    rng = np.random.default_rng(9)
+    codes, level, yes = pair_data(900, rng)
+    settings = GA2MSettings(search=True, search_min_rows=400, search_grid={"interactions": (0, 3)})
+    profile = GA2MProfile(settings=settings, seed=0)
+    profile.fit(make_table(codes[:300], level[:300], yes[:300]), COLUMNS)
+    assert profile.search_count == 0  # below the threshold
+    assert profile.params is None
+    profile.fit(make_table(codes[:600], level[:600], yes[:600]), COLUMNS)
+    assert profile.search_count == 1
+    assert profile.params is not None
+    assert profile.params["interactions"] == 3  # the data need the a x b pair
+    chosen = dict(profile.params)
+    profile.fit(make_table(codes, level, yes), COLUMNS)
+    assert profile.search_count == 1
+    assert dict(profile.params) == chosen
+    successor = GA2MProfile(settings=settings, params=profile.params).fit(make_table(codes, level, yes), COLUMNS)
+    assert successor.search_count == 0
+    assert successor.effective_params["interactions"] == 3
+
+
+def test_seeded_fits_are_deterministic() -> None:
+    table = make_table(*pair_data(800, np.random.default_rng(10)))
+    probe = np.array([[0, 0, 0], [0, 1, 1], [2, 2, 0]])
+    p1 = GA2MProfile(seed=5).fit(table, COLUMNS).predict_yes(probe, np.array([1, 2, 1]))
+    p2 = GA2MProfile(seed=5).fit(table, COLUMNS).predict_yes(probe, np.array([1, 2, 1]))
+    np.testing.assert_array_equal(p1, p2)
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [{"interactions": -1}, {"learning_rate": 0.0}, {"max_rounds": 0}, {"eps": 0.5}, {"n_jobs": 0},
+     {"search_grid": {"bogus": (1, 2)}}, {"search_grid": {"interactions": ()}}, {"search_folds": 1}],
+)
+def test_settings_are_validated(kwargs: dict[str, object]) -> None:
+    with pytest.raises(ConfigError):
+        GA2MSettings(**kwargs)
+
+
+def test_params_are_validated() -> None:
+    with pytest.raises(ConfigError):
+        GA2MProfile(params={"random_state": 3})
