@@ -1,0 +1,552 @@
+"""The PettingZoo adapter of the campus world: spaces, actions with levels, the authority, costs.
+
+The public, versioned entry points (and the env card) are in :mod:`envs.campus_delivery_v0`; this
+module holds the implementation. The world itself is :mod:`envs.campus_delivery.world`.
+"""
+
+from __future__ import annotations
+
+import logging
+import operator as _operator
+import sys
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+
+from envs.campus_delivery.authority import ApproveAll
+from envs.campus_delivery.render import Renderer
+from envs.campus_delivery.world import (
+    CROSSWALK,
+    DOOR,
+    DOOR_STATES,
+    Layout,
+    Pose,
+    World,
+    build_layout,
+    complete_feature_columns,
+)
+from multicas.autonomy import CostModel
+from multicas.campus import Campus, load_campus
+from multicas.errors import ConfigError, MulticasError
+from multicas.messages import Authority, FeedbackQuery
+from multicas.types import ACTION_INDEX, ACTIONS, N_ACTIONS, N_LEVELS, Signal
+
+logger = logging.getLogger(__name__)
+
+ENV_NAME = "campus_delivery_v0"
+#: Size of the action space: every (domain action, level) pair.
+N_ENV_ACTIONS = N_ACTIONS * N_LEVELS
+#: Offset of the feature columns in the observation vector (row, col, heading+1, goal_row, goal_col).
+FEATURE_OFFSET = 5
+RENDER_MODES = ("human", "ansi", "rgb_array")
+
+_APPROVE, _DISAPPROVE = Signal.APPROVE.value, Signal.DISAPPROVE.value
+_NONE, _OVERRIDE = Signal.NONE.value, Signal.OVERRIDE.value
+
+
+def encode_action(action: str | int, level: int) -> int:
+    """The env action for domain ``action`` (name or index in ACTIONS) at ``level`` (0..3).
+
+    Raises:
+        ConfigError: for an unknown action or level.
+    """
+    if isinstance(action, str):
+        if action not in ACTION_INDEX:
+            raise ConfigError(f"unknown action {action!r} (known: {', '.join(ACTIONS)})")
+        index = ACTION_INDEX[action]
+    else:
+        index = _operator.index(action)
+        if not 0 <= index < N_ACTIONS:
+            raise ConfigError(f"action index must lie in 0..{N_ACTIONS - 1}, got {index}")
+    level = _operator.index(level)
+    if not 0 <= level < N_LEVELS:
+        raise ConfigError(f"level must lie in 0..{N_LEVELS - 1}, got {level}")
+    return index * N_LEVELS + level
+
+
+def decode_action(value: int) -> tuple[int, int]:
+    """(domain action index, level) of an env action.
+
+    Raises:
+        ConfigError: if ``value`` is not an integer in 0..27.
+    """
+    try:
+        v = _operator.index(value)
+    except TypeError as err:
+        raise ConfigError(f"an action must be an integer, got {value!r}") from err
+    if not 0 <= v < N_ENV_ACTIONS:
+        raise ConfigError(f"an action must lie in 0..{N_ENV_ACTIONS - 1}, got {v}")
+    return divmod(v, N_LEVELS)
+
+
+def _load(campus: str | Path | Campus) -> Campus:
+    if isinstance(campus, Campus):
+        return campus
+    if not isinstance(campus, str | Path):
+        raise ConfigError(f"campus must be a name, a path or a Campus, got {type(campus).__name__}")
+    return load_campus(campus)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class EnvConfig:
+    """The validated arguments of :class:`CampusDeliveryEnv` (see the env card for their meaning)."""
+
+    campus: Campus
+    n_robots: int = 4
+    max_cycles: int = 500
+    tasks: tuple[tuple[str, str], ...] | None = None
+    render_mode: str | None = None
+    door_hold_steps: int = 3
+    costs: CostModel = field(default_factory=CostModel)
+    run: str = ""
+    cell_px: int = 16
+
+    def __post_init__(self) -> None:
+        name = self.campus.name
+        for key in ("n_robots", "max_cycles", "door_hold_steps", "cell_px"):
+            value = getattr(self, key)
+            if not isinstance(value, int | np.integer) or isinstance(value, bool):
+                raise ConfigError(f"{ENV_NAME}: {key} must be an integer, got {value!r}")
+        if self.n_robots < 1:
+            raise ConfigError(f"{ENV_NAME}: n_robots must be >= 1, got {self.n_robots}")
+        n_offices = len(self.campus.offices)
+        if self.n_robots > n_offices:
+            raise ConfigError(
+                f"{ENV_NAME}: {self.n_robots} robots but campus {name!r} has only {n_offices} offices "
+                "(each robot needs its own start office)"
+            )
+        if self.max_cycles < 1:
+            raise ConfigError(f"{ENV_NAME}: max_cycles must be >= 1, got {self.max_cycles}")
+        if self.door_hold_steps < 0:
+            raise ConfigError(f"{ENV_NAME}: door_hold_steps must be >= 0, got {self.door_hold_steps}")
+        if self.cell_px < 6:
+            raise ConfigError(f"{ENV_NAME}: cell_px must be >= 6, got {self.cell_px}")
+        if self.render_mode is not None and self.render_mode not in RENDER_MODES:
+            raise ConfigError(
+                f"{ENV_NAME}: unknown render_mode {self.render_mode!r} (allowed: {', '.join(RENDER_MODES)})"
+            )
+        if not isinstance(self.costs, CostModel):
+            raise ConfigError(f"{ENV_NAME}: costs must be a multicas.autonomy.CostModel")
+        if not isinstance(self.run, str):
+            raise ConfigError(f"{ENV_NAME}: run must be a string, got {self.run!r}")
+        if self.tasks is not None:
+            check_tasks(self.campus, self.n_robots, self.tasks)
+
+
+def check_tasks(campus: Campus, n_robots: int, tasks: object) -> tuple[tuple[str, str], ...]:
+    """Validate fixed tasks: one (start office, goal office) pair of letters per robot.
+
+    Raises:
+        ConfigError: wrong number of tasks, unknown office letters, or a start equal to its goal.
+    """
+    if isinstance(tasks, str | bytes) or not isinstance(tasks, Sequence):
+        raise ConfigError(f"{ENV_NAME}: tasks must be a list of (start, goal) office letters, got {tasks!r}")
+    if len(tasks) != n_robots:
+        raise ConfigError(f"{ENV_NAME}: {len(tasks)} tasks given for {n_robots} robots (need one per robot)")
+    out: list[tuple[str, str]] = []
+    known = ", ".join(campus.offices)
+    for i, task in enumerate(tasks):
+        if isinstance(task, str) or not isinstance(task, Sequence) or len(task) != 2:
+            raise ConfigError(f"{ENV_NAME}: task {i} must be a (start, goal) pair, got {task!r}")
+        start, goal = task
+        for letter in (start, goal):
+            if letter not in campus.offices:
+                raise ConfigError(
+                    f"{ENV_NAME}: task {i}: unknown office {letter!r} on campus {campus.name!r} (offices: {known})"
+                )
+        if start == goal:
+            raise ConfigError(f"{ENV_NAME}: task {i}: start and goal are both office {start!r}")
+        out.append((str(start), str(goal)))
+    return tuple(out)
+
+
+class CampusDeliveryEnv(ParallelEnv[str, dict[str, np.ndarray], int]):
+    """Delivery robots on one shared campus, acting at levels of autonomy (env card: campus_delivery_v0).
+
+    Args:
+        campus: a built-in campus name, a campus TOML path, or a :class:`~multicas.campus.Campus`.
+        n_robots: number of robots (1 .. number of offices).
+        max_cycles: env steps before every robot still out is truncated.
+        tasks: None for random tasks, or one (start office, goal office) pair of letters per robot.
+        render_mode: None, "human" (prints the text frame), "ansi" or "rgb_array".
+        authority: who answers feedback queries (:class:`multicas.messages.Authority`); default
+            :class:`~envs.campus_delivery.authority.ApproveAll`.
+        costs: the cost model (:class:`multicas.autonomy.CostModel`).
+        door_hold_steps: steps a door stays open after its cell empties (default: the campus's).
+        run: the run id written into feedback queries.
+        cell_px: pixels per cell in rgb_array frames.
+    """
+
+    metadata: dict[str, Any] = {  # noqa: RUF012 - PettingZoo's convention is a class-level dict
+        "render_modes": list(RENDER_MODES),
+        "name": ENV_NAME,
+        "is_parallelizable": True,
+        "render_fps": 4,
+    }
+
+    def __init__(
+        self,
+        campus: str | Path | Campus = "large",
+        n_robots: int = 4,
+        max_cycles: int = 500,
+        tasks: Sequence[tuple[str, str]] | None = None,
+        render_mode: str | None = None,
+        authority: Authority | None = None,
+        costs: CostModel | None = None,
+        door_hold_steps: int | None = None,
+        run: str = "",
+        cell_px: int = 16,
+    ) -> None:
+        loaded = _load(campus)
+        self.config = EnvConfig(
+            campus=loaded,
+            n_robots=n_robots,
+            max_cycles=max_cycles,
+            tasks=None if tasks is None else check_tasks(loaded, n_robots, tasks),
+            render_mode=render_mode,
+            door_hold_steps=loaded.door_hold_steps if door_hold_steps is None else door_hold_steps,
+            costs=CostModel() if costs is None else costs,
+            run=run,
+            cell_px=cell_px,
+        )
+        if authority is None:
+            authority = ApproveAll()
+        elif not isinstance(authority, Authority):
+            raise ConfigError(f"{ENV_NAME}: authority must have request(query) and reset(), got {authority!r}")
+        self.authority: Authority = authority
+        self.campus = loaded
+        self.render_mode = render_mode
+        #: Truncation limit; PettingZoo's parallel_api_test overwrites it.
+        self.max_cycles = int(max_cycles)
+        self.layout: Layout = build_layout(loaded)
+        self.world = World(self.layout, int(n_robots), int(self.config.door_hold_steps))
+        self.possible_agents = [f"robot_{i}" for i in range(n_robots)]
+        self.agents: list[str] = []
+        self._index = {name: i for i, name in enumerate(self.possible_agents)}
+        self._rng: np.random.Generator | None = None
+        self._episode = -1
+        self._steps = 0
+        self._done = [False] * n_robots
+        self._renderer: Renderer | None = None
+        costs_model = self.config.costs
+        self._human_cost = tuple(float(x) for x in costs_model.human_cost)
+        self._autonomy_cost = tuple(float(x) for x in costs_model.autonomy_cost)
+        self._override_cost = float(costs_model.override_cost)
+        self._build_tables()
+        self._action_spaces = {a: spaces.Discrete(N_ENV_ACTIONS) for a in self.possible_agents}
+        self._observation_spaces = {
+            a: spaces.Dict({
+                "observation": spaces.MultiDiscrete(self._nvec),
+                "action_mask": spaces.Box(0, 1, (N_ENV_ACTIONS,), np.int8),
+            })
+            for a in self.possible_agents
+        }
+
+    # -- tables ------------------------------------------------------------------------------------
+
+    def _build_tables(self) -> None:
+        """Per situation: the observation vector (without goal and globals), the mask and the pose."""
+        layout = self.layout
+        campus = self.campus
+        columns = complete_feature_columns(campus)
+        self.feature_columns: tuple[tuple[str, str], ...] = columns
+        value_codes = [{v: j + 1 for j, v in enumerate(campus.features[k][f])} for k, f in columns]
+        self._nvec = np.array(
+            [campus.height, campus.width, 5, campus.height, campus.width]
+            + [len(campus.features[k][f]) + 1 for k, f in columns],
+            dtype=np.int64,
+        )
+        self._global_columns = [FEATURE_OFFSET + j for j, (k, _) in enumerate(columns) if k == "global"]
+        n_sit = layout.n_situations
+        base = np.zeros((n_sit, len(self._nvec)), dtype=np.int64)
+        masks: list[np.ndarray] = []
+        poses: list[Pose] = []
+        mask_cache: dict[tuple[bool, ...], np.ndarray] = {}
+        for s in range(n_sit):
+            cell, heading, value = layout.situations[s]
+            row, col = layout.row_col(cell)
+            base[s, 0], base[s, 1], base[s, 2] = row, col, heading + 1
+            kind = layout.kind[cell]
+            if kind in (DOOR, CROSSWALK):
+                name = "door" if kind == DOOR else "crosswalk"
+                fixed = campus.obstacles[(row, col)].features
+                for j, (k, f) in enumerate(columns):
+                    if k != name:
+                        continue
+                    dynamic = DOOR_STATES[value] if kind == DOOR else layout.traffic_values[value]
+                    v = fixed.get(f, dynamic)  # the dynamic feature is the one without a fixed value
+                    base[s, FEATURE_OFFSET + j] = value_codes[j][v]
+            ok = layout.meaningful_actions(s)
+            mask = mask_cache.get(ok)
+            if mask is None:
+                mask = np.repeat(np.array(ok, dtype=np.int8), N_LEVELS)
+                mask.setflags(write=False)
+                mask_cache[ok] = mask
+            masks.append(mask)
+            poses.append(layout.situation_pose(s))
+        self._obs_base = base
+        self._obs_table = base.copy()
+        self._masks = masks
+        self._poses = poses
+        self._global_codes = [value_codes[j - FEATURE_OFFSET] for j in self._global_columns]
+        self._goal_vec = [np.zeros(len(self._nvec), dtype=np.int64) for _ in range(self.world.n_robots)]
+
+    # -- spaces ------------------------------------------------------------------------------------
+
+    def observation_space(self, agent: str) -> spaces.Dict:
+        """The observation space of ``agent`` (the same object on every call)."""
+        return self._observation_spaces[agent]
+
+    def action_space(self, agent: str) -> spaces.Discrete:
+        """The action space of ``agent``: Discrete(28), action = domain action index * 4 + level."""
+        return self._action_spaces[agent]
+
+    # -- episode -----------------------------------------------------------------------------------
+
+    @property
+    def episode(self) -> int:
+        """The current episode number (-1 before the first reset)."""
+        return self._episode
+
+    @property
+    def steps(self) -> int:
+        """Env steps taken in the current episode."""
+        return self._steps
+
+    def reset(
+        self, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, dict[str, Any]]]:
+        """Start an episode; reseeds only when ``seed`` is given.
+
+        Options: ``episode`` (int, the episode number to use from now on) and ``tasks`` (fixed tasks
+        for this episode only). Other keys are ignored.
+        """
+        if seed is not None or self._rng is None:
+            self._rng = np.random.default_rng(seed)
+        rng = self._rng
+        options = options or {}
+        if "episode" in options:
+            episode = options["episode"]
+            if not isinstance(episode, int | np.integer) or isinstance(episode, bool) or episode < 0:
+                raise ConfigError(f"{ENV_NAME}: reset option episode must be an integer >= 0, got {episode!r}")
+            self._episode = int(episode)
+        else:
+            self._episode += 1
+        tasks = self.config.tasks
+        if options.get("tasks") is not None:
+            tasks = check_tasks(self.campus, self.world.n_robots, options["tasks"])
+        offices = self.layout.offices
+        if tasks is None:
+            cells = list(offices.values())
+            n = self.world.n_robots
+            start_idx = rng.permutation(len(cells))[:n].tolist()
+            goal_draw = rng.integers(len(cells) - 1, size=n).tolist()
+            starts = [cells[s] for s in start_idx]
+            goals = [cells[g + 1 if g >= s else g] for s, g in zip(start_idx, goal_draw, strict=True)]
+        else:
+            starts = [offices[s] for s, _ in tasks]
+            goals = [offices[g] for _, g in tasks]
+        world = self.world
+        world.reset(rng, starts, goals)
+        table = self._obs_base.copy()
+        for col, codes, feature in zip(self._global_columns, self._global_codes,
+                                       self.campus.global_features, strict=True):
+            table[:, col] = codes[world.globals[feature]]
+        self._obs_table = table
+        for i, vec in enumerate(self._goal_vec):
+            vec[3], vec[4] = self.layout.row_col(world.goal[i])
+        self.authority.reset()
+        self._steps = 0
+        self._done = [False] * world.n_robots
+        self.agents = self.possible_agents[:]
+        observations: dict[str, dict[str, np.ndarray]] = {}
+        infos: dict[str, dict[str, Any]] = {}
+        for i, name in enumerate(self.agents):
+            s = world.situation(i)
+            observations[name] = {"observation": table[s] + self._goal_vec[i], "action_mask": self._masks[s]}
+            infos[name] = {
+                "pose": self._poses[s],
+                "globals": dict(world.globals),
+                "start": self.layout.row_col(world.start[i]),
+                "goal": self.layout.row_col(world.goal[i]),
+                "episode": self._episode,
+            }
+        return observations, infos
+
+    def _decode(self, actions: Mapping[str, Any]) -> list[tuple[str, int, int, int]]:
+        """Validate the action dict before anything moves; (agent, robot, action index, level) in order."""
+        if not isinstance(actions, Mapping):
+            raise ConfigError(f"{ENV_NAME}: step() takes a dict agent -> action, got {type(actions).__name__}")
+        out: list[tuple[str, int, int, int]] = []
+        index = self._index
+        for name in self.agents:
+            try:
+                value = actions[name]
+            except KeyError:
+                raise ConfigError(f"{ENV_NAME}: step(): no action for live agent {name!r}") from None
+            try:
+                v = _operator.index(value)
+            except TypeError:
+                raise ConfigError(f"{ENV_NAME}: step(): action of {name} must be an integer, got {value!r}") from None
+            if not 0 <= v < N_ENV_ACTIONS:
+                raise ConfigError(f"{ENV_NAME}: step(): action of {name} must lie in 0..{N_ENV_ACTIONS - 1}, got {v}")
+            a, level = divmod(v, N_LEVELS)
+            out.append((name, index[name], a, level))
+        if len(actions) > len(out):
+            extra = sorted(set(actions) - set(self.agents), key=str)
+            raise ConfigError(f"{ENV_NAME}: step(): actions for agents that are not live: {extra}")
+        return out
+
+    def step(
+        self, actions: Mapping[str, Any]
+    ) -> tuple[
+        dict[str, dict[str, np.ndarray]], dict[str, float], dict[str, bool], dict[str, bool], dict[str, dict[str, Any]]
+    ]:
+        """Every live robot takes its (action, level); see the env card for the semantics."""
+        if self._rng is None:
+            raise MulticasError(f"{ENV_NAME}: call reset() before step()")
+        if not self.agents:
+            return {}, {}, {}, {}, {}
+        decoded = self._decode(actions)
+        world = self.world
+        rng = self._rng
+        step_no = self._steps
+        episode = self._episode
+        run = self.config.run
+        authority = self.authority
+        human_cost = self._human_cost
+        autonomy_cost = self._autonomy_cost
+        globals_ = world.globals
+        rewards: dict[str, float] = {}
+        infos: dict[str, dict[str, Any]] = {}
+        for name, i, a, level in decoded:
+            features = world.situation_features(world.situation(i))
+            signal: str | None = None
+            operator: str | None = None
+            status: str | None = None
+            waited = False
+            happens = True
+            autonomy = autonomy_cost[level]
+            human = human_cost[level]
+            if level < 3:
+                answer = authority.request(FeedbackQuery(
+                    run=run, robot=name, robot_index=i, episode=episode, step=step_no, action=ACTIONS[a],
+                    level=level, features=dict(features),
+                ))
+                status = answer.status
+                operator = answer.operator
+                if status == "ok":
+                    given = answer.signal
+                    if level == 1:
+                        if given == _DISAPPROVE:
+                            happens = False
+                        elif given != _APPROVE:
+                            status, happens = self._bad_signal(name, level, given)
+                    elif level == 2:
+                        if given == _OVERRIDE:
+                            human += self._override_cost
+                        elif given != _NONE:
+                            status, happens = self._bad_signal(name, level, given)
+                    if status == "ok" and level > 0:
+                        signal = given
+                elif status == "busy":
+                    happens = False
+                    waited = True
+                    autonomy = 0.0
+                    human = 0.0
+                else:  # timeout / error: no approval
+                    happens = False
+            if happens:
+                world.act(i, a)
+            cost = {"domain": 1.0, "autonomy": autonomy, "human": human}
+            rewards[name] = -(1.0 + autonomy + human)
+            infos[name] = {
+                "signal": signal,
+                "operator": operator,
+                "status": status,
+                "action": ACTIONS[a],
+                "level": level,
+                "cost": cost,
+                "features": dict(features),
+                "pose": None,
+                "globals": dict(globals_),
+                "waited": waited,
+                "step": step_no,
+                "at_goal": False,
+            }
+        world.end_step(rng)
+        self._steps = step_no + 1
+        truncate = self._steps >= self.max_cycles
+        table = self._obs_table
+        masks = self._masks
+        poses = self._poses
+        goal_vec = self._goal_vec
+        cells, goals = world.cell, world.goal
+        observations: dict[str, dict[str, np.ndarray]] = {}
+        terminations: dict[str, bool] = {}
+        truncations: dict[str, bool] = {}
+        live: list[str] = []
+        for name, i, _, _ in decoded:
+            s = world.situation(i)
+            at_goal = cells[i] == goals[i]
+            observations[name] = {"observation": table[s] + goal_vec[i], "action_mask": masks[s]}
+            info = infos[name]
+            info["pose"] = poses[s]
+            info["at_goal"] = at_goal
+            terminations[name] = at_goal
+            truncations[name] = truncate and not at_goal
+            if at_goal:
+                self._done[i] = True
+            elif not truncate:
+                live.append(name)
+        self.agents = live
+        return observations, rewards, terminations, truncations, infos
+
+    def _bad_signal(self, name: str, level: int, signal: str | None) -> tuple[str, bool]:
+        """An authority answered "ok" with a signal that level cannot have: count it as an error."""
+        logger.warning("%s: authority gave signal %r at level %d for %s; treated as an error",
+                       ENV_NAME, signal, level, name)
+        return "error", False
+
+    # -- rendering ---------------------------------------------------------------------------------
+
+    def render(self) -> str | np.ndarray | None:
+        """Render per ``render_mode``: "ansi" -> str, "rgb_array" -> (H, W, 3) uint8, "human" -> print."""
+        if self.render_mode is None:
+            logger.warning("%s: render() called without a render_mode; nothing to do", ENV_NAME)
+            return None
+        if self._rng is None:
+            raise MulticasError(f"{ENV_NAME}: call reset() before render()")
+        if self._renderer is None:
+            self._renderer = Renderer(self.layout, self.config.cell_px)
+        snapshot = self.world.snapshot()
+        if self.render_mode == "rgb_array":
+            return self._renderer.rgb(snapshot)
+        text = self._renderer.ansi(snapshot, self.possible_agents, self._done)
+        if self.render_mode == "ansi":
+            return text
+        sys.stdout.write(text + "\n")
+        sys.stdout.flush()
+        return None
+
+    def close(self) -> None:
+        """Nothing to release (no window, no connection)."""
+
+    def __repr__(self) -> str:
+        return f"{ENV_NAME}(campus={self.campus.name!r}, n_robots={self.world.n_robots})"
+
+
+__all__ = [
+    "ENV_NAME",
+    "N_ENV_ACTIONS",
+    "CampusDeliveryEnv",
+    "EnvConfig",
+    "check_tasks",
+    "decode_action",
+    "encode_action",
+]
