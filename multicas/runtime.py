@@ -330,7 +330,9 @@ class SharedDiscovery:
         self.profile_factory = profile_factory
         self.rng = rng
         self.scope = scope
-        self.settings = DiscoverySettings()
+        # k = 3 as in the journal version: with k = 1 the single best-scored feature often cannot pass alpha
+        # alone when the human's rule needs two of them (mechanism AND size); see the closing note.
+        self.settings = DiscoverySettings(k=3)
         self.active = normalise_features(campus, campus.active)
         self.domain = build_domain(campus, self.active)
         self.version = 0
@@ -338,13 +340,13 @@ class SharedDiscovery:
 
     def on_step(self, episode: int, records: Sequence[FeedbackRecord]) -> FeatureUpdate | None:
         """Take in the records (idempotent), run one discovery pass, return an update if one was accepted."""
-        from multicas.discovery import apply_result, discover
+        from multicas.discovery import apply, discover
 
         self.log_.extend(records)
         result = discover(self.log_, self.domain, self.profile_factory, self.rng, self.settings)
         if not result.accepted:
             return None
-        self.active = normalise_features(self.campus, apply_result(self.active, result))
+        self.active = normalise_features(self.campus, apply(self.active, result, self.campus))
         self.domain = build_domain(self.campus, self.active)
         self.version += 1
         self.results.append((episode, result))
