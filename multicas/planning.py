@@ -41,29 +41,39 @@ class Solution:
 
 @dataclass(frozen=True, slots=True, eq=False)
 class _Prepared:
-    off_diagonal: sp.csr_matrix  # transitions without self-loops
-    numerator_cost: np.ndarray  # C(s, a), inf where disallowed or a pure self-loop
-    inverse_escape: np.ndarray  # 1 / (1 - p_self)
-    goal_mask: np.ndarray
-    reach: np.ndarray
+    # Rows are ordered action-major (row ``a * n_states + s``) so that the min over actions in a sweep
+    # is an element-wise minimum of contiguous blocks, and both parts are already divided by 1 - p_self.
+    off_diagonal: sp.csr_matrix  # T(s, a, s') / (1 - p_self) for s' != s; empty rows where disallowed
+    cost: np.ndarray  # C(s, a) / (1 - p_self), inf where disallowed or a pure self-loop
+    goals: np.ndarray  # goal state numbers (value 0)
+    dead: np.ndarray  # state numbers that cannot reach a goal (value inf)
 
 
 def _prepare(ssp: SSP) -> _Prepared:
     n_s, n_a = ssp.n_states, ssp.n_actions
     coo = ssp.transitions.tocoo()
-    row_state = coo.row // n_a
-    on_diag = coo.col == row_state
+    on_diag = coo.col == coo.row // n_a
     p_self = np.bincount(coo.row[on_diag], weights=coo.data[on_diag], minlength=n_s * n_a)
-    off = sp.csr_matrix(
-        (coo.data[~on_diag], (coo.row[~on_diag], coo.col[~on_diag])), shape=ssp.transitions.shape
-    )
     escape = 1.0 - p_self
     allowed = ssp.allowed.ravel() & (escape > 1e-12)
     inverse = 1.0 / np.where(allowed, escape, 1.0)
-    cost = np.where(allowed, ssp.costs.ravel(), np.inf)
-    goal_mask = np.zeros(n_s, dtype=bool)
-    goal_mask[ssp.goals] = True
-    return _Prepared(off, cost, inverse, goal_mask, ssp.can_reach_goal())
+    cost = np.where(allowed, ssp.costs.ravel() * inverse, np.inf)
+    keep = ~on_diag & allowed[coo.row] & (coo.data != 0)
+    rows = coo.row[keep]
+    off = sp.csr_matrix(
+        (coo.data[keep] * inverse[rows], ((rows % n_a) * n_s + rows // n_a, coo.col[keep])),
+        shape=ssp.transitions.shape,
+    )
+    cost = np.ascontiguousarray(cost.reshape(n_s, n_a).T).ravel()
+    dead = np.flatnonzero(~ssp.can_reach_goal())
+    return _Prepared(off, cost, np.asarray(ssp.goals, dtype=np.int64), dead)
+
+
+def _q_action_major(prep: _Prepared, values: np.ndarray) -> np.ndarray:
+    """Q for every (a, s) in action-major order (inf where disallowed or leading to an inf state)."""
+    q = prep.off_diagonal @ values
+    q += prep.cost
+    return q
 
 
 def solve(
@@ -86,31 +96,28 @@ def solve(
     """
     prep = _prepare(ssp)
     n_s, n_a = ssp.n_states, ssp.n_actions
-    live = prep.reach & ~prep.goal_mask
     values = np.zeros(n_s) if warm_start is None else np.array(warm_start, dtype=float, copy=True)
     values[~np.isfinite(values)] = 0.0
-    values[~prep.reach] = np.inf
-    values[prep.goal_mask] = 0.0
+    values[prep.dead] = np.inf
+    values[prep.goals] = 0.0
     residual = np.inf
     iterations = 0
-    q = np.empty(n_s * n_a)
     with np.errstate(invalid="ignore"):
         while iterations < max_iterations:
             iterations += 1
-            np.add(prep.numerator_cost, prep.off_diagonal @ values, out=q)
-            q *= prep.inverse_escape
-            new = q.reshape(n_s, n_a).min(axis=1)
-            new_live, old_live = new[live], values[live]
-            # Equal values (also inf == inf: a state that falls into a dead end) have not changed.
-            delta = np.where(new_live == old_live, 0.0, np.abs(new_live - old_live))
-            residual = float(delta.max()) if delta.size else 0.0
-            values[live] = new_live
+            new = _q_action_major(prep, values).reshape(n_a, n_s).min(axis=0)
+            new[prep.dead] = np.inf
+            new[prep.goals] = 0.0
+            # inf - inf (a state that stays in a dead end) is NaN, which fmax skips: it has not changed.
+            residual = float(np.fmax.reduce(np.abs(new - values))) if n_s else 0.0
+            if np.isnan(residual):
+                residual = 0.0
+            values = new
             if residual <= tolerance:
                 break
         else:
             raise PlanningError(f"value iteration did not converge in {max_iterations} sweeps (residual {residual:.3g})")
-    q_values = (prep.numerator_cost + prep.off_diagonal @ values) * prep.inverse_escape
-    q_values = q_values.reshape(n_s, n_a)
+        q_values = np.ascontiguousarray(_q_action_major(prep, values).reshape(n_a, n_s).T)
     q_values[np.isnan(q_values)] = np.inf
     policy = np.argmin(q_values, axis=1)
     return Solution(values, q_values, policy, iterations, residual)

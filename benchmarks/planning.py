@@ -1,0 +1,259 @@
+"""Planning benchmark (issue 2 targets): build + solve a campus CAS, a dense baseline, and a replan.
+
+Measures, on the large campus (``reference`` if ``large`` does not exist) and on ``reference``:
+
+* ``build_solve_ms``: from scratch, build_domain + feedback_array + build_cas + plan (median of runs);
+  target <= 50 ms. The campus file is parsed once outside the timing; ``validate`` is timed apart.
+* ``dense_baseline_ms``: a straightforward dense value iteration on the same augmented model, in this
+  process: a dense ``states x (actions * levels) x states`` tensor built from T and tau with Eq. (1)
+  (vectorised numpy, not the reference's Python loops), then plain synchronous Bellman backups (one
+  BLAS matrix-vector product per sweep, no self-loop trick) until max |dV| < 1e-10; timed including
+  the dense build, median of ``--dense-runs`` after a first run that is reported apart as
+  ``dense_cold_ms`` (it pays the page faults of a fresh 157 MB tensor, as a rebuild per replan would).
+  ``ratio`` = dense / sparse (both warm), target >= 100. ``max_abs_diff`` = max |V_dense - V_sparse|
+  must be <= 1e-6.
+* ``replan_ms``: after the feedback of a few obstacle states changes: build_cas + warm-started plan
+  (median over several changes); target <= 10 ms.
+
+The feedback profile is a CountsProfile fitted on synthetic, seeded feedback (no operator rules are
+read). Usage: ``python benchmarks/planning.py [--runs 15] [--seed 0]``. The last line is one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from importlib import resources
+
+import numpy as np
+
+from multicas.autonomy import CostModel, initial_allowed_levels, level_mask
+from multicas.campus import Campus, load_campus
+from multicas.cas import Plan, build_cas, plan
+from multicas.domain import DomainModel, build_domain
+from multicas.feedback import CountsProfile, FeedbackLog, FeedbackProfile, FeedbackRecord, feedback_array
+from multicas.ssp import SSP
+from multicas.types import N_ACTIONS, N_LEVELS, OBSTACLE_ACTION
+
+TARGET_BUILD_SOLVE_MS = 50.0
+TARGET_RATIO = 100.0
+TARGET_REPLAN_MS = 10.0
+DENSE_TOLERANCE = 1e-10
+#: (start, goal) offices per campus; the reference pair is the pyCAS b -> t task.
+TASKS = {"reference": ("b", "t")}
+
+
+def median_ms(fn: Callable[[], object], runs: int) -> tuple[float, object]:
+    """Median wall time of ``fn`` in ms over ``runs`` calls (after one warm-up call) and its last result."""
+    result = fn()
+    times = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        result = fn()
+        times.append((time.perf_counter() - t0) * 1e3)
+    return statistics.median(times), result
+
+
+def synthetic_profiles(campus: Campus, rng: np.random.Generator, n_rows: int = 400) -> dict[str, FeedbackProfile]:
+    """CountsProfiles on the initial active features, fitted on random feedback (levels 1 and 2)."""
+    log = FeedbackLog(campus)
+    for action, kind in ((a, k) for k, a in OBSTACLE_ACTION.items()):
+        columns = campus.kind_features(kind)
+        for i in range(n_rows):
+            features = {f: str(rng.choice(campus.feature_values(kind, f))) for f in columns}
+            level = int(rng.integers(1, 3))
+            yes = bool(rng.random() < 0.6)
+            signal = ("approve" if yes else "disapprove") if level == 1 else ("none" if yes else "override")
+            log.add(FeedbackRecord(record_id=f"{action}-{i}", robot="bench", operator="synthetic", episode=0,
+                                   step=i, action=action, level=level, signal=signal, features=features))
+    return {
+        action: CountsProfile().fit(log.table(action), campus.active_features(kind))
+        for kind, action in OBSTACLE_ACTION.items()
+    }
+
+
+@dataclass(frozen=True, slots=True)
+class Task:
+    """What one from-scratch build needs besides the domain: profiles and the start/goal cells."""
+
+    campus: Campus
+    profiles: dict[str, FeedbackProfile]
+    start_cell: tuple[int, int]
+    goal_cell: tuple[int, int]
+
+
+@dataclass(frozen=True, slots=True)
+class Built:
+    """The result of one from-scratch build + solve."""
+
+    domain: DomainModel
+    feedback: np.ndarray
+    allowed: np.ndarray
+    ssp: SSP
+    plan: Plan
+
+
+def build_and_solve(task: Task) -> Built:
+    """From scratch: the domain, lambda, initial kappa, the augmented SSP of Eq. (1), and its plan."""
+    domain = build_domain(task.campus)
+    feedback = feedback_array(domain, task.profiles)
+    allowed = level_mask(initial_allowed_levels(domain.flagged))
+    goals = domain.goal_states(*task.goal_cell)
+    ssp = build_cas(domain, feedback, allowed, goals, domain.cell_state(*task.start_cell))
+    return Built(domain, feedback, allowed, ssp, plan(ssp))
+
+
+def dense_value_iteration(
+    domain: DomainModel, feedback: np.ndarray, allowed: np.ndarray, goals: np.ndarray, costs: CostModel = CostModel()
+) -> tuple[np.ndarray, int, float]:
+    """The baseline: dense Eq. (1) tensor + plain synchronous value iteration. Returns (V, sweeps, build ms)."""
+    t0 = time.perf_counter()
+    n = domain.n_states
+    t = domain.transitions.toarray().reshape(n, N_ACTIONS, n)
+    tau = domain.human_transitions.toarray().reshape(n, N_ACTIONS, n)
+    approve = feedback[..., 0:1]
+    no_override = feedback[..., 1:2]
+    stay = np.eye(n)[:, None, :]
+    dense = np.empty((n, N_ACTIONS, N_LEVELS, n))
+    dense[:, :, 0] = tau
+    dense[:, :, 1] = approve * t + (1.0 - approve) * stay
+    dense[:, :, 2] = no_override * t + (1.0 - no_override) * tau
+    dense[:, :, 3] = t
+    matrix = dense.reshape(n * N_ACTIONS * N_LEVELS, n)
+    level_cost = np.asarray(costs.human_cost) + np.asarray(costs.autonomy_cost)
+    cost = domain.costs[:, :, None] + level_cost[None, None, :] + np.zeros((1, 1, N_LEVELS))
+    cost[:, :, 2] += costs.override_cost * (1.0 - feedback[..., 1])
+    cost = np.where(allowed, cost, np.inf).reshape(-1)
+    build_ms = (time.perf_counter() - t0) * 1e3
+    values = np.zeros(n)
+    sweeps = 0
+    while True:
+        sweeps += 1
+        new = (cost + matrix @ values).reshape(n, N_ACTIONS * N_LEVELS).min(axis=1)
+        new[goals] = 0.0
+        residual = float(np.max(np.abs(new - values)))
+        values = new
+        if residual < DENSE_TOLERANCE:
+            return values, sweeps, build_ms
+
+
+def changed_feedback(built: Built, rng: np.random.Generator, n_states: int = 5) -> np.ndarray:
+    """The feedback array with new P(approve) / P(no override) at a few obstacle states."""
+    feedback = built.feedback.copy()
+    states = rng.choice(built.domain.obstacle_states, n_states, replace=False)
+    feedback[states, built.domain.obstacle_action[states]] = rng.uniform(0.05, 1.0, (n_states, 2))
+    return feedback
+
+
+def measure(name: str, runs: int, dense_runs: int, seed: int) -> dict[str, float | int | str]:
+    """Every figure for one campus."""
+    campus = load_campus(name)
+    rng = np.random.default_rng(seed)
+    offices = sorted(campus.offices)
+    start, goal = TASKS.get(name, (offices[0], offices[-1]))
+    task = Task(campus, synthetic_profiles(campus, rng), campus.offices[start], campus.offices[goal])
+
+    build_ms, built = median_ms(lambda: build_and_solve(task), runs)
+    assert isinstance(built, Built)
+    validate_ms, _ = median_ms(built.ssp.validate, runs)
+    sparse = built.plan.values
+    if not np.isfinite(sparse).all():
+        raise SystemExit(f"{name}: some states cannot reach the goal; the dense baseline needs finite values")
+
+    dense_times, dense_builds = [], []
+    for _ in range(dense_runs + 1):  # the first run (fresh 157 MB pages) is reported apart as "cold"
+        t0 = time.perf_counter()
+        dense, sweeps, dense_build_ms = dense_value_iteration(
+            built.domain, built.feedback, built.allowed, built.ssp.goals
+        )
+        dense_times.append((time.perf_counter() - t0) * 1e3)
+        dense_builds.append(dense_build_ms)
+    dense_cold_ms = dense_times.pop(0)
+    dense_builds.pop(0)
+    dense_ms, dense_build_ms = statistics.median(dense_times), statistics.median(dense_builds)
+    max_abs_diff = float(np.max(np.abs(dense - sparse)))
+
+    goals, start_state = built.ssp.goals, built.ssp.start
+    replans: list[float] = []
+    replan_sweeps: list[int] = []
+    for _ in range(runs):
+        feedback = changed_feedback(built, rng)
+        t0 = time.perf_counter()
+        ssp = build_cas(built.domain, feedback, built.allowed, goals, start_state)
+        result = plan(ssp, warm_start=built.plan.values)
+        replans.append((time.perf_counter() - t0) * 1e3)
+        replan_sweeps.append(result.solution.iterations)
+    cold = plan(build_cas(built.domain, feedback, built.allowed, goals, start_state))
+    warm_diff = float(np.max(np.abs(cold.values - result.values)))
+
+    return {
+        "campus": name,
+        "task": f"{start}->{goal}",
+        "states": built.domain.n_states,
+        "cas_actions": built.ssp.n_actions,
+        "nnz": int(built.ssp.transitions.nnz),
+        "build_solve_ms": round(build_ms, 3),
+        "validate_ms": round(validate_ms, 3),
+        "sweeps": built.plan.solution.iterations,
+        "dense_baseline_ms": round(dense_ms, 1),
+        "dense_build_ms": round(dense_build_ms, 1),
+        "dense_cold_ms": round(dense_cold_ms, 1),
+        "ratio_cold": round(dense_cold_ms / build_ms, 1),
+        "dense_sweeps": sweeps,
+        "ratio": round(dense_ms / build_ms, 1),
+        "max_abs_diff": max_abs_diff,
+        "replan_ms": round(statistics.median(replans), 3),
+        "replan_sweeps_median": int(statistics.median(replan_sweeps)),
+        "replan_cold_sweeps": cold.solution.iterations,
+        "warm_vs_cold_max_abs_diff": warm_diff,
+        "v_start": float(sparse[start_state]),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--runs", type=int, default=15, help="timed repetitions per figure (median)")
+    parser.add_argument("--dense-runs", type=int, default=3, help="runs of the dense baseline (median)")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    has_large = resources.files("multicas").joinpath("data", "campuses", "large.toml").is_file()
+    main_campus = "large" if has_large else "reference"
+    print(f"main campus: {main_campus} ({'large.toml found' if has_large else 'no large.toml, using reference'})")
+    results = {main_campus: measure(main_campus, args.runs, args.dense_runs, args.seed)}
+    if main_campus != "reference":
+        results["reference"] = measure("reference", args.runs, args.dense_runs, args.seed)
+    for name, r in results.items():
+        print(
+            f"{name}: {r['states']} states, {r['nnz']} nonzeros; build+solve {r['build_solve_ms']} ms "
+            f"({r['sweeps']} sweeps; validate {r['validate_ms']} ms apart); dense {r['dense_baseline_ms']} ms "
+            f"(build {r['dense_build_ms']} ms + {r['dense_sweeps']} sweeps) = {r['ratio']}x "
+            f"(first, cold run {r['dense_cold_ms']} ms = {r['ratio_cold']}x); "
+            f"max|dV| {r['max_abs_diff']:.2e}; "
+            f"replan {r['replan_ms']} ms ({r['replan_sweeps_median']} sweeps vs {r['replan_cold_sweeps']} cold)"
+        )
+    main_result = results[main_campus]
+    checks = {
+        "build_solve_ok": main_result["build_solve_ms"] <= TARGET_BUILD_SOLVE_MS,
+        "ratio_ok": main_result["ratio"] >= TARGET_RATIO,
+        "replan_ok": main_result["replan_ms"] <= TARGET_REPLAN_MS,
+        "agreement_ok": all(r["max_abs_diff"] <= 1e-6 for r in results.values()),
+    }
+    for key, ok in checks.items():
+        print(f"{key}: {'yes' if ok else 'NO'}")
+    summary = {
+        **{k: main_result[k] for k in (
+            "campus", "states", "build_solve_ms", "dense_baseline_ms", "ratio", "replan_ms", "max_abs_diff"
+        )},
+        "targets": {"build_solve_ms": TARGET_BUILD_SOLVE_MS, "ratio": TARGET_RATIO, "replan_ms": TARGET_REPLAN_MS},
+        **checks,
+        "per_campus": results,
+    }
+    print(json.dumps(summary))
+
+
+if __name__ == "__main__":
+    main()
