@@ -131,44 +131,50 @@ def test_hand_computed_crosswalk_cas(tmp_path: Path) -> None:
     assert result.q[state["busy"], CROSS, 1] == np.inf  # never approved: a pure self-loop
 
 
-@pytest.mark.parametrize("timed", [False, True])
-def test_augmented_transitions_match_eq1_term_by_term(tiny_campus: Campus, timed: bool) -> None:
-    active = {**tiny_campus.active, "global": ("time_of_day",) if timed else ()}
-    domain = build_domain(tiny_campus, active)
+@pytest.mark.parametrize("case", ["tiny", "tiny_timed", "small"])
+def test_augmented_transitions_match_eq1_term_by_term(tiny_campus: Campus, case: str) -> None:
+    campus = load_campus("small") if case == "small" else tiny_campus
+    active = {**campus.active, "global": ("time_of_day",) if case == "tiny_timed" else ()}
+    domain = build_domain(campus, active)
     n = domain.n_states
-    rng = np.random.default_rng(11 + timed)
+    rng = np.random.default_rng(len(case))
     feedback = rng.uniform(0.0, 1.0, (n, N_ACTIONS, 2))
     feedback[rng.random((n, N_ACTIONS)) < 0.1] = (0.0, 1.0)
     feedback[rng.random((n, N_ACTIONS)) < 0.1] = (1.0, 0.0)
     allowed = rng.random((n, N_ACTIONS, N_LEVELS)) < 0.7
     allowed[..., 0] = True
     costs = CostModel(human_cost=(7.0, 3.0, 1.5, 0.0), override_cost=4.0, autonomy_cost=(0.0, 0.5, 1.0, 2.0))
-    goals = domain.goal_states(*tiny_campus.offices["d"])
-    ssp = build_cas(domain, feedback, allowed, goals, domain.cell_state(0, 0, domain.contexts[0]), costs)
+    offices = sorted(campus.offices)
+    goals = domain.goal_states(*campus.offices[offices[-1]])
+    start = domain.cell_state(*campus.offices[offices[0]], domain.contexts[0])
+    ssp = build_cas(domain, feedback, allowed, goals, start, costs)
     ssp.validate()
     assert ssp.transitions.shape == (n * N_CAS_ACTIONS, n)
     assert ssp.costs.shape == (n, N_CAS_ACTIONS)
     np.testing.assert_array_equal(ssp.allowed, allowed.reshape(n, N_CAS_ACTIONS))
     got = ssp.transitions.toarray().reshape(n, N_ACTIONS, N_LEVELS, n)
+    got_cost = ssp.costs.reshape(n, N_ACTIONS, N_LEVELS)
     t = domain.transitions.toarray().reshape(n, N_ACTIONS, n)
     tau = domain.human_transitions.toarray().reshape(n, N_ACTIONS, n)
     stay = np.eye(n)
+    assert (tau != t).any()  # tau differs from T somewhere, so levels 0 and 2 are really tested
     for s in range(n):
-        for a in range(N_ACTIONS):
-            approve, no_override = feedback[s, a]
-            expected = (
-                tau[s, a],  # level 0: the human does it
-                approve * t[s, a] + (1 - approve) * stay[s],  # level 1: approve -> T, disapprove -> stay
-                no_override * t[s, a] + (1 - no_override) * tau[s, a],  # level 2: none -> T, override -> tau
-                t[s, a],  # level 3
-            )
-            for level in range(N_LEVELS):
-                np.testing.assert_allclose(got[s, a, level], expected[level], rtol=0, atol=1e-12)
-                cost = (
-                    domain.costs[s, a] + costs.autonomy_cost[level] + costs.human_cost[level]
-                    + (costs.override_cost * (1 - no_override) if level == 2 else 0.0)
-                )
-                assert ssp.costs[s, a * N_LEVELS + level] == pytest.approx(cost, abs=1e-12)
+        approve, no_override = feedback[s, :, 0:1], feedback[s, :, 1:2]  # (N_ACTIONS, 1)
+        expected = np.stack(
+            [
+                tau[s],  # level 0: the human does it
+                approve * t[s] + (1 - approve) * stay[s],  # level 1: approve -> T, disapprove -> stay in s
+                no_override * t[s] + (1 - no_override) * tau[s],  # level 2: none -> T, override -> tau
+                t[s],  # level 3: the robot alone
+            ],
+            axis=1,
+        )
+        np.testing.assert_allclose(got[s], expected, rtol=0, atol=1e-12)
+        for level in range(N_LEVELS):
+            cost = domain.costs[s] + costs.autonomy_cost[level] + costs.human_cost[level]
+            if level == 2:
+                cost = cost + costs.override_cost * (1 - no_override[:, 0])
+            np.testing.assert_allclose(got_cost[s, :, level], cost, rtol=0, atol=1e-12)
 
 
 @settings(max_examples=50, deadline=None)
