@@ -25,6 +25,15 @@ def read_csv(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(fh))
 
 
+def nanmean(values: np.ndarray, axis: int | None = None) -> np.ndarray:
+    """Mean ignoring NaN; an all-NaN slice gives NaN without a warning."""
+    values = np.asarray(values, dtype=float)
+    count = np.sum(~np.isnan(values), axis=axis)
+    total = np.nansum(values, axis=axis)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(count > 0, total / np.maximum(count, 1), np.nan)
+
+
 def _f(value: object) -> float:
     try:
         return float(value)  # type: ignore[arg-type]
@@ -43,7 +52,7 @@ def robot_summary(metrics: Sequence[Mapping[str, object]], discoveries: Sequence
         exp = np.array([_f(m["expected_cost"]) for m in last])
         inc = np.array([_f(m["incurred_cost"]) for m in last])
         with np.errstate(invalid="ignore", divide="ignore"):
-            err = np.nanmean(np.abs(inc - exp) / exp) if len(last) else math.nan
+            err = float(nanmean(np.abs(inc - exp) / exp)) if len(last) else math.nan
         found = [
             f"{d['features']}@{d['episode']}" for d in discoveries if str(d["robot"]) in (robot, "shared")
         ]
@@ -105,7 +114,7 @@ def plot_run(metrics_csv: Path, discoveries_csv: Path | None, out_dir: Path) -> 
     fig, ax = plt.subplots(figsize=(7, 4))
     for key, label in (("level_optimality_all", "all obstacle states"), ("level_optimality_visited", "visited")):
         values = np.array([[_f(r[key]) for r in rows if int(r["episode"]) == e] for e in episodes])
-        mean = np.nanmean(np.where(np.isnan(values), np.nan, values), axis=1) if values.size else values
+        mean = nanmean(values, axis=1)
         ax.plot(episodes, 100 * mean, label=f"{label} (mean of {len(robots)} robots)")
     for d in disc:
         ax.axvline(int(d["episode"]) + 1, color="grey", ls="--", lw=0.8)

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from multicas.report import read_csv, write_csv
+from multicas.report import nanmean, read_csv, write_csv
 
 #: The fixed task of the paper's fixed-task experiment on the reference campus (pyCAS: b -> t).
 FIXED_TASKS = {"reference": "b:t", "large": "a:t", "small": "a:j"}
@@ -61,7 +61,7 @@ def _parse(argv: Sequence[str]) -> Args:
     ns = parser.parse_args(list(argv))
     args = Args(**vars(ns))
     if args.quick:
-        args = Args(trials=2, episodes=12, fixed_episodes=8, campuses="small", profile=args.profile, jobs=args.jobs,
+        args = Args(trials=2, episodes=40, fixed_episodes=20, campuses="small", profile=args.profile, jobs=args.jobs,
                     out=args.out, quick=True, plot=args.plot)
     return args
 
@@ -114,13 +114,13 @@ def run_study(args: Args) -> Path:
 
 
 def _mean_se(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Mean and standard error over axis 0, ignoring NaN."""
-    with np.errstate(invalid="ignore"), np.testing.suppress_warnings() as sup:
-        sup.filter(RuntimeWarning)
-        mean = np.nanmean(values, axis=0)
-        n = np.sum(~np.isnan(values), axis=0)
-        se = np.nanstd(values, axis=0, ddof=1) / np.sqrt(np.maximum(n, 1)) if values.shape[0] > 1 else np.zeros_like(mean)
-    return mean, np.nan_to_num(se)
+    """Mean and standard error over axis 0 (trials), ignoring NaN."""
+    mean = nanmean(values, axis=0)
+    n = np.sum(~np.isnan(values), axis=0)
+    dev = np.where(np.isnan(values), 0.0, values - mean) ** 2
+    with np.errstate(invalid="ignore", divide="ignore"):
+        se = np.sqrt(dev.sum(axis=0) / np.maximum(n - 1, 1)) / np.sqrt(np.maximum(n, 1))
+    return mean, np.where(n > 1, se, 0.0)
 
 
 def _series(raw: list[dict[str, str]], campus: str, experiment: str, variant: str, key: str) -> np.ndarray:
@@ -209,7 +209,7 @@ def _tail_mean(series: np.ndarray, tail: int = 10) -> tuple[float, float]:
     """Mean and SE over trials of each trial's mean over its last ``tail`` episodes."""
     if series.size == 0:
         return math.nan, math.nan
-    per_trial = np.nanmean(series[:, -tail:], axis=1)
+    per_trial = nanmean(series[:, -tail:], axis=1)
     se = float(np.std(per_trial, ddof=1) / np.sqrt(len(per_trial))) if len(per_trial) > 1 else 0.0
     return float(np.mean(per_trial)), se
 
@@ -231,10 +231,10 @@ def summary_markdown(raw: list[dict[str, str]], disc: list[dict[str, str]]) -> s
                 vis = _series(raw, campus, experiment, variant, "level_optimality_visited")
                 sig = _series(raw, campus, experiment, variant, "signals_cumulative")
                 diff = np.abs(_cost_diff(raw, campus, experiment, variant))
-                start = float(np.nanmean(lo[:, 0]))
+                start = float(nanmean(lo[:, 0]))
                 end, end_se = _tail_mean(lo)
                 vis_end, vis_se = _tail_mean(vis)
-                sig_mean = float(np.nanmean(sig[:, -1]))
+                sig_mean = float(nanmean(sig[:, -1]))
                 cost_end, cost_se = _tail_mean(diff)
                 added = _added_features(disc, campus, experiment, variant)
                 lines.append(
@@ -283,9 +283,9 @@ def _targets(raw: list[dict[str, str]], disc: list[dict[str, str]]) -> str:
         if mod.size == 0 or std.size == 0:
             continue
         end, _ = _tail_mean(mod)
-        std_start, std_end = float(np.nanmean(std[:, 0])), _tail_mean(std)[0]
-        sig_mod = float(np.nanmean(_series(raw, campus, "random", "modified", "signals_cumulative")[:, -1]))
-        sig_std = float(np.nanmean(_series(raw, campus, "random", "standard", "signals_cumulative")[:, -1]))
+        std_start, std_end = float(nanmean(std[:, 0])), _tail_mean(std)[0]
+        sig_mod = float(nanmean(_series(raw, campus, "random", "modified", "signals_cumulative")[:, -1]))
+        sig_std = float(nanmean(_series(raw, campus, "random", "standard", "signals_cumulative")[:, -1]))
         cost_end, _ = _tail_mean(np.abs(_cost_diff(raw, campus, "random", "modified")))
         trials = sorted({r["trial"] for r in raw if r["campus"] == campus and r["experiment"] == "random"})
         exact = 0

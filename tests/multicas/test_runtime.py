@@ -1,0 +1,71 @@
+"""End-to-end tests of the run loop (in-process transport; the Zenoh wiring is tested separately)."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import pytest
+
+from multicas.errors import ConfigError
+from multicas.runtime import METRIC_COLUMNS, RunConfig, run
+
+
+def _lo(result, robot="robot_0"):
+    return [m["level_optimality_all"] for m in result.metrics if m["robot"] == robot]
+
+
+def test_the_standard_loop_learns_on_the_small_campus():
+    """Issue 2: 40 episodes, one robot, no discovery: all-states level-optimality ends above its start."""
+    config = RunConfig(campus="small", pool="paper", robots=1, episodes=40, seed=3, discovery="off", transport="memory")
+    first = run(config, progress=False)
+    lo = _lo(first)
+    assert len(lo) == 40
+    assert lo[-1] > lo[0]
+    assert first.metrics[-1]["signals_cumulative"] > 0
+    second = run(config, progress=False)
+    assert json.dumps(first.metrics) == json.dumps(second.metrics)  # seeded and deterministic (NaN-safe)
+
+
+def test_discovery_finds_the_door_features_and_beats_the_standard_cas():
+    base = {"campus": "small", "pool": "paper", "robots": 1, "episodes": 40, "seed": 1, "transport": "memory"}
+    modified = run(RunConfig(discovery="shared", **base), progress=False)
+    standard = run(RunConfig(discovery="off", **base), progress=False)
+    added = {f for d in modified.discoveries for f in str(d["features"]).split("+")}
+    assert {"size", "mechanism"} <= added
+    assert not added & {"color", "street"}  # distractors
+    assert _lo(modified)[-1] > _lo(standard)[-1]
+
+
+def test_outputs_are_written(tmp_path):
+    out = tmp_path / "run"
+    config = RunConfig(campus="small", pool="default", robots=2, episodes=3, seed=0, transport="memory", out=str(out))
+    result = run(config, progress=False)
+    for name in ("config.json", "metrics.csv", "discoveries.csv", "feedback.sqlite", "summary.md",
+                 "level_optimality.png", "signals.png"):
+        assert (out / name).is_file(), name
+    with (out / "metrics.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert tuple(rows[0]) == METRIC_COLUMNS
+    assert len(rows) == 3 * 2
+    assert json.loads((out / "config.json").read_text())["robots"] == 2
+    assert result.operators  # per-operator statistics for the summary table
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"robots": 0}, "--robots"),
+        ({"episodes": 0}, "--episodes"),
+        ({"discovery": "sometimes"}, "--discovery"),
+        ({"task": "ab"}, "--task"),
+    ],
+)
+def test_bad_run_config_is_a_clear_error(kwargs, message):
+    with pytest.raises(ConfigError, match=message):
+        RunConfig(**kwargs)
+
+
+def test_unknown_task_office_is_a_clear_error():
+    with pytest.raises(ConfigError, match="no office 'z'"):
+        run(RunConfig(campus="small", task="a:z", transport="memory", episodes=1), progress=False)
