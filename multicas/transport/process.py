@@ -1,0 +1,127 @@
+"""Helpers for the long-running entry points (router, operators, discovery): logging and stopping.
+
+Each service ``main`` configures logging (never the library), installs SIGINT/SIGTERM handlers that
+set a :class:`threading.Event`, logs one ``ready`` line once it serves, and returns when the event is
+set. Tests may pass their own event and call ``main`` from a thread (no signals are installed then).
+:class:`ServiceProcess` starts such a service as a child process and waits for its ready line.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator, Mapping, Sequence
+from types import FrameType
+
+import zenoh
+
+from multicas.errors import TransportError
+
+LOG_LEVELS: tuple[str, ...] = ("DEBUG", "INFO", "WARNING", "ERROR")
+
+
+def configure_logging(level: str = "INFO") -> None:
+    """Configure stderr logging for an entry point (no-op if the application configured it already)."""
+    logging.basicConfig(level=getattr(logging, level), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    for name in ("multicas", "operators"):
+        logging.getLogger(name).setLevel(getattr(logging, level))
+    zenoh.init_log_from_env_or("error")
+
+
+@contextlib.contextmanager
+def stop_on_signals(stop: threading.Event | None = None) -> Iterator[threading.Event]:
+    """Yield an event that SIGINT/SIGTERM set (handlers restored on exit).
+
+    Signal handlers can only be installed from the main thread; elsewhere the event is returned as is
+    and the caller is expected to set it.
+    """
+    event = stop if stop is not None else threading.Event()
+    if threading.current_thread() is not threading.main_thread():
+        yield event
+        return
+
+    def handler(signum: int, frame: FrameType | None) -> None:
+        event.set()
+
+    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield event
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)
+
+
+class ServiceProcess:
+    """A service started as a child process, ready once it logged its ``ready`` line.
+
+    Example:
+        >>> with ServiceProcess(["-m", "multicas.transport.router", "--listen", ep]) as router:  # doctest: +SKIP
+        ...     ...
+
+    Args:
+        args: arguments after the Python executable (e.g. ``["-m", "operators.service", ...]``).
+        ready_timeout_s: how long to wait for the ready line.
+        env: environment of the child (default: inherited).
+
+    Raises:
+        TransportError: the process exited or stayed silent before it was ready; the message
+            carries its last stderr lines.
+    """
+
+    def __init__(self, args: Sequence[str], *, ready_timeout_s: float = 20.0,
+                 env: Mapping[str, str] | None = None) -> None:
+        self.args = list(args)
+        self.lines: list[str] = []
+        self._ready = threading.Event()
+        self._proc = subprocess.Popen(
+            [sys.executable, *self.args], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE, text=True, env=None if env is None else dict(env),
+        )
+        self._reader = threading.Thread(target=self._read, name="service-stderr", daemon=True)
+        self._reader.start()
+        deadline = time.monotonic() + ready_timeout_s
+        while not self._ready.wait(0.05):
+            if self._proc.poll() is not None or time.monotonic() > deadline:
+                self._reader.join(timeout=1.0)
+                self.stop()
+                tail = " | ".join(self.lines[-5:])
+                raise TransportError(f"service {' '.join(self.args)} not ready (exit {self._proc.returncode}): {tail}")
+
+    def _read(self) -> None:
+        stream = self._proc.stderr
+        if stream is None:
+            return
+        for line in stream:
+            self.lines.append(line.rstrip("\n"))
+            if " ready: " in line or line.startswith("ready: "):
+                self._ready.set()
+
+    @property
+    def returncode(self) -> int | None:
+        """The exit code, or None while it runs."""
+        return self._proc.poll()
+
+    def stop(self, timeout_s: float = 10.0) -> int:
+        """SIGTERM, wait (SIGKILL after ``timeout_s``); returns the exit code."""
+        if self._proc.poll() is None:
+            self._proc.send_signal(signal.SIGTERM)
+            try:
+                self._proc.wait(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                self._proc.kill()
+                self._proc.wait(timeout=timeout_s)
+        self._reader.join(timeout=1.0)
+        if self._proc.stderr is not None and not self._reader.is_alive():
+            self._proc.stderr.close()
+        return int(self._proc.returncode)
+
+    def __enter__(self) -> ServiceProcess:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
