@@ -72,10 +72,10 @@ class RunConfig:
     campus: str = "large"
     pool: str = "default"
     robots: int = 4
-    episodes: int = 40
+    episodes: int = 60
     seed: int = 0
     discovery: str = "shared"
-    profile: str = "counts"
+    profile: str = "ga2m"
     transport: str = "zenoh"
     task: str = ""
     max_cycles: int = 500
@@ -342,7 +342,8 @@ class SharedDiscovery:
         """Take in the records (idempotent), run one discovery pass, return an update if one was accepted."""
         from multicas.discovery import apply, discover
 
-        self.log_.extend(records)
+        # A canonical order (not arrival order), so that the seeded split is the same in memory and over Zenoh.
+        self.log_.extend(sorted(records, key=lambda r: (r.episode, r.step, len(r.robot), r.robot)))
         result = discover(self.log_, self.domain, self.profile_factory, self.rng, self.settings)
         if not result.accepted:
             return None
@@ -376,7 +377,6 @@ class _Wiring:
         self.run_name = run_name
         self.pending: list[FeedbackRecord] = []
         self.all_records = 0
-        self.store = None
         self._closers: list[Callable[[], None]] = []
         factory = make_profile_factory(config.profile, int(discovery_seq.generate_state(1)[0] >> 1))
         self.shared: SharedDiscovery | None = None

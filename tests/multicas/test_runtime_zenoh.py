@@ -1,0 +1,75 @@
+"""The main job over real Zenoh sessions on 127.0.0.1: determinism, equality with memory, outputs, CLI."""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import subprocess
+import sys
+
+import pytest
+
+from multicas.cli import main
+from multicas.runtime import RunConfig, run
+
+pytestmark = pytest.mark.zenoh
+
+
+def _config(transport: str, **kw: object) -> RunConfig:
+    base = {"campus": "small", "pool": "default", "robots": 3, "episodes": 8, "seed": 5, "discovery": "shared",
+            "profile": "counts", "transport": transport}
+    base.update(kw)
+    return RunConfig(**base)  # type: ignore[arg-type]
+
+
+def test_zenoh_twice_and_memory_give_identical_metrics():
+    first = run(_config("zenoh"), progress=False)
+    second = run(_config("zenoh"), progress=False)
+    memory = run(_config("memory"), progress=False)
+    assert json.dumps(first.metrics) == json.dumps(second.metrics)
+    assert json.dumps(first.metrics) == json.dumps(memory.metrics)
+    assert first.discoveries == memory.discoveries
+    answered = sum(s["answered"] for s in first.operators.values())
+    assert answered > 0
+    assert first.operators == memory.operators
+
+
+def test_every_record_reaches_the_store_once(tmp_path):
+    out = tmp_path / "run"
+    result = run(_config("zenoh", out=str(out)), progress=False)
+    signals = sum(int(m["signals"]) for m in result.metrics)
+    with sqlite3.connect(out / "feedback.sqlite") as conn:
+        (stored,) = conn.execute("SELECT COUNT(*) FROM feedback").fetchone()
+        (distinct,) = conn.execute("SELECT COUNT(DISTINCT record_id) FROM feedback").fetchone()
+    assert stored == distinct == signals > 0
+
+
+def test_cli_run_writes_every_output_file(tmp_path, capsys):
+    out = tmp_path / "cli"
+    code = main(["run", "--episodes", "3", "--robots", "3", "--campus", "small", "--profile", "counts",
+                 "--out", str(out), "--quiet"])
+    assert code == 0
+    for name in ("config.json", "metrics.csv", "discoveries.csv", "feedback.sqlite", "summary.md",
+                 "level_optimality.png", "signals.png"):
+        assert (out / name).is_file(), name
+    printed = capsys.readouterr().out
+    assert "robot_2" in printed and "op_cautious" in printed
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["run", "--robots", "zero"],
+        ["run", "--no-such-flag"],
+        ["run", "--discovery", "sometimes"],
+        ["run", "--campus", "/no/such/campus.toml"],
+        ["run", "--robots", "0"],
+        ["study", "no-such-study"],
+    ],
+)
+def test_bad_flags_exit_2_with_one_line(argv):
+    proc = subprocess.run([sys.executable, "-m", "multicas.cli", *argv], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert "error" in lines[0]
