@@ -71,6 +71,13 @@ class DiscoverySettings:
         pairs: also consider cross products of two inactive features.
         try_all: an extension, off by default (the paper validates D* only): validate the evaluated
             candidates in order of validation accuracy and accept the first that passes both checks.
+        validate_on: "context" (default) measures the accuracies on the validation rows of the sampled
+            indiscriminate state's context, the rows D is meant to discriminate; "action" measures them on
+            every validation row of the action. Over the whole action, the rows of contexts that are
+            already predicted well dilute the gain (on pyCAS's campus a door feature gained 0.000 over all
+            door rows while it turned its ambiguous region from 50% to 100% correct). Falls back to
+            "action" when the context has fewer than ``min_validation_rows`` validation rows.
+        min_validation_rows: see ``validate_on``.
     """
 
     m: int = 30
@@ -80,6 +87,8 @@ class DiscoverySettings:
     train_fraction: float = 0.75
     pairs: bool = True
     try_all: bool = False
+    validate_on: str = "context"
+    min_validation_rows: int = 5
 
     def __post_init__(self) -> None:
         for name in ("m", "k"):
@@ -91,6 +100,8 @@ class DiscoverySettings:
                               f"one half), got {self.delta!r}")
         if not 0.0 <= self.alpha < 1.0:
             raise ConfigError(f"DiscoverySettings.alpha: must lie in [0, 1), got {self.alpha!r}")
+        if self.validate_on not in ("context", "action"):
+            raise ConfigError(f"DiscoverySettings.validate_on: 'context' or 'action', got {self.validate_on!r}")
         if not 0.0 < self.train_fraction < 1.0:
             raise ConfigError(f"DiscoverySettings.train_fraction: must lie in (0, 1), got {self.train_fraction!r}")
 
@@ -481,7 +492,11 @@ def discover(
         return DiscoveryResult(accepted=False, reason="too few rows to split", **where)
     feats = active_features(domain, kind)
     here = state_codes(domain, feats, np.array([state]), kind)[0]
-    ctx = train[(table.codes[train][:, table.column_indices(feats)] == here).all(axis=1)]
+    feat_idx = table.column_indices(feats)
+    ctx = train[(table.codes[train][:, feat_idx] == here).all(axis=1)]
+    val_ctx = val[(table.codes[val][:, feat_idx] == here).all(axis=1)]
+    if settings.validate_on == "context" and len(val_ctx) >= settings.min_validation_rows:
+        val = val_ctx
     ranked = rank_candidates(cands, discrimination_scores(table, ctx, cands))
     top = [(d, s) for d, s in ranked if s > 0.0][: settings.k]
     where["candidates"] = tuple(ranked)

@@ -6,7 +6,6 @@ This module (with :mod:`multicas.cli`) is the only part of :mod:`multicas` that 
 
 from __future__ import annotations
 
-import csv
 import json
 import logging
 import time
@@ -67,6 +66,10 @@ class RunConfig:
         max_cycles: env steps per episode before truncation.
         out: output folder ("" = do not write files).
         trials: times each episode's plan is executed (pyCAS used 10 for cost averages); learning uses all.
+        operators_at: with transport "zenoh", use the operators served at this endpoint (``multicas
+            operators --listen ...`` in another process) instead of serving the pool in process.
+        run_id: the run id in every Zenoh key (must match the external operators' ``--run``); default
+            ``<campus>-s<seed>``.
     """
 
     campus: str = "large"
@@ -81,6 +84,8 @@ class RunConfig:
     max_cycles: int = 500
     out: str = ""
     trials: int = 1
+    operators_at: str = ""
+    run_id: str = ""
 
     def __post_init__(self) -> None:
         if self.robots < 1:
@@ -94,6 +99,8 @@ class RunConfig:
         for name, allowed in (("discovery", DISCOVERY_MODES), ("profile", PROFILES), ("transport", TRANSPORTS)):
             if getattr(self, name) not in allowed:
                 raise ConfigError(f"--{name} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}")
+        if self.operators_at and self.transport != "zenoh":
+            raise ConfigError("--operators-at needs --transport zenoh")
         if self.task and (self.task.count(":") != 1 or not all(self.task.split(":"))):
             raise ConfigError(f"--task must look like START:GOAL (two office letters), got {self.task!r}")
 
@@ -215,11 +222,14 @@ def run(config: RunConfig, *, progress: bool = True, name: str = "") -> RunResul
     pool = load_pool(config.pool, campus)
     tasks = _tasks(campus, config)
     settings = AgentSettings()
-    run_name = name or f"{campus.name}-s{config.seed}"
+    run_name = name or config.run_id or f"{campus.name}-s{config.seed}"
     root = np.random.SeedSequence(config.seed)
     env_seq, authority_seq, discovery_seq, *agent_seqs = root.spawn(3 + config.robots)
     env_seed = int(env_seq.generate_state(1)[0] & 0x7FFFFFFF)
-    answer_seed = int(authority_seq.generate_state(1)[0] & 0x7FFFFFFF)
+    # The operators' answers are keyed on (seed, operator, robot, episode, step): the run's own seed, so
+    # that operators served by another process (`multicas operators --seed S`) answer exactly alike.
+    del authority_seq
+    answer_seed = config.seed
 
     wiring = _Wiring.create(config, campus, pool, run_name, answer_seed, discovery_seq)
     try:
@@ -346,6 +356,7 @@ class SharedDiscovery:
         self.log_.extend(sorted(records, key=lambda r: (r.episode, r.step, len(r.robot), r.robot)))
         result = discover(self.log_, self.domain, self.profile_factory, self.rng, self.settings)
         if not result.accepted:
+            log.debug("discovery (%s) episode %d: nothing added: %s", self.scope, episode, result.reason)
             return None
         self.active = normalise_features(self.campus, apply(self.active, result, self.campus))
         self.domain = build_domain(self.campus, self.active)

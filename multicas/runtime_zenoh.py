@@ -52,15 +52,19 @@ class ZenohWiring(_Wiring):
         self._answer_seed = answer_seed
         self._run_name = run_name
         try:
-            ops_session, disc_session, robot_session = self._stack.enter_context(peer_cluster(3))
+            if config.operators_at:
+                disc_session, robot_session = self._open_external(config.operators_at)
+            else:
+                ops_session, disc_session, robot_session = self._stack.enter_context(peer_cluster(3))
+                operators = OperatorService(ops_session, pool, run=run_name, seed=answer_seed)  # type: ignore[arg-type]
+                self._stack.callback(operators.close)
             self._robot_session = robot_session
-            self._operators = OperatorService(ops_session, pool, run=run_name, seed=answer_seed)  # type: ignore[arg-type]
-            self._stack.callback(self._operators.close)
             self._backend = ZenohBackend(robot_session, run_name, QUERY_TIMEOUT_S)
             self._stack.callback(self._backend.close)
             ids = list(getattr(pool, "ids", ()))
             if not self._backend.wait_alive(ids, timeout_s=10.0):
-                raise TransportError(f"operators {ids} did not come alive over Zenoh in time")
+                where = config.operators_at or "in process"
+                raise TransportError(f"operators {ids} of run {run_name!r} did not come alive over Zenoh ({where})")
             if config.out:
                 Path(config.out).mkdir(parents=True, exist_ok=True)
                 store_path = str(Path(config.out) / "feedback.sqlite")
@@ -82,6 +86,18 @@ class ZenohWiring(_Wiring):
             self._stack.close()
             raise
         self._closers.append(self._stack.close)
+
+    def _open_external(self, endpoint: str) -> tuple[object, object]:
+        """A discovery and a robots session; the robots' one also connects to the external operators."""
+        from multicas.transport.config import TransportConfig, free_port, loopback_endpoint, open_raw, wait_connected
+
+        disc_endpoint = loopback_endpoint(free_port())
+        disc = open_raw(TransportConfig(listen=(disc_endpoint,)))
+        self._stack.callback(disc.close)
+        robots = open_raw(TransportConfig(connect=(disc_endpoint, endpoint)))
+        self._stack.callback(robots.close)
+        wait_connected(robots, [disc.zid()])
+        return disc, robots
 
     def _make_authority(self, answer_seed: int) -> object:
         from operators.authority import PoolAuthority

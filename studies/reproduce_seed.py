@@ -238,7 +238,8 @@ def summary_markdown(raw: list[dict[str, str]], disc: list[dict[str, str]]) -> s
                 cost_end, cost_se = _tail_mean(diff)
                 added = _added_features(disc, campus, experiment, variant)
                 lines.append(
-                    f"| {campus} | {experiment} | {variant} | {100 * start:.1f} -> {100 * end:.1f} +- {100 * end_se:.1f} "
+                    f"| {campus} | {experiment} | {variant} "
+                    f"| {100 * start:.1f} -> {100 * end:.1f} +- {100 * end_se:.1f} "
                     f"| {100 * vis_end:.1f} +- {100 * vis_se:.1f} | {sig_mean:.0f} | {cost_end:.1f}% +- {cost_se:.1f} "
                     f"| {added} |"
                 )
@@ -249,8 +250,10 @@ def summary_markdown(raw: list[dict[str, str]], disc: list[dict[str, str]]) -> s
         "| source | set-up | level-optimality (all obstacle states) | feedback signals |",
         "|---|---|---|---|",
         "| paper, random tasks | modified CAS | \"nearly 100%\" | fewer than standard |",
-        "| paper, fixed task | modified CAS | standard below 40% on visited states, modified 40+ points higher | 100+ fewer |",
-        "| pyCAS Exp 5 (random tasks, 10 trials/episode) | with discovery / without | 79.2 -> 93.9 / 79.2 -> 87.3 | ? / 695 |",
+        "| paper, fixed task | modified CAS | standard below 40% on visited states, modified 40+ points higher "
+        "| 100+ fewer |",
+        "| pyCAS Exp 5 (random tasks, 10 trials/episode) | with discovery / without | 79.2 -> 93.9 / 79.2 -> 87.3 "
+        "| ? / 695 |",
         "| pyCAS journal Exp 1 (random, 501 episodes) | with / without | 76.9 -> ~91-92.5 / ~76 | 1,690 / 3,459 |",
         "",
         "Expected vs incurred cost, pyCAS Exp 5, last 50 episodes: +6.0% with discovery, +24.8% without.",
@@ -299,7 +302,7 @@ def _targets(raw: list[dict[str, str]], disc: list[dict[str, str]]) -> str:
             distractor += any(found.get(k, set()) - v for k, v in CAUSAL.items())
         rows = [
             ("modified LO all at the end >= 95%", f"{100 * end:.1f}%", end >= 0.95),
-            (f"exactly the causal features added in >= 90% of trials", f"{exact}/{len(trials)}",
+            ("exactly the causal features added in >= 90% of trials", f"{exact}/{len(trials)}",
              exact >= 0.9 * len(trials)),
             ("a distractor is never added", f"{distractor}/{len(trials)} trials", distractor == 0),
             ("standard CAS within a few points of its start", f"{100 * std_start:.1f} -> {100 * std_end:.1f}",

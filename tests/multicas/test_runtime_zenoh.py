@@ -53,7 +53,8 @@ def test_cli_run_writes_every_output_file(tmp_path, capsys):
                  "level_optimality.png", "signals.png"):
         assert (out / name).is_file(), name
     printed = capsys.readouterr().out
-    assert "robot_2" in printed and "op_cautious" in printed
+    assert "robot_2" in printed
+    assert "op_cautious" in printed
 
 
 @pytest.mark.parametrize(
@@ -73,3 +74,19 @@ def test_bad_flags_exit_2_with_one_line(argv):
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1, proc.stderr
     assert "error" in lines[0]
+
+
+def test_operators_in_another_process_answer_exactly_like_in_process_ones():
+    """Distributed: `multicas operators --listen` in a child process, the run connects to it."""
+    from multicas.transport.config import free_port, loopback_endpoint
+    from multicas.transport.process import ServiceProcess
+
+    endpoint = loopback_endpoint(free_port())
+    args = ["-m", "multicas.cli", "operators", "--pool", "default", "--campus", "small", "--run", "dist-test",
+            "--seed", "5", "--listen", endpoint]
+    with ServiceProcess(args, ready_timeout_s=30.0) as service:
+        remote = run(_config("zenoh", operators_at=endpoint, run_id="dist-test", episodes=4), progress=False)
+        assert service.returncode is None  # still serving
+    local = run(_config("memory", episodes=4), progress=False)
+    assert json.dumps(remote.metrics) == json.dumps(local.metrics)
+    assert sum(s["answered"] for s in remote.operators.values()) > 0
