@@ -27,7 +27,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _add_run_arguments(p: argparse.ArgumentParser) -> None:
-    from multicas.runtime import DISCOVERY_MODES, PROFILES, TRANSPORTS, RunConfig
+    from multicas.runtime import DISCOVERY_ALIASES, DISCOVERY_MODES, PROFILES, TRANSPORTS, RunConfig
 
     d = RunConfig()
     p.add_argument("--campus", default=d.campus,
@@ -36,8 +36,8 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robots", type=int, default=d.robots, help="number of robots (default %(default)s)")
     p.add_argument("--episodes", type=int, default=d.episodes, help="number of episodes (default %(default)s)")
     p.add_argument("--seed", type=int, default=d.seed, help="root seed (default %(default)s)")
-    p.add_argument("--discovery", choices=DISCOVERY_MODES, default=d.discovery,
-                   help="feature discovery (default %(default)s)")
+    p.add_argument("--discovery", choices=(*DISCOVERY_MODES, *DISCOVERY_ALIASES), default=d.discovery,
+                   help="feature discovery: shared service (alias on), per robot, or off (default %(default)s)")
     p.add_argument("--profile", choices=PROFILES, default=d.profile, help="feedback profile (default %(default)s)")
     p.add_argument("--transport", choices=TRANSPORTS, default=d.transport,
                    help="zenoh = real sessions on 127.0.0.1; memory = in process (default %(default)s)")

@@ -26,6 +26,8 @@ from multicas.messages import FeatureUpdate
 log = logging.getLogger(__name__)
 
 DISCOVERY_MODES = ("off", "shared", "per-robot")
+#: Accepted spellings of a discovery mode (issue 3 introduced ``--discovery on``; it is the shared service).
+DISCOVERY_ALIASES = {"on": "shared"}
 PROFILES = ("counts", "ga2m")
 TRANSPORTS = ("memory", "zenoh")
 
@@ -59,7 +61,7 @@ class RunConfig:
         robots: number of robots.
         episodes: number of episodes.
         seed: root seed (every stream is split from it).
-        discovery: "off", "shared" or "per-robot".
+        discovery: "off", "shared" (alias "on") or "per-robot".
         profile: feedback profile kind, "counts" or "ga2m".
         transport: "memory" (in process) or "zenoh" (real sessions on loopback).
         task: a fixed "START:GOAL" office pair for every robot, or "" for random tasks.
@@ -88,6 +90,7 @@ class RunConfig:
     run_id: str = ""
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "discovery", DISCOVERY_ALIASES.get(self.discovery, self.discovery))
         if self.robots < 1:
             raise ConfigError(f"--robots must be >= 1, got {self.robots}")
         if self.episodes < 1:

@@ -90,3 +90,26 @@ def test_operators_in_another_process_answer_exactly_like_in_process_ones():
     local = run(_config("memory", episodes=4), progress=False)
     assert json.dumps(remote.metrics) == json.dumps(local.metrics)
     assert sum(s["answered"] for s in remote.operators.values()) > 0
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        ('name = "x"\ngrid = """\na . Q\n"""\n', "grid line"),
+        ("this is [ not toml", "broken.toml"),
+    ],
+)
+def test_a_broken_campus_file_exits_2_with_one_line(tmp_path, text, expected):
+    path = tmp_path / "broken.toml"
+    path.write_text(text)
+    proc = subprocess.run([sys.executable, "-m", "multicas.cli", "run", "--campus", str(path), "--transport", "memory"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert str(path) in lines[0]
+    assert expected in lines[0]
+
+
+def test_discovery_on_is_the_shared_service():
+    assert RunConfig(discovery="on").discovery == "shared"
