@@ -99,7 +99,7 @@ def _delegate(target: str) -> Callable[[Sequence[str]], int]:
 DELEGATED: dict[str, tuple[str, str]] = {
     "operators": ("operators.service:main", "serve a pool of simulated operators over Zenoh"),
     "router": ("multicas.transport.router:router_main", "run a Zenoh router on 127.0.0.1"),
-    "discovery": ("multicas.discovery_service:main", "run the shared discovery service over Zenoh"),
+    "discovery": ("multicas.runtime:discovery_main", "run the shared discovery service over Zenoh"),
 }
 
 

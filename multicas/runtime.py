@@ -517,3 +517,29 @@ def write_outputs(result: RunResult, campus: Campus, wiring: _Wiring) -> Path:
     ]
     (out / "summary.md").write_text("\n".join(summary) + "\n", encoding="utf-8")
     return out
+
+
+def discovery_main(argv: Sequence[str] | None = None) -> int:
+    """``multicas discovery``: the shared discovery service as a process, running Algorithm 1 on its store.
+
+    Takes ``--campus``, ``--profile`` and ``--seed`` for the algorithm; every other flag (``--store``, ``--run``,
+    ``--listen`` / ``--connect`` ...) goes to :func:`multicas.discovery_service.main`.
+    """
+    import argparse
+
+    from multicas import discovery_service
+
+    parser = argparse.ArgumentParser(prog="multicas discovery", add_help=False)
+    parser.add_argument("--campus", default="large")
+    parser.add_argument("--profile", choices=PROFILES, default="ga2m")
+    parser.add_argument("--seed", type=int, default=0)
+    args, rest = parser.parse_known_args(list(argv or []))
+    if "-h" in rest or "--help" in rest:
+        print("multicas discovery [--campus NAME|FILE] [--profile counts|ga2m] [--seed S] + the options below\n")  # noqa: T201
+        return discovery_service.main(rest)
+    campus = load_campus(args.campus)
+    root = np.random.SeedSequence(args.seed)
+    _, _, discovery_seq, *_ = root.spawn(3)
+    factory = make_profile_factory(args.profile, int(discovery_seq.generate_state(1)[0] >> 1))
+    shared = SharedDiscovery(campus, factory, np.random.default_rng(discovery_seq))
+    return discovery_service.main(rest, on_step=shared.on_step)

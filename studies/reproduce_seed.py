@@ -30,7 +30,7 @@ import numpy as np
 from multicas.report import nanmean, read_csv, write_csv
 
 #: The fixed task of the paper's fixed-task experiment on the reference campus (pyCAS: b -> t).
-FIXED_TASKS = {"reference": "b:t", "large": "a:t", "small": "a:j"}
+FIXED_TASKS = {"reference": "b:t", "large": "q:i", "small": "a:j"}
 CAUSAL = {"door": {"size", "mechanism"}, "crosswalk": {"visibility"}}
 
 
@@ -39,8 +39,8 @@ class Args:
     """Arguments of the study (each is a command-line flag)."""
 
     trials: int = 10  # independent seeds per set-up
-    episodes: int = 120  # episodes of the random-task experiment
-    fixed_episodes: int = 60  # episodes of the fixed-task experiment
+    episodes: int = 400  # episodes of the random-task experiment
+    fixed_episodes: int = 150  # episodes of the fixed-task experiment
     campuses: str = "reference,large"  # comma-separated campuses
     profile: str = "counts"  # feedback profile: counts or ga2m
     jobs: int = 2  # worker processes
