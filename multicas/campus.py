@@ -141,10 +141,12 @@ def _check_keys(source: str, where: str, table: Mapping[str, object], allowed: s
         raise _fail(source, where, f"unknown key {unknown[0]!r} (allowed: {', '.join(sorted(allowed))})")
 
 
-def _parse_grid(source: str, text: object) -> tuple[tuple[str, ...], ...]:
+def _parse_grid(source: str, text: object) -> tuple[tuple[tuple[str, ...], ...], tuple[int, ...]]:
+    """The grid rows and, for each row, its line number in the grid text (blank lines are skipped)."""
     if not isinstance(text, str):
         raise _fail(source, "grid", "expected a multi-line string")
     rows: list[tuple[str, ...]] = []
+    line_numbers: list[int] = []
     for line_no, line in enumerate(text.splitlines(), start=1):
         tokens = tuple(line.split())
         if not tokens:
@@ -159,9 +161,10 @@ def _parse_grid(source: str, text: object) -> tuple[tuple[str, ...], ...]:
                 source, f"grid line {line_no}", f"ragged grid: {len(tokens)} cells, expected {len(rows[0])}"
             )
         rows.append(tokens)
+        line_numbers.append(line_no)
     if not rows:
         raise _fail(source, "grid", "the grid is empty")
-    return tuple(rows)
+    return tuple(rows), tuple(line_numbers)
 
 
 def parse_campus(data: Mapping[str, Any], source: str) -> Campus:
@@ -176,7 +179,7 @@ def parse_campus(data: Mapping[str, Any], source: str) -> Campus:
         data,
         {"name", "description", "attribution", "grid", "features", "active", "obstacle", "dynamics"},
     )
-    grid = _parse_grid(source, data.get("grid"))
+    grid, grid_lines = _parse_grid(source, data.get("grid"))
     name = data.get("name", Path(source).stem)
     if not isinstance(name, str):
         raise _fail(source, "name", "expected a string")
@@ -256,14 +259,14 @@ def parse_campus(data: Mapping[str, Any], source: str) -> Campus:
     for r, line in enumerate(grid):
         for c, token in enumerate(line):
             if token in TOKEN_KIND and (r, c) not in obstacles:
-                raise _fail(source, f"grid line {r + 1}", f"{token} cell at [{r}, {c}] has no [[obstacle]] entry")
+                raise _fail(source, f"grid line {grid_lines[r]}", f"{token} cell at [{r}, {c}] has no [[obstacle]] entry")
 
     offices: dict[str, tuple[int, int]] = {}
     for r, line in enumerate(grid):
         for c, token in enumerate(line):
             if len(token) == 1 and token.islower():
                 if token in offices:
-                    raise _fail(source, f"grid line {r + 1}", f"office {token!r} appears twice")
+                    raise _fail(source, f"grid line {grid_lines[r]}", f"office {token!r} appears twice")
                 offices[token] = (r, c)
     if len(offices) < 2:
         raise _fail(source, "grid", "needs at least two offices (lower-case letters) for start and goal")

@@ -293,3 +293,15 @@ def test_non_existent_file(tmp_path: Path) -> None:
 def test_unknown_builtin_name_is_treated_as_a_missing_file() -> None:
     with pytest.raises(ConfigError, match=r"^medium: no such campus file"):
         load_campus("medium")
+
+
+def test_grid_errors_name_the_line_of_the_grid_text_even_after_blank_lines(tmp_path):
+    path = tmp_path / "blank.toml"
+    path.write_text(
+        'grid = """\na . b\n\n. . D\n"""\n'
+        '[features.door]\nstate = ["closed", "open"]\n'
+        '[features.crosswalk]\ntraffic = ["empty", "light", "busy"]\n'
+        '[active]\ndoor = ["state"]\ncrosswalk = ["traffic"]\n'
+    )
+    with pytest.raises(ConfigError, match=r"grid line 3: D cell at \[1, 2\] has no \[\[obstacle\]\] entry"):
+        load_campus(path)
