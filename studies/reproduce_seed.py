@@ -292,6 +292,7 @@ def _targets(raw: list[dict[str, str]], disc: list[dict[str, str]]) -> str:
         cost_end, _ = _tail_mean(np.abs(_cost_diff(raw, campus, "random", "modified")))
         trials = sorted({r["trial"] for r in raw if r["campus"] == campus and r["experiment"] == "random"})
         exact = 0
+        doors_exact = 0
         distractor = 0
         for t in trials:
             found: dict[str, set[str]] = defaultdict(set)
@@ -299,11 +300,14 @@ def _targets(raw: list[dict[str, str]], disc: list[dict[str, str]]) -> str:
                 if (d["campus"], d["experiment"], d["variant"], d["trial"]) == (campus, "random", "modified", t):
                     found[d["obstacle"]].update(d["features"].split("+"))
             exact += all(found.get(k, set()) == v for k, v in CAUSAL.items())
+            doors_exact += found.get("door", set()) == CAUSAL["door"]
             distractor += any(found.get(k, set()) - v for k, v in CAUSAL.items())
         rows = [
             ("modified LO all at the end >= 95%", f"{100 * end:.1f}%", end >= 0.95),
             ("exactly the causal features added in >= 90% of trials", f"{exact}/{len(trials)}",
              exact >= 0.9 * len(trials)),
+            ("(of which: exactly the door features size + mechanism)", f"{doors_exact}/{len(trials)}",
+             doors_exact >= 0.9 * len(trials)),
             ("a distractor is never added", f"{distractor}/{len(trials)} trials", distractor == 0),
             ("standard CAS within a few points of its start", f"{100 * std_start:.1f} -> {100 * std_end:.1f}",
              abs(std_end - std_start) <= 0.05),
