@@ -259,7 +259,8 @@ def parse_campus(data: Mapping[str, Any], source: str) -> Campus:
     for r, line in enumerate(grid):
         for c, token in enumerate(line):
             if token in TOKEN_KIND and (r, c) not in obstacles:
-                raise _fail(source, f"grid line {grid_lines[r]}", f"{token} cell at [{r}, {c}] has no [[obstacle]] entry")
+                raise _fail(source, f"grid line {grid_lines[r]}",
+                            f"{token} cell at [{r}, {c}] has no [[obstacle]] entry")
 
     offices: dict[str, tuple[int, int]] = {}
     for r, line in enumerate(grid):
@@ -322,28 +323,40 @@ def _probability_array(source: str, where: str, value: object, shape: tuple[int,
     return array
 
 
+def read_toml(name_or_path: str | Path, *, package: str, folder: tuple[str, ...], builtins: tuple[str, ...],
+              what: str) -> tuple[dict[str, Any], str]:
+    """Read a built-in TOML file (by name, from ``package``'s data ``folder``) or a TOML file on disk.
+
+    Returns the parsed document and its source name for error messages (``file: key: reason``).
+
+    Raises:
+        ConfigError: for an unknown name, an unreadable file or invalid TOML (naming the line).
+    """
+    if isinstance(name_or_path, str) and name_or_path in builtins:
+        source = f"{name_or_path}.toml"
+        text = resources.files(package).joinpath(*folder, source).read_text(encoding="utf-8")
+    else:
+        path = Path(name_or_path)
+        source = str(path)
+        if not path.is_file():
+            plural = what + ("es" if what.endswith("s") else "s")
+            raise ConfigError(f"{source}: no such {what} file (built-in {plural}: {', '.join(builtins)})")
+        try:
+            text = path.read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as err:
+            raise ConfigError(f"{source}: cannot read: {err}") from err
+    try:
+        return tomllib.loads(text), source
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{source}: {err}") from err
+
+
 def load_campus(name_or_path: str | Path) -> Campus:
     """Load a built-in campus (``small``, ``large``, ``reference``) or a campus TOML file.
 
     Raises:
         ConfigError: for an unknown name, an unreadable file or an invalid campus.
     """
-    text: str
-    if isinstance(name_or_path, str) and name_or_path in BUILTIN_CAMPUSES:
-        source = f"{name_or_path}.toml"
-        text = resources.files("multicas").joinpath("data", "campuses", source).read_text(encoding="utf-8")
-    else:
-        path = Path(name_or_path)
-        source = str(path)
-        if not path.is_file():
-            known = ", ".join(BUILTIN_CAMPUSES)
-            raise ConfigError(f"{source}: no such campus file (built-in campuses: {known})")
-        try:
-            text = path.read_text(encoding="utf-8")
-        except (OSError, UnicodeDecodeError) as err:
-            raise ConfigError(f"{source}: cannot read: {err}") from err
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"{source}: {err}") from err
+    data, source = read_toml(name_or_path, package="multicas", folder=("data", "campuses"),
+                             builtins=BUILTIN_CAMPUSES, what="campus")
     return parse_campus(data, source)

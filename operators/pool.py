@@ -24,18 +24,16 @@ and the situation, drawn from a counter-based generator, so message order never 
 
 from __future__ import annotations
 
-import tomllib
 import zlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
 import numpy as np
 
-from multicas.campus import GLOBAL, KINDS, Campus
+from multicas.campus import GLOBAL, KINDS, Campus, read_toml
 from multicas.errors import ConfigError
 from multicas.types import OBSTACLE_ACTION, SIGNALS_AT_LEVEL, Signal
 
@@ -218,22 +216,8 @@ def parse_pool(data: Mapping[str, Any], campus: Campus, source: str) -> Operator
 
 def load_pool(name_or_path: str | Path, campus: Campus) -> OperatorPool:
     """Load a built-in pool (``paper``, ``default``) or a pool TOML file, validated against ``campus``."""
-    if isinstance(name_or_path, str) and name_or_path in BUILTIN_POOLS:
-        source = f"{name_or_path}.toml"
-        text = resources.files("operators").joinpath("data", source).read_text(encoding="utf-8")
-    else:
-        path = Path(name_or_path)
-        source = str(path)
-        if not path.is_file():
-            raise ConfigError(f"{source}: no such pool file (built-in pools: {', '.join(BUILTIN_POOLS)})")
-        try:
-            text = path.read_text(encoding="utf-8")
-        except (OSError, UnicodeDecodeError) as err:
-            raise ConfigError(f"{source}: cannot read: {err}") from err
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"{source}: {err}") from err
+    data, source = read_toml(name_or_path, package="operators", folder=("data",), builtins=BUILTIN_POOLS,
+                             what="pool")
     return parse_pool(data, campus, source)
 
 

@@ -19,7 +19,7 @@ from multicas.campus import Campus
 from multicas.cas import Competence, competence
 from multicas.domain import DomainModel, build_domain, complete_features
 from multicas.types import ACTIONS, N_ACTIONS
-from operators.pool import OperatorPool
+from operators.pool import OperatorPool, true_feedback
 
 
 class TrueFeedback:
@@ -34,7 +34,7 @@ class TrueFeedback:
         features = [complete.features(int(s)) for s in states]
         names = [ACTIONS[int(a)] for a in self._actions]
         #: (n_operators, n_obstacle_states) exact P(approve) = P(no override).
-        self.p_yes = np.array([[op.p_yes(a, f) for f, a in zip(features, names, strict=True)] for op in pool.operators])
+        self.p_yes = np.array([true_feedback(op, features, names) for op in pool.operators])
         self._cache: dict[tuple[bytes, tuple[int, ...]], Competence] = {}
 
     def weights(self, robot: int) -> np.ndarray:
