@@ -185,8 +185,9 @@ class CASAgent:
         self.episode = episode
         self.stats = EpisodeStats()
         self._ban[:] = False
-        ctx = tuple(globals_[f] for f in self.active[GLOBAL])
-        self.goals = np.array([self.domain.cell_state(*goal, ctx)], dtype=np.int64)
+        # The goal in every context: contexts never change within an episode, and a plan for all of them
+        # is what level-optimality over all states (and a later feature update) needs.
+        self.goals = self.domain.goal_states(*goal)
         self.globals = dict(globals_)
         start = self.state_of(pose, globals_)
         result = self.replan(start, warm=False)

@@ -120,14 +120,21 @@ class RunResult:
     out: Path | None = None
 
 
-def make_profile_factory(kind: str, seed: int) -> Callable[[], FeedbackProfile]:
-    """A factory of fresh feedback profiles of ``kind`` ("counts" or "ga2m")."""
+def make_profile_factory(kind: str, seed: int, *, search: bool = False) -> Callable[[], FeedbackProfile]:
+    """A factory of fresh feedback profiles of ``kind`` ("counts" or "ga2m").
+
+    With ``search`` each GA2M profile selects its hyperparameters once (a cross-validated grid search, as
+    the paper did) when its data first reach the search threshold, and keeps them for every later refit;
+    the robots' long-lived profiles use it. Discovery fits a fresh profile per candidate and pass, so it
+    compares candidates under the fast default hyperparameters instead (the same for every candidate).
+    """
     if kind == "counts":
         return CountsProfile
-    from multicas.ga2m import GA2MProfile  # imported lazily: interpret takes a second to import
+    from multicas.ga2m import GA2MProfile, GA2MSettings  # imported lazily: interpret takes a second to import
 
+    settings = GA2MSettings(search=search)
     counter = iter(range(1_000_000))
-    return lambda: GA2MProfile(seed=seed + next(counter))
+    return lambda: GA2MProfile(settings=settings, seed=seed + next(counter))
 
 
 class Progress:
@@ -245,7 +252,9 @@ def run(config: RunConfig, *, progress: bool = True, name: str = "") -> RunResul
             agent_name: CASAgent(
                 agent_name, i, campus, settings=settings, run=run_name,
                 rng=np.random.default_rng(agent_seqs[i]),
-                profile_factory=make_profile_factory(config.profile, int(agent_seqs[i].generate_state(1)[0] >> 1)),
+                profile_factory=make_profile_factory(
+                    config.profile, int(agent_seqs[i].generate_state(1)[0] >> 1), search=True
+                ),
             )
             for i, agent_name in enumerate(names)
         }
