@@ -1,0 +1,64 @@
+"""The CAS agent: planning across contexts, feature updates, bans after a refusal."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from multicas.agent import CASAgent
+from multicas.campus import load_campus
+from multicas.feedback import CountsProfile
+
+
+def _agent() -> CASAgent:
+    campus = load_campus("small")
+    return CASAgent("robot_0", 0, campus, profile_factory=CountsProfile, rng=np.random.default_rng(0))
+
+
+def _start(agent: CASAgent) -> None:
+    campus = agent.campus
+    start, goal = campus.offices["a"], campus.offices["j"]
+    agent.begin_episode(0, (*start, -1, ""), goal, {"time_of_day": "morning"})
+
+
+def test_a_global_feature_update_keeps_a_plan_for_every_context():
+    agent = _agent()
+    _start(agent)
+    assert agent.current_plan is not None
+    before = agent.current_plan.values[agent.domain.obstacle_states]
+    assert np.isfinite(before).all()
+    kappa_before = agent.allowed_levels.copy()
+    assert agent.set_active_features({**agent.active, "global": ("time_of_day",)}, version=1)
+    assert agent.domain.n_states == 3 * len(kappa_before)
+    # learned kappa carried over: every new state keeps the kappa of the state it refines
+    np.testing.assert_array_equal(agent.allowed_levels, np.tile(kappa_before, (3, 1)))
+    _start(agent)
+    values = agent.current_plan.values[agent.domain.obstacle_states]
+    assert np.isfinite(values).all()  # the goal exists in all three contexts
+    assert len(agent.goals) == 3
+
+
+def test_an_older_or_equal_feature_version_is_ignored():
+    agent = _agent()
+    update = {**agent.active, "door": (*agent.active["door"], "size")}
+    assert agent.set_active_features(update, version=2)
+    assert not agent.set_active_features({**update, "door": ("region", "state")}, version=2)
+    assert "size" in agent.active["door"]
+
+
+def test_a_disapproval_bans_the_asking_levels_for_the_episode_and_replans():
+    agent = _agent()
+    _start(agent)
+    campus = agent.campus
+    door = next(at for at, ob in campus.obstacles.items() if ob.kind == "door")
+    pose = (*door, 1, "closed")
+    agent.act(pose)
+    s = agent.state_of(pose, agent.globals)
+    agent._last = (s, 4, 1)  # open at level 1
+    info = {"status": "ok", "signal": "disapprove", "operator": "op", "action": "open", "level": 1, "step": 3,
+            "features": {"region": "b1", "state": "closed"}, "pose": pose}
+    record = agent.observe(info, -3.0)
+    assert record is not None
+    assert record.signal == "disapprove"
+    assert len(agent.log) == 1
+    assert agent.current_plan is not None
+    assert not (agent.current_plan.action[s] == 4 and agent.current_plan.level[s] > 0)
