@@ -1,19 +1,29 @@
 """Planning benchmark (issue 2 targets): build + solve a campus CAS, a dense baseline, and a replan.
 
-Measures, on the large campus (``reference`` if ``large`` does not exist) and on ``reference``:
+Measures, on the large campus (``reference`` if ``large`` does not exist) and on ``reference``; every
+timing is reported as the median and the minimum over its runs (``*_ms`` / ``*_min_ms``): the VM this
+runs on is shared, so the minimum is the steadier estimate of the cost and the median of what a caller
+sees.
 
-* ``build_solve_ms``: from scratch, build_domain + feedback_array + build_cas + plan (median of runs);
-  target <= 50 ms. The campus file is parsed once outside the timing; ``validate`` is timed apart.
+* ``build_solve_ms``: end to end from the parsed campus: build_domain + feedback_array + build_cas +
+  plan; target <= 50 ms. ``validate`` is timed apart.
+* ``plan_ms``: the planner from scratch: build_cas + plan from a built domain and feedback array, on a
+  fresh DomainModel object each run, so the per-domain pattern cache of :mod:`multicas.cas` is rebuilt
+  every time (nothing is reused between runs). This is what the dense baseline does too.
 * ``dense_baseline_ms``: a straightforward dense value iteration on the same augmented model, in this
   process: a dense ``states x (actions * levels) x states`` tensor built from T and tau with Eq. (1)
   (vectorised numpy, not the reference's Python loops), then plain synchronous Bellman backups (one
   BLAS matrix-vector product per sweep, no self-loop trick) until max |dV| < 1e-10; timed including
-  the dense build, median of ``--dense-runs`` after a first run that is reported apart as
+  the dense build, over ``--dense-runs`` runs after a first run that is reported apart as
   ``dense_cold_ms`` (it pays the page faults of a fresh 157 MB tensor, as a rebuild per replan would).
-  ``ratio`` = dense / sparse (both warm), target >= 100. ``max_abs_diff`` = max |V_dense - V_sparse|
+  The sparse runs of ``plan_ms`` are split before and after the dense runs so both see the same load.
+* ``ratio`` = dense_baseline_ms / plan_ms (both medians; same inputs: domain + feedback + kappa),
+  target >= 100; ``ratio_min`` uses both minima. ``ratio_end_to_end`` = dense_baseline_ms /
+  build_solve_ms also charges the sparse side with build_domain + feedback_array, which the dense side
+  does not do (kept for comparison with earlier reports). ``max_abs_diff`` = max |V_dense - V_sparse|
   must be <= 1e-6.
 * ``replan_ms``: after the feedback of a few obstacle states changes: build_cas + warm-started plan
-  (median over several changes); target <= 10 ms.
+  (over several changes); target <= 10 ms.
 
 The feedback profile is a CountsProfile fitted on synthetic, seeded feedback (no operator rules are
 read). Usage: ``python benchmarks/planning.py [--runs 15] [--seed 0]``. The last line is one JSON object.
@@ -22,6 +32,7 @@ read). Usage: ``python benchmarks/planning.py [--runs 15] [--seed 0]``. The last
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import statistics
 import time
@@ -47,14 +58,20 @@ DENSE_TOLERANCE = 1e-10
 TASKS = {"reference": ("b", "t")}
 
 
-def median_ms(fn: Callable[[], object], runs: int) -> tuple[float, object]:
-    """Median wall time of ``fn`` in ms over ``runs`` calls (after one warm-up call) and its last result."""
-    result = fn()
+def times_ms(fn: Callable[[], object], runs: int, warm_up: bool = True) -> tuple[list[float], object]:
+    """Wall times of ``runs`` calls of ``fn`` in ms (after one untimed warm-up call) and its last result."""
+    result = fn() if warm_up else None
     times = []
     for _ in range(runs):
         t0 = time.perf_counter()
         result = fn()
         times.append((time.perf_counter() - t0) * 1e3)
+    return times, result
+
+
+def median_ms(fn: Callable[[], object], runs: int) -> tuple[float, object]:
+    """Median wall time of ``fn`` in ms over ``runs`` calls (after one warm-up call) and its last result."""
+    times, result = times_ms(fn, runs)
     return statistics.median(times), result
 
 
@@ -157,13 +174,20 @@ def measure(name: str, runs: int, dense_runs: int, seed: int) -> dict[str, float
     start, goal = TASKS.get(name, (offices[0], offices[-1]))
     task = Task(campus, synthetic_profiles(campus, rng), campus.offices[start], campus.offices[goal])
 
-    build_ms, built = median_ms(lambda: build_and_solve(task), runs)
+    build_times, built = times_ms(lambda: build_and_solve(task), runs)
     assert isinstance(built, Built)
     validate_ms, _ = median_ms(built.ssp.validate, runs)
     sparse = built.plan.values
     if not np.isfinite(sparse).all():
         raise SystemExit(f"{name}: some states cannot reach the goal; the dense baseline needs finite values")
+    goals, start_state = built.ssp.goals, built.ssp.start
 
+    def plan_from_scratch() -> Plan:
+        # A fresh DomainModel object (same arrays): the per-domain pattern cache is rebuilt, as for a new domain.
+        domain = dataclasses.replace(built.domain)
+        return plan(build_cas(domain, built.feedback, built.allowed, goals, start_state))
+
+    plan_times, _ = times_ms(plan_from_scratch, runs - runs // 2)
     dense_times, dense_builds = [], []
     for _ in range(dense_runs + 1):  # the first run (fresh 157 MB pages) is reported apart as "cold"
         t0 = time.perf_counter()
@@ -174,10 +198,15 @@ def measure(name: str, runs: int, dense_runs: int, seed: int) -> dict[str, float
         dense_builds.append(dense_build_ms)
     dense_cold_ms = dense_times.pop(0)
     dense_builds.pop(0)
+    more, scratch = times_ms(plan_from_scratch, runs // 2, warm_up=False)
+    plan_times += more
+    assert isinstance(scratch, Plan)
+    if not (np.array_equal(scratch.values, sparse) and np.array_equal(scratch.level, built.plan.level)):
+        raise SystemExit(f"{name}: planning on a fresh domain object gave a different plan")
     dense_ms, dense_build_ms = statistics.median(dense_times), statistics.median(dense_builds)
+    plan_ms, build_ms = statistics.median(plan_times), statistics.median(build_times)
     max_abs_diff = float(np.max(np.abs(dense - sparse)))
 
-    goals, start_state = built.ssp.goals, built.ssp.start
     replans: list[float] = []
     replan_sweeps: list[int] = []
     for _ in range(runs):
@@ -197,16 +226,23 @@ def measure(name: str, runs: int, dense_runs: int, seed: int) -> dict[str, float
         "cas_actions": built.ssp.n_actions,
         "nnz": int(built.ssp.transitions.nnz),
         "build_solve_ms": round(build_ms, 3),
+        "build_solve_min_ms": round(min(build_times), 3),
+        "plan_ms": round(plan_ms, 3),
+        "plan_min_ms": round(min(plan_times), 3),
         "validate_ms": round(validate_ms, 3),
         "sweeps": built.plan.solution.iterations,
         "dense_baseline_ms": round(dense_ms, 1),
+        "dense_baseline_min_ms": round(min(dense_times), 1),
         "dense_build_ms": round(dense_build_ms, 1),
         "dense_cold_ms": round(dense_cold_ms, 1),
-        "ratio_cold": round(dense_cold_ms / build_ms, 1),
         "dense_sweeps": sweeps,
-        "ratio": round(dense_ms / build_ms, 1),
+        "ratio": round(dense_ms / plan_ms, 1),
+        "ratio_min": round(min(dense_times) / min(plan_times), 1),
+        "ratio_cold": round(dense_cold_ms / plan_ms, 1),
+        "ratio_end_to_end": round(dense_ms / build_ms, 1),
         "max_abs_diff": max_abs_diff,
         "replan_ms": round(statistics.median(replans), 3),
+        "replan_min_ms": round(min(replans), 3),
         "replan_sweeps_median": int(statistics.median(replan_sweeps)),
         "replan_cold_sweeps": cold.solution.iterations,
         "warm_vs_cold_max_abs_diff": warm_diff,
@@ -228,12 +264,13 @@ def main() -> None:
         results["reference"] = measure("reference", args.runs, args.dense_runs, args.seed)
     for name, r in results.items():
         print(
-            f"{name}: {r['states']} states, {r['nnz']} nonzeros; build+solve {r['build_solve_ms']} ms "
-            f"({r['sweeps']} sweeps; validate {r['validate_ms']} ms apart); dense {r['dense_baseline_ms']} ms "
-            f"(build {r['dense_build_ms']} ms + {r['dense_sweeps']} sweeps) = {r['ratio']}x "
-            f"(first, cold run {r['dense_cold_ms']} ms = {r['ratio_cold']}x); "
-            f"max|dV| {r['max_abs_diff']:.2e}; "
-            f"replan {r['replan_ms']} ms ({r['replan_sweeps_median']} sweeps vs {r['replan_cold_sweeps']} cold)"
+            f"{name}: {r['states']} states, {r['nnz']} nonzeros; end to end {r['build_solve_ms']} ms "
+            f"(min {r['build_solve_min_ms']}; validate {r['validate_ms']} ms apart); planner from scratch "
+            f"{r['plan_ms']} ms (min {r['plan_min_ms']}, {r['sweeps']} sweeps); dense {r['dense_baseline_ms']} ms "
+            f"(min {r['dense_baseline_min_ms']}; build {r['dense_build_ms']} ms + {r['dense_sweeps']} sweeps) "
+            f"= {r['ratio']}x (min/min {r['ratio_min']}x; cold {r['dense_cold_ms']} ms = {r['ratio_cold']}x; "
+            f"end to end {r['ratio_end_to_end']}x); max|dV| {r['max_abs_diff']:.2e}; replan {r['replan_ms']} ms "
+            f"(min {r['replan_min_ms']}; {r['replan_sweeps_median']} sweeps vs {r['replan_cold_sweeps']} cold)"
         )
     main_result = results[main_campus]
     checks = {
@@ -246,7 +283,9 @@ def main() -> None:
         print(f"{key}: {'yes' if ok else 'NO'}")
     summary = {
         **{k: main_result[k] for k in (
-            "campus", "states", "build_solve_ms", "dense_baseline_ms", "ratio", "replan_ms", "max_abs_diff"
+            "campus", "states", "build_solve_ms", "build_solve_min_ms", "plan_ms", "plan_min_ms",
+            "dense_baseline_ms", "ratio", "ratio_min", "ratio_end_to_end", "replan_ms", "replan_min_ms",
+            "max_abs_diff",
         )},
         "targets": {"build_solve_ms": TARGET_BUILD_SOLVE_MS, "ratio": TARGET_RATIO, "replan_ms": TARGET_REPLAN_MS},
         **checks,

@@ -2,17 +2,21 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from multicas import cas as cas_module
 from multicas.autonomy import CostModel, initial_allowed_levels, level_mask
 from multicas.campus import Campus, load_campus
 from multicas.cas import (
     N_CAS_ACTIONS,
+    Plan,
     all_level_q,
     build_cas,
     competence,
@@ -22,6 +26,7 @@ from multicas.cas import (
     truth_allowed,
 )
 from multicas.domain import DomainModel, build_domain, complete_features
+from multicas.ssp import SSP
 from multicas.types import ACTION_INDEX, ACTIONS, CROSS, N_ACTIONS, N_LEVELS, OPEN, WAIT
 from operators.pool import load_pool
 
@@ -294,3 +299,191 @@ def test_level_optimality_counts_ties_and_subsets(reference_truth: tuple[DomainM
     at_zero = truth.level_optimal(states, robot_plan.action[states], np.zeros(len(states), dtype=np.int64))
     assert level_optimality(truth, identity, forced) == pytest.approx(at_zero.mean())
     assert 0.0 < at_zero.mean() < 1.0
+
+
+# ----------------------------------------------------------------- the fast path against a reference
+# build_cas fills a per-domain cached sparsity pattern and plan() leaves the "twin" levels out of the
+# sweeps; both must give exactly (bit for bit) what the straightforward implementation gives.
+
+
+def reference_build(domain: DomainModel, feedback: np.ndarray, costs: CostModel = CostModel()) -> tuple:
+    """Eq. (1) straight from COO pieces (the implementation before the cached pattern): (matrix, costs)."""
+    n = domain.n_states
+    t, h = domain.transitions.tocoo(), domain.human_transitions.tocoo()
+    approve, no_override = feedback[..., 0].ravel(), feedback[..., 1].ravel()
+    sa = np.arange(n * N_ACTIONS)
+    rows = np.concatenate([h.row * 4, t.row * 4 + 1, sa * 4 + 1, t.row * 4 + 2, h.row * 4 + 2, t.row * 4 + 3])
+    cols = np.concatenate([h.col, t.col, sa // N_ACTIONS, t.col, h.col, t.col])
+    data = np.concatenate([
+        h.data, approve[t.row] * t.data, 1.0 - approve,
+        no_override[t.row] * t.data, (1.0 - no_override[h.row]) * h.data, t.data,
+    ])
+    keep = data > 0
+    matrix = sp.csr_matrix((data[keep], (rows[keep], cols[keep])), shape=(n * N_CAS_ACTIONS, n))
+    level_cost = np.asarray(costs.human_cost) + np.asarray(costs.autonomy_cost)
+    cost = np.broadcast_to(domain.costs[:, :, None] + level_cost, (n, N_ACTIONS, N_LEVELS)).copy()
+    cost[:, :, 2] += costs.override_cost * (1.0 - feedback[..., 1])
+    return matrix, cost.reshape(n, N_CAS_ACTIONS)
+
+
+def reference_solve(ssp: SSP, warm_start: np.ndarray | None = None) -> tuple:
+    """Value iteration over every row, as before the grid (values, Q, policy, sweeps, residual)."""
+    n_s, n_a = ssp.n_states, ssp.n_actions
+    coo = ssp.transitions.tocoo()
+    on_diag = coo.col == coo.row // n_a
+    p_self = np.bincount(coo.row[on_diag], weights=coo.data[on_diag], minlength=n_s * n_a)
+    escape = 1.0 - p_self
+    allowed = ssp.allowed.ravel() & (escape > 1e-12)
+    inverse = 1.0 / np.where(allowed, escape, 1.0)
+    cost = np.where(allowed, ssp.costs.ravel() * inverse, np.inf)
+    keep = ~on_diag & allowed[coo.row] & (coo.data != 0)
+    off = sp.csr_matrix((coo.data[keep] * inverse[coo.row[keep]], (coo.row[keep], coo.col[keep])), shape=coo.shape)
+    dead = ~ssp.can_reach_goal()
+    values = np.zeros(n_s) if warm_start is None else np.array(warm_start, dtype=float)
+    values[~np.isfinite(values)] = 0.0
+    values[dead] = np.inf
+    values[ssp.goals] = 0.0
+    sweeps = 0
+    with np.errstate(invalid="ignore"):
+        while True:
+            sweeps += 1
+            new = (off @ values + cost).reshape(n_s, n_a).min(axis=1)
+            new[dead] = np.inf
+            new[ssp.goals] = 0.0
+            residual = float(np.fmax.reduce(np.abs(new - values)))
+            residual = 0.0 if np.isnan(residual) else residual
+            values = new
+            if residual <= 1e-10:
+                break
+        q = (off @ values + cost).reshape(n_s, n_a)
+    q[np.isnan(q)] = np.inf
+    return values, q, np.argmin(q, axis=1), sweeps, residual
+
+
+def assert_same_plan(result: object, reference: tuple) -> None:
+    values, q, policy, sweeps, residual = reference
+    assert isinstance(result, Plan)
+    np.testing.assert_array_equal(result.values, values)
+    np.testing.assert_array_equal(result.solution.q_values, q)
+    np.testing.assert_array_equal(result.solution.policy, policy)
+    np.testing.assert_array_equal(result.action * N_LEVELS + result.level, policy)
+    assert (result.solution.iterations, result.solution.residual) == (sweeps, residual)
+
+
+def random_case(domain: DomainModel, rng: np.random.Generator, kind: int) -> tuple[np.ndarray, np.ndarray]:
+    """Feedback and allowed levels: obstacle feedback random (0 and 1 included), kappa random, some bans;
+    kind 2 also perturbs unflagged state-actions and kind 3 uses arbitrary allowed masks."""
+    feedback = no_feedback(domain.n_states)
+    flagged = domain.flagged
+    feedback[flagged] = rng.choice([0.0, 0.3, 0.95, 1.0, rng.uniform()], (int(flagged.sum()), 2))
+    if kind >= 2:
+        some = rng.random(flagged.shape) < 0.05
+        feedback[some] = rng.uniform(0.0, 1.0, (int(some.sum()), 2))
+    kappa = initial_allowed_levels(flagged)
+    kappa[flagged] = rng.integers(0, N_LEVELS, int(flagged.sum()))
+    allowed = level_mask(kappa)
+    allowed[rng.random(flagged.shape) < 0.03, 1:] = False  # bans after a refusal
+    if kind == 3:
+        allowed = rng.random(allowed.shape) < 0.8
+        allowed[..., 0] |= ~allowed.any(axis=2)
+    return feedback, allowed
+
+
+@pytest.mark.parametrize("name", ["reference", "large", "small"])
+def test_fast_build_and_plan_equal_the_reference_bit_for_bit(name: str) -> None:
+    campus = load_campus(name)
+    domain = build_domain(campus)
+    offices = sorted(campus.offices)
+    rng = np.random.default_rng(sum(map(ord, name)))
+    costs = [CostModel(), CostModel(human_cost=(1.0, 0.0, 0.0, 0.0), override_cost=0.0)]  # the second: ties
+    previous = None
+    for case in range(8):
+        feedback, allowed = random_case(domain, rng, case % 4)
+        if case == 5:
+            feedback = feedback.astype(np.float32)  # the arithmetic follows the input's dtype, as before
+        model = costs[case % 2]
+        goals = domain.goal_states(*campus.offices[offices[case % len(offices)]])
+        start = domain.cell_state(*campus.offices[offices[(case + 3) % len(offices)]])
+        ssp = build_cas(domain, feedback, allowed, goals, start, model)
+        matrix, cost = reference_build(domain, feedback, model)
+        for part in ("indptr", "indices", "data"):
+            np.testing.assert_array_equal(getattr(ssp.transitions, part), getattr(matrix, part))
+        np.testing.assert_array_equal(ssp.costs, cost)
+        reference = SSP(matrix, cost, goals, start, allowed.reshape(domain.n_states, N_CAS_ACTIONS).copy())
+        assert_same_plan(plan(ssp), reference_solve(reference))
+        if previous is not None:  # warm start, as a replan does
+            assert_same_plan(plan(ssp, warm_start=previous), reference_solve(reference, previous))
+        previous = plan(ssp).values
+        # A replan that changes a few feedback values only reuses the cached pattern and grid shape.
+        obstacles = rng.choice(domain.obstacle_states, 5, replace=False)
+        feedback[obstacles, domain.obstacle_action[obstacles]] = rng.uniform(0.05, 0.99, (5, 2))
+        ssp = build_cas(domain, feedback, allowed, goals, start, model)
+        reference = SSP(*reference_build(domain, feedback, model), goals, start, ssp.allowed.copy())
+        assert_same_plan(plan(ssp, warm_start=previous), reference_solve(reference, previous))
+
+
+def test_fast_path_keeps_dead_ends_infinite(tmp_path: Path) -> None:
+    """a D b where the door can only be opened at level 1 and the human never approves: a is a dead end."""
+    domain = build_domain(line_campus(tmp_path, "D"))
+    feedback = no_feedback(domain.n_states)
+    feedback[domain.flagged] = (0.0, 1.0)
+    allowed = level_mask(initial_allowed_levels(domain.flagged))
+    allowed[domain.flagged, 0] = False
+    goals = domain.goal_states(0, 2)
+    ssp = build_cas(domain, feedback, allowed, goals, domain.cell_state(0, 2))
+    result = plan(ssp)
+    reference = SSP(*reference_build(domain, feedback), goals, ssp.start, ssp.allowed.copy())
+    assert_same_plan(result, reference_solve(reference))
+    assert np.isinf(result.values[domain.cell_state(0, 0)])
+    assert np.isfinite(result.values[domain.cell_state(0, 2)])
+    # Allowing level 0 again makes every state live: the cached dead-end set must not be reused.
+    allowed[domain.flagged, 0] = True
+    ssp = build_cas(domain, feedback, allowed, goals, ssp.start)
+    reference = SSP(*reference_build(domain, feedback), goals, ssp.start, ssp.allowed.copy())
+    assert_same_plan(plan(ssp), reference_solve(reference))
+    assert np.isfinite(plan(ssp).values).all()
+
+
+def test_fast_path_follows_changes_to_the_ssp_and_falls_back_for_unusual_domains(reference_campus: Campus) -> None:
+    domain = build_domain(reference_campus)
+    rng = np.random.default_rng(5)
+    feedback, allowed = random_case(domain, rng, 1)
+    goals = domain.goal_states(*reference_campus.offices["t"])
+    start = domain.cell_state(*reference_campus.offices["b"])
+    ssp = build_cas(domain, feedback, allowed, goals, start)
+    # The allowed mask and costs are read when planning: changing them after the build is honoured.
+    states = domain.obstacle_states
+    actions = domain.obstacle_action[states]
+    ssp.allowed[states, actions * N_LEVELS + 3] = True
+    ssp.allowed[states[:20], actions[:20] * N_LEVELS + 0] = False
+    ssp.costs[:, 3::N_LEVELS] += 0.5
+    reference = SSP(ssp.transitions.copy(), ssp.costs.copy(), goals, start, ssp.allowed.copy())
+    assert_same_plan(plan(ssp), reference_solve(reference))
+    # A replaced matrix is planned by the generic solver.
+    ssp.transitions = reference.transitions.copy()
+    assert_same_plan(plan(ssp), reference_solve(reference))
+    # A domain whose tau is not a subset of T has no cached pattern: the generic build is used.
+    odd_tau = domain.human_transitions.copy()
+    assert odd_tau.indptr[1] == 1  # state 0, north: one successor
+    assert domain.transitions.indptr[1] == 1
+    odd_tau.indices[0] = (domain.transitions.indices[0] + 1) % domain.n_states
+    odd = dataclasses.replace(domain, human_transitions=odd_tau)
+    assert cas_module._layout(odd) is None
+    assert cas_module._layout(domain) is not None
+    ssp = build_cas(odd, feedback, allowed, goals, start)
+    matrix, cost = reference_build(odd, feedback)
+    for part in ("indptr", "indices", "data"):
+        np.testing.assert_array_equal(getattr(ssp.transitions, part), getattr(matrix, part))
+    assert_same_plan(plan(ssp), reference_solve(SSP(matrix, cost, goals, start, ssp.allowed.copy())))
+
+
+def test_competence_uses_the_same_solution_as_the_reference(reference_truth: tuple[DomainModel, np.ndarray]) -> None:
+    complete, truth_fb = reference_truth
+    goals = complete.goal_states(0, 9)
+    truth = competence(complete, truth_fb, goals, int(goals[0]))
+    allowed = truth_allowed(complete.flagged, truth_fb)
+    matrix, cost = reference_build(complete, truth_fb)
+    reference = SSP(matrix, cost, goals, int(goals[0]), allowed.reshape(complete.n_states, N_CAS_ACTIONS).copy())
+    values = reference_solve(reference)[0]
+    expected = np.where(allowed, all_level_q(reference, values), np.inf)
+    np.testing.assert_array_equal(truth.q, expected)

@@ -195,3 +195,74 @@ def test_warm_start_after_a_feedback_change_on_reference(reference_campus: Campu
     np.testing.assert_allclose(warm.values, cold.values, rtol=0, atol=1e-9)
     assert warm.iterations < cold.iterations
     assert (warm.policy == cold.policy).all()
+
+
+def reference_solve(ssp: SSP, warm_start: np.ndarray | None = None, max_iterations: int = 100_000) -> tuple:
+    """Value iteration over every row (the solver before the grid): (values, Q, policy, sweeps, residual)."""
+    n_s, n_a = ssp.n_states, ssp.n_actions
+    coo = ssp.transitions.tocoo()
+    on_diag = coo.col == coo.row // n_a
+    p_self = np.bincount(coo.row[on_diag], weights=coo.data[on_diag], minlength=n_s * n_a)
+    escape = 1.0 - p_self
+    allowed = ssp.allowed.ravel() & (escape > 1e-12)
+    inverse = 1.0 / np.where(allowed, escape, 1.0)
+    cost = np.where(allowed, ssp.costs.ravel() * inverse, np.inf)
+    keep = ~on_diag & allowed[coo.row] & (coo.data != 0)
+    off = sp.csr_matrix((coo.data[keep] * inverse[coo.row[keep]], (coo.row[keep], coo.col[keep])), shape=coo.shape)
+    dead = ~ssp.can_reach_goal()
+    values = np.zeros(n_s) if warm_start is None else np.array(warm_start, dtype=float)
+    values[~np.isfinite(values)] = 0.0
+    values[dead] = np.inf
+    values[ssp.goals] = 0.0
+    sweeps, residual = 0, np.inf
+    with np.errstate(invalid="ignore"):
+        while residual > 1e-10:
+            if sweeps == max_iterations:
+                raise PlanningError("did not converge")
+            sweeps += 1
+            new = (off @ values + cost).reshape(n_s, n_a).min(axis=1)
+            new[dead] = np.inf
+            new[ssp.goals] = 0.0
+            residual = float(np.fmax.reduce(np.abs(new - values)))
+            residual = 0.0 if np.isnan(residual) else residual
+            values = new
+        q = (off @ values + cost).reshape(n_s, n_a)
+    q[np.isnan(q)] = np.inf
+    return values, q, np.argmin(q, axis=1), sweeps, residual
+
+
+def with_dead_ends(ssp: SSP, n_dead: int) -> SSP:
+    """``ssp`` plus ``n_dead`` states that only lead to each other (never to the goal)."""
+    n_s, n_a = ssp.n_states, ssp.n_actions
+    t = ssp.transitions.toarray().reshape(n_s, n_a, n_s)
+    big = np.zeros((n_s + n_dead, n_a, n_s + n_dead))
+    big[:n_s, :, :n_s] = t
+    for k in range(n_dead):
+        big[n_s + k, :, n_s + (k + 1) % n_dead] = 1.0
+    if n_s > 1:  # the last live state's last action now risks a dead end
+        big[n_s - 1, n_a - 1] *= 0.5
+        big[n_s - 1, n_a - 1, n_s] += 0.5
+    costs = np.vstack([ssp.costs, np.ones((n_dead, n_a))])
+    allowed = np.vstack([ssp.allowed, np.ones((n_dead, n_a), dtype=bool)])
+    return SSP(sp.csr_matrix(big.reshape(-1, n_s + n_dead)), costs, ssp.goals, ssp.start, allowed)
+
+
+@settings(max_examples=80, deadline=None)
+@given(proper_ssps(), st.integers(0, 2), st.integers(0, 2**32 - 1))
+def test_solver_equals_the_full_sweep_reference_bit_for_bit(ssp: SSP, n_dead: int, seed: int) -> None:
+    """Leaving inf rows out of the sweeps changes nothing: values, Q, policy, sweeps and residual are equal."""
+    if n_dead:
+        ssp = with_dead_ends(ssp, n_dead)
+    rng = np.random.default_rng(seed)
+    for warm in (None, rng.uniform(0.0, 30.0, ssp.n_states)):
+        sol = solve(ssp, warm_start=warm)
+        values, q, policy, sweeps, residual = reference_solve(ssp, warm)
+        np.testing.assert_array_equal(sol.values, values)
+        np.testing.assert_array_equal(sol.q_values, q)
+        np.testing.assert_array_equal(sol.policy, policy)
+        assert (sol.iterations, sol.residual) == (sweeps, residual)
+    if sweeps > 1:  # the same sweep count decides when PlanningError is raised
+        with pytest.raises(PlanningError):
+            solve(ssp, warm_start=warm, max_iterations=sweeps - 1)
+        with pytest.raises(PlanningError):
+            reference_solve(ssp, warm, max_iterations=sweeps - 1)
