@@ -12,6 +12,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -22,6 +23,10 @@ from multicas.domain import DomainModel, build_domain, normalise_features
 from multicas.errors import ConfigError
 from multicas.feedback import CountsProfile, FeedbackLog, FeedbackProfile, FeedbackRecord
 from multicas.messages import FeatureUpdate
+
+if TYPE_CHECKING:
+    from multicas.autonomy import CostModel
+    from operators.pool import OperatorPool
 
 log = logging.getLogger(__name__)
 
@@ -181,11 +186,11 @@ def _tasks(campus: Campus, config: RunConfig) -> list[tuple[str, str]] | None:
 class _Evaluator:
     """Computes level-optimality from the operators' truth (runtime side of the honesty boundary)."""
 
-    def __init__(self, campus: Campus, pool: object, costs: object) -> None:
+    def __init__(self, campus: Campus, pool: OperatorPool, costs: CostModel) -> None:
         from operators.truth import TrueFeedback, complete_model
 
         self.complete = complete_model(campus)
-        self.truth = TrueFeedback(pool, self.complete)  # type: ignore[arg-type]
+        self.truth = TrueFeedback(pool, self.complete)
         self.costs = costs
         self._projections: dict[int, tuple[DomainModel, np.ndarray]] = {}
 
@@ -201,8 +206,9 @@ class _Evaluator:
         return self.complete.state_at(int(row), int(col), int(heading), str(dyn), globals_)  # type: ignore[arg-type]
 
     def level_optimality(self, agent: CASAgent, goal: tuple[int, int], visited: set[int]) -> tuple[float, float]:
-        truth = self.truth.competence(agent.index, goal, self.costs)  # type: ignore[arg-type]
-        assert agent.current_plan is not None
+        truth = self.truth.competence(agent.index, goal, self.costs)
+        if agent.current_plan is None:
+            raise ConfigError(f"{agent.name}: level-optimality needs a plan (call begin_episode first)")
         proj = self.projection(agent.domain)
         lo_all = level_optimality(truth, proj, agent.current_plan)
         obstacle = set(truth.obstacle_states.tolist())
@@ -392,7 +398,7 @@ def _discovery_row(episode: int, robot: str, result: object) -> dict[str, object
 class _Wiring:
     """How the pieces talk: in process ("memory") or over real Zenoh sessions on loopback ("zenoh")."""
 
-    def __init__(self, config: RunConfig, campus: Campus, pool: object, run_name: str, answer_seed: int,
+    def __init__(self, config: RunConfig, campus: Campus, pool: OperatorPool, run_name: str, answer_seed: int,
                  discovery_seq: np.random.SeedSequence) -> None:
         self.config = config
         self.campus = campus
@@ -415,7 +421,7 @@ class _Wiring:
         self.extra_logs: list[FeedbackLog] = [FeedbackLog(campus)] if config.discovery == "off" else []
 
     @classmethod
-    def create(cls, config: RunConfig, campus: Campus, pool: object, run_name: str, answer_seed: int,
+    def create(cls, config: RunConfig, campus: Campus, pool: OperatorPool, run_name: str, answer_seed: int,
                discovery_seq: np.random.SeedSequence) -> _Wiring:
         """Build the wiring for ``config.transport``."""
         if config.transport == "zenoh":

@@ -20,6 +20,7 @@ from __future__ import annotations
 import contextlib
 import logging
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -28,6 +29,9 @@ from multicas.errors import TransportError
 from multicas.feedback import FeedbackLog, FeedbackRecord
 from multicas.messages import FeatureUpdate
 from multicas.runtime import RunConfig, _Wiring
+
+if TYPE_CHECKING:
+    from operators.pool import OperatorPool
 
 log = logging.getLogger(__name__)
 
@@ -40,7 +44,7 @@ STEP_TIMEOUT_S = 120.0
 class ZenohWiring(_Wiring):
     """Operators, discovery and robots on three peer sessions of one process (loopback only)."""
 
-    def __init__(self, config: RunConfig, campus: Campus, pool: object, run_name: str, answer_seed: int,
+    def __init__(self, config: RunConfig, campus: Campus, pool: OperatorPool, run_name: str, answer_seed: int,
                  discovery_seq: np.random.SeedSequence) -> None:
         from multicas.discovery_service import DiscoveryClient, DiscoveryService
         from multicas.store import FeedbackStore
@@ -56,7 +60,7 @@ class ZenohWiring(_Wiring):
                 disc_session, robot_session = self._open_external(config.operators_at)
             else:
                 ops_session, disc_session, robot_session = self._stack.enter_context(peer_cluster(3))
-                operators = OperatorService(ops_session, pool, run=run_name, seed=answer_seed)  # type: ignore[arg-type]
+                operators = OperatorService(ops_session, pool, run=run_name, seed=answer_seed)
                 self._stack.callback(operators.close)
             self._robot_session = robot_session
             self._backend = ZenohBackend(robot_session, run_name, QUERY_TIMEOUT_S)
