@@ -214,8 +214,8 @@ def _make_layout(domain: DomainModel) -> _Layout | None:
         off_t=_positive(t.data[off]),
         tau_is_t=tau_is_t,
         reverse_indptr=reverse_indptr,
-        reverse_entry=order,
-        reverse_source=t_state[off][order],
+        reverse_entry=order.astype(np.intp),
+        reverse_source=(t_state[off][order]).astype(it),
     )
 
 
@@ -288,9 +288,11 @@ def _pattern(layout: _Layout, keep: np.ndarray) -> _Pattern:
     counts = np.zeros(keep.size + 1, dtype=layout.indptr.dtype)
     np.cumsum(keep, out=counts[1:])
     n_kept = int(counts[-1])
+    position = counts[:-1].copy()  # the compact position of each kept entry; the sink for the others
+    position[~keep] = n_kept
 
     def to(positions: np.ndarray) -> np.ndarray:
-        return np.where(keep[positions], counts[positions], n_kept).astype(np.intp)
+        return position[positions].astype(np.intp)
 
     pattern = _Pattern(
         keep=keep,
@@ -449,23 +451,27 @@ def _dead_states(layout: _Layout, built: _Built, allowed: np.ndarray, goals: np.
     n_s = layout.n_states
     goals = np.asarray(goals, dtype=np.int64)
     # An off-diagonal T entry is an edge if some allowed level puts probability on it.
-    active = ((built.off_data > 0) & allowed[layout.off_sa].T).any(axis=0)
+    # The four levels' flags of a state-action as one 32-bit word: a 1-D gather instead of a slow 2-D one.
+    allowed_off = np.ascontiguousarray(allowed).view(np.uint32).ravel()[layout.off_sa].view(bool).reshape(-1, N_LEVELS)
+    active = (built.off_data[0] > 0) & allowed_off[:, 0]
+    for lvl in range(1, N_LEVELS):
+        active |= (built.off_data[lvl] > 0) & allowed_off[:, lvl]
     key = goals.tobytes() + np.packbits(active).tobytes()
     cached = layout.grids.get("dead")
     if cached is not None and cached[0] == key:
         return cached[1]
     keep = active[layout.reverse_entry]
-    counts = np.zeros(keep.size + 1, dtype=np.int64)
+    counts = np.zeros(keep.size + 1, dtype=np.int32)
     np.cumsum(keep, out=counts[1:])
+    n_edges = int(counts[-1])
     # Node n_s is a virtual node linked to every goal: the states BFS reaches from it reach a goal.
-    graph = sp.csr_matrix(
-        (
-            np.ones(int(counts[-1]) + goals.size),
-            np.concatenate([layout.reverse_source[keep], goals]),
-            np.append(counts[layout.reverse_indptr], counts[-1] + goals.size),
-        ),
-        shape=(n_s + 1, n_s + 1),
-    )
+    indices = np.empty(n_edges + goals.size, dtype=np.int32)
+    indices[:n_edges] = layout.reverse_source[keep]
+    indices[n_edges:] = goals
+    indptr = np.empty(n_s + 2, dtype=np.int32)
+    indptr[:-1] = counts[layout.reverse_indptr]
+    indptr[-1] = n_edges + goals.size
+    graph = sp.csr_matrix((np.ones(indices.size), indices, indptr), shape=(n_s + 1, n_s + 1))
     reached = np.zeros(n_s + 1, dtype=bool)
     reached[breadth_first_order(graph, n_s, directed=True, return_predecessors=False)] = True
     dead = np.flatnonzero(~reached[:n_s])
