@@ -10,6 +10,8 @@ sees.
 * ``plan_ms``: the planner from scratch: build_cas + plan from a built domain and feedback array, on a
   fresh DomainModel object each run, so the per-domain pattern cache of :mod:`multicas.cas` is rebuilt
   every time (nothing is reused between runs). This is what the dense baseline does too.
+* ``cold_plan_ms``: build_cas + plan without a warm start on the domain already built (what an agent
+  does at the start of an episode: the per-domain pattern is cached, the value iteration starts at 0).
 * ``dense_baseline_ms``: a straightforward dense value iteration on the same augmented model, in this
   process: a dense ``states x (actions * levels) x states`` tensor built from T and tau with Eq. (1)
   (vectorised numpy, not the reference's Python loops), then plain synchronous Bellman backups (one
@@ -203,6 +205,9 @@ def measure(name: str, runs: int, dense_runs: int, seed: int) -> dict[str, float
     assert isinstance(scratch, Plan)
     if not (np.array_equal(scratch.values, sparse) and np.array_equal(scratch.level, built.plan.level)):
         raise SystemExit(f"{name}: planning on a fresh domain object gave a different plan")
+    cold_times, _ = times_ms(
+        lambda: plan(build_cas(built.domain, built.feedback, built.allowed, goals, start_state)), runs
+    )
     dense_ms, dense_build_ms = statistics.median(dense_times), statistics.median(dense_builds)
     plan_ms, build_ms = statistics.median(plan_times), statistics.median(build_times)
     max_abs_diff = float(np.max(np.abs(dense - sparse)))
@@ -229,6 +234,8 @@ def measure(name: str, runs: int, dense_runs: int, seed: int) -> dict[str, float
         "build_solve_min_ms": round(min(build_times), 3),
         "plan_ms": round(plan_ms, 3),
         "plan_min_ms": round(min(plan_times), 3),
+        "cold_plan_ms": round(statistics.median(cold_times), 3),
+        "cold_plan_min_ms": round(min(cold_times), 3),
         "validate_ms": round(validate_ms, 3),
         "sweeps": built.plan.solution.iterations,
         "dense_baseline_ms": round(dense_ms, 1),
@@ -266,7 +273,8 @@ def main() -> None:
         print(
             f"{name}: {r['states']} states, {r['nnz']} nonzeros; end to end {r['build_solve_ms']} ms "
             f"(min {r['build_solve_min_ms']}; validate {r['validate_ms']} ms apart); planner from scratch "
-            f"{r['plan_ms']} ms (min {r['plan_min_ms']}, {r['sweeps']} sweeps); dense {r['dense_baseline_ms']} ms "
+            f"{r['plan_ms']} ms (min {r['plan_min_ms']}, {r['sweeps']} sweeps; on a built domain "
+            f"{r['cold_plan_ms']} ms, min {r['cold_plan_min_ms']}); dense {r['dense_baseline_ms']} ms "
             f"(min {r['dense_baseline_min_ms']}; build {r['dense_build_ms']} ms + {r['dense_sweeps']} sweeps) "
             f"= {r['ratio']}x (min/min {r['ratio_min']}x; cold {r['dense_cold_ms']} ms = {r['ratio_cold']}x; "
             f"end to end {r['ratio_end_to_end']}x); max|dV| {r['max_abs_diff']:.2e}; replan {r['replan_ms']} ms "
@@ -283,7 +291,7 @@ def main() -> None:
         print(f"{key}: {'yes' if ok else 'NO'}")
     summary = {
         **{k: main_result[k] for k in (
-            "campus", "states", "build_solve_ms", "build_solve_min_ms", "plan_ms", "plan_min_ms",
+            "campus", "states", "build_solve_ms", "build_solve_min_ms", "plan_ms", "plan_min_ms", "cold_plan_ms",
             "dense_baseline_ms", "ratio", "ratio_min", "ratio_end_to_end", "replan_ms", "replan_min_ms",
             "max_abs_diff",
         )},

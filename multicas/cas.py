@@ -408,7 +408,7 @@ def _prepare(ssp: SSP) -> PreparedSSP | None:
     layout = built.layout
     n_s = layout.n_states
     costs = ssp.costs.reshape(-1, N_LEVELS)
-    allowed = ssp.allowed.reshape(-1, N_LEVELS)
+    allowed = np.asarray(ssp.allowed, dtype=bool).reshape(-1, N_LEVELS)
     twins = np.empty(allowed.shape, dtype=bool)
     twins[:, 0] = layout.tau_is_t
     twins[:, 1] = built.approve_one
@@ -423,7 +423,7 @@ def _prepare(ssp: SSP) -> PreparedSSP | None:
         columns=layout.off_columns,
         data=built.off_data,
         p_self=lambda rows: _self_loops(layout, built, rows),
-        allowed=ssp.allowed.ravel(),
+        allowed=allowed.ravel(),
         costs=ssp.costs.ravel(),
         goals=ssp.goals,
         dead=_dead_states(layout, built, allowed, ssp.goals),

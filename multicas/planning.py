@@ -282,7 +282,7 @@ def prepare(ssp: SSP) -> PreparedSSP:
         columns=matrix.indices[off],
         data=matrix.data[off][None, :],
         p_self=p_self,
-        allowed=ssp.allowed.ravel(),
+        allowed=np.asarray(ssp.allowed, dtype=bool).ravel(),
         costs=ssp.costs.ravel(),
         goals=ssp.goals,
         dead=np.flatnonzero(~ssp.can_reach_goal()),
