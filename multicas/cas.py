@@ -23,6 +23,10 @@ lives) and a build only fills in the data. :func:`plan` then drops *twin* rows f
 level whose row is an exact copy of the same action's level-3 row (level 1 at P(approve) = 1, level 2
 at P(no override) = 1, level 0 where tau = T) and costs at least as much can never be strictly better
 than level 3 when level 3 is allowed; its Q is still reported, computed once after convergence.
+A replan that only changes feedback values also reuses the last build's compact pattern, grid shape
+and dead-end set (each kept per domain while its key - which entries are zero, which rows are kept,
+goals and edges - is unchanged). Everything else is computed by the same floating-point operations
+as the straightforward implementation, so values, Q, policies and sweep counts are identical.
 """
 
 from __future__ import annotations
@@ -292,7 +296,7 @@ def _pattern(layout: _Layout, keep: np.ndarray) -> _Pattern:
     position[~keep] = n_kept
 
     def to(positions: np.ndarray) -> np.ndarray:
-        return position[positions].astype(np.intp)
+        return position[positions]
 
     pattern = _Pattern(
         keep=keep,
