@@ -60,6 +60,9 @@ from multicas.types import Signal
 
 log = logging.getLogger(__name__)
 
+#: The algorithm: ``on_step(episode, records)`` gets the records stored since its previous call (every
+#: stored record on the first call, e.g. after a restart, so a restarted service recovers the whole log),
+#: in arrival order, and returns a FeatureUpdate or None. Reading only the new rows keeps a step O(new).
 OnStep = Callable[[int, list[FeedbackRecord]], FeatureUpdate | None]
 STEP_KIND = "discovery_step"
 NO_UPDATE_KIND = "no_update"
@@ -165,6 +168,8 @@ class DiscoveryCore:
         self._closing = False
         self._cache: tuple[int, bytes, FeatureUpdate | None] | None = None
         self._step_lock = threading.Lock()
+        #: How many stored records on_step has been handed: each step passes only the newer ones.
+        self.handed = 0
         saved = store.get_meta("feature_update")
         self.last_update: FeatureUpdate | None = FeatureUpdate.from_json(saved) if saved else None
 
@@ -229,7 +234,9 @@ class DiscoveryCore:
             update: FeatureUpdate | None = None
             if self.on_step is not None:
                 try:
-                    update = self.on_step(request.episode, self.store.records())
+                    new = self.store.records(offset=self.handed)
+                    update = self.on_step(request.episode, new)
+                    self.handed += len(new)
                 except Exception as err:  # the service boundary: a failing algorithm must not kill it
                     log.exception("on_step failed for episode %d", request.episode)
                     raise TransportError(

@@ -85,7 +85,18 @@ class ZenohWiring(_Wiring):
             self._stack.callback(self._client.close)
             if not self._client.wait_service(timeout_s=10.0):
                 raise TransportError("the discovery service did not appear over Zenoh in time")
-            self._publishers: dict[str, object] = {}
+            # One publisher per robot, declared together so that their matching (a few hundred ms each
+            # when waited for one by one at the first record) overlaps.
+            from multicas.transport.records import RecordPublisher
+
+            self._publishers = {
+                f"robot_{i}": RecordPublisher(robot_session, run_name, f"robot_{i}") for i in range(config.robots)
+            }
+            for publisher in self._publishers.values():
+                self._stack.callback(publisher.close)
+            for robot, publisher in self._publishers.items():
+                if not publisher.wait_matched(timeout_s=10.0):
+                    raise TransportError(f"the discovery service did not subscribe to {robot}'s records in time")
         except BaseException:
             self._stack.close()
             raise
@@ -110,14 +121,7 @@ class ZenohWiring(_Wiring):
 
     def publish(self, record: FeedbackRecord) -> None:
         """Publish a record to the discovery service (reliable, congestion control BLOCK)."""
-        from multicas.transport.records import RecordPublisher
-
-        publisher = self._publishers.get(record.robot)
-        if publisher is None:
-            publisher = RecordPublisher(self._robot_session, self._run_name, record.robot)
-            self._stack.callback(publisher.close)
-            self._publishers[record.robot] = publisher
-        publisher.publish(record)  # type: ignore[attr-defined]
+        self._publishers[record.robot].publish(record)
         super().publish(record)
 
     def _shared_step(self, episode: int, records: list[FeedbackRecord]) -> FeatureUpdate | None:

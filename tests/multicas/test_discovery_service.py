@@ -181,7 +181,7 @@ def test_steps_updates_and_late_joiners(pair, run) -> None:
         second = discovery.step(2, expected_records=10)
         assert second is not None
         assert second.version == 2
-        assert algorithm.calls == [(0, 10), (1, 10), (2, 10)]
+        assert algorithm.calls == [(0, 10), (1, 0), (2, 0)]  # each step gets only the records new since the last
         assert early.wait_version(2, 5.0) == second
         with FeatureSubscriber(client, run) as late:  # joins after both updates were published
             assert late.wait_version(2, 5.0) == second
