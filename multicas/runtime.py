@@ -441,7 +441,8 @@ class _Wiring:
         self.all_records += 1
 
     def _shared_step(self, episode: int, records: list[FeedbackRecord]) -> FeatureUpdate | None:
-        assert self.shared is not None
+        if self.shared is None:
+            raise ConfigError("a shared discovery step needs --discovery shared")
         return self.shared.on_step(episode, records)
 
     def discover(self, episode: int, agents: dict[str, CASAgent]) -> list[dict[str, object]]:
