@@ -599,3 +599,32 @@ def level_optimality(
     robot_states = projection[states]
     ok = truth.level_optimal(states, robot_plan.action[robot_states], robot_plan.level[robot_states])
     return float(ok.mean())
+
+
+def obstacle_level_optimality(
+    truth: Competence, projection: np.ndarray, robot_plan: Plan, obstacle_actions: np.ndarray
+) -> float:
+    """Share of obstacle states where the level the robot would use FOR THE OBSTACLE ACTION is its competence.
+
+    :func:`level_optimality` (the paper's definition) scores the action the policy picks, so a robot that
+    routes around a door it has learned to hand to the human scores as level-optimal there (level 3 is the
+    competence of a move). This variant asks, at every closed door and crosswalk, which level the robot's
+    plan would pick for ``open`` / ``cross`` (the least-Q allowed level) and compares it with chi; it
+    measures what the robot knows about its competence, independently of the route it takes. States in
+    which the obstacle action is physically impossible (a heading facing a wall) are left out.
+
+    Args:
+        truth: the competence on the complete model.
+        projection: complete state -> robot state.
+        robot_plan: the robot's current plan.
+        obstacle_actions: the obstacle action of each of ``truth.obstacle_states`` (complete model).
+    """
+    # Only where the obstacle action can be taken at all (crossing into a wall is a no-op: Q inf at every level).
+    meaningful = np.isfinite(truth.q[truth.obstacle_states, obstacle_actions, :].min(axis=1))
+    states, actions = truth.obstacle_states[meaningful], obstacle_actions[meaningful]
+    if states.size == 0:
+        return float("nan")
+    q = robot_plan.q[projection[states], actions, :]
+    levels = np.argmin(q, axis=1)
+    ok = truth.level_optimal(states, actions, levels) & np.isfinite(q.min(axis=1))
+    return float(ok.mean())

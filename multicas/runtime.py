@@ -18,7 +18,7 @@ import numpy as np
 
 from multicas.agent import AgentSettings, CASAgent, format_features
 from multicas.campus import Campus, load_campus
-from multicas.cas import level_optimality
+from multicas.cas import level_optimality, obstacle_level_optimality
 from multicas.domain import DomainModel, build_domain, normalise_features
 from multicas.errors import ConfigError
 from multicas.feedback import CountsProfile, FeedbackLog, FeedbackProfile, FeedbackRecord
@@ -48,6 +48,7 @@ METRIC_COLUMNS = (
     "signals_cumulative",
     "active_features",
     "operator_wait_steps",
+    "level_optimality_obstacle_action",
     "steps",
     "reached_goal",
     "start",
@@ -205,7 +206,10 @@ class _Evaluator:
         row, col, heading, dyn = pose
         return self.complete.state_at(int(row), int(col), int(heading), str(dyn), globals_)  # type: ignore[arg-type]
 
-    def level_optimality(self, agent: CASAgent, goal: tuple[int, int], visited: set[int]) -> tuple[float, float]:
+    def level_optimality(
+        self, agent: CASAgent, goal: tuple[int, int], visited: set[int]
+    ) -> tuple[float, float, float]:
+        """All-states, visited-states and obstacle-action level-optimality of the agent's current plan."""
         truth = self.truth.competence(agent.index, goal, self.costs)
         if agent.current_plan is None:
             raise ConfigError(f"{agent.name}: level-optimality needs a plan (call begin_episode first)")
@@ -214,7 +218,9 @@ class _Evaluator:
         obstacle = set(truth.obstacle_states.tolist())
         seen = np.array(sorted(visited & obstacle), dtype=np.int64)
         lo_visited = level_optimality(truth, proj, agent.current_plan, seen) if seen.size else float("nan")
-        return lo_all, lo_visited
+        actions = self.complete.obstacle_action[truth.obstacle_states]
+        lo_action = obstacle_level_optimality(truth, proj, agent.current_plan, actions)
+        return lo_all, lo_visited, lo_action
 
 
 def _office_letter(campus: Campus, cell: Sequence[int]) -> str:
@@ -290,9 +296,12 @@ def run(config: RunConfig, *, progress: bool = True, name: str = "") -> RunResul
                     agent.begin_episode(options["episode"], poses[a], tuple(infos[a]["goal"]), infos[a]["globals"])
                     visited[a].add(evaluator.complete_state(poses[a], infos[a]["globals"]))
                     if trial == 0:
-                        lo_all, lo_visited = evaluator.level_optimality(agent, tuple(infos[a]["goal"]), visited[a])
+                        lo_all, lo_visited, lo_action = evaluator.level_optimality(
+                            agent, tuple(infos[a]["goal"]), visited[a]
+                        )
                         begin[a] = {
-                            "lo_all": lo_all, "lo_visited": lo_visited, "expected": agent.stats.expected_cost,
+                            "lo_all": lo_all, "lo_visited": lo_visited, "lo_action": lo_action,
+                            "expected": agent.stats.expected_cost,
                             "features": format_features(agent.active), "start": episode_tasks[names.index(a)][0],
                             "goal": episode_tasks[names.index(a)][1],
                         }
@@ -330,6 +339,7 @@ def run(config: RunConfig, *, progress: bool = True, name: str = "") -> RunResul
                     "signals_cumulative": agents[a].signals_total,
                     "active_features": b["features"],
                     "operator_wait_steps": t["wait"],
+                    "level_optimality_obstacle_action": b["lo_action"],
                     "steps": t["steps"],
                     "reached_goal": t["goal"] / config.trials,
                     "start": b["start"],

@@ -218,10 +218,13 @@ def summary_markdown(raw: list[dict[str, str]], disc: list[dict[str, str]]) -> s
     """The side-by-side table: published figures (domain.md section 5) next to ours."""
     lines = ["# Reproducing 'Improving Competence for Reliable Autonomy'", ""]
     lines.append("Ours: mean +- standard error over trials; 'end' = mean of the last 10 episodes of each trial.")
+    lines.append("LO all / visited = the paper's level-optimality (the level of the action the policy takes);")
+    lines.append("LO obstacle action = the level the robot would use for open / cross at every closed door and")
+    lines.append("crosswalk (no credit for routing around an obstacle).")
     lines.append("")
-    lines.append("| campus | experiment | CAS | LO all: start -> end | LO visited: end | signals | cost diff end | "
-                 "features added (trials) |")
-    lines.append("|---|---|---|---|---|---|---|---|")
+    lines.append("| campus | experiment | CAS | LO all: start -> end | LO visited: end | LO obstacle action: end | "
+                 "signals | cost diff end | features added (trials) |")
+    lines.append("|---|---|---|---|---|---|---|---|---|")
     for campus in sorted({r["campus"] for r in raw}):
         for experiment in ("random", "fixed"):
             for variant in ("modified", "standard"):
@@ -229,18 +232,21 @@ def summary_markdown(raw: list[dict[str, str]], disc: list[dict[str, str]]) -> s
                 if lo.size == 0:
                     continue
                 vis = _series(raw, campus, experiment, variant, "level_optimality_visited")
+                act = _series(raw, campus, experiment, variant, "level_optimality_obstacle_action")
                 sig = _series(raw, campus, experiment, variant, "signals_cumulative")
                 diff = np.abs(_cost_diff(raw, campus, experiment, variant))
                 start = float(nanmean(lo[:, 0]))
                 end, end_se = _tail_mean(lo)
                 vis_end, vis_se = _tail_mean(vis)
+                act_end, act_se = _tail_mean(act)
                 sig_mean = float(nanmean(sig[:, -1]))
                 cost_end, cost_se = _tail_mean(diff)
                 added = _added_features(disc, campus, experiment, variant)
                 lines.append(
                     f"| {campus} | {experiment} | {variant} "
                     f"| {100 * start:.1f} -> {100 * end:.1f} +- {100 * end_se:.1f} "
-                    f"| {100 * vis_end:.1f} +- {100 * vis_se:.1f} | {sig_mean:.0f} | {cost_end:.1f}% +- {cost_se:.1f} "
+                    f"| {100 * vis_end:.1f} +- {100 * vis_se:.1f} | {100 * act_end:.1f} +- {100 * act_se:.1f} "
+                    f"| {sig_mean:.0f} | {cost_end:.1f}% +- {cost_se:.1f} "
                     f"| {added} |"
                 )
     lines += [

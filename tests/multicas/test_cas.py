@@ -22,6 +22,7 @@ from multicas.cas import (
     competence,
     level_optimality,
     no_feedback,
+    obstacle_level_optimality,
     plan,
     truth_allowed,
 )
@@ -266,6 +267,8 @@ def test_true_feedback_and_all_causal_features_give_full_level_optimality(
     projection = robot.project(complete)
     np.testing.assert_array_equal(projection, np.arange(complete.n_states))
     assert level_optimality(truth, projection, robot_plan) == 1.0
+    actions = complete.obstacle_action[complete.obstacle_states]
+    assert obstacle_level_optimality(truth, projection, robot_plan, actions) == 1.0
     # Sanity of the truth: every level is used somewhere, level 3 only where P(no override) >= .95.
     obstacle = complete.obstacle_states
     best = truth.best_level()[obstacle, complete.obstacle_action[obstacle]]
@@ -281,6 +284,17 @@ def test_true_feedback_and_all_causal_features_give_full_level_optimality(
     pooled_plan = plan(build_cas(initial, pooled, truth_allowed(initial.flagged, pooled), initial_goals, initial_start))
     score = level_optimality(truth, initial.project(complete), pooled_plan)
     assert 0.5 < score < 0.9
+    # Scored on the obstacle action itself (no credit for routing around), the pooled robot does worse.
+    action_score = obstacle_level_optimality(truth, initial.project(complete), pooled_plan, actions)
+    assert action_score < score
+    # With the initial kappa {0, 1} a robot can never act at level 3, so it misses every state whose chi is 3.
+    asking = initial_allowed_levels(initial.flagged)
+    asking_plan = plan(build_cas(initial, pooled, level_mask(asking), initial_goals, initial_start))
+    q = truth.q[obstacle, actions, :]
+    meaningful = np.isfinite(q.min(axis=1))
+    share_chi3 = float((np.argmin(q, axis=1) == 3)[meaningful].mean())
+    assert share_chi3 > 0
+    assert obstacle_level_optimality(truth, initial.project(complete), asking_plan, actions) <= 1 - share_chi3
 
 
 def test_level_optimality_counts_ties_and_subsets(reference_truth: tuple[DomainModel, np.ndarray]) -> None:
