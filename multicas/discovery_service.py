@@ -55,7 +55,7 @@ from multicas.messages import (
 from multicas.store import FeedbackStore, record_row
 from multicas.transport import keys
 from multicas.transport.config import add_zenoh_arguments, config_from_args, open_session, wait_until
-from multicas.transport.process import LOG_LEVELS, configure_logging, stop_on_signals
+from multicas.transport.process import run_service, service_parser, wait_stopped
 from multicas.types import Signal
 
 log = logging.getLogger(__name__)
@@ -594,36 +594,24 @@ def main(argv: Sequence[str] | None = None, *, on_step: OnStep | None = None,
     Returns:
         0 on a clean stop, 2 for bad input (one-line error on stderr), 1 if Zenoh cannot open.
     """
-    parser = argparse.ArgumentParser(prog="multicas discovery", description=main.__doc__)
+    parser = service_parser("multicas discovery", main.__doc__)
     parser.add_argument("--store", required=True, type=Path, help="SQLite feedback store (created if missing)")
     parser.add_argument("--run", required=True, help="run id")
     parser.add_argument("--wait-timeout", type=float, default=10.0, help="seconds a step waits for its records")
-    parser.add_argument("--log-level", choices=LOG_LEVELS, default="INFO")
     add_zenoh_arguments(parser)
-    try:
-        args = parser.parse_args(argv)
-    except SystemExit as exc:
-        return exc.code if isinstance(exc.code, int) else 2
-    configure_logging(args.log_level)
-    try:
+
+    def serve(args: argparse.Namespace, event: threading.Event) -> None:
         keys.validate_id(args.run, "run")
         config = config_from_args(args)
         with (
             FeedbackStore(args.store) as store,
-            stop_on_signals(stop) as event,
             open_session(config) as session,
             DiscoveryService(session, store, run=args.run, on_step=on_step, wait_timeout_s=args.wait_timeout),
         ):
             log.info("ready: discovery service for run %s, store %s", args.run, args.store)
-            while not event.wait(0.1):
-                pass
-    except ConfigError as err:
-        sys.stderr.write(f"multicas discovery: error: {err}\n")
-        return 2
-    except TransportError as err:
-        sys.stderr.write(f"multicas discovery: error: {err}\n")
-        return 1
-    return 0
+            wait_stopped(event)
+
+    return run_service(parser, argv, stop, serve)
 
 
 __all__ = [

@@ -34,7 +34,7 @@ from multicas.errors import ConfigError, TransportError
 from multicas.messages import FeedbackQuery
 from multicas.transport import keys
 from multicas.transport.config import add_zenoh_arguments, config_from_args, open_session
-from multicas.transport.process import LOG_LEVELS, configure_logging, stop_on_signals
+from multicas.transport.process import run_service, service_parser, wait_stopped
 from operators.authority import answer_query, pool_ids
 from operators.pool import OperatorPool, SimulatedOperator, load_pool
 
@@ -173,40 +173,28 @@ def main(argv: Sequence[str] | None = None, *, stop: threading.Event | None = No
     Returns:
         0 on a clean stop, 2 for bad input (one-line error on stderr), 1 if Zenoh cannot open.
     """
-    parser = argparse.ArgumentParser(prog="multicas operators", description=main.__doc__)
+    parser = service_parser("multicas operators", main.__doc__)
     parser.add_argument("--pool", required=True, help="pool file, or a built-in pool (paper, default)")
     parser.add_argument("--campus", default="reference", help="campus the pool's rules refer to")
     parser.add_argument("--run", required=True, help="run id")
     parser.add_argument("--seed", type=int, default=0, help="root seed of the operators' answers")
     parser.add_argument("--operator", action="append", default=None, dest="operators", metavar="ID",
                         help="serve only this operator (repeatable; default: the whole pool)")
-    parser.add_argument("--log-level", choices=LOG_LEVELS, default="INFO")
     add_zenoh_arguments(parser)
-    try:
-        args = parser.parse_args(argv)
-    except SystemExit as exc:
-        return exc.code if isinstance(exc.code, int) else 2
-    configure_logging(args.log_level)
-    try:
+
+    def serve(args: argparse.Namespace, event: threading.Event) -> None:
         keys.validate_id(args.run, "run")
         config = config_from_args(args)
         pool = load_pool(args.pool, load_campus(args.campus))
         with (
-            stop_on_signals(stop) as event,
             open_session(config) as session,
             OperatorService(session, pool, run=args.run, seed=args.seed, operators=args.operators) as service,
         ):
             log.info("ready: operators %s serving run %s", ",".join(service.serving), args.run)
-            while not event.wait(0.1):
-                pass
+            wait_stopped(event)
             log.info("stopping: %s", service.stats())
-    except ConfigError as err:
-        sys.stderr.write(f"multicas operators: error: {err}\n")
-        return 2
-    except TransportError as err:
-        sys.stderr.write(f"multicas operators: error: {err}\n")
-        return 1
-    return 0
+
+    return run_service(parser, argv, stop, serve)
 
 
 if __name__ == "__main__":

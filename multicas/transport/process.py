@@ -8,6 +8,7 @@ set. Tests may pass their own event and call ``main`` from a thread (no signals 
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import logging
 import signal
@@ -15,12 +16,13 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from types import FrameType
+from typing import NoReturn
 
 import zenoh
 
-from multicas.errors import TransportError
+from multicas.errors import ConfigError, TransportError
 
 LOG_LEVELS: tuple[str, ...] = ("DEBUG", "INFO", "WARNING", "ERROR")
 
@@ -31,6 +33,51 @@ def configure_logging(level: str = "INFO") -> None:
     for name in ("multicas", "operators"):
         logging.getLogger(name).setLevel(getattr(logging, level))
     zenoh.init_log_from_env_or("error")
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """An ArgumentParser whose usage errors are one line on stderr and exit code 2."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def service_parser(prog: str, description: str | None) -> OneLineParser:
+    """The parser of a service entry point, with ``--log-level``."""
+    parser = OneLineParser(prog=prog, description=description)
+    parser.add_argument("--log-level", choices=LOG_LEVELS, default="INFO")
+    return parser
+
+
+def run_service(parser: argparse.ArgumentParser, argv: Sequence[str] | None, stop: threading.Event | None,
+                serve: Callable[[argparse.Namespace, threading.Event], None]) -> int:
+    """The shared body of every service ``main``: parse, configure logging, serve until stopped.
+
+    ``serve(args, event)`` declares the service, logs its ``ready`` line and returns once ``event`` is set
+    (see :func:`wait_stopped`). Returns 0 on a clean stop, 2 for bad input (one line on stderr) and 1 when
+    Zenoh cannot open.
+    """
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:
+        return exc.code if isinstance(exc.code, int) else 2
+    configure_logging(args.log_level)
+    try:
+        with stop_on_signals(stop) as event:
+            serve(args, event)
+    except ConfigError as err:
+        sys.stderr.write(f"{parser.prog}: error: {err}\n")
+        return 2
+    except TransportError as err:
+        sys.stderr.write(f"{parser.prog}: error: {err}\n")
+        return 1
+    return 0
+
+
+def wait_stopped(event: threading.Event, poll_s: float = 0.1) -> None:
+    """Block until ``event`` is set (polling, so that signal handlers get to run)."""
+    while not event.wait(poll_s):
+        pass
 
 
 @contextlib.contextmanager
