@@ -217,6 +217,10 @@ class CASAgent:
         status, signal = info.get("status"), info.get("signal")
         record = None
         if status == "ok" and lvl in (1, 2) and isinstance(signal, str):
+            self.stats.signals += 1
+            self.signals_total += 1
+        # Only obstacle actions carry information about the human's rules (others are always approved).
+        if status == "ok" and lvl in (1, 2) and isinstance(signal, str) and info.get("action") in KIND_OF_ACTION:
             record = FeedbackRecord(
                 record_id=FeedbackRecord.new_id(self.run, self.name, self.episode, int(info.get("step", -1))),
                 robot=self.name,
@@ -229,10 +233,7 @@ class CASAgent:
                 features=dict(info.get("features") or {}),  # type: ignore[call-overload]
                 run=self.run,
             )
-            if record.action in KIND_OF_ACTION:
-                self.log.add(record)
-            self.stats.signals += 1
-            self.signals_total += 1
+            self.log.add(record)
         refused = (status == "ok" and signal == "disapprove") or status in ("timeout", "error")
         if refused and lvl > 0:
             self._ban[s, a, 1:] = True

@@ -62,3 +62,17 @@ def test_a_disapproval_bans_the_asking_levels_for_the_episode_and_replans():
     assert len(agent.log) == 1
     assert agent.current_plan is not None
     assert not (agent.current_plan.action[s] == 4 and agent.current_plan.level[s] > 0)
+
+
+def test_a_signal_on_a_move_is_counted_but_not_learned_from():
+    agent = _agent()
+    _start(agent)
+    pose = (*agent.campus.offices["a"], -1, "")
+    agent.act(pose)
+    s = agent.state_of(pose, agent.globals)
+    agent._last = (s, 0, 1)  # north at level 1
+    info = {"status": "ok", "signal": "approve", "operator": "op", "action": "north", "level": 1, "step": 1,
+            "features": {}, "pose": pose}
+    assert agent.observe(info, -3.0) is None
+    assert agent.stats.signals == 1
+    assert len(agent.log) == 0
