@@ -78,6 +78,8 @@ class DiscoverySettings:
             door rows while it turned its ambiguous region from 50% to 100% correct). Falls back to
             "action" when the context has fewer than ``min_validation_rows`` validation rows.
         min_validation_rows: see ``validate_on``.
+        parsimony: "single features are preferred on ties", made precise: a winning pair gives way to one of
+            its two features when that feature alone is within ``alpha`` of the pair's validation accuracy.
     """
 
     m: int = 30
@@ -89,6 +91,7 @@ class DiscoverySettings:
     try_all: bool = False
     validate_on: str = "context"
     min_validation_rows: int = 5
+    parsimony: bool = True
 
     def __post_init__(self) -> None:
         for name in ("m", "k"):
@@ -448,6 +451,43 @@ def _broken_by(
     return np.unique(np.concatenate(broken))
 
 
+def _prefer_singles(
+    fitted: list[tuple[Candidate, float, float, FeedbackProfile]],
+    ranked: Sequence[tuple[Candidate, float]],
+    train_table: FeedbackTable,
+    table: FeedbackTable,
+    val: np.ndarray,
+    feats: Sequence[str],
+    profile_factory: ProfileFactory,
+    alpha: float,
+) -> list[tuple[Candidate, float, float, FeedbackProfile]]:
+    """Drop a winning pair when one of its own features alone is within ``alpha`` of it (repeatedly).
+
+    A pair is a cross product of two features; it should be added only if it explains the feedback clearly
+    better (by the margin alpha that any discriminator must gain) than each of its features on its own.
+    Otherwise a causal feature drags a correlated distractor in with it ("visibility+street"). Singles that
+    were not among the top k are fitted here.
+    """
+    fitted = list(fitted)
+    scores = dict(ranked)
+    while True:
+        best = max(fitted, key=lambda t: t[2])
+        pair, pair_acc = best[0], best[2]
+        if len(pair) < 2:
+            return fitted
+        singles = []
+        for f in pair:
+            known = next((t for t in fitted if t[0] == (f,)), None)
+            if known is None:
+                prof = profile_factory().fit(train_table, _ordered(table.columns, (*feats, f)))
+                known = ((f,), scores.get((f,), 0.0), accuracy(prof, table, val), prof)
+            singles.append(known)
+        single = max(singles, key=lambda t: (t[2], t[1]))
+        if single[2] < pair_acc - alpha + 1e-12:
+            return fitted
+        fitted = [t for t in fitted if t[0] not in (pair, single[0])] + [single]
+
+
 def discover(
     log: FeedbackLog | Mapping[str, FeedbackTable],
     domain: DomainModel,
@@ -509,6 +549,8 @@ def discover(
     for d, s in top:
         prof = profile_factory().fit(train_table, _ordered(table.columns, (*feats, *d)))
         fitted.append((d, s, accuracy(prof, table, val), prof))
+    if settings.parsimony:
+        fitted = _prefer_singles(fitted, ranked, train_table, table, val, feats, profile_factory, settings.alpha)
     where["evaluated"] = tuple((d, acc) for d, _, acc, _ in fitted)
     order = sorted(range(len(fitted)), key=lambda i: (-fitted[i][2], i))
     rejected: list[DiscoveryResult] = []

@@ -453,3 +453,52 @@ def test_reference_campus_paper_operator_journal_settings_find_the_causal_pair()
     current = {"open": ga2m_factory().fit(log.table("open"), active_features(domain, "door"))}
     again = discover(log, domain, ga2m_factory, np.random.default_rng(14), DiscoverySettings(k=3), profiles=current)
     assert again.features == result.features
+
+
+def test_a_pair_gives_way_to_its_causal_feature_when_that_alone_is_as_good(tmp_path: Path) -> None:
+    """Parsimony: "alpha+beta" is not added when "alpha" alone is within alpha of it."""
+    alpha = ["on"] * 5 + ["off"] * 5
+    beta = ["on"] * 4 + ["off"] + ["on"] + ["off"] * 4
+    campus = write_campus(tmp_path, campus_toml(
+        door_features={"region": ["b1"], "beta": ["on", "off"], "alpha": ["on", "off"], "state": ["closed", "open"]},
+        doors=[{"region": "b1", "alpha": a, "beta": b} for a, b in zip(alpha, beta, strict=True)],
+    ))
+    operator = rule_operator(tmp_path, campus, approve_door='[{ alpha = ["on"] }]')
+    log = FeedbackLog(campus)
+    log.extend(records_over_states(campus, operator, 800, np.random.default_rng(2)))
+    domain = build_domain(campus)
+    settings = DiscoverySettings(k=3, parsimony=True)
+    result = discover(log, domain, counts_factory, np.random.default_rng(3), settings)
+    assert result.accepted, result.reason
+    assert result.features == ("alpha",)
+    evaluated = dict(result.evaluated)
+    assert ("alpha",) in evaluated
+
+
+def test_a_pair_the_human_really_needs_is_kept(tmp_path: Path) -> None:
+    """Approval needs alpha AND gamma: neither alone comes within alpha of the pair, so the pair is added."""
+    values = [("on", "on"), ("on", "off"), ("off", "on"), ("off", "off")] * 3
+    campus = write_campus(tmp_path, campus_toml(
+        door_features={"region": ["b1"], "alpha": ["on", "off"], "gamma": ["on", "off"], "state": ["closed", "open"]},
+        doors=[{"region": "b1", "alpha": a, "gamma": g} for a, g in values],
+    ))
+    operator = rule_operator(tmp_path, campus, approve_door='[{ alpha = ["on"], gamma = ["on"] }]')
+    log = FeedbackLog(campus)
+    log.extend(records_over_states(campus, operator, 1200, np.random.default_rng(5)))
+    result = discover(log, build_domain(campus), counts_factory, np.random.default_rng(6),
+                      DiscoverySettings(k=3, parsimony=True))
+    assert result.accepted, result.reason
+    assert set(result.features) == {"alpha", "gamma"}
+
+
+def test_prefer_singles_replaces_a_pair_only_within_alpha() -> None:
+    from multicas.discovery import _prefer_singles
+
+    ranked = [(("a", "b"), 0.5), (("a",), 0.4), (("b",), 0.3)]
+    near = [(("a", "b"), 0.5, 0.95, None), (("a",), 0.4, 0.90, None), (("b",), 0.3, 0.60, None)]
+    kept = _prefer_singles(near, ranked, None, None, None, (), counts_factory, alpha=0.1)  # type: ignore[arg-type]
+    assert max(kept, key=lambda t: t[2])[0] == ("a",)  # 0.90 is within 0.1 of 0.95: the pair gives way
+    assert ("a", "b") not in [t[0] for t in kept]
+    far = [(("a", "b"), 0.5, 0.95, None), (("a",), 0.4, 0.80, None), (("b",), 0.3, 0.60, None)]
+    kept = _prefer_singles(far, ranked, None, None, None, (), counts_factory, alpha=0.1)  # type: ignore[arg-type]
+    assert max(kept, key=lambda t: t[2])[0] == ("a", "b")  # the pair is clearly better: it stays
