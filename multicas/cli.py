@@ -12,18 +12,11 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import NoReturn
 
 from multicas.errors import MulticasError
+from multicas.transport.process import OneLineParser
 
 EXIT_USAGE = 2
-
-
-class _Parser(argparse.ArgumentParser):
-    """An ArgumentParser whose errors are one line and exit 2."""
-
-    def error(self, message: str) -> NoReturn:
-        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
 
 
 def _add_run_arguments(p: argparse.ArgumentParser) -> None:
@@ -106,9 +99,9 @@ DELEGATED: dict[str, tuple[str, str]] = {
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``multicas`` console script."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    parser = _Parser(prog="multicas", description="Competence-aware robots that learn when to ask a human.")
+    parser = OneLineParser(prog="multicas", description="Competence-aware robots that learn when to ask a human.")
     parser.add_argument("--log-level", default="WARNING", help="logging level (default %(default)s)")
-    sub = parser.add_subparsers(dest="command", parser_class=_Parser)
+    sub = parser.add_subparsers(dest="command", parser_class=OneLineParser)
     run_parser = sub.add_parser("run", help="the main job: robots, operators and discovery on a campus")
     _add_run_arguments(run_parser)
     study_parser = sub.add_parser("study", help="run a study (multicas study NAME --help)")
@@ -125,15 +118,20 @@ def main(argv: Sequence[str] | None = None) -> int:
             return EXIT_USAGE
     if not argv:
         argv = ["run"]
-    if argv[0] == "study":
-        args, rest = parser.parse_known_args(argv)
-    else:
-        args, rest = parser.parse_args(argv), []
+    if argv[0] == "study" and len(argv) > 1 and not argv[1].startswith("-"):
+        # Everything after the study's name is the study's own (``multicas study NAME --help`` included).
+        logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+        try:
+            return _study(argparse.Namespace(name=argv[1]), argv[2:])
+        except MulticasError as err:
+            sys.stderr.write(f"multicas: error: {err}\n")
+            return EXIT_USAGE
+    args = parser.parse_args(argv)
     logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.WARNING),
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
         if args.command == "study":
-            return _study(args, rest)
+            return _study(args, [])
         return _run(args)
     except MulticasError as err:
         sys.stderr.write(f"multicas: error: {err}\n")

@@ -16,7 +16,6 @@ figures and the summary from the CSVs without rerunning.
 
 from __future__ import annotations
 
-import argparse
 import math
 import os
 from collections import defaultdict
@@ -28,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from multicas.report import nanmean, read_csv, write_csv
+from multicas.transport.process import OneLineParser
 
 #: The fixed task of the paper's fixed-task experiment on the reference campus (pyCAS: b -> t).
 FIXED_TASKS = {"reference": "b:t", "large": "q:i", "small": "a:j"}
@@ -50,7 +50,7 @@ class Args:
 
 
 def _parse(argv: Sequence[str]) -> Args:
-    parser = argparse.ArgumentParser(prog="multicas study reproduce-seed", description=__doc__.split("\n\n")[0])
+    parser = OneLineParser(prog="multicas study reproduce-seed", description=__doc__.split("\n\n")[0])
     for f in fields(Args):
         flag = "--" + f.name.replace("_", "-")
         if f.type in ("bool", bool):

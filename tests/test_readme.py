@@ -1,0 +1,31 @@
+"""The README stays true: its test command is what .ci/run runs, and every flag it names exists."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+README = (ROOT / "README.md").read_text(encoding="utf-8")
+COMMANDS = (["run"], ["operators"], ["router"], ["discovery"], ["study", "reproduce-seed"])
+
+
+def _help(command: list[str]) -> str:
+    proc = subprocess.run([sys.executable, "-m", "multicas.cli", *command, "--help"], capture_output=True,
+                          text=True, timeout=60)
+    return proc.stdout + proc.stderr
+
+
+def test_ci_runs_exactly_the_readme_test_command():
+    ci = (ROOT / ".ci" / "run").read_text(encoding="utf-8")
+    assert "pip install -e '.[test]' && python -m pytest -q" in README
+    assert "pip install --quiet -e '.[test]' && python -m pytest -q" in ci
+
+
+def test_every_flag_the_readme_names_exists():
+    helps = "\n".join(_help(c) for c in COMMANDS)
+    flags = set(re.findall(r"(?<![\w-])--[a-z][a-z-]*[a-z]", README))
+    missing = sorted(f for f in flags if f not in helps)
+    assert not missing, missing
