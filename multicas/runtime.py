@@ -26,6 +26,7 @@ from multicas.messages import FeatureUpdate
 
 if TYPE_CHECKING:
     from multicas.autonomy import CostModel
+    from operators.authority import PoolAuthority
     from operators.pool import OperatorPool
 
 log = logging.getLogger(__name__)
@@ -410,12 +411,12 @@ class _Wiring:
 
     def __init__(self, config: RunConfig, campus: Campus, pool: OperatorPool, run_name: str, answer_seed: int,
                  discovery_seq: np.random.SeedSequence) -> None:
-        self.config = config
         self.campus = campus
         self.pool = pool
-        self.run_name = run_name
+        #: Every feedback record of the run, in publication order (written to feedback.sqlite).
+        self.records: list[FeedbackRecord] = []
+        #: The records published since the last discovery step.
         self.pending: list[FeedbackRecord] = []
-        self.all_records = 0
         self._closers: list[Callable[[], None]] = []
         factory = make_profile_factory(config.profile, int(discovery_seq.generate_state(1)[0] >> 1))
         self.shared: SharedDiscovery | None = None
@@ -427,8 +428,6 @@ class _Wiring:
                 name = f"robot_{i}"
                 self.per_robot[name] = SharedDiscovery(campus, factory, np.random.default_rng(child), scope=name)
         self.authority = self._make_authority(answer_seed)
-        #: With discovery off, records are kept here so that feedback.sqlite still gets them.
-        self.extra_logs: list[FeedbackLog] = [FeedbackLog(campus)] if config.discovery == "off" else []
 
     @classmethod
     def create(cls, config: RunConfig, campus: Campus, pool: OperatorPool, run_name: str, answer_seed: int,
@@ -440,7 +439,7 @@ class _Wiring:
             return ZenohWiring(config, campus, pool, run_name, answer_seed, discovery_seq)
         return cls(config, campus, pool, run_name, answer_seed, discovery_seq)
 
-    def _make_authority(self, answer_seed: int) -> object:
+    def _make_authority(self, answer_seed: int) -> PoolAuthority:
         from operators.authority import InProcessBackend, PoolAuthority
 
         return PoolAuthority(self.pool, seed=answer_seed, backend=InProcessBackend(self.pool, answer_seed))
@@ -448,7 +447,7 @@ class _Wiring:
     def publish(self, record: FeedbackRecord) -> None:
         """Hand one feedback record to discovery (and the durable store)."""
         self.pending.append(record)
-        self.all_records += 1
+        self.records.append(record)
 
     def _shared_step(self, episode: int, records: list[FeedbackRecord]) -> FeatureUpdate | None:
         if self.shared is None:
@@ -458,8 +457,6 @@ class _Wiring:
     def discover(self, episode: int, agents: dict[str, CASAgent]) -> list[dict[str, object]]:
         """Run discovery after an episode and apply any feature update; returns discoveries.csv rows."""
         records, self.pending = self.pending, []
-        for extra in self.extra_logs:
-            extra.extend(records)
         rows: list[dict[str, object]] = []
         if self.shared is not None:
             update = self._shared_step(episode, records)
@@ -479,20 +476,12 @@ class _Wiring:
         """Make ``path`` a durable SQLite copy of every feedback record of the run."""
         from multicas.store import FeedbackStore
 
-        records = [r for agent_log in self.logs() for r in agent_log.records()]
         with FeedbackStore(path) as store:
-            store.add_many(records)
-
-    def logs(self) -> list[FeedbackLog]:
-        """The feedback logs that hold every record of the run."""
-        if self.shared is not None:
-            return [self.shared.log_]
-        return [d.log_ for d in self.per_robot.values()] + list(self.extra_logs)
+            store.add_many(self.records)
 
     def operator_stats(self) -> dict[str, dict[str, float]]:
         """Per-operator statistics from the authority (requests answered, waits, ...)."""
-        stats = getattr(self.authority, "stats", None)
-        return dict(stats()) if callable(stats) else {}
+        return dict(self.authority.stats())
 
     def close(self) -> None:
         """Close sessions and stores, newest first."""

@@ -26,11 +26,12 @@ import numpy as np
 
 from multicas.campus import Campus
 from multicas.errors import TransportError
-from multicas.feedback import FeedbackLog, FeedbackRecord
+from multicas.feedback import FeedbackRecord
 from multicas.messages import FeatureUpdate
 from multicas.runtime import RunConfig, _Wiring
 
 if TYPE_CHECKING:
+    from operators.authority import PoolAuthority
     from operators.pool import OperatorPool
 
 log = logging.getLogger(__name__)
@@ -114,10 +115,10 @@ class ZenohWiring(_Wiring):
         wait_connected(robots, [disc.zid()])
         return disc, robots
 
-    def _make_authority(self, answer_seed: int) -> object:
+    def _make_authority(self, answer_seed: int) -> PoolAuthority:
         from operators.authority import PoolAuthority
 
-        return PoolAuthority(self.pool, seed=answer_seed, backend=self._backend)  # type: ignore[arg-type]
+        return PoolAuthority(self.pool, seed=answer_seed, backend=self._backend)
 
     def publish(self, record: FeedbackRecord) -> None:
         """Publish a record to the discovery service (reliable, congestion control BLOCK)."""
@@ -126,23 +127,17 @@ class ZenohWiring(_Wiring):
 
     def _shared_step(self, episode: int, records: list[FeedbackRecord]) -> FeatureUpdate | None:
         # The service waits until it has stored every record published so far, then runs Algorithm 1.
-        return self._client.step(episode, expected_records=self.all_records, timeout_s=STEP_TIMEOUT_S)
+        return self._client.step(episode, expected_records=len(self.records), timeout_s=STEP_TIMEOUT_S)
 
     def discover(self, episode: int, agents: dict) -> list[dict[str, object]]:  # type: ignore[type-arg]
         """As in memory, but the shared step goes through the discovery service; other modes still flush."""
         if self.shared is None:
             # Keep the store in step with the run (and surface transport trouble) even without sharing.
-            self._client.step(episode, expected_records=self.all_records, timeout_s=STEP_TIMEOUT_S)
+            self._client.step(episode, expected_records=len(self.records), timeout_s=STEP_TIMEOUT_S)
         return super().discover(episode, agents)
 
     def save_records(self, path: Path) -> None:
-        """The discovery service already stores every record durably; copy only if asked elsewhere."""
+        """The discovery service already stores every record durably in ``path``; copy only to another file."""
         if Path(self.store.path).resolve() == path.resolve():
             return
         super().save_records(path)
-
-    def logs(self) -> list[FeedbackLog]:
-        """The records the discovery service stored (the durable truth of the run)."""
-        log_ = FeedbackLog(self.campus)
-        log_.extend(self.store.records())
-        return [log_]
