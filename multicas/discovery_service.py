@@ -47,9 +47,9 @@ from multicas.messages import (
     MAX_PAYLOAD_BYTES,
     SCHEMA_VERSION,
     FeatureUpdate,
-    _decode,
-    _encode,
-    _field,
+    decode_message,
+    encode_message,
+    message_field,
     record_from_json,
 )
 from multicas.store import FeedbackStore, record_row
@@ -83,19 +83,19 @@ class DiscoveryStepRequest:
 
     def to_json(self) -> bytes:
         """Encode as JSON bytes."""
-        return _encode(STEP_KIND, {"episode": self.episode, "expected_records": self.expected_records})
+        return encode_message(STEP_KIND, {"episode": self.episode, "expected_records": self.expected_records})
 
     @classmethod
     def from_json(cls, payload: bytes | str) -> DiscoveryStepRequest:
         """Decode and validate; raises TransportError with the reason."""
-        data = _decode(payload, STEP_KIND)
-        return cls(episode=_field(data, STEP_KIND, "episode", int),
-                   expected_records=_field(data, STEP_KIND, "expected_records", int))
+        data = decode_message(payload, STEP_KIND)
+        return cls(episode=message_field(data, STEP_KIND, "episode", int),
+                   expected_records=message_field(data, STEP_KIND, "expected_records", int))
 
 
 def no_update_json(episode: int) -> bytes:
     """The reply of a step that accepted no new feature."""
-    return _encode(NO_UPDATE_KIND, {"episode": episode})
+    return encode_message(NO_UPDATE_KIND, {"episode": episode})
 
 
 def decode_step_reply(payload: bytes | str) -> FeatureUpdate | None:
@@ -105,7 +105,7 @@ def decode_step_reply(payload: bytes | str) -> FeatureUpdate | None:
     except (json.JSONDecodeError, UnicodeDecodeError, AttributeError) as err:
         raise TransportError(f"discovery reply: not a JSON object ({err})") from err
     if kind == NO_UPDATE_KIND:
-        _decode(payload, NO_UPDATE_KIND)
+        decode_message(payload, NO_UPDATE_KIND)
         return None
     return FeatureUpdate.from_json(payload)
 

@@ -24,7 +24,8 @@ MAX_PAYLOAD_BYTES = 64 * 1024
 ANSWER_STATUSES = ("ok", "busy", "timeout", "error")
 
 
-def _decode(payload: bytes | str, kind: str) -> dict[str, Any]:
+def decode_message(payload: bytes | str, kind: str) -> dict[str, Any]:
+    """Parse a JSON message of type ``kind`` and check its size and schema; TransportError with the reason."""
     if isinstance(payload, bytes | bytearray | memoryview):
         if len(payload) > MAX_PAYLOAD_BYTES:
             raise TransportError(f"{kind}: payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
@@ -47,7 +48,8 @@ def _decode(payload: bytes | str, kind: str) -> dict[str, Any]:
     return data
 
 
-def _field(data: Mapping[str, Any], kind: str, name: str, types: type | tuple[type, ...]) -> Any:
+def message_field(data: Mapping[str, Any], kind: str, name: str, types: type | tuple[type, ...]) -> Any:
+    """The field ``name`` of a decoded message, checked against ``types`` (bool is not an int here)."""
     if name not in data:
         raise TransportError(f"{kind}: missing field {name!r}")
     value = data[name]
@@ -59,13 +61,14 @@ def _field(data: Mapping[str, Any], kind: str, name: str, types: type | tuple[ty
 
 
 def _features(data: Mapping[str, Any], kind: str) -> dict[str, str]:
-    features = _field(data, kind, "features", dict)
+    features = message_field(data, kind, "features", dict)
     if not all(isinstance(k, str) and isinstance(v, str) for k, v in features.items()):
         raise TransportError(f"{kind}: features must map strings to strings")
     return features
 
 
-def _encode(kind: str, body: Mapping[str, Any]) -> bytes:
+def encode_message(kind: str, body: Mapping[str, Any]) -> bytes:
+    """Encode ``body`` as a message of type ``kind`` with the schema version."""
     return json.dumps({"schema": SCHEMA_VERSION, "type": kind, **body}, separators=(",", ":")).encode("utf-8")
 
 
@@ -88,22 +91,22 @@ class FeedbackQuery:
         """Encode as JSON bytes."""
         body = asdict(self)
         body["features"] = dict(self.features)
-        return _encode(self.KIND, body)
+        return encode_message(self.KIND, body)
 
     @classmethod
     def from_json(cls, payload: bytes | str) -> FeedbackQuery:
         """Decode and validate; raises TransportError with the reason."""
-        data = _decode(payload, cls.KIND)
-        level = _field(data, cls.KIND, "level", int)
+        data = decode_message(payload, cls.KIND)
+        level = message_field(data, cls.KIND, "level", int)
         if level not in (0, 1, 2):
             raise TransportError(f"{cls.KIND}: level must be 0, 1 or 2, got {level}")
         return cls(
-            run=_field(data, cls.KIND, "run", str),
-            robot=_field(data, cls.KIND, "robot", str),
-            robot_index=_field(data, cls.KIND, "robot_index", int),
-            episode=_field(data, cls.KIND, "episode", int),
-            step=_field(data, cls.KIND, "step", int),
-            action=_field(data, cls.KIND, "action", str),
+            run=message_field(data, cls.KIND, "run", str),
+            robot=message_field(data, cls.KIND, "robot", str),
+            robot_index=message_field(data, cls.KIND, "robot_index", int),
+            episode=message_field(data, cls.KIND, "episode", int),
+            step=message_field(data, cls.KIND, "step", int),
+            action=message_field(data, cls.KIND, "action", str),
             level=level,
             features=_features(data, cls.KIND),
         )
@@ -126,12 +129,12 @@ class FeedbackAnswer:
 
     def to_json(self) -> bytes:
         """Encode as JSON bytes."""
-        return _encode(self.KIND, asdict(self))
+        return encode_message(self.KIND, asdict(self))
 
     @classmethod
     def from_json(cls, payload: bytes | str) -> FeedbackAnswer:
         """Decode and validate; raises TransportError with the reason."""
-        data = _decode(payload, cls.KIND)
+        data = decode_message(payload, cls.KIND)
         signal = data.get("signal")
         operator = data.get("operator")
         if signal is not None and not isinstance(signal, str):
@@ -139,30 +142,30 @@ class FeedbackAnswer:
         if operator is not None and not isinstance(operator, str):
             raise TransportError(f"{cls.KIND}: field 'operator' must be a string or null")
         return cls(
-            status=_field(data, cls.KIND, "status", str), signal=signal, operator=operator,
+            status=message_field(data, cls.KIND, "status", str), signal=signal, operator=operator,
             reason=str(data.get("reason", "")),
         )
 
 
 def record_to_json(record: FeedbackRecord) -> bytes:
     """Encode a feedback record as JSON bytes."""
-    return _encode("feedback_record", record.to_dict())
+    return encode_message("feedback_record", record.to_dict())
 
 
 def record_from_json(payload: bytes | str) -> FeedbackRecord:
     """Decode and validate a feedback record; raises TransportError with the reason."""
     kind = "feedback_record"
-    data = _decode(payload, kind)
+    data = decode_message(payload, kind)
     try:
         return FeedbackRecord(
-            record_id=_field(data, kind, "record_id", str),
-            robot=_field(data, kind, "robot", str),
-            operator=_field(data, kind, "operator", str),
-            episode=_field(data, kind, "episode", int),
-            step=_field(data, kind, "step", int),
-            action=_field(data, kind, "action", str),
-            level=_field(data, kind, "level", int),
-            signal=_field(data, kind, "signal", str),
+            record_id=message_field(data, kind, "record_id", str),
+            robot=message_field(data, kind, "robot", str),
+            operator=message_field(data, kind, "operator", str),
+            episode=message_field(data, kind, "episode", int),
+            step=message_field(data, kind, "step", int),
+            action=message_field(data, kind, "action", str),
+            level=message_field(data, kind, "level", int),
+            signal=message_field(data, kind, "signal", str),
             features=_features(data, kind),
             run=str(data.get("run", "")),
         )
@@ -192,7 +195,7 @@ class FeatureUpdate:
 
     def to_json(self) -> bytes:
         """Encode as JSON bytes."""
-        return _encode(
+        return encode_message(
             self.KIND,
             {"version": self.version, "active": {k: list(v) for k, v in self.active.items()}, "scope": self.scope,
              "episode": self.episode, "added": list(self.added)},
@@ -201,16 +204,16 @@ class FeatureUpdate:
     @classmethod
     def from_json(cls, payload: bytes | str) -> FeatureUpdate:
         """Decode and validate; raises TransportError with the reason."""
-        data = _decode(payload, cls.KIND)
-        active = _field(data, cls.KIND, "active", dict)
+        data = decode_message(payload, cls.KIND)
+        active = message_field(data, cls.KIND, "active", dict)
         if not all(isinstance(v, list) and all(isinstance(x, str) for x in v) for v in active.values()):
             raise TransportError(f"{cls.KIND}: active must map kinds to lists of names")
         return cls(
-            version=_field(data, cls.KIND, "version", int),
+            version=message_field(data, cls.KIND, "version", int),
             active={k: tuple(v) for k, v in active.items()},
-            scope=_field(data, cls.KIND, "scope", str),
-            episode=_field(data, cls.KIND, "episode", int),
-            added=tuple(_field(data, cls.KIND, "added", list)),
+            scope=message_field(data, cls.KIND, "scope", str),
+            episode=message_field(data, cls.KIND, "episode", int),
+            added=tuple(message_field(data, cls.KIND, "added", list)),
         )
 
 
