@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from multicas.report import nanmean, read_csv, write_csv
+from multicas.runtime import DISCOVERY_COLUMNS, METRIC_COLUMNS
 from multicas.transport.process import OneLineParser
 
 #: The fixed task of the paper's fixed-task experiment on the reference campus (pyCAS: b -> t).
@@ -96,17 +97,14 @@ def run_study(args: Args) -> Path:
     disc: list[dict[str, object]] = []
     workers = max(1, min(args.jobs, os.cpu_count() or 1))
     if workers == 1:
-        results = map(_one, jobs)
+        results = list(map(_one, jobs))
     else:
-        pool = ProcessPoolExecutor(max_workers=workers)
-        results = pool.map(_one, jobs)
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            results = list(pool.map(_one, jobs))
     for metrics, discoveries in results:
         raw.extend(metrics)
         disc.extend(discoveries)
-    if workers > 1:
-        pool.shutdown()
     tags = ["campus", "experiment", "variant", "trial"]
-    from multicas.runtime import DISCOVERY_COLUMNS, METRIC_COLUMNS
 
     write_csv(out / "raw.csv", [*tags, *METRIC_COLUMNS], raw)
     write_csv(out / "discoveries.csv", [*tags, *DISCOVERY_COLUMNS], disc)
