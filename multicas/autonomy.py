@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from multicas.errors import ConfigError
-from multicas.types import N_ACTIONS, N_LEVELS
+from multicas.types import N_LEVELS
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -116,7 +116,6 @@ def update_allowed_levels(
 
 
 __all__ = [
-    "N_ACTIONS",
     "CostModel",
     "KappaUpdate",
     "initial_allowed_levels",
