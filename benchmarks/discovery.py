@@ -55,10 +55,19 @@ def build_log(rows: int, seed: int) -> tuple[FeedbackLog, object]:
             features[name] = values[int(rng.integers(len(values)))]
         level = int(rng.integers(1, 3))
         signal = operator.answer(action, level, features, rng)
-        records.append(FeedbackRecord(
-            record_id=FeedbackRecord.new_id("bench", "r0", 0, step), robot="r0", operator=operator.id,
-            episode=step // 100, step=step, action=action, level=level, signal=signal.value, features=features,
-        ))
+        records.append(
+            FeedbackRecord(
+                record_id=FeedbackRecord.new_id("bench", "r0", 0, step),
+                robot="r0",
+                operator=operator.id,
+                episode=step // 100,
+                step=step,
+                action=action,
+                level=level,
+                signal=signal.value,
+                features=features,
+            )
+        )
     log.extend(records)
     return log, domain
 
@@ -97,8 +106,9 @@ def main() -> None:
         times, result = [], None
         for r in range(args.repeats):
             t = time.perf_counter()
-            result = discover({action: table}, domain, factory, np.random.default_rng([args.seed, r]), settings,
-                              profiles=current)
+            result = discover(
+                {action: table}, domain, factory, np.random.default_rng([args.seed, r]), settings, profiles=current
+            )
             times.append(time.perf_counter() - t)
         if result is None:
             raise SystemExit("--repeats must be >= 1")
@@ -109,8 +119,10 @@ def main() -> None:
     pass3_ms, result3 = passes(DiscoverySettings(k=3))
     rows_per_s = args.rows / (pass_ms / 1000)
 
-    print(f"discovery benchmark: reference campus, paper operator, {args.rows} door rows "
-          f"(built in {build_s:.2f} s), {len(cands)} candidates, k={settings.k}")
+    print(
+        f"discovery benchmark: reference campus, paper operator, {args.rows} door rows "
+        f"(built in {build_s:.2f} s), {len(cands)} candidates, k={settings.k}"
+    )
     print(f"{'measure':<42}{'median':>12}{'target':>10}")
     print(f"{'scoring, all rows x all candidates':<42}{scoring_ms:>10.2f}ms{'<= 50ms':>10}")
     print(f"{'current GA2M fit (region+state, all rows)':<42}{current_fit_ms:>10.1f}ms{'':>10}")
@@ -121,15 +133,19 @@ def main() -> None:
         print(f"{name}: accepted={res.accepted} features={res.features} reason={res.reason!r}")
         print(f"     evaluated (validation accuracy): {[(d, round(a, 3)) for d, a in res.evaluated]}")
     print(f"top candidates: {[(d, round(s, 3)) for d, s in result.candidates[:5]]}")
-    print(json.dumps({
-        "scoring_ms": round(scoring_ms, 3),
-        "discovery_pass_ms": round(pass_ms, 1),
-        "rows": args.rows,
-        "rows_per_s": round(rows_per_s),
-        "accepted_features": list(result.features),
-        "discovery_pass_k3_ms": round(pass3_ms, 1),
-        "accepted_features_k3": list(result3.features),
-    }))
+    print(
+        json.dumps(
+            {
+                "scoring_ms": round(scoring_ms, 3),
+                "discovery_pass_ms": round(pass_ms, 1),
+                "rows": args.rows,
+                "rows_per_s": round(rows_per_s),
+                "accepted_features": list(result.features),
+                "discovery_pass_k3_ms": round(pass3_ms, 1),
+                "accepted_features_k3": list(result3.features),
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -97,8 +97,10 @@ def main() -> None:
         runs = [measure(args.campus, n, max(1, args.steps // max(1, n // 4)), seed=r) for r in range(args.repeats)]
         best = max(runs, key=lambda r: r["robot_steps_per_s"])
         results[str(n)] = best
-        print(f"{n:>2} robots: {best['robot_steps_per_s']:>9,.0f} robot-steps/s in env.step "
-              f"({best['loop_robot_steps_per_s']:,.0f} with action choice), {best['queries']} authority calls")
+        print(
+            f"{n:>2} robots: {best['robot_steps_per_s']:>9,.0f} robot-steps/s in env.step "
+            f"({best['loop_robot_steps_per_s']:,.0f} with action choice), {best['queries']} authority calls"
+        )
     aec4 = max(measure_aec(args.campus, 4, args.steps, seed=r) for r in range(args.repeats))
     print(f" 4 robots through parallel_to_aec: {aec4:,.0f} robot-steps/s (whole loop)")
     rate4 = results["4"]["robot_steps_per_s"]

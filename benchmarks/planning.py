@@ -87,8 +87,19 @@ def synthetic_profiles(campus: Campus, rng: np.random.Generator, n_rows: int = 4
             level = int(rng.integers(1, 3))
             yes = bool(rng.random() < 0.6)
             signal = ("approve" if yes else "disapprove") if level == 1 else ("none" if yes else "override")
-            log.add(FeedbackRecord(record_id=f"{action}-{i}", robot="bench", operator="synthetic", episode=0,
-                                   step=i, action=action, level=level, signal=signal, features=features))
+            log.add(
+                FeedbackRecord(
+                    record_id=f"{action}-{i}",
+                    robot="bench",
+                    operator="synthetic",
+                    episode=0,
+                    step=i,
+                    action=action,
+                    level=level,
+                    signal=signal,
+                    features=features,
+                )
+            )
     return {
         action: CountsProfile().fit(log.table(action), campus.active_features(kind))
         for kind, action in OBSTACLE_ACTION.items()
@@ -290,11 +301,25 @@ def main() -> None:
     for key, ok in checks.items():
         print(f"{key}: {'yes' if ok else 'NO'}")
     summary = {
-        **{k: main_result[k] for k in (
-            "campus", "states", "build_solve_ms", "build_solve_min_ms", "plan_ms", "plan_min_ms", "cold_plan_ms",
-            "dense_baseline_ms", "ratio", "ratio_min", "ratio_end_to_end", "replan_ms", "replan_min_ms",
-            "max_abs_diff",
-        )},
+        **{
+            k: main_result[k]
+            for k in (
+                "campus",
+                "states",
+                "build_solve_ms",
+                "build_solve_min_ms",
+                "plan_ms",
+                "plan_min_ms",
+                "cold_plan_ms",
+                "dense_baseline_ms",
+                "ratio",
+                "ratio_min",
+                "ratio_end_to_end",
+                "replan_ms",
+                "replan_min_ms",
+                "max_abs_diff",
+            )
+        },
         "targets": {"build_solve_ms": TARGET_BUILD_SOLVE_MS, "ratio": TARGET_RATIO, "replan_ms": TARGET_REPLAN_MS},
         **checks,
         "per_campus": results,

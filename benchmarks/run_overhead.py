@@ -32,13 +32,22 @@ def main() -> None:
             metrics[transport] = json.dumps(result.metrics)
     best = {k: min(v) for k, v in times.items()}
     overhead = best["zenoh"] / best["memory"] - 1.0
-    print(f"default run ({args.episodes} episodes): memory {best['memory']:.2f} s, zenoh {best['zenoh']:.2f} s, "
-          f"overhead {100 * overhead:.1f}% (target <= 20%)")
-    print(json.dumps({
-        "memory_s": round(best["memory"], 3), "zenoh_s": round(best["zenoh"], 3),
-        "overhead_pct": round(100 * overhead, 1), "identical_metrics": metrics["memory"] == metrics["zenoh"],
-        "meets_target": overhead <= 0.20, "runs": {k: [round(x, 3) for x in v] for k, v in times.items()},
-    }))
+    print(
+        f"default run ({args.episodes} episodes): memory {best['memory']:.2f} s, zenoh {best['zenoh']:.2f} s, "
+        f"overhead {100 * overhead:.1f}% (target <= 20%)"
+    )
+    print(
+        json.dumps(
+            {
+                "memory_s": round(best["memory"], 3),
+                "zenoh_s": round(best["zenoh"], 3),
+                "overhead_pct": round(100 * overhead, 1),
+                "identical_metrics": metrics["memory"] == metrics["zenoh"],
+                "meets_target": overhead <= 0.20,
+                "runs": {k: [round(x, 3) for x in v] for k, v in times.items()},
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -57,9 +57,16 @@ def round_trip(a: zenoh.Session, b: zenoh.Session, *, requests: int, warmup: int
         statuses: dict[str, int] = {}
         for i in range(warmup + requests):
             door = i % 2 == 0
-            query = FeedbackQuery(run=run, robot=f"robot_{i % 4}", robot_index=i % 4, episode=0, step=10 * i,
-                                  action="open" if door else "cross", level=1 + (i // 2) % 2,
-                                  features=DOOR if door else CROSSWALK)
+            query = FeedbackQuery(
+                run=run,
+                robot=f"robot_{i % 4}",
+                robot_index=i % 4,
+                episode=0,
+                step=10 * i,
+                action="open" if door else "cross",
+                level=1 + (i // 2) % 2,
+                features=DOOR if door else CROSSWALK,
+            )
             start = time.perf_counter()
             answer = authority.request(query)
             elapsed = time.perf_counter() - start
@@ -70,9 +77,14 @@ def round_trip(a: zenoh.Session, b: zenoh.Session, *, requests: int, warmup: int
             raise SystemExit(f"not every request was answered: {statuses}")
         served = service.good
     ms = times * 1e3
-    return {"rtt_p50_ms": float(np.percentile(ms, 50)), "rtt_p90_ms": float(np.percentile(ms, 90)),
-            "rtt_p99_ms": float(np.percentile(ms, 99)), "rtt_max_ms": float(ms.max()), "rtt_requests": requests,
-            "rtt_served": served}
+    return {
+        "rtt_p50_ms": float(np.percentile(ms, 50)),
+        "rtt_p90_ms": float(np.percentile(ms, 90)),
+        "rtt_p99_ms": float(np.percentile(ms, 99)),
+        "rtt_max_ms": float(ms.max()),
+        "rtt_requests": requests,
+        "rtt_served": served,
+    }
 
 
 def throughput(a: zenoh.Session, b: zenoh.Session, *, records: int, robots: int, folder: Path) -> dict[str, float]:
@@ -80,15 +92,23 @@ def throughput(a: zenoh.Session, b: zenoh.Session, *, records: int, robots: int,
     run = "bench_thr"
     data = [
         FeedbackRecord(
-            record_id=FeedbackRecord.new_id(run, f"robot_{i % robots}", i // 1000, i), robot=f"robot_{i % robots}",
-            operator=("op_paper", "op_cautious", "op_daytime")[i % 3], episode=i // 1000, step=i % 1000,
-            action="open" if i % 2 else "cross", level=1 + (i // 2) % 2,
-            signal=("approve", "none")[(i // 2) % 2], features=DOOR if i % 2 else CROSSWALK, run=run,
+            record_id=FeedbackRecord.new_id(run, f"robot_{i % robots}", i // 1000, i),
+            robot=f"robot_{i % robots}",
+            operator=("op_paper", "op_cautious", "op_daytime")[i % 3],
+            episode=i // 1000,
+            step=i % 1000,
+            action="open" if i % 2 else "cross",
+            level=1 + (i // 2) % 2,
+            signal=("approve", "none")[(i // 2) % 2],
+            features=DOOR if i % 2 else CROSSWALK,
+            run=run,
         )
         for i in range(records)
     ]
-    with FeedbackStore(folder / "feedback.sqlite") as store, \
-            DiscoveryService(a, store, run=run, on_step=None) as service:
+    with (
+        FeedbackStore(folder / "feedback.sqlite") as store,
+        DiscoveryService(a, store, run=run, on_step=None) as service,
+    ):
         publishers = {f"robot_{k}": RecordPublisher(b, run, f"robot_{k}") for k in range(robots)}
         for publisher in publishers.values():
             if not publisher.wait_matched(10.0):
@@ -103,9 +123,15 @@ def throughput(a: zenoh.Session, b: zenoh.Session, *, records: int, robots: int,
         for publisher in publishers.values():
             publisher.close()
         stats = service.stats()
-    return {"records_per_s": records / elapsed, "records_sent": sum(p.published for p in publishers.values()),
-            "records_stored": stored, "records_publish_s": published_s, "records_total_s": elapsed,
-            "records_duplicates": stats["duplicates"], "records_bad": stats["bad_records"]}
+    return {
+        "records_per_s": records / elapsed,
+        "records_sent": sum(p.published for p in publishers.values()),
+        "records_stored": stored,
+        "records_publish_s": published_s,
+        "records_total_s": elapsed,
+        "records_duplicates": stats["duplicates"],
+        "records_bad": stats["bad_records"],
+    }
 
 
 def main() -> None:
@@ -119,14 +145,20 @@ def main() -> None:
     result: dict[str, object] = {"python": platform.python_version()}
     with peer_pair() as (a, b), tempfile.TemporaryDirectory() as folder:
         result.update(round_trip(a, b, requests=args.requests, warmup=args.warmup))
-        print(f"round trip: p50 {result['rtt_p50_ms']:.3f} ms, p90 {result['rtt_p90_ms']:.3f} ms, "
-              f"p99 {result['rtt_p99_ms']:.3f} ms, max {result['rtt_max_ms']:.3f} ms over {args.requests}")
+        print(
+            f"round trip: p50 {result['rtt_p50_ms']:.3f} ms, p90 {result['rtt_p90_ms']:.3f} ms, "
+            f"p99 {result['rtt_p99_ms']:.3f} ms, max {result['rtt_max_ms']:.3f} ms over {args.requests}"
+        )
         result.update(throughput(a, b, records=args.records, robots=args.robots, folder=Path(folder)))
-        print(f"records: {result['records_per_s']:.0f}/s, {result['records_stored']} of {result['records_sent']} "
-              f"stored in {result['records_total_s']:.2f} s")
+        print(
+            f"records: {result['records_per_s']:.0f}/s, {result['records_stored']} of {result['records_sent']} "
+            f"stored in {result['records_total_s']:.2f} s"
+        )
     result["targets_met"] = bool(
-        result["rtt_p50_ms"] <= 1.0 and result["rtt_p99_ms"] <= 5.0  # type: ignore[operator]
-        and result["records_per_s"] >= 20_000 and result["records_stored"] == result["records_sent"]  # type: ignore[operator]
+        result["rtt_p50_ms"] <= 1.0
+        and result["rtt_p99_ms"] <= 5.0  # type: ignore[operator]
+        and result["records_per_s"] >= 20_000
+        and result["records_stored"] == result["records_sent"]  # type: ignore[operator]
     )
     print(json.dumps(result))
 

@@ -247,8 +247,11 @@ class CASAgent:
             return
         start = int(self.goals[0])
         ssp = self._ssp(start, bans=False)
-        solved = plan(ssp, warm_start=None if self.current_plan is None else self.current_plan.values,
-                      tolerance=self.settings.tolerance)
+        solved = plan(
+            ssp,
+            warm_start=None if self.current_plan is None else self.current_plan.values,
+            tolerance=self.settings.tolerance,
+        )
         q = all_level_q(ssp, solved.values)
         self.allowed_levels = update_allowed_levels(
             self.allowed_levels, self.domain.flagged, self.feedback, q, self.rng, self.settings.kappa

@@ -157,9 +157,7 @@ def _parse_grid(source: str, text: object) -> tuple[tuple[tuple[str, ...], ...],
                     source, f"grid line {line_no}", f"unknown token {token!r} (use . X C D or an office letter)"
                 )
         if rows and len(tokens) != len(rows[0]):
-            raise _fail(
-                source, f"grid line {line_no}", f"ragged grid: {len(tokens)} cells, expected {len(rows[0])}"
-            )
+            raise _fail(source, f"grid line {line_no}", f"ragged grid: {len(tokens)} cells, expected {len(rows[0])}")
         rows.append(tokens)
         line_numbers.append(line_no)
     if not rows:
@@ -259,8 +257,9 @@ def parse_campus(data: Mapping[str, Any], source: str) -> Campus:
     for r, line in enumerate(grid):
         for c, token in enumerate(line):
             if token in TOKEN_KIND and (r, c) not in obstacles:
-                raise _fail(source, f"grid line {grid_lines[r]}",
-                            f"{token} cell at [{r}, {c}] has no [[obstacle]] entry")
+                raise _fail(
+                    source, f"grid line {grid_lines[r]}", f"{token} cell at [{r}, {c}] has no [[obstacle]] entry"
+                )
 
     offices: dict[str, tuple[int, int]] = {}
     for r, line in enumerate(grid):
@@ -323,8 +322,9 @@ def _probability_array(source: str, where: str, value: object, shape: tuple[int,
     return array
 
 
-def read_toml(name_or_path: str | Path, *, package: str, folder: tuple[str, ...], builtins: tuple[str, ...],
-              what: str) -> tuple[dict[str, Any], str]:
+def read_toml(
+    name_or_path: str | Path, *, package: str, folder: tuple[str, ...], builtins: tuple[str, ...], what: str
+) -> tuple[dict[str, Any], str]:
     """Read a built-in TOML file (by name, from ``package``'s data ``folder``) or a TOML file on disk.
 
     Returns the parsed document and its source name for error messages (``file: key: reason``).
@@ -357,6 +357,7 @@ def load_campus(name_or_path: str | Path) -> Campus:
     Raises:
         ConfigError: for an unknown name, an unreadable file or an invalid campus.
     """
-    data, source = read_toml(name_or_path, package="multicas", folder=("data", "campuses"),
-                             builtins=BUILTIN_CAMPUSES, what="campus")
+    data, source = read_toml(
+        name_or_path, package="multicas", folder=("data", "campuses"), builtins=BUILTIN_CAMPUSES, what="campus"
+    )
     return parse_campus(data, source)

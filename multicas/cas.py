@@ -249,19 +249,27 @@ def _matrix_generic(domain: DomainModel, feedback: np.ndarray) -> sp.csr_matrix:
     no_override = feedback[..., 1].ravel()
     sa = np.arange(n_sa)
     stay_col = sa // N_ACTIONS
-    rows = np.concatenate([
-        h.row * N_LEVELS + 0,
-        t.row * N_LEVELS + 1, sa * N_LEVELS + 1,
-        t.row * N_LEVELS + 2, h.row * N_LEVELS + 2,
-        t.row * N_LEVELS + 3,
-    ])
+    rows = np.concatenate(
+        [
+            h.row * N_LEVELS + 0,
+            t.row * N_LEVELS + 1,
+            sa * N_LEVELS + 1,
+            t.row * N_LEVELS + 2,
+            h.row * N_LEVELS + 2,
+            t.row * N_LEVELS + 3,
+        ]
+    )
     cols = np.concatenate([h.col, t.col, stay_col, t.col, h.col, t.col])
-    data = np.concatenate([
-        h.data,
-        approve[t.row] * t.data, 1.0 - approve,
-        no_override[t.row] * t.data, (1.0 - no_override[h.row]) * h.data,
-        t.data,
-    ])
+    data = np.concatenate(
+        [
+            h.data,
+            approve[t.row] * t.data,
+            1.0 - approve,
+            no_override[t.row] * t.data,
+            (1.0 - no_override[h.row]) * h.data,
+            t.data,
+        ]
+    )
     nonzero = data > 0
     return sp.csr_matrix((data[nonzero], (rows[nonzero], cols[nonzero])), shape=(n_sa * N_LEVELS, n_s))
 
@@ -405,8 +413,10 @@ def build_cas(
 def _prepare(ssp: SSP) -> PreparedSSP | None:
     """The sweep grid of a CAS from :func:`build_cas`, with the twin levels left out (None: not one)."""
     built = _BUILT.get(ssp)
-    if built is None or built.transitions is not ssp.transitions or ssp.costs.shape != (
-        built.layout.n_states, N_CAS_ACTIONS
+    if (
+        built is None
+        or built.transitions is not ssp.transitions
+        or ssp.costs.shape != (built.layout.n_states, N_CAS_ACTIONS)
     ):
         return None
     layout = built.layout

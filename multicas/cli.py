@@ -23,24 +23,38 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
     from multicas.runtime import DISCOVERY_ALIASES, DISCOVERY_MODES, PROFILES, TRANSPORTS, RunConfig
 
     d = RunConfig()
-    p.add_argument("--campus", default=d.campus,
-                   help="small, large, reference, or a campus TOML file (default %(default)s)")
+    p.add_argument(
+        "--campus", default=d.campus, help="small, large, reference, or a campus TOML file (default %(default)s)"
+    )
     p.add_argument("--pool", default=d.pool, help="paper, default, or an operator pool TOML file (default %(default)s)")
     p.add_argument("--robots", type=int, default=d.robots, help="number of robots (default %(default)s)")
     p.add_argument("--episodes", type=int, default=d.episodes, help="number of episodes (default %(default)s)")
     p.add_argument("--seed", type=int, default=d.seed, help="root seed (default %(default)s)")
-    p.add_argument("--discovery", choices=(*DISCOVERY_MODES, *DISCOVERY_ALIASES), default=d.discovery,
-                   help="feature discovery: shared service (alias on), per robot, or off (default %(default)s)")
+    p.add_argument(
+        "--discovery",
+        choices=(*DISCOVERY_MODES, *DISCOVERY_ALIASES),
+        default=d.discovery,
+        help="feature discovery: shared service (alias on), per robot, or off (default %(default)s)",
+    )
     p.add_argument("--profile", choices=PROFILES, default=d.profile, help="feedback profile (default %(default)s)")
-    p.add_argument("--transport", choices=TRANSPORTS, default=d.transport,
-                   help="zenoh = real sessions on 127.0.0.1; memory = in process (default %(default)s)")
+    p.add_argument(
+        "--transport",
+        choices=TRANSPORTS,
+        default=d.transport,
+        help="zenoh = real sessions on 127.0.0.1; memory = in process (default %(default)s)",
+    )
     p.add_argument("--task", default="", metavar="START:GOAL", help="a fixed task (office letters), default random")
     p.add_argument("--max-cycles", type=int, default=d.max_cycles, help="steps per episode (default %(default)s)")
-    p.add_argument("--trials", type=int, default=d.trials,
-                   help="executions of each episode's plan (default %(default)s)")
+    p.add_argument(
+        "--trials", type=int, default=d.trials, help="executions of each episode's plan (default %(default)s)"
+    )
     p.add_argument("--out", default="", help="output folder (default runs/<campus>-r<robots>-s<seed>-<time>)")
-    p.add_argument("--operators-at", default="", metavar="tcp/127.0.0.1:PORT",
-                   help="use the operators a `multicas operators --listen` process serves there (zenoh only)")
+    p.add_argument(
+        "--operators-at",
+        default="",
+        metavar="tcp/127.0.0.1:PORT",
+        help="use the operators a `multicas operators --listen` process serves there (zenoh only)",
+    )
     p.add_argument("--run-id", default="", help="run id in the Zenoh keys (match the operators' --run)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -52,9 +66,20 @@ def _run(args: argparse.Namespace) -> int:
     stamp = time.strftime("%Y%m%d-%H%M%S")
     out = args.out or str(Path("runs") / f"{Path(args.campus).stem}-r{args.robots}-s{args.seed}-{stamp}")
     config = RunConfig(
-        campus=args.campus, pool=args.pool, robots=args.robots, episodes=args.episodes, seed=args.seed,
-        discovery=args.discovery, profile=args.profile, transport=args.transport, task=args.task,
-        max_cycles=args.max_cycles, trials=args.trials, out=out, operators_at=args.operators_at, run_id=args.run_id,
+        campus=args.campus,
+        pool=args.pool,
+        robots=args.robots,
+        episodes=args.episodes,
+        seed=args.seed,
+        discovery=args.discovery,
+        profile=args.profile,
+        transport=args.transport,
+        task=args.task,
+        max_cycles=args.max_cycles,
+        trials=args.trials,
+        out=out,
+        operators_at=args.operators_at,
+        run_id=args.run_id,
     )
     result = run(config, progress=not args.quiet)
     print(format_tables(robot_summary(result.metrics, result.discoveries), result.operators))
@@ -127,8 +152,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             sys.stderr.write(f"multicas: error: {err}\n")
             return EXIT_USAGE
     args = parser.parse_args(argv)
-    logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.WARNING),
-                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    logging.basicConfig(
+        level=getattr(logging, str(args.log_level).upper(), logging.WARNING),
+        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+    )
     try:
         if args.command == "study":
             return _study(args, [])

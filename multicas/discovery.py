@@ -99,8 +99,10 @@ class DiscoverySettings:
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ConfigError(f"DiscoverySettings.{name}: expected an integer >= 1, got {value!r}")
         if not 0.0 < self.delta < 0.5:
-            raise ConfigError(f"DiscoverySettings.delta: must lie in (0, 0.5) (a confidence 1 - delta above "
-                              f"one half), got {self.delta!r}")
+            raise ConfigError(
+                f"DiscoverySettings.delta: must lie in (0, 0.5) (a confidence 1 - delta above "
+                f"one half), got {self.delta!r}"
+            )
         if not 0.0 <= self.alpha < 1.0:
             raise ConfigError(f"DiscoverySettings.alpha: must lie in [0, 1), got {self.alpha!r}")
         if self.validate_on not in ("context", "action"):
@@ -513,9 +515,11 @@ def discover(
     tables = _tables(log)
     given = dict(profiles or {})
     profiles = {
-        action: given[action] if action in given
+        action: given[action]
+        if action in given
         else profile_factory().fit(table, active_features(domain, KIND_OF_ACTION[action]))
-        for action, table in tables.items() if len(table) >= settings.m or action in given
+        for action, table in tables.items()
+        if len(table) >= settings.m or action in given
     }
     found = indiscriminate_states(domain, profiles, tables, settings)
     if not found:
@@ -559,23 +563,35 @@ def discover(
         gain = acc - acc_current
         info = {"best": d, "score": s, "gain": gain, "accuracy_current": acc_current, "accuracy_new": acc}
         if gain < settings.alpha - 1e-12:
-            rejected.append(DiscoveryResult(
-                accepted=False, reason=f"{'+'.join(d)}: accuracy gain {gain:.3f} < alpha {settings.alpha}",
-                **where, **info,
-            ))
+            rejected.append(
+                DiscoveryResult(
+                    accepted=False,
+                    reason=f"{'+'.join(d)}: accuracy gain {gain:.3f} < alpha {settings.alpha}",
+                    **where,
+                    **info,
+                )
+            )
             break  # the remaining candidates have no higher accuracy
         broken = _broken_by(domain, tables, action, train_table, current, prof, d, profile_factory, rng, settings)
         if broken.size:
-            rejected.append(DiscoveryResult(
-                accepted=False,
-                reason=f"{'+'.join(d)}: would make {broken.size} discriminate state(s) indiscriminate",
-                broken=tuple(domain.states[int(b)] for b in broken), **where, **info,
-            ))
+            rejected.append(
+                DiscoveryResult(
+                    accepted=False,
+                    reason=f"{'+'.join(d)}: would make {broken.size} discriminate state(s) indiscriminate",
+                    broken=tuple(domain.states[int(b)] for b in broken),
+                    **where,
+                    **info,
+                )
+            )
             continue
         logger.info("discovery: add %s for %s (accuracy %.3f -> %.3f)", d, action, acc_current, acc)
         return DiscoveryResult(
-            accepted=True, reason=f"{'+'.join(d)}: accuracy {acc_current:.3f} -> {acc:.3f}",
-            features=d, feature_kinds=_feature_kinds(domain.campus, kind, d), **where, **info,
+            accepted=True,
+            reason=f"{'+'.join(d)}: accuracy {acc_current:.3f} -> {acc:.3f}",
+            features=d,
+            feature_kinds=_feature_kinds(domain.campus, kind, d),
+            **where,
+            **info,
         )
     logger.info("discovery: rejected (%s)", rejected[0].reason)
     return rejected[0]

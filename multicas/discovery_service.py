@@ -89,8 +89,10 @@ class DiscoveryStepRequest:
     def from_json(cls, payload: bytes | str) -> DiscoveryStepRequest:
         """Decode and validate; raises TransportError with the reason."""
         data = decode_message(payload, STEP_KIND)
-        return cls(episode=message_field(data, STEP_KIND, "episode", int),
-                   expected_records=message_field(data, STEP_KIND, "expected_records", int))
+        return cls(
+            episode=message_field(data, STEP_KIND, "episode", int),
+            expected_records=message_field(data, STEP_KIND, "expected_records", int),
+        )
 
 
 def no_update_json(episode: int) -> bytes:
@@ -145,8 +147,18 @@ def fast_record_row(payload: bytes, robot: str | None) -> tuple[object, ...] | N
     for value in features.values():
         if type(value) is not str:  # keys of a JSON object are always strings
             return None
-    return (data["record_id"], run, robot, data["operator"], data["episode"], data["step"], data["action"],
-            data["level"], data["signal"], json.dumps(features, separators=(",", ":")))
+    return (
+        data["record_id"],
+        run,
+        robot,
+        data["operator"],
+        data["episode"],
+        data["step"],
+        data["action"],
+        data["level"],
+        data["signal"],
+        json.dumps(features, separators=(",", ":")),
+    )
 
 
 class DiscoveryCore:
@@ -261,8 +273,14 @@ class DiscoveryCore:
     def stats(self) -> dict[str, int]:
         """Counters: received, stored, duplicates, bad_records, steps, bad_steps."""
         with self._cond:
-            return {"received": self.received, "stored": self.stored, "duplicates": self.duplicates,
-                    "bad_records": self.bad_records, "steps": self.steps, "bad_steps": self.bad_steps}
+            return {
+                "received": self.received,
+                "stored": self.stored,
+                "duplicates": self.duplicates,
+                "bad_records": self.bad_records,
+                "steps": self.steps,
+                "bad_steps": self.bad_steps,
+            }
 
 
 class DiscoveryService:
@@ -280,12 +298,22 @@ class DiscoveryService:
         history: how many updates the features publisher keeps for late joiners.
     """
 
-    def __init__(self, session: zenoh.Session, store: FeedbackStore, *, run: str, on_step: OnStep | None,
-                 wait_timeout_s: float = 10.0, batch_size: int = 4096, channel_capacity: int = 100_000,
-                 history: int = 64) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        store: FeedbackStore,
+        *,
+        run: str,
+        on_step: OnStep | None,
+        wait_timeout_s: float = 10.0,
+        batch_size: int = 4096,
+        channel_capacity: int = 100_000,
+        history: int = 64,
+    ) -> None:
         if wait_timeout_s <= 0 or batch_size < 1 or history < 1 or channel_capacity < 1:
-            raise ConfigError("DiscoveryService: wait_timeout_s > 0, batch_size, channel_capacity and history "
-                              ">= 1 are required")
+            raise ConfigError(
+                "DiscoveryService: wait_timeout_s > 0, batch_size, channel_capacity and history >= 1 are required"
+            )
         self.run = keys.validate_id(run, "run")
         self.core = DiscoveryCore(store, on_step)
         self.wait_timeout_s = float(wait_timeout_s)
@@ -298,8 +326,11 @@ class DiscoveryService:
         self._stepper.start()
         try:
             self._publisher = ext.declare_advanced_publisher(
-                session, keys.discovery_features(run), encoding=zenoh.Encoding.APPLICATION_JSON,
-                congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE,
+                session,
+                keys.discovery_features(run),
+                encoding=zenoh.Encoding.APPLICATION_JSON,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE,
                 cache=ext.CacheConfig(max_samples=history),
                 sample_miss_detection=ext.MissDetectionConfig(heartbeat=None, sporadic_heartbeat=1.0),
                 publisher_detection=True,
@@ -331,8 +362,9 @@ class DiscoveryService:
                 if sample is None:
                     break
                 batch.append(sample)
-            rows = [row for row in (self._decode(str(s.key_expr), s.payload.to_bytes()) for s in batch)
-                    if row is not None]
+            rows = [
+                row for row in (self._decode(str(s.key_expr), s.payload.to_bytes()) for s in batch) if row is not None
+            ]
             try:
                 self.core.ingest_rows(rows, received=len(batch))
             except (MulticasError, OSError, sqlite3.Error) as err:  # a store failure must not kill the writer
@@ -482,8 +514,9 @@ class DiscoveryClient:
             raise FeedbackTimeout(f"no discovery service on {self._key} within {min(timeout_s, 5.0)} s")
         remaining = max(deadline - time.monotonic(), 0.001)
         try:
-            replies = self._session.get(self._key, payload=request.to_json(),
-                                        encoding=zenoh.Encoding.APPLICATION_JSON, timeout=remaining)
+            replies = self._session.get(
+                self._key, payload=request.to_json(), encoding=zenoh.Encoding.APPLICATION_JSON, timeout=remaining
+            )
         except zenoh.ZError as err:
             raise TransportError(f"discovery step on {self._key} failed: {err}") from err
         for reply in replies:
@@ -519,8 +552,14 @@ class FeatureSubscriber:
         history: how many cached updates to fetch when joining.
     """
 
-    def __init__(self, session: zenoh.Session, run: str, *,
-                 on_update: Callable[[FeatureUpdate], None] | None = None, history: int = 64) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        run: str,
+        *,
+        on_update: Callable[[FeatureUpdate], None] | None = None,
+        history: int = 64,
+    ) -> None:
         self.run = keys.validate_id(run, "run")
         self.bad = 0
         self._latest: FeatureUpdate | None = None
@@ -528,7 +567,9 @@ class FeatureSubscriber:
         self._cond = threading.Condition()
         try:
             self._subscriber = ext.declare_advanced_subscriber(
-                session, keys.discovery_features(run), self._on_sample,
+                session,
+                keys.discovery_features(run),
+                self._on_sample,
                 history=ext.HistoryConfig(detect_late_publishers=True, max_samples=history),
                 recovery=ext.RecoveryConfig(periodic_queries=None, heartbeat=True),
                 subscriber_detection=True,
@@ -567,8 +608,9 @@ class FeatureSubscriber:
     def wait_version(self, version: int, timeout_s: float = 5.0) -> FeatureUpdate | None:
         """Wait until an update with at least ``version`` arrived; returns it (or None on timeout)."""
         with self._cond:
-            ok = self._cond.wait_for(lambda: self._latest is not None and self._latest.version >= version,
-                                     timeout=timeout_s)
+            ok = self._cond.wait_for(
+                lambda: self._latest is not None and self._latest.version >= version, timeout=timeout_s
+            )
             return self._latest if ok else None
 
     def close(self) -> None:
@@ -585,8 +627,9 @@ class FeatureSubscriber:
         self.close()
 
 
-def main(argv: Sequence[str] | None = None, *, on_step: OnStep | None = None,
-         stop: threading.Event | None = None) -> int:
+def main(
+    argv: Sequence[str] | None = None, *, on_step: OnStep | None = None, stop: threading.Event | None = None
+) -> int:
     """``multicas discovery``: store a run's feedback records and serve discovery steps until stopped.
 
     Without ``on_step`` (the CLI wires the algorithm in) every step answers ``no_update``.
@@ -615,8 +658,15 @@ def main(argv: Sequence[str] | None = None, *, on_step: OnStep | None = None,
 
 
 __all__ = [
-    "SCHEMA_VERSION", "DiscoveryClient", "DiscoveryCore", "DiscoveryService", "DiscoveryStepRequest",
-    "FeatureSubscriber", "decode_step_reply", "main", "no_update_json",
+    "SCHEMA_VERSION",
+    "DiscoveryClient",
+    "DiscoveryCore",
+    "DiscoveryService",
+    "DiscoveryStepRequest",
+    "FeatureSubscriber",
+    "decode_step_reply",
+    "main",
+    "no_update_json",
 ]
 
 

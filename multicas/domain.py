@@ -230,8 +230,11 @@ def _base_transitions(
             return [(index[(row, col, NO_HEADING, "")], 1.0)]
         if kind == "door":
             return [(index[(row, col, heading, DOOR_CLOSED)], 1.0)]
-        return [(index[(row, col, heading, t)], float(p)) for t, p in zip(traffic, campus.traffic_entry, strict=True)
-                if p > 0]
+        return [
+            (index[(row, col, heading, t)], float(p))
+            for t, p in zip(traffic, campus.traffic_entry, strict=True)
+            if p > 0
+        ]
 
     for s, (r, c, heading, dyn) in enumerate(states):
         kind = TOKEN_KIND.get(campus.grid[r][c])
@@ -249,8 +252,11 @@ def _base_transitions(
                 succ = enter(r + dr, c + dc, heading)
             elif a == WAIT and kind == "crosswalk":
                 here = traffic.index(dyn)
-                succ = [(index[(r, c, heading, t)], float(p))
-                        for t, p in zip(traffic, campus.traffic_matrix[here], strict=True) if p > 0]
+                succ = [
+                    (index[(r, c, heading, t)], float(p))
+                    for t, p in zip(traffic, campus.traffic_matrix[here], strict=True)
+                    if p > 0
+                ]
             if not succ:
                 succ = [(s, 1.0)]
             for target, p in succ:

@@ -100,8 +100,15 @@ class FeedbackTable:
     def subset(self, rows: np.ndarray) -> FeedbackTable:
         """The rows selected by an index or boolean array."""
         return FeedbackTable(
-            self.action, self.columns, self.cardinality, self.codes[rows], self.level[rows], self.yes[rows],
-            self.robot[rows], self.operator[rows], self.episode[rows],
+            self.action,
+            self.columns,
+            self.cardinality,
+            self.codes[rows],
+            self.level[rows],
+            self.yes[rows],
+            self.robot[rows],
+            self.operator[rows],
+            self.episode[rows],
         )
 
 

@@ -34,15 +34,25 @@ from multicas.feedback import CountsProfile, FeedbackTable
 logger = logging.getLogger(__name__)
 
 #: EBM constructor arguments a search grid or a ``params`` override may set.
-TUNABLE: frozenset[str] = frozenset({
-    "interactions", "learning_rate", "max_rounds", "early_stopping_rounds", "early_stopping_tolerance",
-    "max_leaves", "min_samples_leaf", "smoothing_rounds", "greedy_ratio", "inner_bags", "outer_bags",
-    "validation_size", "max_interaction_bins",
-})
-
-_DEFAULT_GRID: Mapping[str, tuple[Any, ...]] = MappingProxyType(
-    {"interactions": (0, 3), "learning_rate": (0.02, 0.05)}
+TUNABLE: frozenset[str] = frozenset(
+    {
+        "interactions",
+        "learning_rate",
+        "max_rounds",
+        "early_stopping_rounds",
+        "early_stopping_tolerance",
+        "max_leaves",
+        "min_samples_leaf",
+        "smoothing_rounds",
+        "greedy_ratio",
+        "inner_bags",
+        "outer_bags",
+        "validation_size",
+        "max_interaction_bins",
+    }
 )
+
+_DEFAULT_GRID: Mapping[str, tuple[Any, ...]] = MappingProxyType({"interactions": (0, 3), "learning_rate": (0.02, 0.05)})
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -81,14 +91,14 @@ class GA2MSettings:
 
     def __post_init__(self) -> None:
         if isinstance(self.interactions, bool) or not isinstance(self.interactions, int | str):
-            raise ConfigError(f"GA2MSettings.interactions: expected an int or a string like '3x', "
-                              f"got {self.interactions!r}")
+            raise ConfigError(
+                f"GA2MSettings.interactions: expected an int or a string like '3x', got {self.interactions!r}"
+            )
         if isinstance(self.interactions, int) and self.interactions < 0:
             raise ConfigError("GA2MSettings.interactions: must be >= 0")
         if not 0.0 < self.learning_rate <= 1.0:
             raise ConfigError(f"GA2MSettings.learning_rate: must lie in (0, 1], got {self.learning_rate!r}")
-        for name in ("max_rounds", "early_stopping_rounds", "outer_bags", "min_rows", "search_min_rows",
-                     "cache_size"):
+        for name in ("max_rounds", "early_stopping_rounds", "outer_bags", "min_rows", "search_min_rows", "cache_size"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ConfigError(f"GA2MSettings.{name}: expected an integer >= 1, got {value!r}")
@@ -102,8 +112,10 @@ class GA2MSettings:
             raise ConfigError("GA2MSettings.search_folds: expected an integer >= 2")
         unknown = sorted(set(self.search_grid) - TUNABLE)
         if unknown:
-            raise ConfigError(f"GA2MSettings.search_grid: {unknown[0]!r} is not a tunable EBM argument "
-                              f"(allowed: {', '.join(sorted(TUNABLE))})")
+            raise ConfigError(
+                f"GA2MSettings.search_grid: {unknown[0]!r} is not a tunable EBM argument "
+                f"(allowed: {', '.join(sorted(TUNABLE))})"
+            )
         for key, values in self.search_grid.items():
             if not isinstance(values, tuple | list) or not values:
                 raise ConfigError(f"GA2MSettings.search_grid.{key}: expected a non-empty list of values")
@@ -204,8 +216,10 @@ class GA2MProfile:
         features = tuple(features)
         missing = [f for f in features if f not in table.columns]
         if missing:
-            raise ConfigError(f"GA2MProfile.fit: {missing[0]!r} is not a feedback column of "
-                              f"{table.action!r} (columns: {', '.join(table.columns)})")
+            raise ConfigError(
+                f"GA2MProfile.fit: {missing[0]!r} is not a feedback column of "
+                f"{table.action!r} (columns: {', '.join(table.columns)})"
+            )
         idx = table.column_indices(features)
         codes = np.ascontiguousarray(table.codes[:, idx], dtype=np.int16)
         level = np.ascontiguousarray(table.level, dtype=np.int8)
@@ -312,8 +326,10 @@ class GA2MProfile:
         codes = np.asarray(codes)
         levels = np.asarray(levels)
         if codes.ndim != 2 or codes.shape[1] != len(self.features) or levels.shape != (codes.shape[0],):
-            raise ConfigError(f"GA2MProfile.predict_yes: expected codes (n, {len(self.features)}) and levels "
-                              f"(n,), got {codes.shape} and {levels.shape}")
+            raise ConfigError(
+                f"GA2MProfile.predict_yes: expected codes (n, {len(self.features)}) and levels "
+                f"(n,), got {codes.shape} and {levels.shape}"
+            )
         eps = self.settings.eps
         if fitted.fallback is not None:
             return np.clip(fitted.fallback.predict_yes(codes, levels), eps, 1.0 - eps)

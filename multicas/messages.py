@@ -142,7 +142,9 @@ class FeedbackAnswer:
         if operator is not None and not isinstance(operator, str):
             raise TransportError(f"{cls.KIND}: field 'operator' must be a string or null")
         return cls(
-            status=message_field(data, cls.KIND, "status", str), signal=signal, operator=operator,
+            status=message_field(data, cls.KIND, "status", str),
+            signal=signal,
+            operator=operator,
             reason=str(data.get("reason", "")),
         )
 
@@ -197,8 +199,13 @@ class FeatureUpdate:
         """Encode as JSON bytes."""
         return encode_message(
             self.KIND,
-            {"version": self.version, "active": {k: list(v) for k, v in self.active.items()}, "scope": self.scope,
-             "episode": self.episode, "added": list(self.added)},
+            {
+                "version": self.version,
+                "active": {k: list(v) for k, v in self.active.items()},
+                "scope": self.scope,
+                "episode": self.episode,
+                "added": list(self.added),
+            },
         )
 
     @classmethod

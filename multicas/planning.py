@@ -159,8 +159,19 @@ def _grid_shape(
         last_blocks=kept_block[last],
         last_positions=last_positions,
     )
-    for name in ("kept_rows", "entries", "nonzero", "row_of", "target", "columns", "indptr", "positions",
-                 "last", "last_blocks", "last_positions"):
+    for name in (
+        "kept_rows",
+        "entries",
+        "nonzero",
+        "row_of",
+        "target",
+        "columns",
+        "indptr",
+        "positions",
+        "last",
+        "last_blocks",
+        "last_positions",
+    ):
         getattr(shape, name).flags.writeable = False
     return shape
 

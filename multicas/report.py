@@ -41,8 +41,9 @@ def _f(value: object) -> float:
         return math.nan
 
 
-def robot_summary(metrics: Sequence[Mapping[str, object]], discoveries: Sequence[Mapping[str, object]],
-                  tail: int = 10) -> list[dict[str, object]]:
+def robot_summary(
+    metrics: Sequence[Mapping[str, object]], discoveries: Sequence[Mapping[str, object]], tail: int = 10
+) -> list[dict[str, object]]:
     """Per robot: final level-optimality, signals, features discovered and when, cost error (last ``tail`` eps)."""
     robots = sorted({str(m["robot"]) for m in metrics}, key=lambda r: (len(r), r))
     out = []
@@ -53,19 +54,19 @@ def robot_summary(metrics: Sequence[Mapping[str, object]], discoveries: Sequence
         inc = np.array([_f(m["incurred_cost"]) for m in last])
         with np.errstate(invalid="ignore", divide="ignore"):
             err = float(nanmean(np.abs(inc - exp) / exp)) if len(last) else math.nan
-        found = [
-            f"{d['features']}@{d['episode']}" for d in discoveries if str(d["robot"]) in (robot, "shared")
-        ]
-        out.append({
-            "robot": robot,
-            "lo_first": _f(rows[0]["level_optimality_all"]),
-            "lo_final": _f(rows[-1]["level_optimality_all"]),
-            "lo_visited_final": _f(rows[-1]["level_optimality_visited"]),
-            "signals": int(_f(rows[-1]["signals_cumulative"])),
-            "discovered": ", ".join(found) or "-",
-            "cost_error": float(err),
-            "wait_steps": int(sum(_f(m.get("operator_wait_steps", 0)) for m in rows)),
-        })
+        found = [f"{d['features']}@{d['episode']}" for d in discoveries if str(d["robot"]) in (robot, "shared")]
+        out.append(
+            {
+                "robot": robot,
+                "lo_first": _f(rows[0]["level_optimality_all"]),
+                "lo_final": _f(rows[-1]["level_optimality_all"]),
+                "lo_visited_final": _f(rows[-1]["level_optimality_visited"]),
+                "signals": int(_f(rows[-1]["signals_cumulative"])),
+                "discovered": ", ".join(found) or "-",
+                "cost_error": float(err),
+                "wait_steps": int(sum(_f(m.get("operator_wait_steps", 0)) for m in rows)),
+            }
+        )
     return out
 
 

@@ -207,9 +207,7 @@ class _Evaluator:
         row, col, heading, dyn = pose
         return self.complete.state_at(int(row), int(col), int(heading), str(dyn), globals_)  # type: ignore[arg-type]
 
-    def level_optimality(
-        self, agent: CASAgent, goal: tuple[int, int], visited: set[int]
-    ) -> tuple[float, float, float]:
+    def level_optimality(self, agent: CASAgent, goal: tuple[int, int], visited: set[int]) -> tuple[float, float, float]:
         """All-states, visited-states and obstacle-action level-optimality of the agent's current plan."""
         truth = self.truth.competence(agent.index, goal, self.costs)
         if agent.current_plan is None:
@@ -257,13 +255,22 @@ def run(config: RunConfig, *, progress: bool = True, name: str = "") -> RunResul
     wiring = _Wiring.create(config, campus, pool, run_name, answer_seed, discovery_seq)
     try:
         env = parallel_env(
-            campus=campus, n_robots=config.robots, max_cycles=config.max_cycles, tasks=tasks,
-            authority=wiring.authority, run=run_name, costs=settings.costs,
+            campus=campus,
+            n_robots=config.robots,
+            max_cycles=config.max_cycles,
+            tasks=tasks,
+            authority=wiring.authority,
+            run=run_name,
+            costs=settings.costs,
         )
         names = list(env.possible_agents)
         agents = {
             agent_name: CASAgent(
-                agent_name, i, campus, settings=settings, run=run_name,
+                agent_name,
+                i,
+                campus,
+                settings=settings,
+                run=run_name,
                 rng=np.random.default_rng(agent_seqs[i]),
                 profile_factory=make_profile_factory(
                     config.profile, int(agent_seqs[i].generate_state(1)[0] >> 1), search=True
@@ -301,9 +308,12 @@ def run(config: RunConfig, *, progress: bool = True, name: str = "") -> RunResul
                             agent, tuple(infos[a]["goal"]), visited[a]
                         )
                         begin[a] = {
-                            "lo_all": lo_all, "lo_visited": lo_visited, "lo_action": lo_action,
+                            "lo_all": lo_all,
+                            "lo_visited": lo_visited,
+                            "lo_action": lo_action,
                             "expected": agent.stats.expected_cost,
-                            "features": format_features(agent.active), "start": episode_tasks[names.index(a)][0],
+                            "features": format_features(agent.active),
+                            "start": episode_tasks[names.index(a)][0],
                             "goal": episode_tasks[names.index(a)][1],
                         }
                 while env.agents:
@@ -329,23 +339,25 @@ def run(config: RunConfig, *, progress: bool = True, name: str = "") -> RunResul
             result.discoveries.extend(wiring.discover(episode, agents))
             for a in names:
                 b, t = begin[a], totals[a]
-                result.metrics.append({
-                    "episode": episode,
-                    "robot": a,
-                    "level_optimality_all": b["lo_all"],
-                    "level_optimality_visited": b["lo_visited"],
-                    "expected_cost": b["expected"],
-                    "incurred_cost": t["incurred"] / config.trials,
-                    "signals": t["signals"],
-                    "signals_cumulative": agents[a].signals_total,
-                    "active_features": b["features"],
-                    "operator_wait_steps": t["wait"],
-                    "level_optimality_obstacle_action": b["lo_action"],
-                    "steps": t["steps"],
-                    "reached_goal": t["goal"] / config.trials,
-                    "start": b["start"],
-                    "goal": b["goal"],
-                })
+                result.metrics.append(
+                    {
+                        "episode": episode,
+                        "robot": a,
+                        "level_optimality_all": b["lo_all"],
+                        "level_optimality_visited": b["lo_visited"],
+                        "expected_cost": b["expected"],
+                        "incurred_cost": t["incurred"] / config.trials,
+                        "signals": t["signals"],
+                        "signals_cumulative": agents[a].signals_total,
+                        "active_features": b["features"],
+                        "operator_wait_steps": t["wait"],
+                        "level_optimality_obstacle_action": b["lo_action"],
+                        "steps": t["steps"],
+                        "reached_goal": t["goal"] / config.trials,
+                        "start": b["start"],
+                        "goal": b["goal"],
+                    }
+                )
             mean_lo = float(np.mean([float(begin[a]["lo_all"]) for a in names]))
             bar.update(episode + 1, f"LO {mean_lo:.3f}")
         result.operators = wiring.operator_stats()
@@ -360,8 +372,13 @@ def run(config: RunConfig, *, progress: bool = True, name: str = "") -> RunResul
 class SharedDiscovery:
     """Algorithm 1 over pooled feedback: the logic of the shared discovery service (any transport)."""
 
-    def __init__(self, campus: Campus, profile_factory: Callable[[], FeedbackProfile], rng: np.random.Generator,
-                 scope: str = "shared") -> None:
+    def __init__(
+        self,
+        campus: Campus,
+        profile_factory: Callable[[], FeedbackProfile],
+        rng: np.random.Generator,
+        scope: str = "shared",
+    ) -> None:
         from multicas.discovery import DiscoverySettings
 
         self.campus = campus
@@ -392,15 +409,20 @@ class SharedDiscovery:
         self.version += 1
         self.results.append((episode, result))
         log.info("discovery (%s) episode %d: added %s (gain %.3f)", self.scope, episode, result.features, result.gain)
-        return FeatureUpdate(version=self.version, active=self.active, scope=self.scope, episode=episode,
-                             added=tuple(result.features))
+        return FeatureUpdate(
+            version=self.version, active=self.active, scope=self.scope, episode=episode, added=tuple(result.features)
+        )
 
 
 def _discovery_row(episode: int, robot: str, result: object) -> dict[str, object]:
     r = result  # a multicas.discovery.DiscoveryResult
     return {
-        "episode": episode, "robot": robot, "obstacle": r.kind, "features": "+".join(r.features),  # type: ignore[attr-defined]
-        "score": round(float(r.score), 6), "gain": round(float(r.gain), 6),  # type: ignore[attr-defined]
+        "episode": episode,
+        "robot": robot,
+        "obstacle": r.kind,
+        "features": "+".join(r.features),  # type: ignore[attr-defined]
+        "score": round(float(r.score), 6),
+        "gain": round(float(r.gain), 6),  # type: ignore[attr-defined]
         "accuracy_current": round(float(r.accuracy_current), 6),  # type: ignore[attr-defined]
         "accuracy_new": round(float(r.accuracy_new), 6),  # type: ignore[attr-defined]
     }
@@ -409,8 +431,15 @@ def _discovery_row(episode: int, robot: str, result: object) -> dict[str, object
 class _Wiring:
     """How the pieces talk: in process ("memory") or over real Zenoh sessions on loopback ("zenoh")."""
 
-    def __init__(self, config: RunConfig, campus: Campus, pool: OperatorPool, run_name: str, answer_seed: int,
-                 discovery_seq: np.random.SeedSequence) -> None:
+    def __init__(
+        self,
+        config: RunConfig,
+        campus: Campus,
+        pool: OperatorPool,
+        run_name: str,
+        answer_seed: int,
+        discovery_seq: np.random.SeedSequence,
+    ) -> None:
         self.campus = campus
         self.pool = pool
         #: Every feedback record of the run, in publication order (written to feedback.sqlite).
@@ -430,8 +459,15 @@ class _Wiring:
         self.authority = self._make_authority(answer_seed)
 
     @classmethod
-    def create(cls, config: RunConfig, campus: Campus, pool: OperatorPool, run_name: str, answer_seed: int,
-               discovery_seq: np.random.SeedSequence) -> _Wiring:
+    def create(
+        cls,
+        config: RunConfig,
+        campus: Campus,
+        pool: OperatorPool,
+        run_name: str,
+        answer_seed: int,
+        discovery_seq: np.random.SeedSequence,
+    ) -> _Wiring:
         """Build the wiring for ``config.transport``."""
         if config.transport == "zenoh":
             from multicas.runtime_zenoh import ZenohWiring

@@ -45,8 +45,15 @@ STEP_TIMEOUT_S = 120.0
 class ZenohWiring(_Wiring):
     """Operators, discovery and robots on three peer sessions of one process (loopback only)."""
 
-    def __init__(self, config: RunConfig, campus: Campus, pool: OperatorPool, run_name: str, answer_seed: int,
-                 discovery_seq: np.random.SeedSequence) -> None:
+    def __init__(
+        self,
+        config: RunConfig,
+        campus: Campus,
+        pool: OperatorPool,
+        run_name: str,
+        answer_seed: int,
+        discovery_seq: np.random.SeedSequence,
+    ) -> None:
         from multicas.discovery_service import DiscoveryClient, DiscoveryService
         from multicas.store import FeedbackStore
         from multicas.transport.config import peer_cluster
@@ -79,8 +86,9 @@ class ZenohWiring(_Wiring):
             self._stack.callback(self.store.close)
             super().__init__(config, campus, pool, run_name, answer_seed, discovery_seq)
             on_step = self.shared.on_step if self.shared is not None else None
-            self._service = DiscoveryService(disc_session, self.store, run=run_name, on_step=on_step,
-                                             wait_timeout_s=STEP_TIMEOUT_S)
+            self._service = DiscoveryService(
+                disc_session, self.store, run=run_name, on_step=on_step, wait_timeout_s=STEP_TIMEOUT_S
+            )
             self._stack.callback(self._service.close)
             self._client = DiscoveryClient(robot_session, run_name)
             self._stack.callback(self._client.close)

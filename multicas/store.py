@@ -57,8 +57,16 @@ _SELECT = f"SELECT {', '.join(COLUMNS)} FROM feedback ORDER BY rowid"
 def record_row(record: FeedbackRecord) -> tuple[object, ...]:
     """The store row of ``record`` (:data:`COLUMNS` order, features as compact JSON)."""
     return (
-        record.record_id, record.run, record.robot, record.operator, record.episode, record.step,
-        record.action, record.level, record.signal, json.dumps(dict(record.features), separators=(",", ":")),
+        record.record_id,
+        record.run,
+        record.robot,
+        record.operator,
+        record.episode,
+        record.step,
+        record.action,
+        record.level,
+        record.signal,
+        json.dumps(dict(record.features), separators=(",", ":")),
     )
 
 
@@ -106,8 +114,10 @@ class FeedbackStore:
         # Read before writing anything: a damaged header fails here, with the file unchanged.
         tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
         if tables and not {"feedback", "meta"} <= tables:
-            raise ConfigError(f"{self.path}: a SQLite database but not a multicas feedback store "
-                              f"(tables: {', '.join(sorted(tables))})")
+            raise ConfigError(
+                f"{self.path}: a SQLite database but not a multicas feedback store "
+                f"(tables: {', '.join(sorted(tables))})"
+            )
         if "feedback" in tables:
             columns = tuple(r[1] for r in conn.execute("PRAGMA table_info(feedback)"))
             if columns != COLUMNS:
@@ -175,8 +185,16 @@ class FeedbackStore:
             rows = self._conn.execute(f"{_SELECT} LIMIT -1 OFFSET ?", (int(offset),)).fetchall()
         return [
             FeedbackRecord(
-                record_id=rid, run=run, robot=robot, operator=op, episode=ep, step=step, action=action,
-                level=level, signal=signal, features=json.loads(features),
+                record_id=rid,
+                run=run,
+                robot=robot,
+                operator=op,
+                episode=ep,
+                step=step,
+                action=action,
+                level=level,
+                signal=signal,
+                features=json.loads(features),
             )
             for rid, run, robot, op, ep, step, action, level, signal, features in rows
         ]
@@ -219,8 +237,9 @@ class FeedbackStore:
     def __enter__(self) -> FeedbackStore:
         return self
 
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
         self.close()
 
     def __repr__(self) -> str:
@@ -236,8 +255,9 @@ class _Transaction:
     def __enter__(self) -> None:
         self._conn.execute("BEGIN")
 
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
         if exc_type is None:
             self._conn.execute("COMMIT")
         else:

@@ -49,8 +49,13 @@ def answer_query(operator: SimulatedOperator, query: FeedbackQuery, seed: int) -
     if query.level == 0:
         return FeedbackAnswer(status="ok", signal=None, operator=operator.id)
     signal = operator.answer_for(
-        seed=seed, robot=query.robot_index, episode=query.episode, step=query.step,
-        action=query.action, level=query.level, features=query.features,
+        seed=seed,
+        robot=query.robot_index,
+        episode=query.episode,
+        step=query.step,
+        action=query.action,
+        level=query.level,
+        features=query.features,
     )
     return FeedbackAnswer(status="ok", signal=signal.value, operator=operator.id)
 
@@ -133,8 +138,9 @@ class PoolAuthority:
         ConfigError: unknown policy.
     """
 
-    def __init__(self, pool: OperatorPool, *, seed: int, backend: OperatorBackend | None = None,
-                 policy: str | None = None) -> None:
+    def __init__(
+        self, pool: OperatorPool, *, seed: int, backend: OperatorBackend | None = None, policy: str | None = None
+    ) -> None:
         self.pool = pool
         self.seed = seed
         self.policy = pool.assignment if policy is None else policy
@@ -216,8 +222,9 @@ class PoolAuthority:
             self._stats[waits_for.id].busy_refusals += 1
             prev_episode, count = self._waiting.get(query.robot, (episode, 0))
             self._waiting[query.robot] = (episode, count + 1 if prev_episode == episode else 1)
-            return FeedbackAnswer(status="busy", operator=waits_for.id,
-                                  reason=f"every operator is busy (waiting for {waits_for.id})")
+            return FeedbackAnswer(
+                status="busy", operator=waits_for.id, reason=f"every operator is busy (waiting for {waits_for.id})"
+            )
         if rotate:
             self._next = (self._index[chosen.id] + 1) % len(self.pool.operators)
         stats = self._stats[chosen.id]

@@ -207,7 +207,10 @@ def parse_pool(data: Mapping[str, Any], campus: Campus, source: str) -> Operator
             rules[kind] = tuple(parsed)
         operators.append(
             SimulatedOperator(
-                id=op_id, noise=float(noise), response_steps=steps, rules=MappingProxyType(rules),
+                id=op_id,
+                noise=float(noise),
+                response_steps=steps,
+                rules=MappingProxyType(rules),
                 robots=tuple(robots),
             )
         )
@@ -216,12 +219,12 @@ def parse_pool(data: Mapping[str, Any], campus: Campus, source: str) -> Operator
 
 def load_pool(name_or_path: str | Path, campus: Campus) -> OperatorPool:
     """Load a built-in pool (``paper``, ``default``) or a pool TOML file, validated against ``campus``."""
-    data, source = read_toml(name_or_path, package="operators", folder=("data",), builtins=BUILTIN_POOLS,
-                             what="pool")
+    data, source = read_toml(name_or_path, package="operators", folder=("data",), builtins=BUILTIN_POOLS, what="pool")
     return parse_pool(data, campus, source)
 
 
-def true_feedback(operator: SimulatedOperator, complete_features: Sequence[Mapping[str, str]],
-                  actions: Sequence[str]) -> np.ndarray:
+def true_feedback(
+    operator: SimulatedOperator, complete_features: Sequence[Mapping[str, str]], actions: Sequence[str]
+) -> np.ndarray:
     """The operator's exact P(yes) for each (features, action) pair (the same at levels 1 and 2)."""
     return np.array([operator.p_yes(a, f) for f, a in zip(complete_features, actions, strict=True)])

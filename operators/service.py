@@ -55,8 +55,9 @@ class OperatorService:
         ConfigError: invalid run id, seed or operator id. TransportError: a declaration failed.
     """
 
-    def __init__(self, session: zenoh.Session, pool: OperatorPool, *, run: str, seed: int,
-                 operators: Iterable[str] | None = None) -> None:
+    def __init__(
+        self, session: zenoh.Session, pool: OperatorPool, *, run: str, seed: int, operators: Iterable[str] | None = None
+    ) -> None:
         if not isinstance(seed, int) or seed < 0:
             raise ConfigError(f"OperatorService: seed must be an integer >= 0, got {seed!r}")
         self.run = keys.validate_id(run, "run")
@@ -79,9 +80,7 @@ class OperatorService:
         key = keys.operator_feedback(self.run, operator.id)
         self._by_operator.setdefault(operator.id, [0, 0])
         try:
-            queryable = self._session.declare_queryable(
-                key, functools.partial(self._on_query, operator), complete=True
-            )
+            queryable = self._session.declare_queryable(key, functools.partial(self._on_query, operator), complete=True)
             token = self._session.liveliness().declare_token(keys.operator_alive(self.run, operator.id))
         except zenoh.ZError as err:
             raise TransportError(f"operator {operator.id}: declaring {key} failed: {err}") from err
@@ -115,8 +114,9 @@ class OperatorService:
             if error:
                 query.reply_err(payload)
             else:
-                query.reply(keys.operator_feedback(self.run, operator.id), payload,
-                            encoding=zenoh.Encoding.APPLICATION_JSON)
+                query.reply(
+                    keys.operator_feedback(self.run, operator.id), payload, encoding=zenoh.Encoding.APPLICATION_JSON
+                )
         except zenoh.ZError as err:  # e.g. the client timed out, or the session is closing
             log.warning("operator %s could not reply: %s", operator.id, err)
 
@@ -178,8 +178,14 @@ def main(argv: Sequence[str] | None = None, *, stop: threading.Event | None = No
     parser.add_argument("--campus", default="reference", help="campus the pool's rules refer to")
     parser.add_argument("--run", required=True, help="run id")
     parser.add_argument("--seed", type=int, default=0, help="root seed of the operators' answers")
-    parser.add_argument("--operator", action="append", default=None, dest="operators", metavar="ID",
-                        help="serve only this operator (repeatable; default: the whole pool)")
+    parser.add_argument(
+        "--operator",
+        action="append",
+        default=None,
+        dest="operators",
+        metavar="ID",
+        help="serve only this operator (repeatable; default: the whole pool)",
+    )
     add_zenoh_arguments(parser)
 
     def serve(args: argparse.Namespace, event: threading.Event) -> None:

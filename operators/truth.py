@@ -54,8 +54,9 @@ class TrueFeedback:
         out[self._states, self._actions, 1] = p
         return out
 
-    def competence(self, robot: int, goal: tuple[int, int], costs: CostModel = CostModel(),
-                   raise_gate: float = 0.95) -> Competence:
+    def competence(
+        self, robot: int, goal: tuple[int, int], costs: CostModel = CostModel(), raise_gate: float = 0.95
+    ) -> Competence:
         """chi for ``robot`` and a goal cell (cached per operator mixture and goal)."""
         w = self.weights(robot)
         key = (w.tobytes(), goal)

@@ -62,8 +62,17 @@ def _parse(argv: Sequence[str]) -> Args:
     ns = parser.parse_args(list(argv))
     args = Args(**vars(ns))
     if args.quick:
-        args = Args(trials=2, episodes=40, fixed_episodes=20, campuses="small", profile=args.profile, jobs=args.jobs,
-                    out=args.out, quick=True, plot=args.plot)
+        args = Args(
+            trials=2,
+            episodes=40,
+            fixed_episodes=20,
+            campuses="small",
+            profile=args.profile,
+            jobs=args.jobs,
+            out=args.out,
+            quick=True,
+            plot=args.plot,
+        )
     return args
 
 
@@ -72,8 +81,14 @@ def _one(job: tuple[str, str, str, int, int, str]) -> tuple[list[dict[str, objec
 
     campus, experiment, variant, seed, episodes, profile = job
     config = RunConfig(
-        campus=campus, pool="paper", robots=1, episodes=episodes, seed=seed,
-        discovery="shared" if variant == "modified" else "off", profile=profile, transport="memory",
+        campus=campus,
+        pool="paper",
+        robots=1,
+        episodes=episodes,
+        seed=seed,
+        discovery="shared" if variant == "modified" else "off",
+        profile=profile,
+        transport="memory",
         task=FIXED_TASKS.get(campus, "") if experiment == "fixed" else "",
     )
     result = run(config, progress=False, name=f"{campus}-{experiment}-{variant}-{seed}")
@@ -86,8 +101,14 @@ def run_study(args: Args) -> Path:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     jobs = [
-        (campus, experiment, variant, trial, args.episodes if experiment == "random" else args.fixed_episodes,
-         args.profile)
+        (
+            campus,
+            experiment,
+            variant,
+            trial,
+            args.episodes if experiment == "random" else args.fixed_episodes,
+            args.profile,
+        )
         for campus in args.campuses.split(",")
         for experiment in ("random", "fixed")
         for variant in ("modified", "standard")
@@ -168,13 +189,23 @@ def plot_study(out: Path) -> Path:
                 signals = _series(raw, campus, experiment, variant, "signals_cumulative")
                 if signals.size:
                     mean, _ = _mean_se(signals)
-                    twin.plot(np.arange(len(mean)), mean, "--", color=colours[variant], alpha=0.6,
-                              label=f"{variant}, cumulative signals")
+                    twin.plot(
+                        np.arange(len(mean)),
+                        mean,
+                        "--",
+                        color=colours[variant],
+                        alpha=0.6,
+                        label=f"{variant}, cumulative signals",
+                    )
             added = [int(d["episode"]) + 1 for d in disc if (d["campus"], d["experiment"]) == (campus, experiment)]
             for e in sorted(set(added)):
                 ax.axvline(e, color="grey", lw=0.5, alpha=0.4)
-            ax.set(title=f"{campus}: {experiment} task{'s' if experiment == 'random' else ''}", xlabel="episode",
-                   ylabel="level-optimality (%)", ylim=(0, 102))
+            ax.set(
+                title=f"{campus}: {experiment} task{'s' if experiment == 'random' else ''}",
+                xlabel="episode",
+                ylabel="level-optimality (%)",
+                ylim=(0, 102),
+            )
             twin.set_ylabel("cumulative feedback signals")
             if experiment == "random":
                 ax.legend(loc="lower left", fontsize=7)
@@ -220,8 +251,10 @@ def summary_markdown(raw: list[dict[str, str]], disc: list[dict[str, str]]) -> s
     lines.append("LO obstacle action = the level the robot would use for open / cross at every closed door and")
     lines.append("crosswalk (no credit for routing around an obstacle).")
     lines.append("")
-    lines.append("| campus | experiment | CAS | LO all: start -> end | LO visited: end | LO obstacle action: end | "
-                 "signals | cost diff end | features added (trials) |")
+    lines.append(
+        "| campus | experiment | CAS | LO all: start -> end | LO visited: end | LO obstacle action: end | "
+        "signals | cost diff end | features added (trials) |"
+    )
     lines.append("|---|---|---|---|---|---|---|---|---|")
     for campus in sorted({r["campus"] for r in raw}):
         for experiment in ("random", "fixed"):
@@ -253,7 +286,7 @@ def summary_markdown(raw: list[dict[str, str]], disc: list[dict[str, str]]) -> s
         "",
         "| source | set-up | level-optimality (all obstacle states) | feedback signals |",
         "|---|---|---|---|",
-        "| paper, random tasks | modified CAS | \"nearly 100%\" | fewer than standard |",
+        '| paper, random tasks | modified CAS | "nearly 100%" | fewer than standard |',
         "| paper, fixed task | modified CAS | standard below 40% on visited states, modified 40+ points higher "
         "| 100+ fewer |",
         "| pyCAS Exp 5 (random tasks, 10 trials/episode) | with discovery / without | 79.2 -> 93.9 / 79.2 -> 87.3 "
@@ -308,15 +341,27 @@ def _targets(raw: list[dict[str, str]], disc: list[dict[str, str]]) -> str:
             distractor += any(found.get(k, set()) - v for k, v in CAUSAL.items())
         rows = [
             ("modified LO all at the end >= 95%", f"{100 * end:.1f}%", end >= 0.95),
-            ("exactly the causal features added in >= 90% of trials", f"{exact}/{len(trials)}",
-             exact >= 0.9 * len(trials)),
-            ("(of which: exactly the door features size + mechanism)", f"{doors_exact}/{len(trials)}",
-             doors_exact >= 0.9 * len(trials)),
+            (
+                "exactly the causal features added in >= 90% of trials",
+                f"{exact}/{len(trials)}",
+                exact >= 0.9 * len(trials),
+            ),
+            (
+                "(of which: exactly the door features size + mechanism)",
+                f"{doors_exact}/{len(trials)}",
+                doors_exact >= 0.9 * len(trials),
+            ),
             ("a distractor is never added", f"{distractor}/{len(trials)} trials", distractor == 0),
-            ("standard CAS within a few points of its start", f"{100 * std_start:.1f} -> {100 * std_end:.1f}",
-             abs(std_end - std_start) <= 0.05),
-            ("modified uses <= 60% of standard's signals", f"{sig_mod:.0f} / {sig_std:.0f} = "
-             f"{100 * sig_mod / sig_std if sig_std else math.nan:.0f}%", sig_std > 0 and sig_mod <= 0.6 * sig_std),
+            (
+                "standard CAS within a few points of its start",
+                f"{100 * std_start:.1f} -> {100 * std_end:.1f}",
+                abs(std_end - std_start) <= 0.05,
+            ),
+            (
+                "modified uses <= 60% of standard's signals",
+                f"{sig_mod:.0f} / {sig_std:.0f} = {100 * sig_mod / sig_std if sig_std else math.nan:.0f}%",
+                sig_std > 0 and sig_mod <= 0.6 * sig_std,
+            ),
             ("final mean |incurred - expected| <= 5% (modified)", f"{cost_end:.1f}%", cost_end <= 5.0),
         ]
         lines += [f"| {campus} | {t} | {v} | {'yes' if ok else 'NO'} |" for t, v, ok in rows]

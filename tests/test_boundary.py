@@ -85,8 +85,9 @@ def test_core_file_imports_neither_envs_nor_operators(path: Path) -> None:
     assert bad == [], f"{path.relative_to(REPO)} imports {bad}: only multicas/runtime*.py and multicas/cli.py may"
 
 
-@pytest.mark.parametrize("path", [*core_files(), *(p for p in PACKAGE.glob("runtime*.py"))],
-                         ids=lambda p: str(p.relative_to(REPO)))
+@pytest.mark.parametrize(
+    "path", [*core_files(), *(p for p in PACKAGE.glob("runtime*.py"))], ids=lambda p: str(p.relative_to(REPO))
+)
 def test_only_the_cli_reaches_studies(path: Path) -> None:
     assert not any(top_level(m) == "studies" for m in imported_modules(path))
 
@@ -100,7 +101,11 @@ def test_the_import_check_sees_every_import_form() -> None:
     )
     found = imports_in(source, "multicas.transport.router")
     assert {m for m in found if top_level(m) in FORBIDDEN} == {
-        "operators.pool", "envs", "operators.truth", "envs.campus_delivery", "operators",
+        "operators.pool",
+        "envs",
+        "operators.truth",
+        "envs.campus_delivery",
+        "operators",
     }
     assert "multicas.transport" in found
     assert imports_in("from . import x", "multicas.transport", is_package=True) == {"multicas.transport"}

@@ -13,8 +13,9 @@ COMMANDS = (["run"], ["operators"], ["router"], ["discovery"], ["study", "reprod
 
 
 def _help(command: list[str]) -> str:
-    proc = subprocess.run([sys.executable, "-m", "multicas.cli", *command, "--help"], capture_output=True,
-                          text=True, timeout=60)
+    proc = subprocess.run(
+        [sys.executable, "-m", "multicas.cli", *command, "--help"], capture_output=True, text=True, timeout=60
+    )
     return proc.stdout + proc.stderr
 
 

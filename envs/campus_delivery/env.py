@@ -240,10 +240,12 @@ class CampusDeliveryEnv(ParallelEnv[str, dict[str, np.ndarray], int]):
         self._build_tables()
         self._action_spaces = {a: spaces.Discrete(N_ENV_ACTIONS) for a in self.possible_agents}
         self._observation_spaces = {
-            a: spaces.Dict({
-                "observation": spaces.MultiDiscrete(self._nvec),
-                "action_mask": spaces.Box(0, 1, (N_ENV_ACTIONS,), np.int8),
-            })
+            a: spaces.Dict(
+                {
+                    "observation": spaces.MultiDiscrete(self._nvec),
+                    "action_mask": spaces.Box(0, 1, (N_ENV_ACTIONS,), np.int8),
+                }
+            )
             for a in self.possible_agents
         }
 
@@ -354,8 +356,9 @@ class CampusDeliveryEnv(ParallelEnv[str, dict[str, np.ndarray], int]):
         world = self.world
         world.reset(rng, starts, goals)
         table = self._obs_base.copy()
-        for col, codes, feature in zip(self._global_columns, self._global_codes,
-                                       self.campus.global_features, strict=True):
+        for col, codes, feature in zip(
+            self._global_columns, self._global_codes, self.campus.global_features, strict=True
+        ):
             table[:, col] = codes[world.globals[feature]]
         self._obs_table = table
         for i, vec in enumerate(self._goal_vec):
@@ -434,10 +437,18 @@ class CampusDeliveryEnv(ParallelEnv[str, dict[str, np.ndarray], int]):
             autonomy = autonomy_cost[level]
             human = human_cost[level]
             if level < 3:
-                answer = authority.request(FeedbackQuery(
-                    run=run, robot=name, robot_index=i, episode=episode, step=step_no, action=ACTIONS[a],
-                    level=level, features=dict(features),
-                ))
+                answer = authority.request(
+                    FeedbackQuery(
+                        run=run,
+                        robot=name,
+                        robot_index=i,
+                        episode=episode,
+                        step=step_no,
+                        action=ACTIONS[a],
+                        level=level,
+                        features=dict(features),
+                    )
+                )
                 status = answer.status
                 operator = answer.operator
                 if status == "ok":
@@ -509,8 +520,9 @@ class CampusDeliveryEnv(ParallelEnv[str, dict[str, np.ndarray], int]):
 
     def _bad_signal(self, name: str, level: int, signal: str | None) -> tuple[str, bool]:
         """An authority answered "ok" with a signal that level cannot have: count it as an error."""
-        logger.warning("%s: authority gave signal %r at level %d for %s; treated as an error",
-                       ENV_NAME, signal, level, name)
+        logger.warning(
+            "%s: authority gave signal %r at level %d for %s; treated as an error", ENV_NAME, signal, level, name
+        )
         return "error", False
 
     # -- rendering ---------------------------------------------------------------------------------

@@ -26,8 +26,16 @@ from multicas.types import HEADINGS
 
 #: Robot colours (the "tab10" palette), cycled for more than ten robots.
 PALETTE: tuple[tuple[int, int, int], ...] = (
-    (31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
-    (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207),
+    (31, 119, 180),
+    (255, 127, 14),
+    (44, 160, 44),
+    (214, 39, 40),
+    (148, 103, 189),
+    (140, 86, 75),
+    (227, 119, 194),
+    (127, 127, 127),
+    (188, 189, 34),
+    (23, 190, 207),
 )
 _FREE = (236, 236, 236)
 _WALL = (64, 64, 64)
@@ -39,11 +47,16 @@ _ROBOT_IDS = "0123456789abcdefghijklmnopqrstuvwxyz"
 
 # A 3x5 bitmap font for robot numbers.
 _DIGITS: dict[str, tuple[str, ...]] = {
-    "0": ("111", "101", "101", "101", "111"), "1": ("010", "110", "010", "010", "111"),
-    "2": ("111", "001", "111", "100", "111"), "3": ("111", "001", "111", "001", "111"),
-    "4": ("101", "101", "111", "001", "001"), "5": ("111", "100", "111", "001", "111"),
-    "6": ("111", "100", "111", "101", "111"), "7": ("111", "001", "001", "001", "001"),
-    "8": ("111", "101", "111", "101", "111"), "9": ("111", "101", "111", "001", "111"),
+    "0": ("111", "101", "101", "101", "111"),
+    "1": ("010", "110", "010", "010", "111"),
+    "2": ("111", "001", "111", "100", "111"),
+    "3": ("111", "001", "111", "001", "111"),
+    "4": ("101", "101", "111", "001", "001"),
+    "5": ("111", "100", "111", "001", "111"),
+    "6": ("111", "100", "111", "101", "111"),
+    "7": ("111", "001", "001", "001", "001"),
+    "8": ("111", "101", "111", "101", "111"),
+    "9": ("111", "101", "111", "001", "111"),
 }
 _GLYPHS = {d: np.array([[ch == "1" for ch in row] for row in rows]) for d, rows in _DIGITS.items()}
 
@@ -122,7 +135,7 @@ class Renderer:
                 kind = layout.kind[layout.cell(r, c)]
                 token = layout.campus.grid[r][c]
                 colour = _WALL if kind == WALL else _OFFICE if (kind == PLAIN and token.islower()) else _FREE
-                block = img[r * px:(r + 1) * px, c * px:(c + 1) * px]
+                block = img[r * px : (r + 1) * px, c * px : (c + 1) * px]
                 block[:] = colour
                 if kind != WALL:
                     block[-1, :] = _GRID
@@ -135,7 +148,7 @@ class Renderer:
         px = self.cell_px
         img = self._background.copy()
         for (r, c), state in snapshot.doors.items():
-            block = img[r * px:(r + 1) * px, c * px:(c + 1) * px]
+            block = img[r * px : (r + 1) * px, c * px : (c + 1) * px]
             edge = max(2, px // 6)
             if state == "open":
                 block[:edge, :] = _DOOR
@@ -145,15 +158,15 @@ class Renderer:
             else:
                 block[:] = _DOOR
         for (r, c), value in snapshot.traffic.items():
-            block = img[r * px:(r + 1) * px, c * px:(c + 1) * px]
+            block = img[r * px : (r + 1) * px, c * px : (c + 1) * px]
             index = layout.traffic_values.index(value)
             block[:] = _TRAFFIC_TINT[min(index, len(_TRAFFIC_TINT) - 1)]
             stripe = max(1, px // 8)
             for k in range(0, px, 2 * stripe):
-                block[k:k + stripe, :] = (250, 250, 250)
+                block[k : k + stripe, :] = (250, 250, 250)
         for i, (gr, gc) in enumerate(snapshot.goals):
             colour = robot_colour(i)
-            block = img[gr * px:(gr + 1) * px, gc * px:(gc + 1) * px]
+            block = img[gr * px : (gr + 1) * px, gc * px : (gc + 1) * px]
             block[:2, :] = colour
             block[-2:, :] = colour
             block[:, :2] = colour
@@ -176,7 +189,7 @@ class Renderer:
     def _marker(self, img: np.ndarray, robot: int, y: int, x: int, size: int) -> None:
         if size <= 0:
             return
-        img[y:y + size, x:x + size] = robot_colour(robot)
+        img[y : y + size, x : x + size] = robot_colour(robot)
         text = str(robot)
         scale = max(1, min((size - 2) // 5, (size - 2) // (4 * len(text) - 1)))
         width = (4 * len(text) - 1) * scale
@@ -187,7 +200,7 @@ class Renderer:
         for k, digit in enumerate(text):
             glyph = np.kron(_GLYPHS[digit], np.ones((scale, scale), dtype=bool))
             gx = tx + k * 4 * scale
-            region = img[ty:ty + height, gx:gx + 3 * scale]
+            region = img[ty : ty + height, gx : gx + 3 * scale]
             region[glyph] = (255, 255, 255)
 
 
@@ -227,9 +240,7 @@ def save_episode(
         if fps <= 0:
             raise ConfigError(f"{out}: fps must be > 0, got {fps}")
         images = [Image.fromarray(np.ascontiguousarray(f)) for f in frames]
-        images[0].save(
-            out, save_all=True, append_images=images[1:], duration=max(1, round(1000 / fps)), loop=0
-        )
+        images[0].save(out, save_all=True, append_images=images[1:], duration=max(1, round(1000 / fps)), loop=0)
         return out
     if suffix != ".png":
         raise ConfigError(f"{out}: unknown image format {suffix!r} (use .png or .gif)")
@@ -242,7 +253,7 @@ def save_episode(
     sheet = np.full((rows * h + (rows - 1) * gap, columns * w + (columns - 1) * gap, 3), 255, dtype=np.uint8)
     for k, frame in enumerate(frames):
         r, c = divmod(k, columns)
-        sheet[r * (h + gap):r * (h + gap) + h, c * (w + gap):c * (w + gap) + w] = frame
+        sheet[r * (h + gap) : r * (h + gap) + h, c * (w + gap) : c * (w + gap) + w] = frame
     Image.fromarray(sheet).save(out)
     return out
 

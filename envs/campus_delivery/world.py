@@ -131,7 +131,7 @@ class Layout:
         return (row, col, NO_HEADING, "")
 
     def situation_kind(self, situation: int) -> str | None:
-        """"door", "crosswalk" or None for the situation's cell."""
+        """ "door", "crosswalk" or None for the situation's cell."""
         kind = self.kind[self.situations[situation][0]]
         return "door" if kind == DOOR else "crosswalk" if kind == CROSSWALK else None
 
@@ -343,7 +343,7 @@ class World:
         return self.cell[robot] == self.goal[robot]
 
     def door_state(self, row: int, col: int) -> str:
-        """"open" or "closed" for the door at (row, col)."""
+        """ "open" or "closed" for the door at (row, col)."""
         d = self.layout.door_index[self.layout.cell(row, col)]
         if d < 0:
             raise ConfigError(f"no door at ({row}, {col})")
@@ -425,8 +425,9 @@ class World:
             robots=tuple(self.pose(i) for i in range(self.n_robots)),
             goals=tuple(layout.row_col(g) for g in self.goal),
             doors={layout.row_col(c): DOOR_STATES[self.door_open[d]] for d, c in enumerate(layout.door_cells)},
-            traffic={layout.row_col(c): layout.traffic_values[self.traffic[k]]
-                     for k, c in enumerate(layout.crosswalk_cells)},
+            traffic={
+                layout.row_col(c): layout.traffic_values[self.traffic[k]] for k, c in enumerate(layout.crosswalk_cells)
+            },
             globals=dict(self.globals),
             steps=self.steps,
         )

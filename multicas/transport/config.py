@@ -284,16 +284,24 @@ def peer_pair(*, timeout_s: float = 5.0) -> Iterator[tuple[zenoh.Session, zenoh.
 def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the shared ``--mode/--listen/--connect`` flags (loopback endpoints only)."""
     group = parser.add_argument_group("zenoh (loopback only)")
-    group.add_argument("--mode", choices=MODES, default=None,
-                       help="zenoh mode (default: client with only --connect, else peer)")
-    group.add_argument("--listen", action="append", default=[], metavar="tcp/127.0.0.1:PORT",
-                       help="endpoint to listen on (repeatable)")
-    group.add_argument("--connect", action="append", default=[], metavar="tcp/127.0.0.1:PORT",
-                       help="endpoint to connect to (repeatable)")
+    group.add_argument(
+        "--mode", choices=MODES, default=None, help="zenoh mode (default: client with only --connect, else peer)"
+    )
+    group.add_argument(
+        "--listen", action="append", default=[], metavar="tcp/127.0.0.1:PORT", help="endpoint to listen on (repeatable)"
+    )
+    group.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="tcp/127.0.0.1:PORT",
+        help="endpoint to connect to (repeatable)",
+    )
 
 
-def config_from_args(args: argparse.Namespace, *, default_mode: str | None = None,
-                     require_endpoint: bool = True) -> TransportConfig:
+def config_from_args(
+    args: argparse.Namespace, *, default_mode: str | None = None, require_endpoint: bool = True
+) -> TransportConfig:
     """The TransportConfig for flags added by :func:`add_zenoh_arguments`.
 
     Raises:

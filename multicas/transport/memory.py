@@ -127,8 +127,9 @@ class MemoryRecordPublisher:
 class MemoryDiscoveryService:
     """In-memory counterpart of :class:`multicas.discovery_service.DiscoveryService`."""
 
-    def __init__(self, hub: MemoryHub, store: FeedbackStore, *, run: str, on_step: OnStep | None,
-                 history: int = 64) -> None:
+    def __init__(
+        self, hub: MemoryHub, store: FeedbackStore, *, run: str, on_step: OnStep | None, history: int = 64
+    ) -> None:
         self.run = keys.validate_id(run, "run")
         self.core = DiscoveryCore(store, on_step)
         self.history = int(history)
@@ -219,8 +220,7 @@ class MemoryDiscoveryClient:
 class MemoryFeatureSubscriber:
     """In-memory counterpart of :class:`multicas.discovery_service.FeatureSubscriber`."""
 
-    def __init__(self, hub: MemoryHub, run: str, *,
-                 on_update: Callable[[FeatureUpdate], None] | None = None) -> None:
+    def __init__(self, hub: MemoryHub, run: str, *, on_update: Callable[[FeatureUpdate], None] | None = None) -> None:
         self.run = keys.validate_id(run, "run")
         self.bad = 0
         self._latest: FeatureUpdate | None = None

@@ -112,8 +112,9 @@ class ZenohBackend:
         # One queryable per key: the first reply is the answer (no need to wait for the final message).
         for reply in replies:
             return self._answer_from(reply, operator_id)
-        return FeedbackAnswer(status="timeout", operator=operator_id,
-                              reason=f"no reply from operator {operator_id} (not serving {key})")
+        return FeedbackAnswer(
+            status="timeout", operator=operator_id, reason=f"no reply from operator {operator_id} (not serving {key})"
+        )
 
     def _answer_from(self, reply: zenoh.Reply, operator_id: str) -> FeedbackAnswer:
         sample = reply.ok
@@ -123,14 +124,20 @@ class ZenohBackend:
             except TransportError as err:
                 return FeedbackAnswer(status="error", operator=operator_id, reason=str(err))
             if answer.operator != operator_id:
-                return FeedbackAnswer(status="error", operator=operator_id,
-                                      reason=f"reply names operator {answer.operator!r}, asked {operator_id!r}")
+                return FeedbackAnswer(
+                    status="error",
+                    operator=operator_id,
+                    reason=f"reply names operator {answer.operator!r}, asked {operator_id!r}",
+                )
             return answer
         error = reply.err
         text = _text(error.payload) if error is not None else ""
         if text == ZENOH_TIMEOUT:
-            return FeedbackAnswer(status="timeout", operator=operator_id,
-                                  reason=f"operator {operator_id} did not answer within {self.timeout_s} s")
+            return FeedbackAnswer(
+                status="timeout",
+                operator=operator_id,
+                reason=f"operator {operator_id} did not answer within {self.timeout_s} s",
+            )
         return FeedbackAnswer(status="error", operator=operator_id, reason=text or "error reply without a reason")
 
     def close(self) -> None:

@@ -49,8 +49,12 @@ def service_parser(prog: str, description: str | None) -> OneLineParser:
     return parser
 
 
-def run_service(parser: argparse.ArgumentParser, argv: Sequence[str] | None, stop: threading.Event | None,
-                serve: Callable[[argparse.Namespace, threading.Event], None]) -> int:
+def run_service(
+    parser: argparse.ArgumentParser,
+    argv: Sequence[str] | None,
+    stop: threading.Event | None,
+    serve: Callable[[argparse.Namespace, threading.Event], None],
+) -> int:
     """The shared body of every service ``main``: parse, configure logging, serve until stopped.
 
     ``serve(args, event)`` declares the service, logs its ``ready`` line and returns once ``event`` is set
@@ -120,14 +124,19 @@ class ServiceProcess:
             carries its last stderr lines.
     """
 
-    def __init__(self, args: Sequence[str], *, ready_timeout_s: float = 20.0,
-                 env: Mapping[str, str] | None = None) -> None:
+    def __init__(
+        self, args: Sequence[str], *, ready_timeout_s: float = 20.0, env: Mapping[str, str] | None = None
+    ) -> None:
         self.args = list(args)
         self.lines: list[str] = []
         self._ready = threading.Event()
         self._proc = subprocess.Popen(
-            [sys.executable, *self.args], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE, text=True, env=None if env is None else dict(env),
+            [sys.executable, *self.args],
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=None if env is None else dict(env),
         )
         self._reader = threading.Thread(target=self._read, name="service-stderr", daemon=True)
         self._reader.start()

@@ -26,8 +26,14 @@ def router_main(argv: Sequence[str] | None = None, *, stop: threading.Event | No
         0 on a clean stop, 2 for bad input (one-line error on stderr), 1 if Zenoh cannot open.
     """
     parser = service_parser("multicas router", router_main.__doc__)
-    parser.add_argument("--listen", action="append", default=[], metavar="tcp/127.0.0.1:PORT", required=True,
-                        help="endpoint to listen on (repeatable; loopback only)")
+    parser.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="tcp/127.0.0.1:PORT",
+        required=True,
+        help="endpoint to listen on (repeatable; loopback only)",
+    )
 
     def serve(args: argparse.Namespace, event: threading.Event) -> None:
         config = TransportConfig(mode="router", listen=tuple(args.listen))

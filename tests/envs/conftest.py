@@ -64,7 +64,7 @@ visibility = "high"
 '''
 
 #: Feature tables shared by the corridor campuses below.
-_CORRIDOR_FEATURES = '''
+_CORRIDOR_FEATURES = """
 [features.door]
 region = ["b1"]
 size = ["small", "large"]
@@ -77,7 +77,7 @@ time_of_day = ["morning", "afternoon"]
 [active]
 door = ["region", "state"]
 crosswalk = ["region", "traffic"]
-'''
+"""
 
 
 def make_campus(text: str, source: str = "test.toml") -> Campus:
@@ -91,11 +91,11 @@ def corridor(grid: str, obstacles: str, dynamics: str = "", name: str = "corrido
 
 
 #: Traffic that cycles empty -> light -> busy -> empty every step, starting empty.
-CYCLING_TRAFFIC = '''
+CYCLING_TRAFFIC = """
 [dynamics]
 traffic_matrix = [[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]]
 traffic_entry = [1.0, 0.0, 0.0]
-'''
+"""
 
 
 @pytest.fixture(scope="session")

@@ -21,8 +21,20 @@ from multicas.types import ACTION_INDEX, ACTIONS
 
 NORTH, EAST, SOUTH, WEST = 0, 1, 2, 3
 OPEN, CROSS, WAIT = ACTION_INDEX["open"], ACTION_INDEX["cross"], ACTION_INDEX["wait"]
-INFO_KEYS = {"signal", "operator", "status", "action", "level", "cost", "features", "pose", "globals", "waited",
-             "step", "at_goal"}
+INFO_KEYS = {
+    "signal",
+    "operator",
+    "status",
+    "action",
+    "level",
+    "cost",
+    "features",
+    "pose",
+    "globals",
+    "waited",
+    "step",
+    "at_goal",
+}
 
 
 class ScriptedAuthority:
@@ -63,8 +75,14 @@ def test_encode_decode_round_trip() -> None:
     assert pairs == list(itertools.product(range(7), range(4)))
     assert encode_action("cross", 2) == 5 * 4 + 2
     assert decode_action(np.int64(27)) == (6, 3)
-    for bad in (lambda: encode_action("fly", 0), lambda: encode_action(7, 0), lambda: encode_action(0, 4),
-                lambda: decode_action(28), lambda: decode_action(-1), lambda: decode_action(1.5)):
+    for bad in (
+        lambda: encode_action("fly", 0),
+        lambda: encode_action(7, 0),
+        lambda: encode_action(0, 4),
+        lambda: decode_action(28),
+        lambda: decode_action(-1),
+        lambda: decode_action(1.5),
+    ):
         with pytest.raises(ConfigError):
             bad()
 
@@ -155,8 +173,11 @@ def test_single_robot_moves_like_the_domain_model() -> None:
             obs, infos = env.reset()
             pose, globals_ = infos["robot_0"]["pose"], infos["robot_0"]["globals"]
         # Mostly legal actions, sometimes any action, all at level 3.
-        a = int(rng.integers(7)) if rng.random() < 0.2 else \
-            decode_action(int(rng.choice(np.flatnonzero(obs["robot_0"]["action_mask"]))))[0]
+        a = (
+            int(rng.integers(7))
+            if rng.random() < 0.2
+            else decode_action(int(rng.choice(np.flatnonzero(obs["robot_0"]["action_mask"]))))[0]
+        )
         state = domain.state_at(*pose, globals_)
         row = domain.transitions[state * 7 + a]
         support = {domain.states[int(j)][1:4] for j in row.indices[row.data > 0]}
@@ -327,8 +348,9 @@ CASES = [
 
 
 @pytest.mark.parametrize(("level", "status", "signal", "happens", "human", "info_signal"), CASES)
-def test_level_semantics(door_line: Campus, level: int, status: str, signal: str | None, happens: bool,
-                         human: float, info_signal: str | None) -> None:
+def test_level_semantics(
+    door_line: Campus, level: int, status: str, signal: str | None, happens: bool, human: float, info_signal: str | None
+) -> None:
     authority = answering(status, signal)
     env = _at_door(door_line, authority)
     assert len(authority.queries) == 0  # the walk was at level 3
@@ -394,8 +416,15 @@ def test_query_carries_the_complete_situation(door_line: Campus) -> None:
     _, _, _, _, infos = env.step({"robot_0": act("open", 0)})
     first, second = authority.queries
     tod = infos["robot_0"]["globals"]["time_of_day"]
-    assert (first.run, first.robot, first.robot_index, first.episode, first.step, first.action, first.level) == \
-        ("run_7", "robot_0", 0, 12, 0, "east", 0)
+    assert (first.run, first.robot, first.robot_index, first.episode, first.step, first.action, first.level) == (
+        "run_7",
+        "robot_0",
+        0,
+        12,
+        0,
+        "east",
+        0,
+    )
     assert first.features == {"time_of_day": tod}  # plain cell: only the globals
     assert (second.step, second.action) == (2, "open")
     assert second.features == {"region": "b1", "size": "small", "state": "closed", "time_of_day": tod}
@@ -404,8 +433,9 @@ def test_query_carries_the_complete_situation(door_line: Campus) -> None:
 
 
 def test_authority_called_exactly_when_a_human_is_needed(tiny8_campus: Campus) -> None:
-    authority = ScriptedAuthority(lambda q: FeedbackAnswer(
-        status="ok", signal={0: None, 1: "approve", 2: "none"}[q.level], operator="op"))
+    authority = ScriptedAuthority(
+        lambda q: FeedbackAnswer(status="ok", signal={0: None, 1: "approve", 2: "none"}[q.level], operator="op")
+    )
     env = parallel_env(campus=tiny8_campus, n_robots=4, authority=authority, max_cycles=60)
     rng = np.random.default_rng(0)
     expected = []
@@ -515,10 +545,15 @@ def _rollout(env: CampusDeliveryEnv, seed: int, steps: int) -> list:
 
 def test_determinism_over_500_steps(tiny8_campus: Campus) -> None:
     """Two envs with one seed agree exactly for 500 steps (PettingZoo 1.27's parallel_seed_test checks one)."""
+
     def make() -> CampusDeliveryEnv:
-        authority = ScriptedAuthority(lambda q: FeedbackAnswer(
-            status="ok", signal={0: None, 1: "disapprove" if q.step % 3 else "approve", 2: "none"}[q.level],
-            operator="op"))
+        authority = ScriptedAuthority(
+            lambda q: FeedbackAnswer(
+                status="ok",
+                signal={0: None, 1: "disapprove" if q.step % 3 else "approve", 2: "none"}[q.level],
+                operator="op",
+            )
+        )
         return parallel_env(campus=tiny8_campus, n_robots=3, max_cycles=120, authority=authority)
 
     first, second = _rollout(make(), 7, 500), _rollout(make(), 7, 500)
@@ -548,21 +583,24 @@ def test_reset_without_seed_continues_the_stream(tiny8_campus: Campus) -> None:
 # -- errors ---------------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize(("kwargs", "message"), [
-    ({"campus": "atlantis"}, "no such campus"),
-    ({"campus": "reference", "n_robots": 0}, "n_robots must be >= 1"),
-    ({"campus": "reference", "n_robots": 22}, "only 21 offices"),
-    ({"campus": "reference", "n_robots": 1, "tasks": [("a", "zz")]}, "unknown office 'zz'"),
-    ({"campus": "reference", "n_robots": 2, "tasks": [("a", "b")]}, "1 tasks given for 2 robots"),
-    ({"campus": "reference", "n_robots": 1, "tasks": [("a", "a")]}, "start and goal"),
-    ({"campus": "reference", "n_robots": 1, "tasks": "ab"}, "list of"),
-    ({"campus": "reference", "max_cycles": 0}, "max_cycles"),
-    ({"campus": "reference", "door_hold_steps": -1}, "door_hold_steps"),
-    ({"campus": "reference", "render_mode": "vr"}, "render_mode"),
-    ({"campus": "reference", "authority": object()}, "authority"),
-    ({"campus": 42}, "campus must be"),
-    ({"campus": "reference", "n_robots": 2.5}, "integer"),
-])
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"campus": "atlantis"}, "no such campus"),
+        ({"campus": "reference", "n_robots": 0}, "n_robots must be >= 1"),
+        ({"campus": "reference", "n_robots": 22}, "only 21 offices"),
+        ({"campus": "reference", "n_robots": 1, "tasks": [("a", "zz")]}, "unknown office 'zz'"),
+        ({"campus": "reference", "n_robots": 2, "tasks": [("a", "b")]}, "1 tasks given for 2 robots"),
+        ({"campus": "reference", "n_robots": 1, "tasks": [("a", "a")]}, "start and goal"),
+        ({"campus": "reference", "n_robots": 1, "tasks": "ab"}, "list of"),
+        ({"campus": "reference", "max_cycles": 0}, "max_cycles"),
+        ({"campus": "reference", "door_hold_steps": -1}, "door_hold_steps"),
+        ({"campus": "reference", "render_mode": "vr"}, "render_mode"),
+        ({"campus": "reference", "authority": object()}, "authority"),
+        ({"campus": 42}, "campus must be"),
+        ({"campus": "reference", "n_robots": 2.5}, "integer"),
+    ],
+)
 def test_bad_arguments(kwargs: dict, message: str) -> None:
     with pytest.raises(ConfigError, match=message):
         parallel_env(**kwargs)

@@ -31,25 +31,29 @@ def test_ansi_shows_robots_doors_and_traffic(door_line: Campus, make_corridor) -
     env.step({"robot_0": encode_action("east", 3), "robot_1": encode_action("wait", 3)})
     assert env.render().splitlines()[0] == "R1. D/R0b"
 
-    cross = make_corridor("a . C . b", '[[obstacle]]\nat = [0, 2]\nregion = "r1"',
-                          "[dynamics]\ntraffic_entry = [0.0, 0.0, 1.0]\n"
-                          "traffic_matrix = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]")
+    cross = make_corridor(
+        "a . C . b",
+        '[[obstacle]]\nat = [0, 2]\nregion = "r1"',
+        "[dynamics]\ntraffic_entry = [0.0, 0.0, 1.0]\n"
+        "traffic_matrix = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]",
+    )
     env = parallel_env(campus=cross, n_robots=1, tasks=[("a", "b")], render_mode="ansi")
     env.reset(seed=0)
     assert env.render().splitlines()[0] == "R0. Cb. b"
 
 
 def test_rgb_frame(tiny8_campus: Campus) -> None:
-    env = parallel_env(campus=tiny8_campus, n_robots=3, tasks=[("a", "h"), ("c", "f"), ("g", "d")],
-                       render_mode="rgb_array", cell_px=10)
+    env = parallel_env(
+        campus=tiny8_campus, n_robots=3, tasks=[("a", "h"), ("c", "f"), ("g", "d")], render_mode="rgb_array", cell_px=10
+    )
     env.reset(seed=0)
     img = env.render()
     assert img.shape == (6 * 10, 7 * 10, 3)
     assert img.dtype == np.uint8
     for robot, (r, c) in enumerate([(0, 0), (0, 6), (4, 6)]):
-        centre_block = img[r * 10 + 2:r * 10 + 8, c * 10 + 2:c * 10 + 8].reshape(-1, 3)
+        centre_block = img[r * 10 + 2 : r * 10 + 8, c * 10 + 2 : c * 10 + 8].reshape(-1, 3)
         assert (centre_block == robot_colour(robot)).all(axis=1).any()
-    goal_edge = img[5 * 10, 6 * 10:(6 + 1) * 10]  # robot_0's goal h at (5, 6): outlined in its colour
+    goal_edge = img[5 * 10, 6 * 10 : (6 + 1) * 10]  # robot_0's goal h at (5, 6): outlined in its colour
     assert (goal_edge == robot_colour(0)).all(axis=1).any()
     env.step({a: encode_action("south", 3) for a in env.agents})
     assert not np.array_equal(img, env.render())
@@ -112,7 +116,7 @@ def test_save_episode_errors(tiny8_campus: Campus, tmp_path: Path) -> None:
         save_episode([frames[0].astype(np.float32)], tmp_path / "x.png")
 
 
-README_EXAMPLE = '''
+README_EXAMPLE = """
 import numpy as np
 from envs import campus_delivery_v0, save_episode
 
@@ -127,11 +131,12 @@ while env.agents:  # random legal (action, level) pairs from each robot's action
 save_episode(frames[::6], "episode.png")  # a PNG strip of every 6th frame
 save_episode(frames, "episode.gif")       # an animated GIF
 print(infos["robot_0"]["action"], infos["robot_0"]["level"], infos["robot_0"]["cost"])
-'''
+"""
 
 
-def test_readme_example_runs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                             capsys: pytest.CaptureFixture[str]) -> None:
+def test_readme_example_runs(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
     monkeypatch.chdir(tmp_path)
     exec(compile(README_EXAMPLE, "README example", "exec"), {})
     assert (tmp_path / "episode.png").stat().st_size > 0

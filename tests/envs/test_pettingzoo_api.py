@@ -81,8 +81,7 @@ def test_max_cycles(campus: str | Path, n_robots: int) -> None:
     tasks = far_tasks(load_campus(campus), n_robots)
     module = types.SimpleNamespace(
         env=functools.partial(campus_delivery_v0.env, campus=campus, n_robots=n_robots, tasks=tasks),
-        parallel_env=functools.partial(campus_delivery_v0.parallel_env, campus=campus, n_robots=n_robots,
-                                       tasks=tasks),
+        parallel_env=functools.partial(campus_delivery_v0.parallel_env, campus=campus, n_robots=n_robots, tasks=tasks),
     )
     pzt.max_cycles_test(module)
     par = module.parallel_env(max_cycles=4)

@@ -54,8 +54,16 @@ def test_a_disapproval_bans_the_asking_levels_for_the_episode_and_replans():
     agent.act(pose)
     s = agent.state_of(pose, agent.globals)
     agent._last = (s, 4, 1)  # open at level 1
-    info = {"status": "ok", "signal": "disapprove", "operator": "op", "action": "open", "level": 1, "step": 3,
-            "features": {"region": "b1", "state": "closed"}, "pose": pose}
+    info = {
+        "status": "ok",
+        "signal": "disapprove",
+        "operator": "op",
+        "action": "open",
+        "level": 1,
+        "step": 3,
+        "features": {"region": "b1", "state": "closed"},
+        "pose": pose,
+    }
     record = agent.observe(info, -3.0)
     assert record is not None
     assert record.signal == "disapprove"
@@ -71,8 +79,16 @@ def test_a_signal_on_a_move_is_counted_but_not_learned_from():
     agent.act(pose)
     s = agent.state_of(pose, agent.globals)
     agent._last = (s, 0, 1)  # north at level 1
-    info = {"status": "ok", "signal": "approve", "operator": "op", "action": "north", "level": 1, "step": 1,
-            "features": {}, "pose": pose}
+    info = {
+        "status": "ok",
+        "signal": "approve",
+        "operator": "op",
+        "action": "north",
+        "level": 1,
+        "step": 1,
+        "features": {},
+        "pose": pose,
+    }
     assert agent.observe(info, -3.0) is None
     assert agent.stats.signals == 1
     assert len(agent.log) == 0

@@ -328,10 +328,16 @@ def reference_build(domain: DomainModel, feedback: np.ndarray, costs: CostModel 
     sa = np.arange(n * N_ACTIONS)
     rows = np.concatenate([h.row * 4, t.row * 4 + 1, sa * 4 + 1, t.row * 4 + 2, h.row * 4 + 2, t.row * 4 + 3])
     cols = np.concatenate([h.col, t.col, sa // N_ACTIONS, t.col, h.col, t.col])
-    data = np.concatenate([
-        h.data, approve[t.row] * t.data, 1.0 - approve,
-        no_override[t.row] * t.data, (1.0 - no_override[h.row]) * h.data, t.data,
-    ])
+    data = np.concatenate(
+        [
+            h.data,
+            approve[t.row] * t.data,
+            1.0 - approve,
+            no_override[t.row] * t.data,
+            (1.0 - no_override[h.row]) * h.data,
+            t.data,
+        ]
+    )
     keep = data > 0
     matrix = sp.csr_matrix((data[keep], (rows[keep], cols[keep])), shape=(n * N_CAS_ACTIONS, n))
     level_cost = np.asarray(costs.human_cost) + np.asarray(costs.autonomy_cost)

@@ -101,15 +101,25 @@ def records_over_states(
         features = domain.features(int(s))
         level = int(rng.integers(1, 3))
         signal = operator.answer(action, level, features, rng)
-        out.append(FeedbackRecord(
-            record_id=FeedbackRecord.new_id("test", "r0", 0, step), robot="r0", operator=operator.id,
-            episode=0, step=step, action=action, level=level, signal=signal.value, features=features,
-        ))
+        out.append(
+            FeedbackRecord(
+                record_id=FeedbackRecord.new_id("test", "r0", 0, step),
+                robot="r0",
+                operator=operator.id,
+                episode=0,
+                step=step,
+                action=action,
+                level=level,
+                signal=signal.value,
+                features=features,
+            )
+        )
     return out
 
 
-def rule_operator(tmp_path: Path, campus: Campus, approve_door: str = "", approve_crosswalk: str = "",
-                  noise: float = 0.05) -> SimulatedOperator:
+def rule_operator(
+    tmp_path: Path, campus: Campus, approve_door: str = "", approve_crosswalk: str = "", noise: float = 0.05
+) -> SimulatedOperator:
     """An operator from a pool TOML written in the test (rules as TOML inline-array text)."""
     text = f'[[operator]]\nid = "op_test"\nnoise = {noise}\n[operator.approve]\n'
     if approve_door:
@@ -129,14 +139,25 @@ def counts_factory() -> CountsProfile:
     return CountsProfile()
 
 
-def table_of(columns: Sequence[str], cardinality: Sequence[int], rows: Sequence[tuple[int, ...]],
-             level: Sequence[int], yes: Sequence[bool], action: str = "open") -> FeedbackTable:
+def table_of(
+    columns: Sequence[str],
+    cardinality: Sequence[int],
+    rows: Sequence[tuple[int, ...]],
+    level: Sequence[int],
+    yes: Sequence[bool],
+    action: str = "open",
+) -> FeedbackTable:
     n = len(rows)
     return FeedbackTable(
-        action=action, columns=tuple(columns), cardinality=tuple(cardinality),
-        codes=np.array(rows, dtype=np.int16).reshape(n, len(columns)), level=np.array(level, dtype=np.int8),
-        yes=np.array(yes, dtype=bool), robot=np.array(["r"] * n, dtype=object),
-        operator=np.array(["o"] * n, dtype=object), episode=np.zeros(n, dtype=np.int64),
+        action=action,
+        columns=tuple(columns),
+        cardinality=tuple(cardinality),
+        codes=np.array(rows, dtype=np.int16).reshape(n, len(columns)),
+        level=np.array(level, dtype=np.int8),
+        yes=np.array(yes, dtype=bool),
+        robot=np.array(["r"] * n, dtype=object),
+        operator=np.array(["o"] * n, dtype=object),
+        episode=np.zeros(n, dtype=np.int64),
     )
 
 
@@ -210,21 +231,25 @@ def test_ranking_prefers_singles_on_ties() -> None:
 
 
 def test_context_counts_and_indiscriminate_states_thresholds(tmp_path: Path) -> None:
-    campus = write_campus(tmp_path, campus_toml(
-        door_features={"region": ["b1", "b2"], "size": ["s", "l"], "state": ["closed", "open"]},
-        doors=[{"region": "b1", "size": "s"}, {"region": "b2", "size": "l"}],
-    ))
+    campus = write_campus(
+        tmp_path,
+        campus_toml(
+            door_features={"region": ["b1", "b2"], "size": ["s", "l"], "state": ["closed", "open"]},
+            doors=[{"region": "b1", "size": "s"}, {"region": "b2", "size": "l"}],
+        ),
+    )
     domain = build_domain(campus)
     cols = campus.kind_features("door")
     # region b1 (code 0) closed: 40 rows, region b2 (code 1) closed: 20 rows.
     rows = [(0, 0, 0)] * 40 + [(1, 1, 0)] * 20
     table = table_of(cols, (2, 2, 2), rows, [1] * 60, [True] * 60)
-    np.testing.assert_array_equal(context_counts(table, ("region", "state"), np.array([[0, 0], [1, 0], [0, 1]])),
-                                  [40, 20, 0])
+    np.testing.assert_array_equal(
+        context_counts(table, ("region", "state"), np.array([[0, 0], [1, 0], [0, 1]])), [40, 20, 0]
+    )
     a = ACTION_INDEX["open"]
     feedback = np.ones((domain.n_states, N_ACTIONS, 2))
     doors = np.flatnonzero(domain.obstacle_action == a)
-    feedback[doors, a, 0] = 0.9   # exactly 1 - delta at level 1: indiscriminate
+    feedback[doors, a, 0] = 0.9  # exactly 1 - delta at level 1: indiscriminate
     feedback[doors, a, 1] = 0.95
     found = indiscriminate_states(domain, feedback, {"open": table}, DiscoverySettings(m=30))
     b1 = {int(s) for s in doors if domain.features(int(s))["region"] == "b1"}
@@ -263,10 +288,18 @@ def test_causal_feature_beats_a_highly_correlated_distractor(tmp_path: Path) -> 
     # alpha decides; beta agrees with alpha on 8 of the 10 doors.
     alpha = ["on"] * 5 + ["off"] * 5
     beta = ["on"] * 4 + ["off"] + ["on"] + ["off"] * 4
-    campus = write_campus(tmp_path, campus_toml(
-        door_features={"region": ["b1"], "beta": ["on", "off"], "alpha": ["on", "off"], "state": ["closed", "open"]},
-        doors=[{"region": "b1", "alpha": a, "beta": b} for a, b in zip(alpha, beta, strict=True)],
-    ))
+    campus = write_campus(
+        tmp_path,
+        campus_toml(
+            door_features={
+                "region": ["b1"],
+                "beta": ["on", "off"],
+                "alpha": ["on", "off"],
+                "state": ["closed", "open"],
+            },
+            doors=[{"region": "b1", "alpha": a, "beta": b} for a, b in zip(alpha, beta, strict=True)],
+        ),
+    )
     operator = rule_operator(tmp_path, campus, approve_door='[{ alpha = ["on"] }]')
     log = FeedbackLog(campus)
     log.extend(records_over_states(campus, operator, 800, np.random.default_rng(2)))
@@ -289,20 +322,32 @@ def region_trap_campus(tmp_path: Path) -> tuple[Campus, SimulatedOperator, dict[
     beta creates a 50/50 context, while alpha (independent of gamma in B) keeps both halves > 90% yes.
     beta is declared before alpha, so the tie in A goes to beta.
     """
-    doors = [
-        {"region": "A", "beta": v, "alpha": v, "gamma": "on"} for v in ("on", "on", "off", "off")
-    ] + [
-        {"region": "B", "beta": "off" if i < 2 else "on", "alpha": "off" if i < 12 else "on",
-         "gamma": "off" if i == 0 else "on"}
+    doors = [{"region": "A", "beta": v, "alpha": v, "gamma": "on"} for v in ("on", "on", "off", "off")] + [
+        {
+            "region": "B",
+            "beta": "off" if i < 2 else "on",
+            "alpha": "off" if i < 12 else "on",
+            "gamma": "off" if i == 0 else "on",
+        }
         for i in range(20)
     ]
-    campus = write_campus(tmp_path, campus_toml(
-        door_features={"region": ["A", "B"], "beta": ["on", "off"], "alpha": ["on", "off"],
-                       "gamma": ["on", "off"], "state": ["closed", "open"]},
-        doors=doors,
-    ))
+    campus = write_campus(
+        tmp_path,
+        campus_toml(
+            door_features={
+                "region": ["A", "B"],
+                "beta": ["on", "off"],
+                "alpha": ["on", "off"],
+                "gamma": ["on", "off"],
+                "state": ["closed", "open"],
+            },
+            doors=doors,
+        ),
+    )
     operator = rule_operator(
-        tmp_path, campus, approve_door='[{ region = ["A"], alpha = ["on"] }, { region = ["B"], gamma = ["on"] }]',
+        tmp_path,
+        campus,
+        approve_door='[{ region = ["A"], alpha = ["on"] }, { region = ["B"], gamma = ["on"] }]',
         noise=0.0,
     )
     # Cells: A doors at columns 1, 3, 5, 7; B0 at column 9, B1 at 11. A holds half the rows, B0 and B1 3% of B.
@@ -364,14 +409,19 @@ def test_newly_indiscriminate_flags_exactly_the_broken_states(tmp_path: Path) ->
 
 def test_newly_indiscriminate_refines_by_every_value_of_a_global_feature(tmp_path: Path) -> None:
     weather = ["clear", "sunny", "mild", "cloudy", "windy", "dry", "grey", "warm", "cool", "storm"]
-    campus = write_campus(tmp_path, campus_toml(
-        door_features={"region": ["b1"], "paint": ["red", "blue"], "state": ["closed", "open"]},
-        doors=[{"region": "b1", "paint": p} for p in ("red", "blue", "red", "blue")],
-        global_features={"weather": weather},
-    ))
+    campus = write_campus(
+        tmp_path,
+        campus_toml(
+            door_features={"region": ["b1"], "paint": ["red", "blue"], "state": ["closed", "open"]},
+            doors=[{"region": "b1", "paint": p} for p in ("red", "blue", "red", "blue")],
+            global_features={"weather": weather},
+        ),
+    )
     # Approve unless it storms at a blue door: 95% yes overall, 50% yes in storms.
     operator = rule_operator(
-        tmp_path, campus, approve_door=f'[{{ weather = {_toml_list(weather[:-1])} }}, {{ paint = ["red"] }}]',
+        tmp_path,
+        campus,
+        approve_door=f'[{{ weather = {_toml_list(weather[:-1])} }}, {{ paint = ["red"] }}]',
         noise=0.0,
     )
     log = FeedbackLog(campus)
@@ -390,11 +440,18 @@ def test_newly_indiscriminate_refines_by_every_value_of_a_global_feature(tmp_pat
 def test_discovers_a_door_feature_the_default_campuses_do_not_have(tmp_path: Path) -> None:
     sensors = ["ok", "faulty", "ok", "faulty", "ok", "faulty"]
     paint = ["red", "blue", "red", "blue", "blue", "red"]
-    campus = write_campus(tmp_path, campus_toml(
-        door_features={"region": ["b1"], "paint": ["red", "blue"], "sensor": ["ok", "faulty"],
-                       "state": ["closed", "open"]},
-        doors=[{"region": "b1", "sensor": s, "paint": p} for s, p in zip(sensors, paint, strict=True)],
-    ))
+    campus = write_campus(
+        tmp_path,
+        campus_toml(
+            door_features={
+                "region": ["b1"],
+                "paint": ["red", "blue"],
+                "sensor": ["ok", "faulty"],
+                "state": ["closed", "open"],
+            },
+            doors=[{"region": "b1", "sensor": s, "paint": p} for s, p in zip(sensors, paint, strict=True)],
+        ),
+    )
     operator = rule_operator(tmp_path, campus, approve_door='[{ sensor = ["ok"] }]')
     log = FeedbackLog(campus)
     log.extend(records_over_states(campus, operator, 1200, np.random.default_rng(8)))
@@ -413,13 +470,16 @@ def test_discovers_a_door_feature_the_default_campuses_do_not_have(tmp_path: Pat
 
 
 def test_discovers_a_global_feature(tmp_path: Path) -> None:
-    campus = write_campus(tmp_path, campus_toml(
-        door_features={"region": ["b1"], "state": ["closed", "open"]},
-        doors=[{"region": "b1"}, {"region": "b1"}],
-        crosswalk_features={"region": ["r1"], "marking": ["new", "old"], "traffic": ["empty", "light", "busy"]},
-        crosswalks=[{"region": "r1", "marking": m} for m in ("new", "old", "new")],
-        global_features={"weather": ["clear", "fog"]},
-    ))
+    campus = write_campus(
+        tmp_path,
+        campus_toml(
+            door_features={"region": ["b1"], "state": ["closed", "open"]},
+            doors=[{"region": "b1"}, {"region": "b1"}],
+            crosswalk_features={"region": ["r1"], "marking": ["new", "old"], "traffic": ["empty", "light", "busy"]},
+            crosswalks=[{"region": "r1", "marking": m} for m in ("new", "old", "new")],
+            global_features={"weather": ["clear", "fog"]},
+        ),
+    )
     operator = rule_operator(
         tmp_path, campus, approve_crosswalk='[{ weather = ["clear"], traffic = ["empty", "light"] }]'
     )
@@ -459,10 +519,18 @@ def test_a_pair_gives_way_to_its_causal_feature_when_that_alone_is_as_good(tmp_p
     """Parsimony: "alpha+beta" is not added when "alpha" alone is within alpha of it."""
     alpha = ["on"] * 5 + ["off"] * 5
     beta = ["on"] * 4 + ["off"] + ["on"] + ["off"] * 4
-    campus = write_campus(tmp_path, campus_toml(
-        door_features={"region": ["b1"], "beta": ["on", "off"], "alpha": ["on", "off"], "state": ["closed", "open"]},
-        doors=[{"region": "b1", "alpha": a, "beta": b} for a, b in zip(alpha, beta, strict=True)],
-    ))
+    campus = write_campus(
+        tmp_path,
+        campus_toml(
+            door_features={
+                "region": ["b1"],
+                "beta": ["on", "off"],
+                "alpha": ["on", "off"],
+                "state": ["closed", "open"],
+            },
+            doors=[{"region": "b1", "alpha": a, "beta": b} for a, b in zip(alpha, beta, strict=True)],
+        ),
+    )
     operator = rule_operator(tmp_path, campus, approve_door='[{ alpha = ["on"] }]')
     log = FeedbackLog(campus)
     log.extend(records_over_states(campus, operator, 800, np.random.default_rng(2)))
@@ -478,15 +546,24 @@ def test_a_pair_gives_way_to_its_causal_feature_when_that_alone_is_as_good(tmp_p
 def test_a_pair_the_human_really_needs_is_kept(tmp_path: Path) -> None:
     """Approval needs alpha AND gamma: neither alone comes within alpha of the pair, so the pair is added."""
     values = [("on", "on"), ("on", "off"), ("off", "on"), ("off", "off")] * 3
-    campus = write_campus(tmp_path, campus_toml(
-        door_features={"region": ["b1"], "alpha": ["on", "off"], "gamma": ["on", "off"], "state": ["closed", "open"]},
-        doors=[{"region": "b1", "alpha": a, "gamma": g} for a, g in values],
-    ))
+    campus = write_campus(
+        tmp_path,
+        campus_toml(
+            door_features={
+                "region": ["b1"],
+                "alpha": ["on", "off"],
+                "gamma": ["on", "off"],
+                "state": ["closed", "open"],
+            },
+            doors=[{"region": "b1", "alpha": a, "gamma": g} for a, g in values],
+        ),
+    )
     operator = rule_operator(tmp_path, campus, approve_door='[{ alpha = ["on"], gamma = ["on"] }]')
     log = FeedbackLog(campus)
     log.extend(records_over_states(campus, operator, 1200, np.random.default_rng(5)))
-    result = discover(log, build_domain(campus), counts_factory, np.random.default_rng(6),
-                      DiscoverySettings(k=3, parsimony=True))
+    result = discover(
+        log, build_domain(campus), counts_factory, np.random.default_rng(6), DiscoverySettings(k=3, parsimony=True)
+    )
     assert result.accepted, result.reason
     assert set(result.features) == {"alpha", "gamma"}
 

@@ -44,10 +44,16 @@ _runs = itertools.count()
 
 def record(i: int, robot: str = "robot_0", run: str = "run") -> FeedbackRecord:
     return FeedbackRecord(
-        record_id=FeedbackRecord.new_id(run, robot, i // 50, i), robot=robot, operator=f"op_{i % 3}",
-        episode=i // 50, step=i % 50, action="open" if i % 2 else "cross", level=1 + i % 2,
+        record_id=FeedbackRecord.new_id(run, robot, i // 50, i),
+        robot=robot,
+        operator=f"op_{i % 3}",
+        episode=i // 50,
+        step=i % 50,
+        action="open" if i % 2 else "cross",
+        level=1 + i % 2,
         signal=("approve", "none")[i % 2] if i % 5 else ("disapprove", "override")[i % 2],
-        features={"region": "b1", "size": ("small", "large")[i % 2], "time_of_day": "morning"}, run=run,
+        features={"region": "b1", "size": ("small", "large")[i % 2], "time_of_day": "morning"},
+        run=run,
     )
 
 
@@ -63,8 +69,9 @@ class Algorithm:
         if episode % 2:
             return None
         self.version += 1
-        return FeatureUpdate(version=self.version, active={"door": ("region", "size")}, episode=episode,
-                             added=("size",))
+        return FeatureUpdate(
+            version=self.version, active={"door": ("region", "size")}, episode=episode, added=("size",)
+        )
 
 
 @pytest.fixture(scope="module")
@@ -81,8 +88,12 @@ def run() -> str:
 # --- pure helpers ---------------------------------------------------------------------------------
 def test_step_request_and_replies_round_trip() -> None:
     request = DiscoveryStepRequest(episode=3, expected_records=120)
-    assert json.loads(request.to_json()) == {"schema": 1, "type": "discovery_step", "episode": 3,
-                                             "expected_records": 120}
+    assert json.loads(request.to_json()) == {
+        "schema": 1,
+        "type": "discovery_step",
+        "episode": 3,
+        "expected_records": 120,
+    }
     assert DiscoveryStepRequest.from_json(request.to_json()) == request
     assert decode_step_reply(no_update_json(3)) is None
     update = FeatureUpdate(version=2, active={"door": ("region",)}, episode=3)
@@ -103,8 +114,27 @@ def test_encode_record_is_byte_identical_to_record_to_json() -> None:
 def test_fast_record_row_is_never_looser_than_the_full_decoder() -> None:
     rng = np.random.default_rng(1)
     base = json.loads(record_to_json(record(7)))
-    replacements: list[object] = [None, True, False, 0, 1, 2, 3, -1, 1.5, "", "x", "approve", "none", [], {}, {"a": 1},
-                                  {"a": "b"}, "robot_0", "robot_1"]
+    replacements: list[object] = [
+        None,
+        True,
+        False,
+        0,
+        1,
+        2,
+        3,
+        -1,
+        1.5,
+        "",
+        "x",
+        "approve",
+        "none",
+        [],
+        {},
+        {"a": 1},
+        {"a": "b"},
+        "robot_0",
+        "robot_1",
+    ]
     payloads = [record_to_json(record(i)) for i in range(5)]
     for _ in range(600):
         data = dict(base)
@@ -115,7 +145,7 @@ def test_fast_record_row_is_never_looser_than_the_full_decoder() -> None:
         else:
             data[name] = choice
         payloads.append(json.dumps(data).encode())
-    payloads += [b"\xff", b"null", b"[]", b"{}", "{\"schema\": 1}".encode("utf-16")]
+    payloads += [b"\xff", b"null", b"[]", b"{}", '{"schema": 1}'.encode("utf-16")]
     accepted = 0
     for payload in payloads:
         fast = fast_record_row(payload, "robot_0")
@@ -139,9 +169,11 @@ def test_every_record_reaches_the_store_exactly_once(pair, run, tmp_path: Path) 
     server, client = pair
     algorithm = Algorithm()
     records = [record(i, robot=f"robot_{i % 4}", run=run) for i in range(1000)]
-    with FeedbackStore(tmp_path / "f.sqlite") as store, \
-            DiscoveryService(server, store, run=run, on_step=algorithm) as service, \
-            DiscoveryClient(client, run) as discovery:
+    with (
+        FeedbackStore(tmp_path / "f.sqlite") as store,
+        DiscoveryService(server, store, run=run, on_step=algorithm) as service,
+        DiscoveryClient(client, run) as discovery,
+    ):
         publishers = {f"robot_{k}": RecordPublisher(client, run, f"robot_{k}") for k in range(4)}
         for r in records:
             publishers[r.robot].publish(r)
@@ -166,10 +198,12 @@ def test_every_record_reaches_the_store_exactly_once(pair, run, tmp_path: Path) 
 def test_steps_updates_and_late_joiners(pair, run) -> None:
     server, client = pair
     algorithm = Algorithm()
-    with FeedbackStore(":memory:") as store, \
-            DiscoveryService(server, store, run=run, on_step=algorithm) as service, \
-            DiscoveryClient(client, run) as discovery, \
-            FeatureSubscriber(client, run) as early:
+    with (
+        FeedbackStore(":memory:") as store,
+        DiscoveryService(server, store, run=run, on_step=algorithm) as service,
+        DiscoveryClient(client, run) as discovery,
+        FeatureSubscriber(client, run) as early,
+    ):
         assert discovery.wait_service(5.0)
         with RecordPublisher(client, run, "robot_0") as publisher:
             publisher.publish_many(record(i, run=run) for i in range(10))
@@ -194,8 +228,12 @@ def test_bad_record_payloads_are_counted_and_do_not_stop_the_service(pair, run) 
     server, client = pair
     good = json.loads(record_to_json(record(1, run=run)))
     garbage = [
-        np.random.default_rng(0).bytes(64), b"", b"{", json.dumps({**good, "schema": 7}).encode(),
-        json.dumps({**good, "level": 0}).encode(), json.dumps({**good, "features": ["a"]}).encode(),
+        np.random.default_rng(0).bytes(64),
+        b"",
+        b"{",
+        json.dumps({**good, "schema": 7}).encode(),
+        json.dumps({**good, "level": 0}).encode(),
+        json.dumps({**good, "features": ["a"]}).encode(),
         json.dumps({**good, "robot": "robot_1"}).encode(),  # another robot's record on robot_0's stream
         b"{" + b" " * 200_000 + b"}",
     ]
@@ -203,8 +241,9 @@ def test_bad_record_payloads_are_counted_and_do_not_stop_the_service(pair, run) 
         with RecordPublisher(client, run, "robot_0") as publisher:
             assert publisher.wait_matched()
             for i, payload in enumerate(garbage):
-                client.put(keys.feedback_records(run, "robot_0"), payload,
-                           congestion_control=zenoh.CongestionControl.BLOCK)
+                client.put(
+                    keys.feedback_records(run, "robot_0"), payload, congestion_control=zenoh.CongestionControl.BLOCK
+                )
                 publisher.publish(record(10 + i, run=run))
         assert service.wait_stored(len(garbage), 5.0)
         assert wait_until(lambda: service.stats()["bad_records"] == len(garbage), 5.0)
@@ -217,8 +256,12 @@ def test_restart_recovers_records_and_the_last_update(pair, run, tmp_path: Path)
     server, client = pair
     path = tmp_path / "f.sqlite"
     records = [record(i, robot="robot_2", run=run) for i in range(200)]
-    with FeedbackStore(path) as store, DiscoveryService(server, store, run=run, on_step=Algorithm()), \
-            RecordPublisher(client, run, "robot_2") as publisher, DiscoveryClient(client, run) as discovery:
+    with (
+        FeedbackStore(path) as store,
+        DiscoveryService(server, store, run=run, on_step=Algorithm()),
+        RecordPublisher(client, run, "robot_2") as publisher,
+        DiscoveryClient(client, run) as discovery,
+    ):
         publisher.publish_many(records[:120])
         assert discovery.step(0, expected_records=120) is not None
     with FeedbackStore(path) as store, DiscoveryService(server, store, run=run, on_step=None) as service:
@@ -241,9 +284,11 @@ def test_step_errors_are_replies_not_crashes(pair, run) -> None:
             raise ValueError("the model exploded")
         return None
 
-    with FeedbackStore(":memory:") as store, \
-            DiscoveryService(server, store, run=run, on_step=broken, wait_timeout_s=0.3) as service, \
-            DiscoveryClient(client, run) as discovery:
+    with (
+        FeedbackStore(":memory:") as store,
+        DiscoveryService(server, store, run=run, on_step=broken, wait_timeout_s=0.3) as service,
+        DiscoveryClient(client, run) as discovery,
+    ):
         with pytest.raises(TransportError, match=r"0 of 5 records stored after 0\.3 s"):
             discovery.step(0, expected_records=5, timeout_s=5.0)
         with pytest.raises(TransportError, match="on_step failed: ValueError: the model exploded"):
@@ -294,8 +339,12 @@ def test_client_without_service_fails_fast_with_a_timeout(pair, run) -> None:
 @pytest.mark.zenoh
 def test_records_published_before_the_first_step_are_waited_for(pair, run) -> None:
     server, client = pair
-    with FeedbackStore(":memory:") as store, DiscoveryService(server, store, run=run, on_step=None), \
-            DiscoveryClient(client, run) as discovery, RecordPublisher(client, run, "robot_3") as publisher:
+    with (
+        FeedbackStore(":memory:") as store,
+        DiscoveryService(server, store, run=run, on_step=None),
+        DiscoveryClient(client, run) as discovery,
+        RecordPublisher(client, run, "robot_3") as publisher,
+    ):
         publisher.wait_matched()
         records = [record(i, robot="robot_3", run=run) for i in range(300)]
         sender = threading.Thread(target=publisher.publish_many, args=(records,))
@@ -320,31 +369,43 @@ def test_memory_transport_behaves_like_zenoh(pair, run) -> None:
             client_m = MemoryDiscoveryClient(hub, run)
             updates = []
             for episode in range(3):
-                for r in records[episode * 40:(episode + 1) * 40]:
+                for r in records[episode * 40 : (episode + 1) * 40]:
                     publishers[r.robot].publish(r)
                 updates.append(client_m.step(episode, expected_records=(episode + 1) * 40))
             with pytest.raises(FeedbackTimeout):
                 client_m.step(9, expected_records=10_000)
             late = MemoryFeatureSubscriber(hub, run)
-            results.append((updates, store.records(), algorithm.calls, subscriber.latest, late.latest,
-                            service.stats()["stored"]))
+            results.append(
+                (updates, store.records(), algorithm.calls, subscriber.latest, late.latest, service.stats()["stored"])
+            )
     run_z = f"{run}z"
     records_z = [record(i, robot=f"robot_{i % 2}", run=run) for i in range(120)]
     with FeedbackStore(":memory:") as store:
         algorithm = Algorithm()
-        with DiscoveryService(server, store, run=run_z, on_step=algorithm) as service, \
-                FeatureSubscriber(client, run_z) as subscriber, DiscoveryClient(client, run_z) as client_z:
+        with (
+            DiscoveryService(server, store, run=run_z, on_step=algorithm) as service,
+            FeatureSubscriber(client, run_z) as subscriber,
+            DiscoveryClient(client, run_z) as client_z,
+        ):
             publishers_z = {k: RecordPublisher(client, run_z, k) for k in ("robot_0", "robot_1")}
             updates = []
             for episode in range(3):
-                for r in records_z[episode * 40:(episode + 1) * 40]:
+                for r in records_z[episode * 40 : (episode + 1) * 40]:
                     publishers_z[r.robot].publish(r)
                 updates.append(client_z.step(episode, expected_records=(episode + 1) * 40))
             with FeatureSubscriber(client, run_z) as late:
                 late.wait_version(2, 5.0)
                 subscriber.wait_version(2, 5.0)
-                results.append((updates, store.records(), algorithm.calls, subscriber.latest, late.latest,
-                                service.stats()["stored"]))
+                results.append(
+                    (
+                        updates,
+                        store.records(),
+                        algorithm.calls,
+                        subscriber.latest,
+                        late.latest,
+                        service.stats()["stored"],
+                    )
+                )
             for p in publishers_z.values():
                 p.close()
     assert results[0] == results[1]
@@ -369,12 +430,18 @@ def test_main_serves_in_a_thread_until_stopped(tmp_path: Path) -> None:
     port = free_port()
     stop = threading.Event()
     codes: list[int] = []
-    thread = threading.Thread(target=lambda: codes.append(main(
-        ["--store", str(tmp_path / "f.sqlite"), "--run", "m", "--listen", loopback_endpoint(port)], stop=stop)))
+    thread = threading.Thread(
+        target=lambda: codes.append(
+            main(["--store", str(tmp_path / "f.sqlite"), "--run", "m", "--listen", loopback_endpoint(port)], stop=stop)
+        )
+    )
     thread.start()
     try:
-        with open_session(TransportConfig(connect=(loopback_endpoint(port),))) as session, \
-                DiscoveryClient(session, "m") as discovery, RecordPublisher(session, "m", "robot_0") as publisher:
+        with (
+            open_session(TransportConfig(connect=(loopback_endpoint(port),))) as session,
+            DiscoveryClient(session, "m") as discovery,
+            RecordPublisher(session, "m", "robot_0") as publisher,
+        ):
             assert discovery.wait_service(10.0)
             publisher.publish(record(1, run="m"))
             assert discovery.step(0, expected_records=1) is None
@@ -389,9 +456,21 @@ def test_main_serves_in_a_thread_until_stopped(tmp_path: Path) -> None:
 @pytest.mark.zenoh
 def test_main_as_a_process(tmp_path: Path) -> None:
     port = free_port()
-    with ServiceProcess(["-m", "multicas.discovery_service", "--store", str(tmp_path / "f.sqlite"), "--run", "p",
-                         "--listen", loopback_endpoint(port)]) as proc:
-        with open_session(TransportConfig(connect=(loopback_endpoint(port),))) as session, \
-                DiscoveryClient(session, "p") as discovery:
+    with ServiceProcess(
+        [
+            "-m",
+            "multicas.discovery_service",
+            "--store",
+            str(tmp_path / "f.sqlite"),
+            "--run",
+            "p",
+            "--listen",
+            loopback_endpoint(port),
+        ]
+    ) as proc:
+        with (
+            open_session(TransportConfig(connect=(loopback_endpoint(port),))) as session,
+            DiscoveryClient(session, "p") as discovery,
+        ):
             assert discovery.step(0, expected_records=0, timeout_s=10.0) is None
         assert proc.stop() == 0

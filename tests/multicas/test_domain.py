@@ -133,7 +133,11 @@ def test_features_sensed_per_state(tiny_campus: Campus) -> None:
     assert d.features(key(d, 1, 4, NORTH, "busy")) == {"region": "r1", "traffic": "busy"}
     s = full.index[(("evening",), 2, 2, WEST, "closed")]
     assert full.features(s) == {
-        "region": "b2", "size": "large", "mechanism": "pull", "state": "closed", "time_of_day": "evening",
+        "region": "b2",
+        "size": "large",
+        "mechanism": "pull",
+        "state": "closed",
+        "time_of_day": "evening",
     }
 
 

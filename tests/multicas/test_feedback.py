@@ -16,8 +16,15 @@ DOOR = {"region": "b1", "size": "small", "mechanism": "push", "state": "closed",
 
 def record(n: int, level: int, signal: str, action: str = "open", **features: str) -> FeedbackRecord:
     return FeedbackRecord(
-        record_id=f"r{n}", robot="robot_0", operator="op", episode=n // 10, step=n % 10, action=action,
-        level=level, signal=signal, features={**DOOR, **features},
+        record_id=f"r{n}",
+        robot="robot_0",
+        operator="op",
+        episode=n // 10,
+        step=n % 10,
+        action=action,
+        level=level,
+        signal=signal,
+        features={**DOOR, **features},
     )
 
 

@@ -16,9 +16,14 @@ CARD = (3, 3, 2)
 def make_table(codes: np.ndarray, level: np.ndarray, yes: np.ndarray) -> FeedbackTable:
     n = len(yes)
     return FeedbackTable(
-        action="open", columns=COLUMNS, cardinality=CARD, codes=np.asarray(codes, dtype=np.int16),
-        level=np.asarray(level, dtype=np.int8), yes=np.asarray(yes, dtype=bool),
-        robot=np.array(["r0"] * n, dtype=object), operator=np.array(["op"] * n, dtype=object),
+        action="open",
+        columns=COLUMNS,
+        cardinality=CARD,
+        codes=np.asarray(codes, dtype=np.int16),
+        level=np.asarray(level, dtype=np.int8),
+        yes=np.asarray(yes, dtype=bool),
+        robot=np.array(["r0"] * n, dtype=object),
+        operator=np.array(["op"] * n, dtype=object),
         episode=np.zeros(n, dtype=np.int64),
     )
 
@@ -115,7 +120,7 @@ def test_predict_yes_shape_range_cache_and_validation() -> None:
     assert np.all((p >= 0.02) & (p <= 0.98))
     again = profile.predict_yes(codes[::-1], levels[::-1])  # served from the prediction cache
     np.testing.assert_array_equal(again, p[::-1])
-    one_by_one = np.array([profile.predict_yes(codes[i:i + 1], levels[i:i + 1])[0] for i in range(0, 400, 37)])
+    one_by_one = np.array([profile.predict_yes(codes[i : i + 1], levels[i : i + 1])[0] for i in range(0, 400, 37)])
     np.testing.assert_allclose(one_by_one, p[::37])
     with pytest.raises(ConfigError):
         profile.predict_yes(np.zeros((3, 3)), np.ones(3))
@@ -172,8 +177,16 @@ def test_seeded_fits_are_deterministic() -> None:
 
 @pytest.mark.parametrize(
     "kwargs",
-    [{"interactions": -1}, {"learning_rate": 0.0}, {"max_rounds": 0}, {"eps": 0.5}, {"n_jobs": 0},
-     {"search_grid": {"bogus": (1, 2)}}, {"search_grid": {"interactions": ()}}, {"search_folds": 1}],
+    [
+        {"interactions": -1},
+        {"learning_rate": 0.0},
+        {"max_rounds": 0},
+        {"eps": 0.5},
+        {"n_jobs": 0},
+        {"search_grid": {"bogus": (1, 2)}},
+        {"search_grid": {"interactions": ()}},
+        {"search_folds": 1},
+    ],
 )
 def test_settings_are_validated(kwargs: dict[str, object]) -> None:
     with pytest.raises(ConfigError):

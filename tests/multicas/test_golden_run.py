@@ -18,18 +18,21 @@ GOLDEN = Path(__file__).resolve().parents[1] / "data" / "golden"
 
 #: name -> the run; small enough to take a few seconds, long enough to add features by discovery.
 CASES: dict[str, RunConfig] = {
-    "counts": RunConfig(campus="small", pool="default", robots=2, episodes=20, seed=3, profile="counts",
-                        transport="memory"),
-    "ga2m": RunConfig(campus="small", pool="default", robots=2, episodes=8, seed=3, profile="ga2m",
-                      transport="memory"),
+    "counts": RunConfig(
+        campus="small", pool="default", robots=2, episodes=20, seed=3, profile="counts", transport="memory"
+    ),
+    "ga2m": RunConfig(campus="small", pool="default", robots=2, episodes=8, seed=3, profile="ga2m", transport="memory"),
 }
 FILES = ("metrics.csv", "discoveries.csv")
 
 
 def _run_into(name: str, out: Path) -> None:
     config = CASES[name]
-    run(RunConfig(**{**{f: getattr(config, f) for f in config.__dataclass_fields__}, "out": str(out)}),
-        progress=False, name=f"golden-{name}")
+    run(
+        RunConfig(**{**{f: getattr(config, f) for f in config.__dataclass_fields__}, "out": str(out)}),
+        progress=False,
+        name=f"golden-{name}",
+    )
 
 
 @pytest.mark.parametrize("name", sorted(CASES))
@@ -49,7 +52,7 @@ def test_the_golden_runs_discover_something() -> None:
 
 
 if __name__ == "__main__":
-    for case in (sys.argv[1:] or sorted(CASES)):
+    for case in sys.argv[1:] or sorted(CASES):
         target = GOLDEN / case
         target.mkdir(parents=True, exist_ok=True)
         _run_into(case, target)

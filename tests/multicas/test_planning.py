@@ -43,7 +43,10 @@ def proper_ssps(draw: st.DrawFn) -> SSP:
     allowed[:, 0] = True
     start = draw(st.integers(0, n_s - 1))
     return SSP(
-        transitions=sp.csr_matrix(t.reshape(n_s * n_a, n_s)), costs=costs, goals=np.array([0]), start=start,
+        transitions=sp.csr_matrix(t.reshape(n_s * n_a, n_s)),
+        costs=costs,
+        goals=np.array([0]),
+        start=start,
         allowed=allowed,
     )
 

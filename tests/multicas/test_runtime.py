@@ -41,8 +41,15 @@ def test_outputs_are_written(tmp_path):
     out = tmp_path / "run"
     config = RunConfig(campus="small", pool="default", robots=2, episodes=3, seed=0, transport="memory", out=str(out))
     result = run(config, progress=False)
-    for name in ("config.json", "metrics.csv", "discoveries.csv", "feedback.sqlite", "summary.md",
-                 "level_optimality.png", "signals.png"):
+    for name in (
+        "config.json",
+        "metrics.csv",
+        "discoveries.csv",
+        "feedback.sqlite",
+        "summary.md",
+        "level_optimality.png",
+        "signals.png",
+    ):
         assert (out / name).is_file(), name
     with (out / "metrics.csv").open() as fh:
         rows = list(csv.DictReader(fh))

@@ -16,8 +16,16 @@ pytestmark = pytest.mark.zenoh
 
 
 def _config(transport: str, **kw: object) -> RunConfig:
-    base = {"campus": "small", "pool": "default", "robots": 3, "episodes": 8, "seed": 5, "discovery": "shared",
-            "profile": "counts", "transport": transport}
+    base = {
+        "campus": "small",
+        "pool": "default",
+        "robots": 3,
+        "episodes": 8,
+        "seed": 5,
+        "discovery": "shared",
+        "profile": "counts",
+        "transport": transport,
+    }
     base.update(kw)
     return RunConfig(**base)  # type: ignore[arg-type]
 
@@ -46,11 +54,32 @@ def test_every_record_reaches_the_store_once(tmp_path):
 
 def test_cli_run_writes_every_output_file(tmp_path, capsys):
     out = tmp_path / "cli"
-    code = main(["run", "--episodes", "3", "--robots", "3", "--campus", "small", "--profile", "counts",
-                 "--out", str(out), "--quiet"])
+    code = main(
+        [
+            "run",
+            "--episodes",
+            "3",
+            "--robots",
+            "3",
+            "--campus",
+            "small",
+            "--profile",
+            "counts",
+            "--out",
+            str(out),
+            "--quiet",
+        ]
+    )
     assert code == 0
-    for name in ("config.json", "metrics.csv", "discoveries.csv", "feedback.sqlite", "summary.md",
-                 "level_optimality.png", "signals.png"):
+    for name in (
+        "config.json",
+        "metrics.csv",
+        "discoveries.csv",
+        "feedback.sqlite",
+        "summary.md",
+        "level_optimality.png",
+        "signals.png",
+    ):
         assert (out / name).is_file(), name
     printed = capsys.readouterr().out
     assert "robot_2" in printed
@@ -82,8 +111,21 @@ def test_operators_in_another_process_answer_exactly_like_in_process_ones():
     from multicas.transport.process import ServiceProcess
 
     endpoint = loopback_endpoint(free_port())
-    args = ["-m", "multicas.cli", "operators", "--pool", "default", "--campus", "small", "--run", "dist-test",
-            "--seed", "5", "--listen", endpoint]
+    args = [
+        "-m",
+        "multicas.cli",
+        "operators",
+        "--pool",
+        "default",
+        "--campus",
+        "small",
+        "--run",
+        "dist-test",
+        "--seed",
+        "5",
+        "--listen",
+        endpoint,
+    ]
     with ServiceProcess(args, ready_timeout_s=30.0) as service:
         remote = run(_config("zenoh", operators_at=endpoint, run_id="dist-test", episodes=4), progress=False)
         assert service.returncode is None  # still serving
@@ -102,8 +144,12 @@ def test_operators_in_another_process_answer_exactly_like_in_process_ones():
 def test_a_broken_campus_file_exits_2_with_one_line(tmp_path, text, expected):
     path = tmp_path / "broken.toml"
     path.write_text(text)
-    proc = subprocess.run([sys.executable, "-m", "multicas.cli", "run", "--campus", str(path), "--transport", "memory"],
-                          capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "multicas.cli", "run", "--campus", str(path), "--transport", "memory"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1, proc.stderr

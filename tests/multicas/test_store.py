@@ -15,10 +15,16 @@ from multicas.store import COLUMNS, FeedbackStore, record_row
 
 def record(i: int, robot: str = "robot_0", **overrides: object) -> FeedbackRecord:
     fields: dict[str, object] = dict(
-        record_id=FeedbackRecord.new_id("run", robot, i // 10, i), robot=robot, operator="op_paper",
-        episode=i // 10, step=i, action="open" if i % 2 else "cross", level=1 + i % 2,
+        record_id=FeedbackRecord.new_id("run", robot, i // 10, i),
+        robot=robot,
+        operator="op_paper",
+        episode=i // 10,
+        step=i,
+        action="open" if i % 2 else "cross",
+        level=1 + i % 2,
         signal="approve" if i % 2 else "override",
-        features={"region": "b1", "size": "small" if i % 3 else "large", "time_of_day": "morning"}, run="run",
+        features={"region": "b1", "size": "small" if i % 3 else "large", "time_of_day": "morning"},
+        run="run",
     )
     fields.update(overrides)
     return FeedbackRecord(**fields)  # type: ignore[arg-type]

@@ -52,8 +52,9 @@ def test_keys_parse_back() -> None:
     assert keys.robot_from_records("r", "multicas/q/feedback/a") is None
 
 
-@pytest.mark.parametrize("bad", ["", "a/b", "a*", "**", "a?b", "a#b", "a$b", "a b", "tab\t", "@admin", "é\n", 7, None,
-                                 "x" * 200])
+@pytest.mark.parametrize(
+    "bad", ["", "a/b", "a*", "**", "a?b", "a#b", "a$b", "a b", "tab\t", "@admin", "é\n", 7, None, "x" * 200]
+)
 def test_invalid_ids_are_rejected(bad: object) -> None:
     with pytest.raises(ConfigError, match="id"):
         keys.operator_feedback("run", bad)  # type: ignore[arg-type]
@@ -75,12 +76,28 @@ def test_config_disables_scouting_and_uses_only_the_given_endpoints() -> None:
     assert json.loads(empty.get_json("connect/endpoints")) == []
 
 
-@pytest.mark.parametrize("endpoint", [
-    "tcp/0.0.0.0:7447", "tcp/10.0.0.1:7447", "tcp/192.168.1.2:7447", "tcp/128.0.0.1:7447", "tcp/[::1]:7447",
-    "tcp/[::]:7447", "tcp/localhost:7447", "tcp/example.com:7447", "udp/127.0.0.1:7447", "tls/127.0.0.1:7447",
-    "tcp/127.0.0.1", "tcp/127.0.0.1:99999", "tcp/127.0.0.1:x", "127.0.0.1:7447", "tcp/127.0.0.1:7447#iface=eth0",
-    "tcp/127.0.0.1:7447?prio=1", "tcp/224.0.0.224:7446",
-])
+@pytest.mark.parametrize(
+    "endpoint",
+    [
+        "tcp/0.0.0.0:7447",
+        "tcp/10.0.0.1:7447",
+        "tcp/192.168.1.2:7447",
+        "tcp/128.0.0.1:7447",
+        "tcp/[::1]:7447",
+        "tcp/[::]:7447",
+        "tcp/localhost:7447",
+        "tcp/example.com:7447",
+        "udp/127.0.0.1:7447",
+        "tls/127.0.0.1:7447",
+        "tcp/127.0.0.1",
+        "tcp/127.0.0.1:99999",
+        "tcp/127.0.0.1:x",
+        "127.0.0.1:7447",
+        "tcp/127.0.0.1:7447#iface=eth0",
+        "tcp/127.0.0.1:7447?prio=1",
+        "tcp/224.0.0.224:7446",
+    ],
+)
 def test_non_loopback_or_malformed_endpoints_are_rejected(endpoint: str) -> None:
     with pytest.raises(ConfigError, match="endpoint"):
         zenoh_config(listen=[endpoint])
@@ -130,8 +147,9 @@ def test_peer_cluster_is_fully_meshed_without_a_router() -> None:
         got: list[str] = []
         sub = sessions[2].declare_subscriber("multicas/t/feedback/*", lambda s: got.append(s.payload.to_string()))
         try:
-            pub = sessions[1].declare_publisher("multicas/t/feedback/x",
-                                                congestion_control=zenoh.CongestionControl.BLOCK)
+            pub = sessions[1].declare_publisher(
+                "multicas/t/feedback/x", congestion_control=zenoh.CongestionControl.BLOCK
+            )
             assert wait_until(lambda: bool(getattr(pub.matching_status, "matching", pub.matching_status)), 5.0)
             pub.put("hello")
             assert wait_until(lambda: got == ["hello"], 5.0)
@@ -149,8 +167,10 @@ def test_open_session_closes_and_wraps_errors() -> None:
         assert not session.is_closed()
     assert session.is_closed()
     port = free_port()  # nobody listens there: a client fails fast
-    with pytest.raises(TransportError, match="cannot open"), \
-            open_session(TransportConfig(mode="client", connect=(loopback_endpoint(port),), connect_timeout_s=0.2)):
+    with (
+        pytest.raises(TransportError, match="cannot open"),
+        open_session(TransportConfig(mode="client", connect=(loopback_endpoint(port),), connect_timeout_s=0.2)),
+    ):
         pass
     with pytest.raises(ConfigError, match="either a config"):
         open_session(TransportConfig(), mode="peer").__enter__()
@@ -168,8 +188,11 @@ def test_router_process_routes_between_clients() -> None:
 
             def answer(query: zenoh.Query) -> None:
                 with query:
-                    query.reply(query.key_expr, b'{"schema":1,"type":"feedback_answer","status":"ok",'
-                                                b'"signal":"approve","operator":"op_a","reason":""}')
+                    query.reply(
+                        query.key_expr,
+                        b'{"schema":1,"type":"feedback_answer","status":"ok",'
+                        b'"signal":"approve","operator":"op_a","reason":""}',
+                    )
 
             queryable = server.declare_queryable(keys.operator_feedback("rt", "op_a"), answer)
             with ZenohBackend(client, "rt", timeout_s=2.0) as backend:
@@ -194,8 +217,9 @@ def test_router_main_rejects_non_loopback(capsys) -> None:
 def test_router_main_in_a_thread_stops_on_the_event() -> None:
     stop = threading.Event()
     codes: list[int] = []
-    thread = threading.Thread(target=lambda: codes.append(router_main(["--listen", loopback_endpoint(free_port())],
-                                                                      stop=stop)))
+    thread = threading.Thread(
+        target=lambda: codes.append(router_main(["--listen", loopback_endpoint(free_port())], stop=stop))
+    )
     thread.start()
     stop.set()
     thread.join(10.0)

@@ -21,8 +21,9 @@ from operators.pool import OperatorPool, SimulatedOperator, load_pool
 FEATURES = {"region": "b1", "mechanism": "push", "size": "small", "state": "closed"}
 
 
-def make_pool(steps: Sequence[int] = (1, 1, 1), assignment: str = "round_robin",
-              robots: Sequence[tuple[int, ...]] = ((), (), ())) -> OperatorPool:
+def make_pool(
+    steps: Sequence[int] = (1, 1, 1), assignment: str = "round_robin", robots: Sequence[tuple[int, ...]] = ((), (), ())
+) -> OperatorPool:
     ops = tuple(
         SimulatedOperator(id=name, noise=0.0, response_steps=s, robots=r)
         for name, s, r in zip("abc", steps, robots, strict=False)
@@ -31,8 +32,16 @@ def make_pool(steps: Sequence[int] = (1, 1, 1), assignment: str = "round_robin",
 
 
 def query(robot: int = 0, episode: int = 0, step: int = 0, level: int = 1, action: str = "open") -> FeedbackQuery:
-    return FeedbackQuery(run="t", robot=f"robot_{robot}", robot_index=robot, episode=episode, step=step,
-                         action=action, level=level, features=FEATURES)
+    return FeedbackQuery(
+        run="t",
+        robot=f"robot_{robot}",
+        robot_index=robot,
+        episode=episode,
+        step=step,
+        action=action,
+        level=level,
+        features=FEATURES,
+    )
 
 
 def who(answer: FeedbackAnswer) -> str:
@@ -154,15 +163,23 @@ def test_wait_steps_count_consecutive_refusals_until_served() -> None:
 
 def test_answers_are_the_operators_counter_based_answers() -> None:
     pool = make_pool()
-    noisy = OperatorPool(operators=tuple(
-        SimulatedOperator(id=op.id, noise=0.5, response_steps=op.response_steps) for op in pool.operators
-    ), source="noisy")
+    noisy = OperatorPool(
+        operators=tuple(
+            SimulatedOperator(id=op.id, noise=0.5, response_steps=op.response_steps) for op in pool.operators
+        ),
+        source="noisy",
+    )
     authority = PoolAuthority(noisy, seed=7)
     for t in range(30):
         q = query(robot=t % 4, step=t, level=1 + t % 2)
         answer = authority.request(q)
         expected = noisy.get(answer.operator).answer_for(
-            seed=7, robot=q.robot_index, episode=q.episode, step=q.step, action=q.action, level=q.level,
+            seed=7,
+            robot=q.robot_index,
+            episode=q.episode,
+            step=q.step,
+            action=q.action,
+            level=q.level,
             features=q.features,
         )
         assert answer.signal == expected.value

@@ -45,10 +45,19 @@ def pool(reference_campus: Campus) -> OperatorPool:
     return load_pool("default", reference_campus)
 
 
-def query(run: str, robot: int = 0, episode: int = 0, step: int = 0, level: int = 1,
-          action: str = "open") -> FeedbackQuery:
-    return FeedbackQuery(run=run, robot=f"robot_{robot}", robot_index=robot, episode=episode, step=step,
-                         action=action, level=level, features=FEATURES)
+def query(
+    run: str, robot: int = 0, episode: int = 0, step: int = 0, level: int = 1, action: str = "open"
+) -> FeedbackQuery:
+    return FeedbackQuery(
+        run=run,
+        robot=f"robot_{robot}",
+        robot_index=robot,
+        episode=episode,
+        step=step,
+        action=action,
+        level=level,
+        features=FEATURES,
+    )
 
 
 def raw_get(session: zenoh.Session, key: str, payload: bytes | None, timeout_s: float = 2.0) -> list[zenoh.Reply]:
@@ -172,9 +181,16 @@ def test_zenoh_and_in_process_backends_give_identical_answers(pair, run, pool, p
     server, client = pair
     rng = np.random.default_rng(42)
     queries = [
-        query(run, robot=int(rng.integers(4)), episode=e, step=t, level=int(rng.integers(3)),
-              action=str(rng.choice(["open", "cross"])))
-        for e in range(2) for t in range(40)
+        query(
+            run,
+            robot=int(rng.integers(4)),
+            episode=e,
+            step=t,
+            level=int(rng.integers(3)),
+            action=str(rng.choice(["open", "cross"])),
+        )
+        for e in range(2)
+        for t in range(40)
     ]
     with OperatorService(server, pool, run=run, seed=11), ZenohBackend(client, run, timeout_s=2.0) as backend:
         assert backend.wait_alive(pool.ids, 5.0)
@@ -202,11 +218,25 @@ def test_main_rejects_bad_input_with_exit_2(capsys) -> None:
 def test_main_serves_until_sigterm(pool) -> None:
     port = free_port()
     run = "svcmain"
-    with ServiceProcess(["-m", "operators.service", "--pool", "default", "--run", run, "--seed", "4",
-                         "--listen", loopback_endpoint(port)]) as proc:
+    with ServiceProcess(
+        [
+            "-m",
+            "operators.service",
+            "--pool",
+            "default",
+            "--run",
+            run,
+            "--seed",
+            "4",
+            "--listen",
+            loopback_endpoint(port),
+        ]
+    ) as proc:
         assert any("ready: operators op_paper,op_cautious,op_daytime" in line for line in proc.lines)
-        with open_session(TransportConfig(connect=(loopback_endpoint(port),))) as session, \
-                ZenohBackend(session, run, timeout_s=2.0) as backend:
+        with (
+            open_session(TransportConfig(connect=(loopback_endpoint(port),))) as session,
+            ZenohBackend(session, run, timeout_s=2.0) as backend,
+        ):
             assert backend.wait_alive(pool.ids, 10.0)
             q = query(run, robot=2, step=7, level=1)
             assert backend.ask("op_cautious", q) == InProcessBackend(pool, seed=4).ask("op_cautious", q)
