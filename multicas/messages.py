@@ -15,13 +15,10 @@ from typing import Any, Protocol, runtime_checkable
 
 from multicas.errors import TransportError
 from multicas.feedback import FeedbackRecord
+from multicas.types import AnswerStatus
 
 SCHEMA_VERSION = 1
 MAX_PAYLOAD_BYTES = 64 * 1024
-
-#: Answer statuses: ``ok`` (an operator answered), ``busy`` (every operator is busy: the robot waits
-#: this step), ``timeout`` (nobody answered in time: counts as no approval), ``error``.
-ANSWER_STATUSES = ("ok", "busy", "timeout", "error")
 
 
 def decode_message(payload: bytes | str, kind: str) -> dict[str, Any]:
@@ -116,7 +113,7 @@ class FeedbackQuery:
 class FeedbackAnswer:
     """An authority's answer: a signal (None at level 0) and who gave it, or why there is none."""
 
-    status: str
+    status: AnswerStatus
     signal: str | None = None
     operator: str | None = None
     reason: str = ""
@@ -124,8 +121,10 @@ class FeedbackAnswer:
     KIND = "feedback_answer"
 
     def __post_init__(self) -> None:
-        if self.status not in ANSWER_STATUSES:
-            raise TransportError(f"{self.KIND}: unknown status {self.status!r}")
+        try:
+            object.__setattr__(self, "status", AnswerStatus(self.status))
+        except ValueError:
+            raise TransportError(f"{self.KIND}: unknown status {self.status!r}") from None
 
     def to_json(self) -> bytes:
         """Encode as JSON bytes."""

@@ -1,8 +1,10 @@
-"""Small shared vocabulary: levels of autonomy, feedback signals, actions and headings."""
+"""Small shared vocabulary: levels of autonomy, feedback signals, answer statuses, actions, headings, and
+the typed step and reset infos of the campus environment (the env fills them, the agents read them)."""
 
 from __future__ import annotations
 
 from enum import IntEnum, StrEnum
+from typing import TypedDict
 
 
 class Level(IntEnum):
@@ -59,3 +61,66 @@ MOVE_DELTAS: tuple[tuple[int, int], ...] = ((-1, 0), (0, 1), (1, 0), (0, -1))
 
 #: The obstacle kinds a campus knows, and the action each one needs.
 OBSTACLE_ACTION: dict[str, str] = {"door": "open", "crosswalk": "cross"}
+
+
+class AnswerStatus(StrEnum):
+    """How an authority answered a feedback query.
+
+    ``ok``: an operator answered; ``busy``: every operator is busy, the robot waits this step;
+    ``timeout``: nobody answered in time, which counts as no approval; ``error``: the query failed
+    otherwise (rejected, malformed reply), also no approval.
+    """
+
+    OK = "ok"
+    BUSY = "busy"
+    TIMEOUT = "timeout"
+    ERROR = "error"
+
+    @property
+    def refuses(self) -> bool:
+        """True for the statuses that count as no approval (timeout, error)."""
+        return self in (AnswerStatus.TIMEOUT, AnswerStatus.ERROR)
+
+
+#: A robot's pose as the world reports it: (row, col, heading or -1, door state / traffic value or "").
+Pose = tuple[int, int, int, str]
+
+
+class CostParts(TypedDict):
+    """The parts of one step's cost (the reward is minus their sum)."""
+
+    domain: float
+    autonomy: float
+    human: float
+
+
+class StepInfo(TypedDict):
+    """What the env reports for one robot after a step (see the env card of ``campus_delivery_v0``).
+
+    ``signal`` is None at levels 0 and 3 and whenever no operator answered; ``status`` is None when no
+    human was involved (level 3); ``features`` are the complete features where the action was taken,
+    before moving; ``pose`` is the pose after the step.
+    """
+
+    signal: str | None
+    operator: str | None
+    status: AnswerStatus | None
+    action: str
+    level: int
+    cost: CostParts
+    features: dict[str, str]
+    pose: Pose
+    globals: dict[str, str]
+    waited: bool
+    step: int
+    at_goal: bool
+
+
+class ResetInfo(TypedDict):
+    """What the env reports for one robot after a reset: where it is, its task, the episode's globals."""
+
+    pose: Pose
+    globals: dict[str, str]
+    start: tuple[int, int]
+    goal: tuple[int, int]
+    episode: int
