@@ -35,6 +35,7 @@ from dataclasses import asdict, dataclass
 from multicas.errors import ConfigError, TransportError
 from multicas.messages import FeedbackAnswer, FeedbackQuery
 from multicas.transport.operator_client import OperatorBackend
+from multicas.types import AnswerStatus
 from operators.pool import ASSIGNMENTS, OperatorPool, SimulatedOperator
 
 
@@ -47,7 +48,7 @@ def answer_query(operator: SimulatedOperator, query: FeedbackQuery, seed: int) -
     if min(seed, query.robot_index, query.episode, query.step) < 0:
         raise TransportError("feedback_query: robot_index, episode and step must be >= 0")
     if query.level == 0:
-        return FeedbackAnswer(status="ok", signal=None, operator=operator.id)
+        return FeedbackAnswer(status=AnswerStatus.OK, signal=None, operator=operator.id)
     signal = operator.answer_for(
         seed=seed,
         robot=query.robot_index,
@@ -57,7 +58,7 @@ def answer_query(operator: SimulatedOperator, query: FeedbackQuery, seed: int) -
         level=query.level,
         features=query.features,
     )
-    return FeedbackAnswer(status="ok", signal=signal.value, operator=operator.id)
+    return FeedbackAnswer(status=AnswerStatus.OK, signal=signal.value, operator=operator.id)
 
 
 class InProcessBackend:
@@ -79,11 +80,11 @@ class InProcessBackend:
     def ask(self, operator_id: str, query: FeedbackQuery) -> FeedbackAnswer:
         """The operator's answer; an absent operator gives ``timeout``."""
         if operator_id not in self.alive():
-            return FeedbackAnswer(status="timeout", operator=operator_id, reason=f"operator {operator_id} is gone")
+            return FeedbackAnswer(status=AnswerStatus.TIMEOUT, operator=operator_id, reason=f"operator {operator_id} is gone")
         try:
             return answer_query(self.pool.get(operator_id), query, self.seed)
         except TransportError as err:
-            return FeedbackAnswer(status="error", operator=operator_id, reason=str(err))
+            return FeedbackAnswer(status=AnswerStatus.ERROR, operator=operator_id, reason=str(err))
 
     def alive(self) -> set[str]:
         """Every operator of the pool that was not removed."""
@@ -165,9 +166,9 @@ class PoolAuthority:
         answer = self.backend.ask(operator.id, query)
         with self._lock:
             stats = self._stats[operator.id]
-            if answer.status == "ok":
+            if answer.status is AnswerStatus.OK:
                 stats.answered += 1
-            elif answer.status == "timeout":
+            elif answer.status is AnswerStatus.TIMEOUT:
                 stats.timeouts += 1
             else:
                 stats.errors += 1
@@ -202,7 +203,7 @@ class PoolAuthority:
         alive = self.backend.alive()
         candidates = [op for op in self.pool.operators if op.id in alive]
         if not candidates:
-            return FeedbackAnswer(status="timeout", reason="no operator is available")
+            return FeedbackAnswer(status=AnswerStatus.TIMEOUT, reason="no operator is available")
         chosen: SimulatedOperator | None
         waits_for: SimulatedOperator
         rotate = False
@@ -223,7 +224,7 @@ class PoolAuthority:
             prev_episode, count = self._waiting.get(query.robot, (episode, 0))
             self._waiting[query.robot] = (episode, count + 1 if prev_episode == episode else 1)
             return FeedbackAnswer(
-                status="busy", operator=waits_for.id, reason=f"every operator is busy (waiting for {waits_for.id})"
+                status=AnswerStatus.BUSY, operator=waits_for.id, reason=f"every operator is busy (waiting for {waits_for.id})"
             )
         if rotate:
             self._next = (self._index[chosen.id] + 1) % len(self.pool.operators)

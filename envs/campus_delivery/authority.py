@@ -8,13 +8,13 @@ env uses when none is given, and what benchmarks use as the "instant authority".
 from __future__ import annotations
 
 from multicas.messages import FeedbackAnswer, FeedbackQuery
-from multicas.types import Signal
+from multicas.types import AnswerStatus, Signal
 
 _OPERATOR = "auto"
 _ANSWERS: dict[int, FeedbackAnswer] = {
-    0: FeedbackAnswer(status="ok", signal=None, operator=_OPERATOR),
-    1: FeedbackAnswer(status="ok", signal=Signal.APPROVE.value, operator=_OPERATOR),
-    2: FeedbackAnswer(status="ok", signal=Signal.NONE.value, operator=_OPERATOR),
+    0: FeedbackAnswer(status=AnswerStatus.OK, signal=None, operator=_OPERATOR),
+    1: FeedbackAnswer(status=AnswerStatus.OK, signal=Signal.APPROVE.value, operator=_OPERATOR),
+    2: FeedbackAnswer(status=AnswerStatus.OK, signal=Signal.NONE.value, operator=_OPERATOR),
 }
 
 

@@ -22,6 +22,7 @@ import zenoh
 from multicas.errors import ConfigError, TransportError
 from multicas.messages import FeedbackAnswer, FeedbackQuery
 from multicas.transport import keys
+from multicas.types import AnswerStatus
 
 log = logging.getLogger(__name__)
 
@@ -108,12 +109,12 @@ class ZenohBackend:
                 key, payload=query.to_json(), encoding=zenoh.Encoding.APPLICATION_JSON, timeout=self.timeout_s
             )
         except zenoh.ZError as err:
-            return FeedbackAnswer(status="error", operator=operator_id, reason=f"get on {key} failed: {err}")
+            return FeedbackAnswer(status=AnswerStatus.ERROR, operator=operator_id, reason=f"get on {key} failed: {err}")
         # One queryable per key: the first reply is the answer (no need to wait for the final message).
         for reply in replies:
             return self._answer_from(reply, operator_id)
         return FeedbackAnswer(
-            status="timeout", operator=operator_id, reason=f"no reply from operator {operator_id} (not serving {key})"
+            status=AnswerStatus.TIMEOUT, operator=operator_id, reason=f"no reply from operator {operator_id} (not serving {key})"
         )
 
     def _answer_from(self, reply: zenoh.Reply, operator_id: str) -> FeedbackAnswer:
@@ -122,10 +123,10 @@ class ZenohBackend:
             try:
                 answer = FeedbackAnswer.from_json(sample.payload.to_bytes())
             except TransportError as err:
-                return FeedbackAnswer(status="error", operator=operator_id, reason=str(err))
+                return FeedbackAnswer(status=AnswerStatus.ERROR, operator=operator_id, reason=str(err))
             if answer.operator != operator_id:
                 return FeedbackAnswer(
-                    status="error",
+                    status=AnswerStatus.ERROR,
                     operator=operator_id,
                     reason=f"reply names operator {answer.operator!r}, asked {operator_id!r}",
                 )
@@ -134,11 +135,11 @@ class ZenohBackend:
         text = _text(error.payload) if error is not None else ""
         if text == ZENOH_TIMEOUT:
             return FeedbackAnswer(
-                status="timeout",
+                status=AnswerStatus.TIMEOUT,
                 operator=operator_id,
                 reason=f"operator {operator_id} did not answer within {self.timeout_s} s",
             )
-        return FeedbackAnswer(status="error", operator=operator_id, reason=text or "error reply without a reason")
+        return FeedbackAnswer(status=AnswerStatus.ERROR, operator=operator_id, reason=text or "error reply without a reason")
 
     def close(self) -> None:
         """Stop tracking liveliness (idempotent; the session stays open)."""
