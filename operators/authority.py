@@ -80,7 +80,8 @@ class InProcessBackend:
     def ask(self, operator_id: str, query: FeedbackQuery) -> FeedbackAnswer:
         """The operator's answer; an absent operator gives ``timeout``."""
         if operator_id not in self.alive():
-            return FeedbackAnswer(status=AnswerStatus.TIMEOUT, operator=operator_id, reason=f"operator {operator_id} is gone")
+            gone = f"operator {operator_id} is gone"
+            return FeedbackAnswer(status=AnswerStatus.TIMEOUT, operator=operator_id, reason=gone)
         try:
             return answer_query(self.pool.get(operator_id), query, self.seed)
         except TransportError as err:
@@ -223,9 +224,8 @@ class PoolAuthority:
             self._stats[waits_for.id].busy_refusals += 1
             prev_episode, count = self._waiting.get(query.robot, (episode, 0))
             self._waiting[query.robot] = (episode, count + 1 if prev_episode == episode else 1)
-            return FeedbackAnswer(
-                status=AnswerStatus.BUSY, operator=waits_for.id, reason=f"every operator is busy (waiting for {waits_for.id})"
-            )
+            reason = f"every operator is busy (waiting for {waits_for.id})"
+            return FeedbackAnswer(status=AnswerStatus.BUSY, operator=waits_for.id, reason=reason)
         if rotate:
             self._next = (self._index[chosen.id] + 1) % len(self.pool.operators)
         stats = self._stats[chosen.id]

@@ -113,9 +113,8 @@ class ZenohBackend:
         # One queryable per key: the first reply is the answer (no need to wait for the final message).
         for reply in replies:
             return self._answer_from(reply, operator_id)
-        return FeedbackAnswer(
-            status=AnswerStatus.TIMEOUT, operator=operator_id, reason=f"no reply from operator {operator_id} (not serving {key})"
-        )
+        reason = f"no reply from operator {operator_id} (not serving {key})"
+        return FeedbackAnswer(status=AnswerStatus.TIMEOUT, operator=operator_id, reason=reason)
 
     def _answer_from(self, reply: zenoh.Reply, operator_id: str) -> FeedbackAnswer:
         sample = reply.ok
@@ -139,7 +138,8 @@ class ZenohBackend:
                 operator=operator_id,
                 reason=f"operator {operator_id} did not answer within {self.timeout_s} s",
             )
-        return FeedbackAnswer(status=AnswerStatus.ERROR, operator=operator_id, reason=text or "error reply without a reason")
+        reason = text or "error reply without a reason"
+        return FeedbackAnswer(status=AnswerStatus.ERROR, operator=operator_id, reason=reason)
 
     def close(self) -> None:
         """Stop tracking liveliness (idempotent; the session stays open)."""
