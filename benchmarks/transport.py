@@ -9,7 +9,7 @@ scouting off), the default pool of three operators on the reference campus.
   again, nobody is "busy"), levels 1 and 2 alternating, door and crosswalk situations alternating.
   Timed: ``authority.request`` (assignment + JSON encode + get + operator answer + decode), after a
   warm-up. Targets: p50 <= 1 ms, p99 <= 5 ms.
-- Throughput: a :class:`multicas.discovery_service.DiscoveryService` with a SQLite store (WAL) in
+- Throughput: a :class:`multicas.discovery.service.DiscoveryService` with a SQLite store (WAL) in
   session A, one :class:`multicas.transport.RecordPublisher` per robot in session B. Timed: from the
   first publish until the store holds every record (counted in SQLite). Target: >= 20,000 records/s,
   none lost.
@@ -32,7 +32,7 @@ import numpy as np
 import zenoh
 
 from multicas.campus import load_campus
-from multicas.discovery_service import DiscoveryService
+from multicas.discovery.service import DiscoveryService
 from multicas.feedback import FeedbackRecord
 from multicas.messages import FeedbackQuery
 from multicas.store import FeedbackStore

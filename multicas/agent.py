@@ -24,7 +24,7 @@ from multicas.domain import DomainModel, build_domain, normalise_features
 from multicas.errors import ConfigError
 from multicas.feedback import KIND_OF_ACTION, FeedbackLog, FeedbackProfile, FeedbackRecord, feedback_array
 from multicas.ssp import SSP
-from multicas.types import N_ACTIONS, N_LEVELS, OBSTACLE_ACTION
+from multicas.types import N_ACTIONS, N_LEVELS, OBSTACLE_ACTION, AnswerStatus, Pose, Signal, StepInfo
 
 log = logging.getLogger(__name__)
 
@@ -173,14 +173,12 @@ class CASAgent:
         self.current_plan = plan(ssp, warm_start=warm_start, tolerance=self.settings.tolerance)
         return self.current_plan
 
-    def state_of(self, pose: tuple[int, int, int, str], globals_: Mapping[str, str]) -> int:
+    def state_of(self, pose: Pose, globals_: Mapping[str, str]) -> int:
         """The robot's model state for a world pose."""
         row, col, heading, dyn = pose
         return self.domain.state_at(row, col, heading, dyn, globals_)
 
-    def begin_episode(
-        self, episode: int, pose: tuple[int, int, int, str], goal: tuple[int, int], globals_: Mapping[str, str]
-    ) -> Plan:
+    def begin_episode(self, episode: int, pose: Pose, goal: tuple[int, int], globals_: Mapping[str, str]) -> Plan:
         """Start an episode: set the goal, clear the bans, plan from scratch and record the expected cost."""
         self.episode = episode
         self.stats = EpisodeStats()
@@ -194,7 +192,7 @@ class CASAgent:
         self.stats.expected_cost = float(result.values[start])
         return result
 
-    def act(self, pose: tuple[int, int, int, str]) -> int:
+    def act(self, pose: Pose) -> int:
         """The env action (domain action x 4 + level) the plan picks for ``pose``."""
         if self.current_plan is None:
             raise ConfigError(f"{self.name}: act() called before begin_episode()")
@@ -203,38 +201,40 @@ class CASAgent:
         self._last = (s, a, lvl)
         return a * N_LEVELS + lvl
 
-    def observe(self, info: Mapping[str, object], reward: float) -> FeedbackRecord | None:
+    def observe(self, info: StepInfo, reward: float) -> FeedbackRecord | None:
         """Take in the outcome of the last action; returns the feedback record it produced, if any."""
         self.stats.incurred_cost -= reward
         self.stats.steps += 1
-        if info.get("waited"):
+        if info["waited"]:
             self.stats.wait_steps += 1
-        if info.get("at_goal"):
+        if info["at_goal"]:
             self.stats.reached_goal = True
         if self._last is None:
             return None
         s, a, lvl = self._last
-        status, signal = info.get("status"), info.get("signal")
+        status, signal = info["status"], info["signal"]
+        answered = status is AnswerStatus.OK and lvl in (1, 2) and signal is not None
         record = None
-        if status == "ok" and lvl in (1, 2) and isinstance(signal, str):
+        if answered:
             self.stats.signals += 1
             self.signals_total += 1
         # Only obstacle actions carry information about the human's rules (others are always approved).
-        if status == "ok" and lvl in (1, 2) and isinstance(signal, str) and info.get("action") in KIND_OF_ACTION:
+        if answered and signal is not None and info["action"] in KIND_OF_ACTION:
+            step = info["step"]
             record = FeedbackRecord(
-                record_id=FeedbackRecord.new_id(self.run, self.name, self.episode, int(info.get("step", -1))),
+                record_id=FeedbackRecord.new_id(self.run, self.name, self.episode, step),
                 robot=self.name,
-                operator=str(info.get("operator") or ""),
+                operator=info["operator"] or "",
                 episode=self.episode,
-                step=int(info.get("step", -1)),
-                action=str(info.get("action")),
+                step=step,
+                action=info["action"],
                 level=lvl,
                 signal=signal,
-                features=dict(info.get("features") or {}),  # type: ignore[call-overload]
+                features=dict(info["features"]),
                 run=self.run,
             )
             self.log.add(record)
-        refused = (status == "ok" and signal == "disapprove") or status in ("timeout", "error")
+        refused = (status is AnswerStatus.OK and signal == Signal.DISAPPROVE) or (status is not None and status.refuses)
         if refused and lvl > 0:
             self._ban[s, a, 1:] = True
             self.replan(s)

@@ -41,7 +41,7 @@ class CostModel:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class KappaUpdate:
-    """Settings of the gated kappa update (domain.md section 1).
+    """Settings of the gated kappa update (no oracle: the gates read the learned profile only).
 
     Attributes:
         raise_gate: level 3 is allowed only if the learned P(no override at level 2) is at least this.

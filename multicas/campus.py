@@ -1,6 +1,6 @@
 """Campus files: the map, the complete feature space and the features each robot starts with.
 
-A campus file is TOML (architecture.md section 3)::
+A campus file is TOML::
 
     name = "tiny"
     grid = '''
@@ -52,7 +52,7 @@ GLOBAL = "global"
 KINDS: tuple[str, ...] = ("door", "crosswalk")
 FREE, BLOCKED = ".", "X"
 
-#: The default traffic process of domain.md section 3 (rows: empty, light, busy).
+#: The default traffic process under ``wait`` (rows: the current value empty, light, busy; pyCAS's values).
 DEFAULT_TRAFFIC_MATRIX = ((0.75, 0.25, 0.0), (0.25, 0.5, 0.25), (0.0, 0.25, 0.75))
 
 BUILTIN_CAMPUSES: tuple[str, ...] = ("small", "large", "reference")

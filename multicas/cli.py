@@ -14,13 +14,14 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from multicas.errors import MulticasError
-from multicas.transport.process import OneLineParser
+from multicas.transport.process import LOG_LEVELS, OneLineParser
 
 EXIT_USAGE = 2
 
 
 def _add_run_arguments(p: argparse.ArgumentParser) -> None:
-    from multicas.runtime import DISCOVERY_ALIASES, DISCOVERY_MODES, PROFILES, TRANSPORTS, RunConfig
+    from multicas.profiles import PROFILES
+    from multicas.runtime import DISCOVERY_ALIASES, DISCOVERY_MODES, TRANSPORTS, RunConfig
 
     d = RunConfig()
     p.add_argument(
@@ -117,7 +118,7 @@ def _delegate(target: str) -> Callable[[Sequence[str]], int]:
 DELEGATED: dict[str, tuple[str, str]] = {
     "operators": ("operators.service:main", "serve a pool of simulated operators over Zenoh"),
     "router": ("multicas.transport.router:router_main", "run a Zenoh router on 127.0.0.1"),
-    "discovery": ("multicas.runtime:discovery_main", "run the shared discovery service over Zenoh"),
+    "discovery": ("multicas.discovery.cli:main", "run the shared discovery service over Zenoh"),
 }
 
 
@@ -125,7 +126,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``multicas`` console script."""
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = OneLineParser(prog="multicas", description="Competence-aware robots that learn when to ask a human.")
-    parser.add_argument("--log-level", default="WARNING", help="logging level (default %(default)s)")
+    parser.add_argument(
+        "--log-level",
+        type=str.upper,
+        choices=LOG_LEVELS,
+        default="WARNING",
+        help="what multicas logs on stderr (default %(default)s)",
+    )
     sub = parser.add_subparsers(dest="command", parser_class=OneLineParser)
     run_parser = sub.add_parser("run", help="the main job: robots, operators and discovery on a campus")
     _add_run_arguments(run_parser)
@@ -153,7 +160,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             return EXIT_USAGE
     args = parser.parse_args(argv)
     logging.basicConfig(
-        level=getattr(logging, str(args.log_level).upper(), logging.WARNING),
+        level=getattr(logging, args.log_level),
         format="%(asctime)s %(name)s %(levelname)s %(message)s",
     )
     try:

@@ -1,6 +1,6 @@
 """The campus delivery domain of one robot, as a sparse SSP built from the robot's active features.
 
-States (domain.md section 3): a plain cell or office is ``(row, col)``; a door cell is
+States: a plain cell or office is ``(row, col)``; a door cell is
 ``(row, col, heading, state)`` and a crosswalk cell ``(row, col, heading, traffic)``, where the heading is
 the direction the robot entered from. Active *global* features (time of day, ...) never change during an
 episode, so they form a context that multiplies the state space: a state is ``(context, cell, heading,

@@ -13,6 +13,7 @@ may be unlocked; see :class:`CountsProfile` and :mod:`multicas.ga2m` for the two
 
 from __future__ import annotations
 
+import json
 import uuid
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
@@ -26,6 +27,9 @@ from multicas.errors import ConfigError, NotFittedError
 from multicas.types import ACTION_INDEX, OBSTACLE_ACTION, Signal
 
 KIND_OF_ACTION: dict[str, str] = {action: kind for kind, action in OBSTACLE_ACTION.items()}
+
+#: The columns of a stored record (:meth:`FeedbackRecord.to_row`), in order.
+RECORD_COLUMNS = ("record_id", "run", "robot", "operator", "episode", "step", "action", "level", "signal", "features")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -59,6 +63,21 @@ class FeedbackRecord:
         out = asdict(self)
         out["features"] = dict(self.features)
         return out
+
+    def to_row(self) -> tuple[object, ...]:
+        """The record as a row of :data:`RECORD_COLUMNS` (features as compact JSON): how it is stored."""
+        return (
+            self.record_id,
+            self.run,
+            self.robot,
+            self.operator,
+            self.episode,
+            self.step,
+            self.action,
+            self.level,
+            self.signal,
+            json.dumps(dict(self.features), separators=(",", ":")),
+        )
 
     @staticmethod
     def new_id(run: str, robot: str, episode: int, step: int) -> str:

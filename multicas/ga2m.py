@@ -5,8 +5,9 @@ action that predicts P(yes | active features, level), "yes" being approve at lev
 level 2. Every input is nominal (the integer codes of :class:`~multicas.feedback.FeedbackTable`, the level
 included), so EBM bins are exactly the categories.
 
-Costs are kept small because the profile is refitted during a run: the fast settings of ecosystem.md
-section 4 (one outer bag, one worker, a modest round budget with early stopping), a fit cache keyed on
+Costs are kept small because the profile is refitted during a run: fast EBM settings
+(one outer bag, one worker, a modest round budget with early stopping: as accurate as EBM's defaults from
+about 2,000 rows up and 15x faster), a fit cache keyed on
 (features, number of rows, a digest of the rows, hyperparameters) so refitting on unchanged data is free,
 an optional one-off hyperparameter search (the paper grid-searched its GAM) whose result is kept for every
 later refit, and a prediction cache per fitted model so the ~200 states x 2 levels asked at every replan
@@ -333,6 +334,9 @@ class GA2MProfile:
         eps = self.settings.eps
         if fitted.fallback is not None:
             return np.clip(fitted.fallback.predict_yes(codes, levels), eps, 1.0 - eps)
+        model = fitted.model
+        if model is None:  # every fit sets a model or a fallback
+            raise NotFittedError("GA2MProfile.predict_yes: the fit holds neither a model nor a fallback")
         keys = self._keys(codes, levels)
         uniq, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
         pos = np.clip(np.searchsorted(fitted.pred_keys, uniq), 0, max(len(fitted.pred_keys) - 1, 0))
@@ -340,8 +344,8 @@ class GA2MProfile:
         if not known.all():
             new = ~known
             rows = first[new]
-            proba = fitted.model.predict_proba(self._design(codes[rows], levels[rows]))
-            yes_col = [bool(c) for c in fitted.model.classes_].index(True)
+            proba = model.predict_proba(self._design(codes[rows], levels[rows]))
+            yes_col = [bool(c) for c in model.classes_].index(True)
             new_vals = np.clip(proba[:, yes_col], eps, 1.0 - eps)
             all_keys = np.concatenate([fitted.pred_keys, uniq[new]])
             all_vals = np.concatenate([fitted.pred_vals, new_vals])

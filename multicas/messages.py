@@ -8,6 +8,7 @@ or log and count; they never crash on it.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
@@ -15,7 +16,7 @@ from typing import Any, Protocol, runtime_checkable
 
 from multicas.errors import TransportError
 from multicas.feedback import FeedbackRecord
-from multicas.types import AnswerStatus
+from multicas.types import AnswerStatus, Signal
 
 SCHEMA_VERSION = 1
 MAX_PAYLOAD_BYTES = 64 * 1024
@@ -148,14 +149,31 @@ class FeedbackAnswer:
         )
 
 
-def record_to_json(record: FeedbackRecord) -> bytes:
-    """Encode a feedback record as JSON bytes."""
-    return encode_message("feedback_record", record.to_dict())
+# -- the feedback record (the agents publish it, the discovery service stores it) -------------------
+
+RECORD_KIND = "feedback_record"
+_RECORD_FIELDS = tuple(f.name for f in dataclasses.fields(FeedbackRecord))
+_VALID_SIGNALS = frozenset(s.value for s in Signal)
+_STR_FIELDS = ("record_id", "operator", "action", "signal")
+_INT_FIELDS = ("episode", "step", "level")
 
 
-def record_from_json(payload: bytes | str) -> FeedbackRecord:
+def encode_record(record: FeedbackRecord) -> bytes:
+    """A feedback record as JSON bytes: ``schema``, ``type``, then the record's fields in declaration order.
+
+    Built field by field rather than with ``dataclasses.asdict`` (which deep-copies): this is on the
+    robots' hot path, about 5x faster.
+    """
+    body: dict[str, object] = {"schema": SCHEMA_VERSION, "type": RECORD_KIND}
+    for name in _RECORD_FIELDS:
+        body[name] = getattr(record, name)
+    body["features"] = dict(record.features)
+    return json.dumps(body, separators=(",", ":")).encode("utf-8")
+
+
+def decode_record(payload: bytes | str) -> FeedbackRecord:
     """Decode and validate a feedback record; raises TransportError with the reason."""
-    kind = "feedback_record"
+    kind = RECORD_KIND
     data = decode_message(payload, kind)
     try:
         return FeedbackRecord(
@@ -174,53 +192,48 @@ def record_from_json(payload: bytes | str) -> FeedbackRecord:
         raise TransportError(f"{kind}: {err}") from err
 
 
-@dataclass(frozen=True, slots=True, kw_only=True)
-class FeatureUpdate:
-    """A versioned set of active features, published by a discovery service.
+def decode_record_row(payload: bytes, robot: str | None) -> tuple[object, ...] | None:
+    """The store row (:meth:`FeedbackRecord.to_row`) of a plain, well-formed record payload from ``robot``.
 
-    Attributes:
-        version: increases by one with every accepted discriminator.
-        active: kind ("door", "crosswalk", "global") -> active feature names.
-        scope: "shared" or the robot id it applies to.
-        episode: the episode after which the update was made.
-        added: the features the last accepted discriminator added.
+    The fast path of the discovery service's writer: about twice as fast as
+    ``decode_record(payload).to_row()`` because it builds no FeedbackRecord. It is stricter, never
+    looser: whatever it accepts, :func:`decode_record` accepts with the same row; on None the caller
+    runs :func:`decode_record`, which also gives the reason.
     """
-
-    version: int
-    active: Mapping[str, tuple[str, ...]]
-    scope: str = "shared"
-    episode: int = -1
-    added: tuple[str, ...] = ()
-
-    KIND = "feature_update"
-
-    def to_json(self) -> bytes:
-        """Encode as JSON bytes."""
-        return encode_message(
-            self.KIND,
-            {
-                "version": self.version,
-                "active": {k: list(v) for k, v in self.active.items()},
-                "scope": self.scope,
-                "episode": self.episode,
-                "added": list(self.added),
-            },
-        )
-
-    @classmethod
-    def from_json(cls, payload: bytes | str) -> FeatureUpdate:
-        """Decode and validate; raises TransportError with the reason."""
-        data = decode_message(payload, cls.KIND)
-        active = message_field(data, cls.KIND, "active", dict)
-        if not all(isinstance(v, list) and all(isinstance(x, str) for x in v) for v in active.values()):
-            raise TransportError(f"{cls.KIND}: active must map kinds to lists of names")
-        return cls(
-            version=message_field(data, cls.KIND, "version", int),
-            active={k: tuple(v) for k, v in active.items()},
-            scope=message_field(data, cls.KIND, "scope", str),
-            episode=message_field(data, cls.KIND, "episode", int),
-            added=tuple(message_field(data, cls.KIND, "added", list)),
-        )
+    if robot is None or len(payload) > MAX_PAYLOAD_BYTES:
+        return None
+    try:
+        data = json.loads(payload.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError):
+        return None
+    if type(data) is not dict or data.get("schema") != SCHEMA_VERSION or data.get("type") != RECORD_KIND:
+        return None
+    for name in _STR_FIELDS:
+        if type(data.get(name)) is not str:
+            return None
+    for name in _INT_FIELDS:
+        if type(data.get(name)) is not int:
+            return None
+    features, run = data.get("features"), data.get("run", "")
+    if data.get("robot") != robot or type(run) is not str or type(features) is not dict:
+        return None
+    if data["level"] not in (1, 2) or data["signal"] not in _VALID_SIGNALS:
+        return None
+    for value in features.values():
+        if type(value) is not str:  # keys of a JSON object are always strings
+            return None
+    return (
+        data["record_id"],
+        run,
+        robot,
+        data["operator"],
+        data["episode"],
+        data["step"],
+        data["action"],
+        data["level"],
+        data["signal"],
+        json.dumps(features, separators=(",", ":")),
+    )
 
 
 @runtime_checkable

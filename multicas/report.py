@@ -82,8 +82,8 @@ def format_tables(robots: Sequence[Mapping[str, object]], operators: Mapping[str
     ]
     for r in robots:
         lines.append(
-            f"{r['robot']:<9} {_pct(float(r['lo_first'])):>11} -> {_pct(float(r['lo_final'])):<9} "
-            f"{_pct(float(r['lo_visited_final'])):>10} {r['signals']:>8} {_pct(float(r['cost_error'])):>8} "
+            f"{r['robot']:<9} {_pct(_f(r['lo_first'])):>11} -> {_pct(_f(r['lo_final'])):<9} "
+            f"{_pct(_f(r['lo_visited_final'])):>10} {r['signals']:>8} {_pct(_f(r['cost_error'])):>8} "
             f"{r['wait_steps']:>6}  {r['discovered']}"
         )
     if operators:

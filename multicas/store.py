@@ -28,13 +28,13 @@ from pathlib import Path
 from types import TracebackType
 
 from multicas.errors import ConfigError
-from multicas.feedback import FeedbackRecord
+from multicas.feedback import RECORD_COLUMNS, FeedbackRecord
 
 STORE_SCHEMA = "1"
 SQLITE_HEADER = b"SQLite format 3\x00"
 MEMORY = ":memory:"
 
-COLUMNS = ("record_id", "run", "robot", "operator", "episode", "step", "action", "level", "signal", "features")
+COLUMNS = RECORD_COLUMNS
 _CREATE = (
     """CREATE TABLE IF NOT EXISTS feedback (
         record_id TEXT PRIMARY KEY,
@@ -52,22 +52,6 @@ _CREATE = (
 )
 _INSERT = f"INSERT OR IGNORE INTO feedback ({', '.join(COLUMNS)}) VALUES ({', '.join('?' * len(COLUMNS))})"
 _SELECT = f"SELECT {', '.join(COLUMNS)} FROM feedback ORDER BY rowid"
-
-
-def record_row(record: FeedbackRecord) -> tuple[object, ...]:
-    """The store row of ``record`` (:data:`COLUMNS` order, features as compact JSON)."""
-    return (
-        record.record_id,
-        record.run,
-        record.robot,
-        record.operator,
-        record.episode,
-        record.step,
-        record.action,
-        record.level,
-        record.signal,
-        json.dumps(dict(record.features), separators=(",", ":")),
-    )
 
 
 class FeedbackStore:
@@ -146,12 +130,12 @@ class FeedbackStore:
 
     def add_many(self, records: Iterable[FeedbackRecord]) -> int:
         """Store many records in one transaction; returns how many were new."""
-        return self.add_rows([record_row(r) for r in records])
+        return self.add_rows([r.to_row() for r in records])
 
     def add_rows(self, rows: Sequence[tuple[object, ...]]) -> int:
         """Store pre-built rows (in :data:`COLUMNS` order, features as JSON) in one transaction.
 
-        The fast path of the discovery service's writer; rows must come from :func:`record_row` or be
+        The fast path of the discovery service's writer; rows must come from :meth:`FeedbackRecord.to_row` or be
         exactly what it would produce for a valid record. Returns how many were new.
         """
         if not rows:

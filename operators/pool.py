@@ -1,6 +1,6 @@
 """Operator pool files and the simulated human operator.
 
-A pool file is TOML with one ``[[operator]]`` table per operator (architecture.md section 3)::
+A pool file is TOML with one ``[[operator]]`` table per operator::
 
     [pool]
     assignment = "round_robin"      # or "least_busy", "fixed"

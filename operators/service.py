@@ -7,7 +7,7 @@ after the queryable, so a client that sees the token can query). A query carries
 :class:`~multicas.messages.FeedbackAnswer` (status ok, the signal, the operator id) or
 ``reply_err`` with a one-line reason. Bad payloads never stop the service. Every query is finalised
 (``with query:``) as soon as it is answered, so the client's ``get`` returns at once instead of
-waiting for its timeout (ecosystem.md section 2.2).
+waiting for its timeout.
 
 The answers are those of :func:`operators.authority.answer_query`, i.e. identical to the in-process
 backend for the same seed. Who is busy is decided by the client's :class:`PoolAuthority`, on the env
@@ -173,7 +173,12 @@ def main(argv: Sequence[str] | None = None, *, stop: threading.Event | None = No
     Returns:
         0 on a clean stop, 2 for bad input (one-line error on stderr), 1 if Zenoh cannot open.
     """
-    parser = service_parser("multicas operators", main.__doc__)
+    parser = service_parser(
+        "multicas operators",
+        "Serve a pool's simulated operators over Zenoh until stopped (SIGINT or SIGTERM): one feedback "
+        "queryable and one liveliness token per operator. Answers are keyed on the seed, the operator, the "
+        "robot, the episode and the step, so they do not depend on message order.",
+    )
     parser.add_argument("--pool", required=True, help="pool file, or a built-in pool (paper, default)")
     parser.add_argument("--campus", default="reference", help="campus the pool's rules refer to")
     parser.add_argument("--run", required=True, help="run id")

@@ -21,14 +21,14 @@ import os
 from collections import defaultdict
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
 from multicas.report import nanmean, read_csv, write_csv
 from multicas.runtime import DISCOVERY_COLUMNS, METRIC_COLUMNS
-from multicas.transport.process import OneLineParser
+from studies.common import arg, parse_args
 
 #: The fixed task of the paper's fixed-task experiment on the reference campus (pyCAS: b -> t).
 FIXED_TASKS = {"reference": "b:t", "large": "q:i", "small": "a:j"}
@@ -39,40 +39,21 @@ CAUSAL = {"door": {"size", "mechanism"}, "crosswalk": {"visibility"}}
 class Args:
     """Arguments of the study (each is a command-line flag)."""
 
-    trials: int = 10  # independent seeds per set-up
-    episodes: int = 400  # episodes of the random-task experiment
-    fixed_episodes: int = 150  # episodes of the fixed-task experiment
-    campuses: str = "reference,large"  # comma-separated campuses
-    profile: str = "counts"  # feedback profile: counts or ga2m
-    jobs: int = 2  # worker processes
-    out: str = "runs/reproduce-seed"  # output folder
-    quick: bool = False  # a tiny version for tests: 2 trials, few episodes, one campus
-    plot: bool = False  # only redraw figures and summary from the CSVs in --out
+    trials: int = arg(10, "independent seeds per set-up")
+    episodes: int = arg(400, "episodes of the random-task experiment")
+    fixed_episodes: int = arg(150, "episodes of the fixed-task experiment")
+    campuses: str = arg("reference,large", "comma-separated campuses")
+    profile: str = arg("counts", "feedback profile: counts or ga2m")
+    jobs: int = arg(2, "worker processes")
+    out: str = arg("runs/reproduce-seed", "output folder")
+    quick: bool = arg(False, "a version of a few seconds for tests: 2 trials, few episodes, the small campus")
+    plot: bool = arg(False, "only redraw the figures and the summary from the CSVs in --out")
 
 
 def _parse(argv: Sequence[str]) -> Args:
-    parser = OneLineParser(prog="multicas study reproduce-seed", description=__doc__.split("\n\n")[0])
-    for f in fields(Args):
-        flag = "--" + f.name.replace("_", "-")
-        if f.type in ("bool", bool):
-            parser.add_argument(flag, action="store_true")
-        else:
-            kind = int if f.type in ("int", int) else str
-            parser.add_argument(flag, type=kind, default=f.default)
-    ns = parser.parse_args(list(argv))
-    args = Args(**vars(ns))
+    args = parse_args(Args, argv, prog="multicas study reproduce-seed", description=__doc__.split("\n\n")[0])
     if args.quick:
-        args = Args(
-            trials=2,
-            episodes=40,
-            fixed_episodes=20,
-            campuses="small",
-            profile=args.profile,
-            jobs=args.jobs,
-            out=args.out,
-            quick=True,
-            plot=args.plot,
-        )
+        args = replace(args, trials=2, episodes=40, fixed_episodes=20, campuses="small")
     return args
 
 
@@ -244,7 +225,7 @@ def _tail_mean(series: np.ndarray, tail: int = 10) -> tuple[float, float]:
 
 
 def summary_markdown(raw: list[dict[str, str]], disc: list[dict[str, str]]) -> str:
-    """The side-by-side table: published figures (domain.md section 5) next to ours."""
+    """The side-by-side table: the published figures next to ours."""
     lines = ["# Reproducing 'Improving Competence for Reliable Autonomy'", ""]
     lines.append("Ours: mean +- standard error over trials; 'end' = mean of the last 10 episodes of each trial.")
     lines.append("LO all / visited = the paper's level-optimality (the level of the action the policy takes);")
@@ -282,7 +263,7 @@ def summary_markdown(raw: list[dict[str, str]], disc: list[dict[str, str]]) -> s
                 )
     lines += [
         "",
-        "## Published figures (domain.md section 5)",
+        "## Published figures (the paper and the pyCAS reference implementation)",
         "",
         "| source | set-up | level-optimality (all obstacle states) | feedback signals |",
         "|---|---|---|---|",

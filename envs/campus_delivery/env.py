@@ -34,7 +34,7 @@ from multicas.autonomy import CostModel
 from multicas.campus import Campus, load_campus
 from multicas.errors import ConfigError, MulticasError
 from multicas.messages import Authority, FeedbackQuery
-from multicas.types import ACTION_INDEX, ACTIONS, N_ACTIONS, N_LEVELS, Signal
+from multicas.types import ACTION_INDEX, ACTIONS, N_ACTIONS, N_LEVELS, AnswerStatus, Signal
 
 logger = logging.getLogger(__name__)
 
@@ -518,12 +518,12 @@ class CampusDeliveryEnv(ParallelEnv[str, dict[str, np.ndarray], int]):
         self.agents = live
         return observations, rewards, terminations, truncations, infos
 
-    def _bad_signal(self, name: str, level: int, signal: str | None) -> tuple[str, bool]:
+    def _bad_signal(self, name: str, level: int, signal: str | None) -> tuple[AnswerStatus, bool]:
         """An authority answered "ok" with a signal that level cannot have: count it as an error."""
         logger.warning(
             "%s: authority gave signal %r at level %d for %s; treated as an error", ENV_NAME, signal, level, name
         )
-        return "error", False
+        return AnswerStatus.ERROR, False
 
     # -- rendering ---------------------------------------------------------------------------------
 

@@ -8,7 +8,7 @@
 * :mod:`multicas.transport.memory` - the in-memory stand-in for unit tests (import it explicitly).
 * :mod:`multicas.transport.router` - ``multicas router`` (:func:`router_main`).
 
-The discovery service itself lives in :mod:`multicas.discovery_service`, the operator service in
+The discovery service itself lives in :mod:`multicas.discovery`, the operator service in
 ``operators.service`` (multicas never imports operators).
 """
 

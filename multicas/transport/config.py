@@ -1,7 +1,7 @@
 """Zenoh configuration on loopback only, sessions, and small waiting helpers.
 
 Zenoh's defaults are unsafe for this project: multicast scouting on 224.0.0.224, gossip on, and
-listening on every interface (ecosystem.md section 2). Every config multicas builds therefore goes
+listening on every interface. Every config multicas builds therefore goes
 through :class:`TransportConfig`, which
 
 * disables ``scouting/multicast`` and ``scouting/gossip``,
@@ -174,6 +174,17 @@ def wait_until(predicate: Callable[[], bool], timeout_s: float, *, interval_s: f
             return bool(predicate())
         time.sleep(min(delay, remaining))
         delay = min(delay * 2, 0.02)
+
+
+def is_matched(entity: zenoh.Publisher | zenoh.Querier) -> bool:
+    """Whether a publisher (querier) has a matching subscriber (queryable) right now.
+
+    zenoh 1.10 returns a :class:`zenoh.MatchingStatus` here although its stubs declare a bool.
+    """
+    status: object = entity.matching_status
+    if isinstance(status, zenoh.MatchingStatus):
+        return bool(status.matching)
+    return bool(status)
 
 
 def open_raw(config: TransportConfig | zenoh.Config) -> zenoh.Session:

@@ -1,4 +1,4 @@
-"""Key expressions: the only place in multicas where Zenoh keys are built (architecture.md section 4).
+"""Key expressions: the only place in multicas where Zenoh keys are built.
 
 Every key starts with ``multicas/{run}`` so several runs can share one Zenoh network without
 seeing each other::

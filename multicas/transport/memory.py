@@ -15,7 +15,7 @@ Zenoh                          memory
 
 Messages still go through their JSON encoding and validation, the store is the same
 :class:`~multicas.store.FeedbackStore`, and the step rule is the same
-:class:`~multicas.discovery_service.DiscoveryCore`, so both transports give the same results.
+:class:`~multicas.discovery.core.ServiceCore`, so both transports give the same results.
 Delivery is synchronous: published records are buffered and stored (one transaction) when a step
 runs, on :meth:`MemoryDiscoveryService.flush`, or on close.
 """
@@ -25,10 +25,11 @@ from __future__ import annotations
 import threading
 from collections.abc import Callable, Iterable
 
-from multicas.discovery_service import DiscoveryCore, DiscoveryStepRequest, OnStep, decode_step_reply
+from multicas.discovery.core import OnStep, ServiceCore
+from multicas.discovery.messages import DiscoveryStepRequest, FeatureUpdate, decode_step_reply
 from multicas.errors import ConfigError, FeedbackTimeout, TransportError
 from multicas.feedback import FeedbackRecord
-from multicas.messages import FeatureUpdate, record_from_json, record_to_json
+from multicas.messages import decode_record, encode_record
 from multicas.store import FeedbackStore
 from multicas.transport import keys
 
@@ -99,7 +100,7 @@ class MemoryRecordPublisher:
         service = self._hub._service(self.run)
         if service is None:
             raise TransportError(f"no discovery service for run {self.run} (memory transport)")
-        service._receive(self.key, record_to_json(record))
+        service._receive(self.key, encode_record(record))
         self.published += 1
 
     def publish_many(self, records: Iterable[FeedbackRecord]) -> int:
@@ -125,13 +126,13 @@ class MemoryRecordPublisher:
 
 
 class MemoryDiscoveryService:
-    """In-memory counterpart of :class:`multicas.discovery_service.DiscoveryService`."""
+    """In-memory counterpart of :class:`multicas.discovery.service.DiscoveryService`."""
 
     def __init__(
         self, hub: MemoryHub, store: FeedbackStore, *, run: str, on_step: OnStep | None, history: int = 64
     ) -> None:
         self.run = keys.validate_id(run, "run")
-        self.core = DiscoveryCore(store, on_step)
+        self.core = ServiceCore(store, on_step)
         self.history = int(history)
         self._hub = hub
         self._pending: list[tuple[str, bytes]] = []
@@ -149,7 +150,7 @@ class MemoryDiscoveryService:
         records: list[FeedbackRecord] = []
         for key, payload in pending:
             try:
-                record = record_from_json(payload)
+                record = decode_record(payload)
             except TransportError as err:
                 self.core.count_bad(str(err))
                 continue
@@ -168,7 +169,7 @@ class MemoryDiscoveryService:
         return payload
 
     def stats(self) -> dict[str, int]:
-        """Counters of the service (see :meth:`DiscoveryCore.stats`)."""
+        """Counters of the service (see :meth:`ServiceCore.stats`)."""
         return self.core.stats()
 
     @property
@@ -189,7 +190,7 @@ class MemoryDiscoveryService:
 
 
 class MemoryDiscoveryClient:
-    """In-memory counterpart of :class:`multicas.discovery_service.DiscoveryClient`."""
+    """In-memory counterpart of :class:`multicas.discovery.client.DiscoveryClient`."""
 
     def __init__(self, hub: MemoryHub, run: str) -> None:
         self.run = keys.validate_id(run, "run")
@@ -218,7 +219,7 @@ class MemoryDiscoveryClient:
 
 
 class MemoryFeatureSubscriber:
-    """In-memory counterpart of :class:`multicas.discovery_service.FeatureSubscriber`."""
+    """In-memory counterpart of :class:`multicas.discovery.client.FeatureSubscriber`."""
 
     def __init__(self, hub: MemoryHub, run: str, *, on_update: Callable[[FeatureUpdate], None] | None = None) -> None:
         self.run = keys.validate_id(run, "run")

@@ -2,8 +2,8 @@
 
 :class:`OperatorBackend` is what an operator pool dispatcher (``operators.authority.PoolAuthority``)
 needs from a transport: ``ask(operator_id, query)`` and ``alive()``. :class:`ZenohBackend` implements
-it with one ``get`` per request on the operator's own key (a shared key would return one reply only,
-ecosystem.md section 2.2) and a liveliness subscriber with history on every operator's token.
+it with one ``get`` per request on the operator's own key (a shared key would return
+one reply only) and a liveliness subscriber with history on every operator's token.
 
 A request never hangs: every ``get`` carries ``timeout_s``, and a missing, late or malformed answer
 becomes a :class:`~multicas.messages.FeedbackAnswer` with status ``timeout`` (no reply in time; it

@@ -42,10 +42,12 @@ class OneLineParser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
-def service_parser(prog: str, description: str | None) -> OneLineParser:
+def service_parser(prog: str, description: str) -> OneLineParser:
     """The parser of a service entry point, with ``--log-level``."""
     parser = OneLineParser(prog=prog, description=description)
-    parser.add_argument("--log-level", choices=LOG_LEVELS, default="INFO")
+    parser.add_argument(
+        "--log-level", choices=LOG_LEVELS, default="INFO", help="what the service logs on stderr (default %(default)s)"
+    )
     return parser
 
 

@@ -1,16 +1,14 @@
 """The agent side of the feedback stream: publish a robot's FeedbackRecords to the discovery service.
 
-Records go on ``multicas/{run}/feedback/{robot}`` as JSON (:func:`multicas.messages.record_to_json`)
+Records go on ``multicas/{run}/feedback/{robot}`` as JSON (:func:`multicas.messages.encode_record`)
 through a publisher declared reliable with ``CongestionControl.BLOCK``: the default DROP loses
-messages under bursts (ecosystem.md section 2.4), BLOCK makes ``put`` wait instead. Before the first
+messages under bursts (measured: a third of a 200,000-message burst), BLOCK makes ``put`` wait instead. Before the first
 ``put`` the publisher waits (with a deadline) until a subscriber matches, because records sent before
 the discovery service's subscription is known are silently lost.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import json
 import logging
 from collections.abc import Iterable
 
@@ -18,32 +16,11 @@ import zenoh
 
 from multicas.errors import ConfigError, TransportError
 from multicas.feedback import FeedbackRecord
-from multicas.messages import SCHEMA_VERSION
+from multicas.messages import encode_record
 from multicas.transport import keys
-from multicas.transport.config import wait_until
+from multicas.transport.config import is_matched, wait_until
 
 log = logging.getLogger(__name__)
-
-
-_RECORD_FIELDS = tuple(f.name for f in dataclasses.fields(FeedbackRecord))
-
-
-def encode_record(record: FeedbackRecord) -> bytes:
-    """The bytes of :func:`multicas.messages.record_to_json`, about 5x faster (no ``asdict`` deep copy).
-
-    The publisher is on the robots' hot path; a test checks that both encodings are identical.
-    """
-    body: dict[str, object] = {"schema": SCHEMA_VERSION, "type": "feedback_record"}
-    for name in _RECORD_FIELDS:
-        body[name] = getattr(record, name)
-    body["features"] = dict(record.features)
-    return json.dumps(body, separators=(",", ":")).encode("utf-8")
-
-
-def publisher_matched(publisher: zenoh.Publisher) -> bool:
-    """Whether a subscriber matches ``publisher`` (the property's type differs between zenoh builds)."""
-    status = publisher.matching_status
-    return bool(getattr(status, "matching", status))
 
 
 class RecordPublisher:
@@ -82,7 +59,7 @@ class RecordPublisher:
         """Wait until a subscriber (the discovery service) matches; returns whether one does."""
         if not self._matched:
             timeout = self.match_timeout_s if timeout_s is None else timeout_s
-            self._matched = wait_until(lambda: publisher_matched(self._publisher), timeout)
+            self._matched = wait_until(lambda: is_matched(self._publisher), timeout)
         return self._matched
 
     def publish(self, record: FeedbackRecord) -> None:

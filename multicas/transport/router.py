@@ -25,7 +25,10 @@ def router_main(argv: Sequence[str] | None = None, *, stop: threading.Event | No
     Returns:
         0 on a clean stop, 2 for bad input (one-line error on stderr), 1 if Zenoh cannot open.
     """
-    parser = service_parser("multicas router", router_main.__doc__)
+    parser = service_parser(
+        "multicas router",
+        "Run a Zenoh router on 127.0.0.1 until stopped (SIGINT or SIGTERM); start it before its clients.",
+    )
     parser.add_argument(
         "--listen",
         action="append",

@@ -7,6 +7,7 @@ import numpy as np
 from multicas.agent import CASAgent
 from multicas.campus import load_campus
 from multicas.feedback import CountsProfile
+from multicas.types import AnswerStatus, CostParts, Pose, StepInfo
 
 
 def _agent() -> CASAgent:
@@ -45,6 +46,24 @@ def test_an_older_or_equal_feature_version_is_ignored():
     assert "size" in agent.active["door"]
 
 
+def _info(*, signal: str, action: str, step: int, features: dict[str, str], pose: Pose) -> StepInfo:
+    """What the env reports after an operator answered ``signal`` at level 1."""
+    return StepInfo(
+        signal=signal,
+        operator="op",
+        status=AnswerStatus.OK,
+        action=action,
+        level=1,
+        cost=CostParts(domain=1.0, autonomy=0.0, human=2.0),
+        features=features,
+        pose=pose,
+        globals={},
+        waited=False,
+        step=step,
+        at_goal=False,
+    )
+
+
 def test_a_disapproval_bans_the_asking_levels_for_the_episode_and_replans():
     agent = _agent()
     _start(agent)
@@ -54,16 +73,7 @@ def test_a_disapproval_bans_the_asking_levels_for_the_episode_and_replans():
     agent.act(pose)
     s = agent.state_of(pose, agent.globals)
     agent._last = (s, 4, 1)  # open at level 1
-    info = {
-        "status": "ok",
-        "signal": "disapprove",
-        "operator": "op",
-        "action": "open",
-        "level": 1,
-        "step": 3,
-        "features": {"region": "b1", "state": "closed"},
-        "pose": pose,
-    }
+    info = _info(signal="disapprove", action="open", step=3, features={"region": "b1", "state": "closed"}, pose=pose)
     record = agent.observe(info, -3.0)
     assert record is not None
     assert record.signal == "disapprove"
@@ -79,16 +89,7 @@ def test_a_signal_on_a_move_is_counted_but_not_learned_from():
     agent.act(pose)
     s = agent.state_of(pose, agent.globals)
     agent._last = (s, 0, 1)  # north at level 1
-    info = {
-        "status": "ok",
-        "signal": "approve",
-        "operator": "op",
-        "action": "north",
-        "level": 1,
-        "step": 1,
-        "features": {},
-        "pose": pose,
-    }
+    info = _info(signal="approve", action="north", step=1, features={}, pose=pose)
     assert agent.observe(info, -3.0) is None
     assert agent.stats.signals == 1
     assert len(agent.log) == 0

@@ -569,7 +569,7 @@ def test_a_pair_the_human_really_needs_is_kept(tmp_path: Path) -> None:
 
 
 def test_prefer_singles_replaces_a_pair_only_within_alpha() -> None:
-    from multicas.discovery import _prefer_singles
+    from multicas.discovery.algorithm import _prefer_singles
 
     ranked = [(("a", "b"), 0.5), (("a",), 0.4), (("b",), 0.3)]
     near = [(("a", "b"), 0.5, 0.95, None), (("a",), 0.4, 0.90, None), (("b",), 0.3, 0.60, None)]

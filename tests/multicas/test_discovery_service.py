@@ -1,4 +1,4 @@
-"""Tests of multicas.discovery_service over real Zenoh (loopback, scouting off) and of the memory twin."""
+"""Tests of the discovery service over real Zenoh (loopback, scouting off) and of the memory twin."""
 
 from __future__ import annotations
 
@@ -13,20 +13,14 @@ import numpy as np
 import pytest
 import zenoh
 
-from multicas.discovery_service import (
-    DiscoveryClient,
-    DiscoveryService,
-    DiscoveryStepRequest,
-    FeatureSubscriber,
-    decode_step_reply,
-    fast_record_row,
-    main,
-    no_update_json,
-)
+from multicas.discovery.cli import main
+from multicas.discovery.client import DiscoveryClient, FeatureSubscriber
+from multicas.discovery.messages import DiscoveryStepRequest, FeatureUpdate, decode_step_reply, no_update_json
+from multicas.discovery.service import DiscoveryService
 from multicas.errors import FeedbackTimeout, TransportError
 from multicas.feedback import FeedbackRecord
-from multicas.messages import FeatureUpdate, record_from_json, record_to_json
-from multicas.store import FeedbackStore, record_row
+from multicas.messages import RECORD_KIND, decode_record, decode_record_row, encode_message, encode_record
+from multicas.store import FeedbackStore
 from multicas.transport import RecordPublisher, free_port, keys, loopback_endpoint, open_session, peer_pair
 from multicas.transport.config import TransportConfig, wait_until
 from multicas.transport.memory import (
@@ -37,7 +31,6 @@ from multicas.transport.memory import (
     MemoryRecordPublisher,
 )
 from multicas.transport.process import ServiceProcess
-from multicas.transport.records import encode_record
 
 _runs = itertools.count()
 
@@ -105,15 +98,15 @@ def test_step_request_and_replies_round_trip() -> None:
         DiscoveryStepRequest.from_json(b'{"schema": 1, "type": "discovery_step", "episode": -1, "expected_records": 0}')
 
 
-def test_encode_record_is_byte_identical_to_record_to_json() -> None:
+def test_the_fast_record_encoder_is_byte_identical_to_the_generic_message_encoding() -> None:
     for i in range(50):
         r = record(i, robot=f"robot_{i % 4}")
-        assert encode_record(r) == record_to_json(r)
+        assert encode_record(r) == encode_message(RECORD_KIND, r.to_dict())
 
 
 def test_fast_record_row_is_never_looser_than_the_full_decoder() -> None:
     rng = np.random.default_rng(1)
-    base = json.loads(record_to_json(record(7)))
+    base = json.loads(encode_record(record(7)))
     replacements: list[object] = [
         None,
         True,
@@ -135,7 +128,7 @@ def test_fast_record_row_is_never_looser_than_the_full_decoder() -> None:
         "robot_0",
         "robot_1",
     ]
-    payloads = [record_to_json(record(i)) for i in range(5)]
+    payloads = [encode_record(record(i)) for i in range(5)]
     for _ in range(600):
         data = dict(base)
         name = str(rng.choice([*base, "extra"]))
@@ -148,19 +141,19 @@ def test_fast_record_row_is_never_looser_than_the_full_decoder() -> None:
     payloads += [b"\xff", b"null", b"[]", b"{}", '{"schema": 1}'.encode("utf-16")]
     accepted = 0
     for payload in payloads:
-        fast = fast_record_row(payload, "robot_0")
+        fast = decode_record_row(payload, "robot_0")
         try:
-            full = record_from_json(payload)
+            full = decode_record(payload)
         except TransportError:
             assert fast is None, payload
             continue
         if fast is not None:
             accepted += 1
-            assert fast == record_row(full)
+            assert fast == full.to_row()
             assert full.robot == "robot_0"
     assert accepted > 20
-    assert fast_record_row(payloads[0], "robot_9") is None  # another robot's stream
-    assert fast_record_row(payloads[0], None) is None
+    assert decode_record_row(payloads[0], "robot_9") is None  # another robot's stream
+    assert decode_record_row(payloads[0], None) is None
 
 
 # --- over Zenoh -------------------------------------------------------------------------------------
@@ -226,7 +219,7 @@ def test_steps_updates_and_late_joiners(pair, run) -> None:
 @pytest.mark.zenoh
 def test_bad_record_payloads_are_counted_and_do_not_stop_the_service(pair, run) -> None:
     server, client = pair
-    good = json.loads(record_to_json(record(1, run=run)))
+    good = json.loads(encode_record(record(1, run=run)))
     garbage = [
         np.random.default_rng(0).bytes(64),
         b"",
@@ -459,7 +452,7 @@ def test_main_as_a_process(tmp_path: Path) -> None:
     with ServiceProcess(
         [
             "-m",
-            "multicas.discovery_service",
+            "multicas.discovery.cli",
             "--store",
             str(tmp_path / "f.sqlite"),
             "--run",

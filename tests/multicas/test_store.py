@@ -10,7 +10,7 @@ import pytest
 
 from multicas.errors import ConfigError
 from multicas.feedback import FeedbackRecord
-from multicas.store import COLUMNS, FeedbackStore, record_row
+from multicas.store import COLUMNS, FeedbackStore
 
 
 def record(i: int, robot: str = "robot_0", **overrides: object) -> FeedbackRecord:
@@ -137,7 +137,7 @@ def test_memory_store_and_closed_store() -> None:
 
 def test_record_row_matches_the_columns() -> None:
     r = record(4)
-    row = record_row(r)
+    row = r.to_row()
     assert len(row) == len(COLUMNS)
     assert dict(zip(COLUMNS, row, strict=True))["record_id"] == r.record_id
 

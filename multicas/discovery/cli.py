@@ -1,0 +1,86 @@
+"""``multicas discovery``: the shared discovery service as a process, running Algorithm 1 on its store."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import threading
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from multicas.campus import BUILTIN_CAMPUSES, load_campus
+from multicas.discovery.core import OnStep
+from multicas.discovery.engine import DiscoveryEngine
+from multicas.discovery.service import DiscoveryService
+from multicas.profiles import PROFILES, make_profile_factory
+from multicas.store import FeedbackStore
+from multicas.transport import keys
+from multicas.transport.config import add_zenoh_arguments, config_from_args, open_session
+from multicas.transport.process import run_service, service_parser, wait_stopped
+
+log = logging.getLogger(__name__)
+
+DESCRIPTION = (
+    "Store a run's feedback records in SQLite and serve discovery steps over Zenoh until stopped: after "
+    "every episode the robots ask for a step, the service runs one pass of Algorithm 1 on every record "
+    "stored so far and publishes the versioned feature update when a discriminator is accepted. With the "
+    "run's --seed, the service draws exactly what the in-process service of `multicas run` draws."
+)
+
+
+def engine_for(campus: str, profile: str, seed: int) -> DiscoveryEngine:
+    """The shared engine a run with root seed ``seed`` would start (the same streams, split the same way)."""
+    loaded = load_campus(campus)
+    _, _, discovery_seq, *_ = np.random.SeedSequence(seed).spawn(3)
+    factory = make_profile_factory(profile, int(discovery_seq.generate_state(1)[0] >> 1))
+    return DiscoveryEngine(loaded, factory, np.random.default_rng(discovery_seq))
+
+
+def main(
+    argv: Sequence[str] | None = None, *, on_step: OnStep | None = None, stop: threading.Event | None = None
+) -> int:
+    """Run the service; ``on_step`` replaces the algorithm (tests), ``stop`` ends it (tests, from a thread).
+
+    Returns:
+        0 on a clean stop, 2 for bad input (one-line error on stderr), 1 if Zenoh cannot open.
+    """
+    parser = service_parser("multicas discovery", DESCRIPTION)
+    parser.add_argument("--store", required=True, type=Path, help="the SQLite feedback store (created if missing)")
+    parser.add_argument("--run", required=True, help="the run id in every Zenoh key (the robots' --run-id)")
+    parser.add_argument(
+        "--campus",
+        default="large",
+        help=f"the campus of the run: {', '.join(BUILTIN_CAMPUSES)} or a campus file (default %(default)s)",
+    )
+    parser.add_argument(
+        "--profile", choices=PROFILES, default="ga2m", help="the profile Algorithm 1 trains (default %(default)s)"
+    )
+    parser.add_argument("--seed", type=int, default=0, help="the run's root seed (default %(default)s)")
+    parser.add_argument(
+        "--wait-timeout",
+        type=float,
+        default=10.0,
+        help="seconds a step waits for the records it expects (default %(default)s)",
+    )
+    add_zenoh_arguments(parser)
+
+    def serve(args: argparse.Namespace, event: threading.Event) -> None:
+        keys.validate_id(args.run, "run")
+        config = config_from_args(args)
+        algorithm = on_step if on_step is not None else engine_for(args.campus, args.profile, args.seed).on_step
+        with (
+            FeedbackStore(args.store) as store,
+            open_session(config) as session,
+            DiscoveryService(session, store, run=args.run, on_step=algorithm, wait_timeout_s=args.wait_timeout),
+        ):
+            log.info("ready: discovery service for run %s, store %s", args.run, args.store)
+            wait_stopped(event)
+
+    return run_service(parser, argv, stop, serve)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,78 @@
+"""Algorithm 1 run after every episode over a growing feedback log: the logic of a discovery service.
+
+One :class:`DiscoveryEngine` serves one *scope*: ``"shared"`` (the fleet's pooled records, one service
+for every robot) or a robot id (per-robot discovery on that robot's own records). It keeps the active
+feature set it has accepted so far and answers every step with a versioned
+:class:`~multicas.discovery.messages.FeatureUpdate` when a discriminator is accepted. The same engine runs
+behind the Zenoh service, behind the in-memory transport and in the ``multicas discovery`` process.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+
+import numpy as np
+
+from multicas.campus import Campus
+from multicas.discovery.algorithm import apply, discover
+from multicas.discovery.messages import FeatureUpdate
+from multicas.discovery.types import DiscoveryResult, DiscoverySettings, ProfileFactory
+from multicas.domain import build_domain, normalise_features
+from multicas.feedback import FeedbackLog, FeedbackRecord
+
+log = logging.getLogger(__name__)
+
+#: Algorithm 1's settings in a run: k = 3 candidates per pass, as in the journal version of the paper (with
+#: k = 1 the single best-scored feature often cannot pass alpha alone when the human's rule needs two of
+#: them, such as door mechanism AND size).
+RUN_SETTINGS = DiscoverySettings(k=3)
+
+
+class DiscoveryEngine:
+    """Algorithm 1 over the records of one scope (see the module docstring).
+
+    Args:
+        campus: the campus (its complete feature space and initial active features).
+        profile_factory: builds the unfitted profiles Algorithm 1 trains on candidates.
+        rng: the engine's randomness (state sample and split of every pass).
+        scope: ``"shared"`` or the robot id the engine serves.
+        settings: Algorithm 1's parameters.
+    """
+
+    def __init__(
+        self,
+        campus: Campus,
+        profile_factory: ProfileFactory,
+        rng: np.random.Generator,
+        scope: str = "shared",
+        settings: DiscoverySettings = RUN_SETTINGS,
+    ) -> None:
+        self.campus = campus
+        self.log = FeedbackLog(campus)
+        self.profile_factory = profile_factory
+        self.rng = rng
+        self.scope = scope
+        self.settings = settings
+        self.active = normalise_features(campus, campus.active)
+        self.domain = build_domain(campus, self.active)
+        self.version = 0
+        #: Every accepted pass: (episode, result), in order.
+        self.accepted: list[tuple[int, DiscoveryResult]] = []
+
+    def on_step(self, episode: int, records: Sequence[FeedbackRecord]) -> FeatureUpdate | None:
+        """Take in the records (idempotent), run one discovery pass, return an update if one was accepted."""
+        # A canonical order (not arrival order), so that the seeded split is the same in memory and over Zenoh.
+        self.log.extend(sorted(records, key=lambda r: (r.episode, r.step, len(r.robot), r.robot)))
+        result = discover(self.log, self.domain, self.profile_factory, self.rng, self.settings)
+        if not result.accepted:
+            log.debug("discovery (%s) episode %d: nothing added: %s", self.scope, episode, result.reason)
+            return None
+        self.active = normalise_features(self.campus, apply(self.active, result, self.campus))
+        self.domain = build_domain(self.campus, self.active)
+        self.version += 1
+        self.accepted.append((episode, result))
+        log.info("discovery (%s) episode %d: added %s (gain %.3f)", self.scope, episode, result.features, result.gain)
+        return FeatureUpdate(
+            version=self.version, active=self.active, scope=self.scope, episode=episode, added=tuple(result.features)
+        )

@@ -1,0 +1,106 @@
+"""Candidate discriminators and the discrimination matrix (step 3 of Algorithm 1)."""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Sequence
+
+import numpy as np
+
+from multicas.campus import GLOBAL
+from multicas.discovery.types import Candidate
+from multicas.domain import DomainModel
+from multicas.feedback import FeedbackTable
+from multicas.types import Signal
+
+#: Signal indicator order of the discrimination matrix (column j = signal j).
+SIGNAL_COLUMNS: tuple[Signal, ...] = (Signal.APPROVE, Signal.DISAPPROVE, Signal.NONE, Signal.OVERRIDE)
+
+#: Above this many (value x signal) cells a candidate is counted with np.unique instead of bincount.
+_BINCOUNT_LIMIT = 1 << 22
+
+
+def active_features(domain: DomainModel, kind: str) -> tuple[str, ...]:
+    """The active features at an obstacle of ``kind``: the kind's own, then the global ones."""
+    return (*domain.active[kind], *domain.active[GLOBAL])
+
+
+def inactive_features(domain: DomainModel, kind: str) -> tuple[str, ...]:
+    """The complete features of ``kind`` (globals included) that ``domain`` does not use, in campus order."""
+    active = set(active_features(domain, kind))
+    return tuple(f for f in domain.campus.kind_features(kind) if f not in active)
+
+
+def candidate_sets(domain: DomainModel, kind: str, pairs: bool = True) -> list[Candidate]:
+    """Candidate discriminators: every inactive feature, then (if ``pairs``) every pair of them."""
+    inactive = inactive_features(domain, kind)
+    out: list[Candidate] = [(f,) for f in inactive]
+    if pairs:
+        out.extend(itertools.combinations(inactive, 2))
+    return out
+
+
+def _ordered(columns: Sequence[str], names: Sequence[str]) -> tuple[str, ...]:
+    """``names`` in column order (the order a table and the campus use)."""
+    wanted = set(names)
+    return tuple(c for c in columns if c in wanted)
+
+
+def signal_index(table: FeedbackTable, rows: np.ndarray | slice = slice(None)) -> np.ndarray:
+    """The observed signal of each row as an index into :data:`SIGNAL_COLUMNS`."""
+    level = table.level[rows].astype(np.int64)
+    return (level - 1) * 2 + (~table.yes[rows]).astype(np.int64)
+
+
+def discrimination_scores(
+    table: FeedbackTable, rows: np.ndarray | slice, candidates: Sequence[Candidate]
+) -> np.ndarray:
+    """The discrimination-matrix score of each candidate on the selected rows of ``table``.
+
+    Each candidate (one feature, or the cross product of several) is one-hot encoded over the values
+    observed in the rows; the Pearson correlation of every value indicator with every signal indicator
+    (approve, disapprove, none, override as observed) is taken; the score is the sum over values of the
+    largest |correlation| of the value's row, divided by the number of values. A constant indicator
+    has correlation 0. Computed from the (value x signal) contingency table, so it is O(rows) per
+    candidate. No rows gives 0 for every candidate.
+    """
+    sig = signal_index(table, rows)
+    n = sig.shape[0]
+    scores = np.zeros(len(candidates))
+    if n == 0:
+        return scores
+    codes = table.codes[rows]
+    p = np.bincount(sig, minlength=4).astype(float) / n
+    sig_sd = np.sqrt(p * (1.0 - p))
+    shifted: dict[int, np.ndarray] = {}
+    for c, names in enumerate(candidates):
+        idx = table.column_indices(names)
+        key = np.zeros(n, dtype=np.int64)
+        size = 1
+        for j in idx:
+            col = shifted.get(j)
+            if col is None:
+                col = shifted[j] = codes[:, j].astype(np.int64) + 1
+            radix = table.cardinality[j] + 1
+            key = key * radix + col
+            size *= radix
+        joint: np.ndarray
+        if size * 4 <= _BINCOUNT_LIMIT:
+            joint = np.bincount(key * 4 + sig, minlength=size * 4).reshape(size, 4)
+            joint = joint[joint.sum(axis=1) > 0]
+        else:
+            _, inverse = np.unique(key, return_inverse=True)
+            joint = np.zeros((int(inverse.max()) + 1, 4))
+            np.add.at(joint, (inverse, sig), 1.0)
+        q = joint.sum(axis=1) / n
+        cov = joint / n - q[:, None] * p[None, :]
+        denom = np.sqrt(q * (1.0 - q))[:, None] * sig_sd[None, :]
+        corr = np.divide(cov, denom, out=np.zeros_like(cov), where=denom > 1e-12)
+        scores[c] = np.abs(corr).max(axis=1).sum() / len(q)
+    return scores
+
+
+def rank_candidates(candidates: Sequence[Candidate], scores: np.ndarray) -> list[tuple[Candidate, float]]:
+    """Candidates with their scores, best first; ties go to fewer features, then to the given order."""
+    order = sorted(range(len(candidates)), key=lambda i: (-round(float(scores[i]), 12), len(candidates[i]), i))
+    return [(tuple(candidates[i]), float(scores[i])) for i in order]

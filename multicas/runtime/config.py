@@ -1,0 +1,89 @@
+"""A run's configuration: every choice a user makes, validated before anything starts."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from multicas.campus import Campus
+from multicas.errors import ConfigError
+from multicas.profiles import PROFILES
+
+DISCOVERY_MODES: tuple[str, ...] = ("off", "shared", "per-robot")
+#: Other accepted spellings of a discovery mode: ``on`` is the shared service.
+DISCOVERY_ALIASES: dict[str, str] = {"on": "shared"}
+TRANSPORTS: tuple[str, ...] = ("memory", "zenoh")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class RunConfig:
+    """Everything a run needs; written to ``config.json``.
+
+    Attributes:
+        campus: built-in campus name or path.
+        pool: built-in pool name or path.
+        robots: number of robots.
+        episodes: number of episodes.
+        seed: root seed (every stream is split from it).
+        discovery: "off", "shared" (alias "on") or "per-robot".
+        profile: feedback profile kind, "counts" or "ga2m".
+        transport: "memory" (in process) or "zenoh" (real sessions on loopback).
+        task: a fixed "START:GOAL" office pair for every robot, or "" for random tasks.
+        max_cycles: env steps per episode before truncation.
+        out: output folder ("" = do not write files).
+        trials: times each episode's plan is executed (pyCAS used 10 for cost averages); learning uses all.
+        operators_at: with transport "zenoh", use the operators served at this endpoint (``multicas
+            operators --listen ...`` in another process) instead of serving the pool in process.
+        run_id: the run id in every Zenoh key (must match the external operators' ``--run``); default
+            ``<campus>-s<seed>``.
+    """
+
+    campus: str = "large"
+    pool: str = "default"
+    robots: int = 4
+    episodes: int = 60
+    seed: int = 0
+    discovery: str = "shared"
+    profile: str = "ga2m"
+    transport: str = "zenoh"
+    task: str = ""
+    max_cycles: int = 500
+    out: str = ""
+    trials: int = 1
+    operators_at: str = ""
+    run_id: str = ""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "discovery", DISCOVERY_ALIASES.get(self.discovery, self.discovery))
+        if self.robots < 1:
+            raise ConfigError(f"--robots must be >= 1, got {self.robots}")
+        if self.episodes < 1:
+            raise ConfigError(f"--episodes must be >= 1, got {self.episodes}")
+        if self.trials < 1:
+            raise ConfigError(f"--trials must be >= 1, got {self.trials}")
+        if self.max_cycles < 1:
+            raise ConfigError(f"--max-cycles must be >= 1, got {self.max_cycles}")
+        for name, allowed in (("discovery", DISCOVERY_MODES), ("profile", PROFILES), ("transport", TRANSPORTS)):
+            if getattr(self, name) not in allowed:
+                raise ConfigError(f"--{name} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}")
+        if self.operators_at and self.transport != "zenoh":
+            raise ConfigError("--operators-at needs --transport zenoh")
+        if self.task and (self.task.count(":") != 1 or not all(self.task.split(":"))):
+            raise ConfigError(f"--task must look like START:GOAL (two office letters), got {self.task!r}")
+
+    def fixed_tasks(self, campus: Campus) -> list[tuple[str, str]] | None:
+        """The ``task`` as one (start, goal) office pair per robot, checked against ``campus``; None if random.
+
+        Raises:
+            ConfigError: an office the campus does not have, or the same office twice.
+        """
+        if not self.task:
+            return None
+        start, goal = self.task.split(":")
+        for letter in (start, goal):
+            if letter not in campus.offices:
+                raise ConfigError(
+                    f"--task: {campus.source} has no office {letter!r} (offices: {''.join(campus.offices)})"
+                )
+        if start == goal:
+            raise ConfigError("--task: start and goal must differ")
+        return [(start, goal)] * self.robots

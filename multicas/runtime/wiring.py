@@ -1,0 +1,96 @@
+"""The run's wiring: the operator pool as an authority, the discovery engines, the transport between them."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+
+from multicas.agent import CASAgent
+from multicas.campus import Campus
+from multicas.discovery import DiscoveryEngine
+from multicas.feedback import FeedbackRecord
+from multicas.profiles import make_profile_factory
+from multicas.runtime.config import RunConfig
+from multicas.runtime.outputs import MetricsRow, discovery_row
+from multicas.runtime.transports import TRANSPORT_FACTORIES, TransportSetup
+from operators.authority import PoolAuthority
+from operators.pool import OperatorPool
+
+log = logging.getLogger(__name__)
+
+
+class Wiring:
+    """Who answers the robots, who discovers features for them, and how records get there.
+
+    Discovery is shared (one engine behind the run's discovery service, fed by every robot), per robot
+    (one engine per robot on its own records, in process), or off. The transport is picked from
+    :data:`~multicas.runtime.transports.TRANSPORT_FACTORIES` by ``config.transport``.
+    """
+
+    def __init__(
+        self,
+        config: RunConfig,
+        campus: Campus,
+        pool: OperatorPool,
+        run_name: str,
+        answer_seed: int,
+        discovery_seq: np.random.SeedSequence,
+    ) -> None:
+        self.pool = pool
+        #: Every feedback record of the run, in publication order (written to feedback.sqlite).
+        self.records: list[FeedbackRecord] = []
+        self._pending: list[FeedbackRecord] = []
+        factory = make_profile_factory(config.profile, int(discovery_seq.generate_state(1)[0] >> 1))
+        self.shared: DiscoveryEngine | None = None
+        self.per_robot: dict[str, DiscoveryEngine] = {}
+        if config.discovery == "shared":
+            self.shared = DiscoveryEngine(campus, factory, np.random.default_rng(discovery_seq))
+        elif config.discovery == "per-robot":
+            for i, child in enumerate(discovery_seq.spawn(config.robots)):
+                name = f"robot_{i}"
+                self.per_robot[name] = DiscoveryEngine(campus, factory, np.random.default_rng(child), scope=name)
+        setup = TransportSetup(
+            config=config,
+            pool=pool,
+            run_name=run_name,
+            answer_seed=answer_seed,
+            on_step=None if self.shared is None else self.shared.on_step,
+        )
+        self.transport = TRANSPORT_FACTORIES[config.transport](setup)
+        self.authority = PoolAuthority(pool, seed=answer_seed, backend=self.transport.backend)
+
+    def publish(self, record: FeedbackRecord) -> None:
+        """Hand one feedback record to discovery (and the durable store)."""
+        self.transport.publish(record)
+        self.records.append(record)
+        self._pending.append(record)
+
+    def discover(self, episode: int, agents: Mapping[str, CASAgent]) -> list[MetricsRow]:
+        """Run discovery after an episode and apply any feature update; returns discoveries.csv rows."""
+        rows: list[MetricsRow] = []
+        update = self.transport.step(episode, len(self.records))
+        if update is not None and self.shared is not None:
+            for agent in agents.values():
+                agent.set_active_features(update.active, update.version)
+            rows.append(discovery_row(episode, "shared", self.shared.accepted[-1][1]))
+        records, self._pending = self._pending, []
+        for name, engine in self.per_robot.items():
+            update = engine.on_step(episode, [r for r in records if r.robot == name])
+            if update is not None:
+                agents[name].set_active_features(update.active, update.version)
+                rows.append(discovery_row(episode, name, engine.accepted[-1][1]))
+        return rows
+
+    def save_records(self, path: Path) -> None:
+        """Make ``path`` a durable SQLite copy of every feedback record of the run."""
+        self.transport.save_records(self.records, path)
+
+    def close(self) -> None:
+        """Close the transport; a failure to close is logged, never raised over the run's own outcome."""
+        try:
+            self.transport.close()
+        except Exception:  # closing must not hide what the run did (or the error that ended it)
+            log.exception("error while closing the run's transport")
