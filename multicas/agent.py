@@ -22,7 +22,8 @@ from multicas.campus import GLOBAL, KINDS, Campus
 from multicas.cas import Plan, all_level_q, build_cas, plan
 from multicas.domain import DomainModel, build_domain, normalise_features
 from multicas.errors import ConfigError
-from multicas.feedback import KIND_OF_ACTION, FeedbackLog, FeedbackProfile, FeedbackRecord, feedback_array
+from multicas.exploration import ExploreSettings, feedback_belief
+from multicas.feedback import KIND_OF_ACTION, CountsProfile, FeedbackLog, FeedbackProfile, FeedbackRecord
 from multicas.ssp import SSP
 from multicas.types import N_ACTIONS, N_LEVELS, OBSTACLE_ACTION, AnswerStatus, Pose, Signal, StepInfo
 
@@ -38,11 +39,13 @@ class AgentSettings:
     Attributes:
         costs: the linear cost model (rho, mu, override cost).
         kappa: the gated kappa-update settings.
+        explore: how the robot keeps asking where its answers are scarce (:mod:`multicas.exploration`).
         tolerance: value-iteration tolerance.
     """
 
     costs: CostModel = field(default_factory=CostModel)
     kappa: KappaUpdate = field(default_factory=KappaUpdate)
+    explore: ExploreSettings = field(default_factory=ExploreSettings)
     tolerance: float = 1e-9
 
     def __post_init__(self) -> None:
@@ -95,8 +98,9 @@ class CASAgent:
         self.domain: DomainModel = build_domain(campus, self.active)
         self.allowed_levels = initial_allowed_levels(self.domain.flagged)
         self.profiles: dict[str, FeedbackProfile] = {}
+        self._counts: dict[str, CountsProfile] = {}
         self._fitted_rows: dict[str, int] = {}
-        self.feedback = feedback_array(self.domain, self.profiles)
+        self._believe()
         self.episode = -1
         self.stats = EpisodeStats()
         self.goals = np.zeros(0, dtype=np.int64)
@@ -125,11 +129,18 @@ class CASAgent:
                 profile = self.profile_factory()
                 self.profiles[action] = profile
             profile.fit(table, features)
+            self._counts[action] = CountsProfile().fit(table, features)
             self._fitted_rows[action] = len(table)
             changed = True
         if changed:
-            self.feedback = feedback_array(self.domain, self.profiles)
+            self._believe()
         return changed
+
+    def _believe(self) -> None:
+        """Recompute the belief about lambda from the profiles, and what planning and the gates use."""
+        self.belief = feedback_belief(self.domain, self.profiles, self._counts, self.settings.explore)
+        #: lambda as the planner uses it (the estimate, or optimistic where answers are scarce).
+        self.feedback = self.belief.for_planning(self.settings.explore)
 
     def set_active_features(self, active: Mapping[str, tuple[str, ...]], version: int | None = None) -> bool:
         """Adopt a new active feature set; rebuild the states, carry kappa over, refit and forget the plan.
@@ -153,7 +164,8 @@ class CASAgent:
         self.allowed_levels = old_kappa[old_domain.project(self.domain)].copy()
         self._ban = np.zeros((self.domain.n_states, *self._ban.shape[1:]), dtype=bool)
         self._fitted_rows.clear()
-        self.feedback = feedback_array(self.domain, {})
+        self._counts.clear()
+        self._believe()
         self.refit()
         self.current_plan = None
         log.info("%s: active features now %s", self.name, format_features(new_active))
@@ -254,5 +266,10 @@ class CASAgent:
         )
         q = all_level_q(ssp, solved.values)
         self.allowed_levels = update_allowed_levels(
-            self.allowed_levels, self.domain.flagged, self.feedback, q, self.rng, self.settings.kappa
+            self.allowed_levels,
+            self.domain.flagged,
+            self.belief.for_gates(self.settings.explore),
+            q,
+            self.rng,
+            self.settings.kappa,
         )

@@ -87,7 +87,9 @@ def update_allowed_levels(
     Args:
         allowed_levels: kappa, shape (n_states, N_ACTIONS).
         flagged: obstacle state-actions, shape (n_states, N_ACTIONS).
-        feedback: learned P(approve | level 1) and P(no override | level 2), shape (n_states, N_ACTIONS, 2).
+        feedback: what the gates compare, shape (n_states, N_ACTIONS, 2): ``[..., 0]`` the learned
+            P(approve | level 1) the lowering gate reads, ``[..., 1]`` the learned P(no override | level 2)
+            the raising gate reads (point estimates, or credible bounds: see :mod:`multicas.exploration`).
         q_values: Q(s, (a, l)) for every level regardless of kappa, shape (n_states, N_ACTIONS, N_LEVELS).
         rng: the robot's generator.
         settings: gates and persistence.

@@ -20,6 +20,7 @@ EXIT_USAGE = 2
 
 
 def _add_run_arguments(p: argparse.ArgumentParser) -> None:
+    from multicas.exploration import EXPLORE_MODES
     from multicas.profiles import PROFILES
     from multicas.runtime import DISCOVERY_ALIASES, DISCOVERY_MODES, TRANSPORTS, RunConfig
 
@@ -43,6 +44,13 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
         choices=TRANSPORTS,
         default=d.transport,
         help="zenoh = real sessions on 127.0.0.1; memory = in process (default %(default)s)",
+    )
+    p.add_argument(
+        "--explore",
+        choices=EXPLORE_MODES,
+        default=d.explore,
+        help="keep asking where answers are scarce: optimistic, credible-bound gates only, or off "
+        "(the paper's point estimates) (default %(default)s)",
     )
     p.add_argument("--task", default="", metavar="START:GOAL", help="a fixed task (office letters), default random")
     p.add_argument("--max-cycles", type=int, default=d.max_cycles, help="steps per episode (default %(default)s)")
@@ -77,6 +85,7 @@ def _run(args: argparse.Namespace) -> int:
         transport=args.transport,
         task=args.task,
         max_cycles=args.max_cycles,
+        explore=args.explore,
         trials=args.trials,
         out=out,
         operators_at=args.operators_at,

@@ -222,12 +222,14 @@ def _mixed_radix(codes: np.ndarray, cardinality: Sequence[int]) -> np.ndarray:
 
 @dataclass(eq=False)
 class CountsProfile:
-    """Posterior-mean (Dirichlet) counts over the active-feature context, backed off across levels.
+    """Posterior-mean (Beta) counts over the active-feature context, each level backed off to the other.
 
-    ``P(yes | ctx) = (n_yes(ctx) + prior_strength / 2) / (n(ctx) + prior_strength)``, a uniform prior, then
-    ``P(yes | ctx, l) = (n_yes(ctx, l) + prior_strength P(yes | ctx)) / (n(ctx, l) + prior_strength)``,
-    so answers at one level inform the other until the level has data of its own.
-    With no data every probability is 0.5 (the paper's uniform prior).
+    ``P(yes | ctx, l) = (n_yes(ctx, l) + prior_strength * q) / (n(ctx, l) + prior_strength)`` with the prior
+    mean ``q = (n_yes(ctx, l') + 1) / (n(ctx, l') + 2)`` taken from the *other* level ``l'``: answers at one
+    level inform the other until the level has data of its own, and no answer is counted twice (so three
+    refusals give 0.2, not near 0, and five approvals 0.86, not 0.96). With no data every probability is
+    0.5 (the paper's uniform prior). The posterior of each level is ``Beta(prior_strength * q + n_yes,
+    prior_strength * (1 - q) + n - n_yes)``, which :mod:`multicas.exploration` uses for credible bounds.
     """
 
     prior_strength: float = 2.0
@@ -251,33 +253,34 @@ class CountsProfile:
         self._keys, self._stats = uniq, stats
         return self
 
+    def _lookup(self, codes: np.ndarray) -> np.ndarray:
+        """The (any, l1, l2) x (n, n_yes) statistics of each row's context (zeros for unseen contexts)."""
+        if self._keys is None or self._stats is None:
+            raise NotFittedError("CountsProfile used before fit")
+        keys = _mixed_radix(np.asarray(codes), self._cardinality)
+        if not len(self._keys):  # fitted on no rows: every context is unseen
+            return np.zeros((len(keys), 3, 2))
+        pos = np.clip(np.searchsorted(self._keys, keys), 0, len(self._keys) - 1)
+        return np.where((self._keys[pos] == keys)[:, None, None], self._stats[pos], 0.0)
+
     def predict_yes(self, codes: np.ndarray, levels: np.ndarray) -> np.ndarray:
         """Posterior mean P(yes); unseen contexts get the prior 0.5."""
-        if self._keys is None or self._stats is None:
-            raise NotFittedError("CountsProfile.predict_yes called before fit")
-        keys = _mixed_radix(np.asarray(codes), self._cardinality)
-        pos = np.searchsorted(self._keys, keys)
-        pos = np.clip(pos, 0, max(len(self._keys) - 1, 0))
-        if len(self._keys):
-            stats = np.where((self._keys[pos] == keys)[:, None, None], self._stats[pos], 0.0)
-        else:  # fitted on no rows: every context is unseen
-            stats = np.zeros((len(keys), 3, 2))
-        beta = self.prior_strength
-        p_ctx = (stats[:, 0, 1] + beta / 2) / (stats[:, 0, 0] + beta)
+        stats = self._lookup(codes)
+        rows = np.arange(len(stats))
         lvl = np.asarray(levels, dtype=np.int64)
-        n = stats[np.arange(len(keys)), lvl, 0]
-        n_yes = stats[np.arange(len(keys)), lvl, 1]
-        return (n_yes + beta * p_ctx) / (n + beta)
+        other = 3 - lvl  # level 1 backs off to level 2 and vice versa
+        q = (stats[rows, other, 1] + 1.0) / (stats[rows, other, 0] + 2.0)
+        n, n_yes = stats[rows, lvl, 0], stats[rows, lvl, 1]
+        return (n_yes + self.prior_strength * q) / (n + self.prior_strength)
+
+    def level_counts(self, codes: np.ndarray, levels: np.ndarray) -> np.ndarray:
+        """Number of answers seen for each row's context at its level (1 or 2)."""
+        stats = self._lookup(codes)
+        return stats[np.arange(len(stats)), np.asarray(levels, dtype=np.int64), 0]
 
     def context_counts(self, codes: np.ndarray) -> np.ndarray:
         """Number of rows (all levels) seen for each row's context."""
-        if self._keys is None or self._stats is None:
-            raise NotFittedError("CountsProfile.context_counts called before fit")
-        keys = _mixed_radix(np.asarray(codes), self._cardinality)
-        if not len(self._keys):
-            return np.zeros(len(keys))
-        pos = np.clip(np.searchsorted(self._keys, keys), 0, len(self._keys) - 1)
-        return np.where(self._keys[pos] == keys, self._stats[pos, 0, 0], 0.0)
+        return self._lookup(codes)[:, 0, 0]
 
 
 def state_codes(domain: DomainModel, features: Sequence[str], states: np.ndarray, kind: str) -> np.ndarray:

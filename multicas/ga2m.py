@@ -14,7 +14,9 @@ later refit, and a prediction cache per fitted model so the ~200 states x 2 leve
 cost a few array operations.
 
 With too little data (fewer than ``min_rows`` rows, or one class only) the profile falls back to the
-Dirichlet counts of :class:`~multicas.feedback.CountsProfile` (0.5 with no data), without error.
+Dirichlet counts of :class:`~multicas.feedback.CountsProfile` (0.5 with no data), without error; with data,
+the EBM's prediction for a context is shrunk toward those counts until the context has enough answers
+(:attr:`GA2MSettings.shrinkage`), so a handful of answers never looks like certainty.
 """
 
 from __future__ import annotations
@@ -67,7 +69,13 @@ class GA2MSettings:
         n_jobs: EBM workers (1 keeps fits predictable on the 2-core CI machine).
         min_rows: below this many rows the counts fallback is used.
         eps: predictions are clipped to ``[eps, 1 - eps]``.
-        prior_strength: Dirichlet prior of the counts fallback.
+        prior_strength: Dirichlet prior of the counts fallback (and of the counts the EBM shrinks toward).
+        shrinkage: answers a context needs before the EBM's prediction gets half the weight: the prediction
+            is ``w * EBM + (1 - w) * counts`` with ``w = n / (n + shrinkage)`` for a context seen ``n`` times
+            (levels pooled). A boosted model is confidently wrong on contexts it has seen a few times (it
+            gave P = 0.999 after 2-5 answers and 0.001 for a context never seen, where the counts posterior
+            says 0.95 and 0.5); shrinking toward the counts posterior keeps it calibrated on little data and
+            lets it take over where it has the data. 0 turns shrinkage off.
         search: run a one-off hyperparameter search once the data reach ``search_min_rows`` rows.
         search_min_rows: the data size that triggers the search.
         search_grid: EBM argument -> values to try (keys from :data:`TUNABLE`).
@@ -84,8 +92,9 @@ class GA2MSettings:
     min_rows: int = 10
     eps: float = 1e-3
     prior_strength: float = 2.0
+    shrinkage: float = 10.0
     search: bool = False
-    search_min_rows: int = 500
+    search_min_rows: int = 200
     search_grid: Mapping[str, tuple[Any, ...]] = field(default_factory=lambda: _DEFAULT_GRID)
     search_folds: int = 3
     cache_size: int = 4
@@ -109,6 +118,8 @@ class GA2MSettings:
             raise ConfigError(f"GA2MSettings.eps: must lie in [0, 0.5), got {self.eps!r}")
         if self.prior_strength <= 0:
             raise ConfigError("GA2MSettings.prior_strength: must be > 0")
+        if not self.shrinkage >= 0:
+            raise ConfigError(f"GA2MSettings.shrinkage: must be >= 0, got {self.shrinkage!r}")
         if not isinstance(self.search_folds, int) or self.search_folds < 2:
             raise ConfigError("GA2MSettings.search_folds: expected an integer >= 2")
         unknown = sorted(set(self.search_grid) - TUNABLE)
@@ -134,10 +145,10 @@ class GA2MSettings:
 
 @dataclass(eq=False)
 class _Fitted:
-    """One fitted model (an EBM or the counts fallback) and its prediction cache."""
+    """One fitted model (an EBM, or None for the counts fallback), the counts it shrinks toward, a cache."""
 
     model: Any | None
-    fallback: CountsProfile | None
+    counts: CountsProfile
     pred_keys: np.ndarray = field(default_factory=lambda: np.empty(0, dtype=np.int64))
     pred_vals: np.ndarray = field(default_factory=lambda: np.empty(0))
 
@@ -240,11 +251,11 @@ class GA2MProfile:
             self._cache.move_to_end(key)
             self._current = cached
             return self
+        counts = CountsProfile(prior_strength=self.settings.prior_strength).fit(table, features)
         if usable:
-            fitted = _Fitted(model=self._fit_ebm(codes, level, yes, params), fallback=None)
+            fitted = _Fitted(model=self._fit_ebm(codes, level, yes, params), counts=counts)
         else:
-            fallback = CountsProfile(prior_strength=self.settings.prior_strength)
-            fitted = _Fitted(model=None, fallback=fallback.fit(table, features))
+            fitted = _Fitted(model=None, counts=counts)
             logger.debug("GA2MProfile(%s): %d rows, %d yes: counts fallback", table.action, n_rows, n_yes)
         self._cache[key] = fitted
         while len(self._cache) > self.settings.cache_size:
@@ -315,7 +326,9 @@ class GA2MProfile:
     def predict_yes(self, codes: np.ndarray, levels: np.ndarray) -> np.ndarray:
         """P(yes) for rows of codes over :attr:`features` at ``levels``, clipped to [eps, 1 - eps].
 
-        Vectorised: distinct (codes, level) rows are predicted once and cached per fitted model.
+        The EBM's prediction is shrunk toward the counts posterior of the row's context (see
+        :attr:`GA2MSettings.shrinkage`). Vectorised: distinct (codes, level) rows go through the EBM once
+        per fitted model (cached).
 
         Raises:
             NotFittedError: before :meth:`fit`.
@@ -332,11 +345,20 @@ class GA2MProfile:
                 f"(n,), got {codes.shape} and {levels.shape}"
             )
         eps = self.settings.eps
-        if fitted.fallback is not None:
-            return np.clip(fitted.fallback.predict_yes(codes, levels), eps, 1.0 - eps)
+        counted = fitted.counts.predict_yes(codes, levels)
         model = fitted.model
-        if model is None:  # every fit sets a model or a fallback
-            raise NotFittedError("GA2MProfile.predict_yes: the fit holds neither a model nor a fallback")
+        if model is None:
+            return np.clip(counted, eps, 1.0 - eps)
+        learned = self._predict_ebm(fitted, model, codes, levels)
+        shrink = self.settings.shrinkage
+        if shrink > 0:
+            seen = fitted.counts.context_counts(codes)
+            weight = seen / (seen + shrink)
+            learned = weight * learned + (1.0 - weight) * counted
+        return np.clip(learned, eps, 1.0 - eps)
+
+    def _predict_ebm(self, fitted: _Fitted, model: Any, codes: np.ndarray, levels: np.ndarray) -> np.ndarray:
+        """The EBM's P(yes) per row; distinct (codes, level) rows are predicted once and cached per fit."""
         keys = self._keys(codes, levels)
         uniq, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
         pos = np.clip(np.searchsorted(fitted.pred_keys, uniq), 0, max(len(fitted.pred_keys) - 1, 0))
@@ -346,9 +368,8 @@ class GA2MProfile:
             rows = first[new]
             proba = model.predict_proba(self._design(codes[rows], levels[rows]))
             yes_col = [bool(c) for c in model.classes_].index(True)
-            new_vals = np.clip(proba[:, yes_col], eps, 1.0 - eps)
             all_keys = np.concatenate([fitted.pred_keys, uniq[new]])
-            all_vals = np.concatenate([fitted.pred_vals, new_vals])
+            all_vals = np.concatenate([fitted.pred_vals, proba[:, yes_col]])
             order = np.argsort(all_keys, kind="stable")
             fitted.pred_keys, fitted.pred_vals = all_keys[order], all_vals[order]
             pos = np.searchsorted(fitted.pred_keys, uniq)

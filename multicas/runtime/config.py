@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 from multicas.campus import Campus
 from multicas.errors import ConfigError
+from multicas.exploration import EXPLORE_MODES
 from multicas.profiles import PROFILES
 
 DISCOVERY_MODES: tuple[str, ...] = ("off", "shared", "per-robot")
@@ -35,6 +36,8 @@ class RunConfig:
             operators --listen ...`` in another process) instead of serving the pool in process.
         run_id: the run id in every Zenoh key (must match the external operators' ``--run``); default
             ``<campus>-s<seed>``.
+        explore: how robots keep asking where answers are scarce (:data:`multicas.exploration.EXPLORE_MODES`;
+            ``off`` is the paper's behaviour).
     """
 
     campus: str = "large"
@@ -51,6 +54,7 @@ class RunConfig:
     trials: int = 1
     operators_at: str = ""
     run_id: str = ""
+    explore: str = "optimistic"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "discovery", DISCOVERY_ALIASES.get(self.discovery, self.discovery))
@@ -62,7 +66,13 @@ class RunConfig:
             raise ConfigError(f"--trials must be >= 1, got {self.trials}")
         if self.max_cycles < 1:
             raise ConfigError(f"--max-cycles must be >= 1, got {self.max_cycles}")
-        for name, allowed in (("discovery", DISCOVERY_MODES), ("profile", PROFILES), ("transport", TRANSPORTS)):
+        choices = (
+            ("discovery", DISCOVERY_MODES),
+            ("profile", PROFILES),
+            ("transport", TRANSPORTS),
+            ("explore", EXPLORE_MODES),
+        )
+        for name, allowed in choices:
             if getattr(self, name) not in allowed:
                 raise ConfigError(f"--{name} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}")
         if self.operators_at and self.transport != "zenoh":

@@ -13,6 +13,7 @@ from envs import parallel_env
 from multicas.agent import AgentSettings, CASAgent, EpisodeStats, format_features
 from multicas.campus import Campus, load_campus
 from multicas.errors import ConfigError
+from multicas.exploration import ExploreSettings
 from multicas.profiles import make_profile_factory
 from multicas.runtime.config import RunConfig
 from multicas.runtime.evaluation import Evaluator, PlanScores
@@ -97,7 +98,7 @@ def run(config: RunConfig, *, progress: bool = True, name: str = "") -> RunResul
     campus = load_campus(config.campus)
     pool = load_pool(config.pool, campus)
     tasks = config.fixed_tasks(campus)
-    settings = AgentSettings()
+    settings = AgentSettings(explore=ExploreSettings(mode=config.explore))
     run_name = name or config.run_id or f"{campus.name}-s{config.seed}"
     root = np.random.SeedSequence(config.seed)
     env_seq, _unused, discovery_seq, *agent_seqs = root.spawn(3 + config.robots)

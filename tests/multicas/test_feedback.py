@@ -91,14 +91,15 @@ def test_counts_profile_posterior_means_by_hand(tiny_campus: Campus) -> None:
     assert profile.features == ("region",)
     codes = np.array([[0], [0], [1], [1]])
     got = profile.predict_yes(codes, np.array([1, 2, 1, 2]))
-    # b1: P(yes | ctx) = (3 + 1) / (4 + 2) = 2/3; level 1: (3 + 2 * 2/3) / (4 + 2) = 13/18;
-    #     level 2 (no data of its own): (0 + 2 * 2/3) / (0 + 2) = 2/3.
-    # b2: P(yes | ctx) = (0 + 1) / (2 + 2) = 1/4; level 1: (0 + 2 * 1/4) / 2 = 1/4; level 2: (0 + .5) / 4 = 1/8.
-    np.testing.assert_allclose(got, [13 / 18, 2 / 3, 1 / 4, 1 / 8])
+    # Each level backs off to the other level's answers: q = (n_yes(other) + 1) / (n(other) + 2).
+    # b1 (level 1: 3 of 4 approved; no level 2): level 1: q = 1/2, (3 + 2 * 1/2) / (4 + 2) = 2/3;
+    #     level 2: q = (3 + 1) / (4 + 2) = 2/3, (0 + 2 * 2/3) / (0 + 2) = 2/3.
+    # b2 (level 2: 0 of 2; no level 1): level 1: q = 1/4, (0 + 2 * 1/4) / 2 = 1/4; level 2: (0 + 1) / 4 = 1/4.
+    np.testing.assert_allclose(got, [2 / 3, 2 / 3, 1 / 4, 1 / 4])
     np.testing.assert_array_equal(profile.context_counts(codes), [4, 4, 2, 2])
-    # prior_strength 4: b1 P(yes | ctx) = 5/8, level 1: (3 + 4 * 5/8) / 8 = 11/16.
+    # prior_strength 4: b1 level 1: (3 + 4 * 1/2) / (4 + 4) = 5/8.
     strong = CountsProfile(prior_strength=4.0).fit(table, ["region"])
-    assert strong.predict_yes(np.array([[0]]), np.array([1]))[0] == pytest.approx(11 / 16)
+    assert strong.predict_yes(np.array([[0]]), np.array([1]))[0] == pytest.approx(5 / 8)
 
 
 def test_counts_profile_uniform_prior_without_data(tiny_campus: Campus) -> None:
@@ -128,7 +129,7 @@ def test_feedback_array_uses_the_fitted_profile_per_level(tiny_campus: Campus) -
     out = feedback_array(domain, {"open": profile})
     doors = np.flatnonzero(domain.obstacle_action == OPEN)
     regions = [domain.features(int(s))["region"] for s in doors]
-    expected = {"b1": (13 / 18, 2 / 3), "b2": (1 / 4, 1 / 8)}
+    expected = {"b1": (2 / 3, 2 / 3), "b2": (1 / 4, 1 / 4)}
     np.testing.assert_allclose(out[doors, OPEN], [expected[r] for r in regions])
     crosswalks = np.flatnonzero(domain.obstacle_action == CROSS)
     np.testing.assert_array_equal(out[crosswalks, CROSS], 0.5)

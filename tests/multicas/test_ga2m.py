@@ -65,7 +65,9 @@ def test_level_one_answers_inform_level_two() -> None:
     assert p2[0] > 0.8
     assert p2[1] < 0.2
     assert p2[2] < 0.2
-    np.testing.assert_allclose(p2, profile.predict_yes(probe, np.full(3, 1)))
+    # An unseen level adds nothing to the EBM; the counts it is shrunk toward back off from the level to
+    # the context, so the two levels agree up to that back-off.
+    np.testing.assert_allclose(p2, profile.predict_yes(probe, np.full(3, 1)), atol=0.02)
 
 
 def test_levels_separate_when_the_human_answers_them_differently() -> None:
@@ -196,3 +198,36 @@ def test_settings_are_validated(kwargs: dict[str, object]) -> None:
 def test_params_are_validated() -> None:
     with pytest.raises(ConfigError):
         GA2MProfile(params={"random_state": 3})
+
+
+def _rare_context_table() -> FeedbackTable:
+    """400 answers in contexts a in {0, 1} (a = 0 approved, a = 1 refused), and 3 approvals in context a = 2."""
+    rng = np.random.default_rng(8)
+    common = np.column_stack([rng.integers(0, 2, 400), rng.integers(0, 3, 400), rng.integers(0, 2, 400)])
+    rare = np.array([[2, 0, 0]] * 3)
+    codes = np.vstack([common, rare])
+    yes = np.concatenate([common[:, 0] == 0, np.ones(3, dtype=bool)])
+    return make_table(codes, np.ones(len(yes)), yes)
+
+
+def test_a_context_seen_a_few_times_is_not_certain_and_an_unseen_one_is_a_coin() -> None:
+    table = _rare_context_table()
+    shrunk = GA2MProfile(seed=0).fit(table, COLUMNS)
+    raw = GA2MProfile(settings=GA2MSettings(shrinkage=0.0), seed=0).fit(table, COLUMNS)
+    seen_thrice, unseen = np.array([[2, 0, 0]]), np.array([[2, 2, 1]])
+    ones = np.ones(1)
+    # Three approvals: the counts posterior says 0.92 (backed off from the level to the context); the raw
+    # EBM says 0.999, the shrunk one stays below the 0.95 gate for level 3.
+    assert raw.predict_yes(seen_thrice, ones)[0] > 0.99
+    assert 0.8 < shrunk.predict_yes(seen_thrice, ones)[0] < 0.95
+    assert shrunk.predict_yes(unseen, ones)[0] == pytest.approx(0.5, abs=0.05)
+    # Where the data are plentiful the EBM speaks: contexts seen ~70 times follow it closely.
+    common = np.array([[0, 1, 0], [1, 1, 0]])
+    np.testing.assert_allclose(shrunk.predict_yes(common, np.ones(2)), raw.predict_yes(common, np.ones(2)), atol=0.06)
+    assert shrunk.predict_yes(common, np.ones(2))[0] > 0.9
+    assert shrunk.predict_yes(common, np.ones(2))[1] < 0.1
+
+
+def test_shrinkage_must_be_non_negative() -> None:
+    with pytest.raises(ConfigError, match="shrinkage"):
+        GA2MSettings(shrinkage=-1.0)

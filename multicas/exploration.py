@@ -1,0 +1,144 @@
+"""Exploration against starvation: what a robot believes about its feedback, and how sure it is.
+
+A CAS only learns where it asks. The paper's convergence argument assumes that no state-action is
+starved, but the CAS itself decides where it asks: once kappa drops to level 0 (the human does it and
+gives no signal) or rises to level 3 (nobody is asked), or once the plan prefers another route or level,
+a context stops receiving answers. Moving kappa on point estimates makes this happen after a handful of
+answers: three refusals at a door region look like P(approve) = 0.2, kappa drops to {0}, and the region
+is never asked about again, so Algorithm 1 never gets the ``m`` answers it needs to see that the region
+hides a missing feature.
+
+The remedy here is Bayesian and has one knob for confidence and one for effort:
+
+* **Credible-bound gates** (modes ``bounds`` and ``optimistic``). The kappa update moves to level 0 only
+  when the *upper* credible bound of P(approve) is at or below the lowering gate, and to level 3 only when
+  the *lower* credible bound of P(no override) is at or above the raising gate: the robot stops asking
+  only where it is sure, and never acts alone on a lucky streak.
+* **Optimism where answers are scarce** (mode ``optimistic``). While a context has fewer than ``until``
+  answers (Algorithm 1's ``m`` by default), the planner uses the upper credible bound of P(yes) instead of
+  the estimate: asking there looks as good as it plausibly is, so the robot keeps asking until the
+  context holds enough answers to be judged, and then stops being optimistic. This is optimism in the
+  face of uncertainty with a hard cap: at most ``until`` answers per context are bought by exploration,
+  which bounds what exploration costs the humans (the signals are reported with every result).
+
+The bounds come from a Beta posterior per context and level: mean = the profile's estimate (GA2M or
+counts), strength = the answers seen in that context at that level plus the counts prior. With mode
+``off`` the robot plans and gates on the estimate alone, as in the paper.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.special import betaincinv
+
+from multicas.domain import DomainModel
+from multicas.errors import ConfigError
+from multicas.feedback import KIND_OF_ACTION, CountsProfile, FeedbackProfile, feedback_array, state_codes
+from multicas.types import ACTION_INDEX
+
+EXPLORE_MODES: tuple[str, ...] = ("off", "bounds", "optimistic")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ExploreSettings:
+    """How a robot explores (see the module docstring).
+
+    Attributes:
+        mode: ``off`` (the paper: point estimates), ``bounds`` (credible-bound gates) or ``optimistic``
+            (credible-bound gates, and the upper bound for planning while a context has few answers).
+        credibility: the one-sided credibility of the bounds (0.9: the 10% and 90% posterior quantiles).
+        until: a context with fewer answers than this (levels pooled) is planned optimistically.
+    """
+
+    mode: str = "optimistic"
+    credibility: float = 0.9
+    until: int = 30
+
+    def __post_init__(self) -> None:
+        if self.mode not in EXPLORE_MODES:
+            raise ConfigError(f"--explore must be one of {', '.join(EXPLORE_MODES)}, got {self.mode!r}")
+        if not 0.5 <= self.credibility < 1.0:
+            raise ConfigError(f"explore credibility must lie in [0.5, 1), got {self.credibility!r}")
+        if isinstance(self.until, bool) or not isinstance(self.until, int) or self.until < 0:
+            raise ConfigError(f"explore until must be an integer >= 0, got {self.until!r}")
+
+
+@dataclass(frozen=True, slots=True)
+class FeedbackBelief:
+    """A robot's belief about lambda on its own model: every array has shape (n_states, N_ACTIONS, 2).
+
+    Slot 0 is P(approve | level 1), slot 1 is P(no override | level 2); state-actions nobody weighs in
+    on have 1 everywhere.
+
+    Attributes:
+        mean: the profile's estimate.
+        lower, upper: the one-sided credible bounds around it.
+        answers: answers seen on each state's context, levels pooled, shape (n_states, N_ACTIONS).
+    """
+
+    mean: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+    answers: np.ndarray
+
+    def for_planning(self, settings: ExploreSettings) -> np.ndarray:
+        """What the planner uses: the estimate, or (``optimistic``) the upper bound where answers are scarce."""
+        if settings.mode != "optimistic":
+            return self.mean
+        scarce = (self.answers < settings.until)[..., None]
+        return np.where(scarce, self.upper, self.mean)
+
+    def for_gates(self, settings: ExploreSettings) -> np.ndarray:
+        """What the kappa gates compare: slot 0 for lowering to level 0, slot 1 for raising to level 3.
+
+        With mode ``off`` the estimate; otherwise the upper bound of P(approve) and the lower bound of
+        P(no override).
+        """
+        if settings.mode == "off":
+            return self.mean
+        return np.stack([self.upper[..., 0], self.lower[..., 1]], axis=-1)
+
+
+def _beta_bounds(mean: np.ndarray, strength: np.ndarray, credibility: float) -> tuple[np.ndarray, np.ndarray]:
+    """Lower and upper one-sided credible bounds of Beta(mean * strength, (1 - mean) * strength)."""
+    m = np.clip(mean, 1e-9, 1.0 - 1e-9)
+    a, b = m * strength, (1.0 - m) * strength
+    return betaincinv(a, b, 1.0 - credibility), betaincinv(a, b, credibility)
+
+
+def feedback_belief(
+    domain: DomainModel,
+    profiles: Mapping[str, FeedbackProfile],
+    counts: Mapping[str, CountsProfile],
+    settings: ExploreSettings,
+) -> FeedbackBelief:
+    """The belief of a robot whose profiles are ``profiles`` and whose answers are counted in ``counts``.
+
+    ``counts`` holds, per obstacle action, a :class:`~multicas.feedback.CountsProfile` fitted on the same
+    rows and features as the profile; an action without one has seen no answer (strength = the prior).
+    """
+    mean = feedback_array(domain, profiles)
+    lower, upper = mean.copy(), mean.copy()
+    answers = np.zeros(mean.shape[:2])
+    for action, kind in KIND_OF_ACTION.items():
+        a = ACTION_INDEX[action]
+        states = np.flatnonzero(domain.obstacle_action == a)
+        if states.size == 0:
+            continue
+        counted = counts.get(action)
+        prior = CountsProfile().prior_strength if counted is None else counted.prior_strength
+        for slot, level in ((0, 1), (1, 2)):
+            if counted is None:
+                seen = np.zeros(states.size)
+            else:
+                codes = state_codes(domain, counted.features, states, kind)
+                seen = counted.level_counts(codes, np.full(states.size, level))
+            low, high = _beta_bounds(mean[states, a, slot], seen + prior, settings.credibility)
+            lower[states, a, slot], upper[states, a, slot] = low, high
+        if counted is not None:
+            codes = state_codes(domain, counted.features, states, kind)
+            answers[states, a] = counted.context_counts(codes)
+    return FeedbackBelief(mean=mean, lower=lower, upper=upper, answers=answers)
