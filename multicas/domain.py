@@ -25,7 +25,7 @@ from functools import cached_property
 import numpy as np
 import scipy.sparse as sp
 
-from multicas.campus import DOOR_CLOSED, DOOR_OPEN, DYNAMIC_FEATURE, GLOBAL, KINDS, TOKEN_KIND, Campus
+from multicas.campus import BLOCKED, DOOR_CLOSED, DOOR_OPEN, DYNAMIC_FEATURE, GLOBAL, KINDS, TOKEN_KIND, Campus
 from multicas.errors import ConfigError
 from multicas.types import ACTION_INDEX, CROSS, MOVE_DELTAS, N_ACTIONS, OBSTACLE_ACTION, OPEN, WAIT
 
@@ -107,6 +107,21 @@ class DomainModel:
         states = self.obstacle_states
         mask[states, self.obstacle_action[states]] = True
         return mask
+
+    @cached_property
+    def heading_occurs(self) -> np.ndarray:
+        """Boolean per state: whether a robot can be in it, as far as its heading goes.
+
+        A door or crosswalk state records the heading the robot entered with, so the cell behind it (one
+        step against the heading) must be one a robot can stand on; a heading out of a wall never occurs.
+        Plain cells have no heading and always count.
+        """
+        occurs = np.ones(self.n_states, dtype=bool)
+        for i, (_, row, col, heading, _) in enumerate(self.states):
+            if heading != NO_HEADING:
+                dr, dc = MOVE_DELTAS[heading]
+                occurs[i] = self.campus.token(row - dr, col - dc) != BLOCKED
+        return occurs
 
     def kind(self, state: int) -> str | None:
         """The obstacle kind of ``state`` ("door" / "crosswalk") or None for a plain cell."""

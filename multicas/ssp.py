@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import breadth_first_order
+from scipy.sparse.linalg import spsolve
 
 from multicas.errors import ModelError
 
@@ -112,3 +113,58 @@ class SSP:
             mask[order] = True
             self._reach = mask[:n_s]
         return self._reach
+
+
+def policy_values(ssp: SSP, policy: np.ndarray, extra_costs: np.ndarray | None = None) -> np.ndarray:
+    """V^pi of a deterministic policy, exactly (one sparse linear solve), ``inf`` where it may never arrive.
+
+    ``V(s) = C(s, pi(s)) + extra(s) + sum_s' T(s, pi(s), s') V(s')`` with ``V = 0`` at the goals. A state
+    whose policy reaches, with positive probability, a state from which no goal can be reached has an
+    infinite expected cost; the linear system is solved on the others. ``policy`` may use actions the SSP
+    does not allow (this evaluates what a policy *does*, not what a planner may choose).
+
+    Args:
+        ssp: the problem.
+        policy: the action of every state, shape ``(n_states,)``.
+        extra_costs: an additional cost per state under the policy (default none).
+    """
+    n_s, n_a = ssp.n_states, ssp.n_actions
+    policy = np.asarray(policy, dtype=np.int64)
+    if policy.shape != (n_s,) or ((policy < 0) | (policy >= n_a)).any():
+        raise ModelError(f"a policy needs one action in 0..{n_a - 1} per state, got shape {policy.shape}")
+    rows = np.arange(n_s) * n_a + policy
+    moves = ssp.transitions[rows].tocsr()
+    costs = ssp.costs[np.arange(n_s), policy].astype(float)
+    if extra_costs is not None:
+        costs = costs + np.asarray(extra_costs, dtype=float)
+    goal = np.zeros(n_s, dtype=bool)
+    goal[ssp.goals] = True
+    moves = sp.csr_matrix(moves.multiply((~goal)[:, None]))  # goals are absorbing at cost 0
+    moves.eliminate_zeros()
+    costs[goal] = 0.0
+    # States that reach a goal with positive probability (BFS from the goals on the reversed graph) ...
+    reverse = moves.T.tocsr()
+    arrives = _reached(reverse, np.flatnonzero(goal))
+    # ... and the ones that can also reach a state that never arrives: their expected cost is infinite.
+    stuck = _reached(reverse, np.flatnonzero(~arrives)) if (~arrives).any() else np.zeros(n_s, dtype=bool)
+    values = np.full(n_s, np.inf)
+    values[goal] = 0.0
+    solve_on = np.flatnonzero(~goal & ~stuck)
+    if solve_on.size:
+        sub = moves[solve_on][:, solve_on]
+        system = sp.identity(solve_on.size, format="csc") - sub.tocsc()
+        values[solve_on] = spsolve(system, costs[solve_on])
+    return values
+
+
+def _reached(reverse: sp.csr_matrix, sources: np.ndarray) -> np.ndarray:
+    """States from which some state of ``sources`` is reached (breadth first on the reversed graph)."""
+    n = reverse.shape[0]
+    mask = np.zeros(n, dtype=bool)
+    if sources.size == 0:
+        return mask
+    virtual = sp.csr_matrix((np.ones(sources.size), (np.full(sources.size, n), sources)), shape=(n + 1, n + 1))
+    graph = sp.bmat([[reverse, None], [None, sp.csr_matrix((1, 1))]], format="csr") + virtual
+    order = breadth_first_order(graph, n, directed=True, return_predecessors=False)
+    mask[order[order < n]] = True
+    return mask
