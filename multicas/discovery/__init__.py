@@ -4,8 +4,10 @@
 module                 what
 =====================  ============================================================================
 ``types``              :class:`DiscoverySettings`, the typed :class:`DiscoveryResult`, candidates
-``scoring``            candidate discriminators and the discrimination matrix
-``checks``             indiscriminate states, the seeded split, accuracy, "no new indiscriminate state"
+``scoring``            candidate discriminators, the discrimination matrix, the ranking of step 3
+``ties``               the order-free rule that breaks ties between candidates
+``checks``             indiscriminate states, the seeded split, accuracy, the significance of a gain,
+                       "no new indiscriminate state" (posterior-guarded)
 ``algorithm``          one pass (:func:`discover`) and :func:`apply`: pure functions
 ``engine``             :class:`DiscoveryEngine`: Algorithm 1 after every episode, shared or per robot
 ``messages``           :class:`FeatureUpdate`, the step request and its replies
@@ -24,8 +26,11 @@ from multicas.discovery.algorithm import apply, discover
 from multicas.discovery.checks import (
     accuracy,
     context_counts,
+    credibly_ambiguous,
     indiscriminate_states,
+    level_counts,
     newly_indiscriminate,
+    sign_test,
     split,
 )
 from multicas.discovery.engine import DiscoveryEngine
@@ -36,6 +41,7 @@ from multicas.discovery.scoring import (
     candidate_sets,
     discrimination_scores,
     inactive_features,
+    loo_accuracy,
     rank_candidates,
     signal_index,
 )
@@ -54,12 +60,16 @@ __all__ = [
     "apply",
     "candidate_sets",
     "context_counts",
+    "credibly_ambiguous",
     "discover",
     "discrimination_scores",
     "inactive_features",
     "indiscriminate_states",
+    "level_counts",
+    "loo_accuracy",
     "newly_indiscriminate",
     "rank_candidates",
+    "sign_test",
     "signal_index",
     "split",
 ]

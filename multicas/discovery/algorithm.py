@@ -11,8 +11,19 @@ One pass of :func:`discover`:
    (:func:`discrimination_scores`), and keep the top ``k``;
 4. train a profile on active + D for each, and the current profile (active features only) on the SAME
    training rows; compare their accuracies on the validation rows; take the best D*;
-5. accept D* only if it gains at least ``alpha`` accuracy AND turns no previously discriminate state
-   indiscriminate (:func:`newly_indiscriminate`); :func:`apply` then adds it to the active features.
+5. accept D* only if it gains at least ``alpha`` accuracy, the gain is significant (McNemar's exact
+   one-sided test on the paired validation rows, :func:`sign_test`, at ``significance``, by default
+   ``delta``), AND it turns no previously discriminate state indiscriminate (:func:`newly_indiscriminate`,
+   which also guards contexts with fewer than ``m`` rows through a Beta posterior on their answers);
+   :func:`apply` then adds it to the active features.
+
+Ties (steps 3 and 5, and the parsimony rule) are never decided by the order in which a campus declares
+its features (:mod:`multicas.discovery.ties`). In step 3, candidates with equal scores on the sampled
+context are ordered by :func:`~multicas.discovery.scoring.loo_accuracy`, the leave-one-out accuracy on all
+of the action's training rows given the active features, then by fewer values, then by the pass's seeded
+draw. In step 5 (and when parsimony compares a pair with its features), candidates with equal validation
+accuracy are ordered by their accuracy on all of the action's validation rows, then by the same
+leave-one-out accuracy, then by fewer values, then by the same draw.
 
 Nothing here names a campus feature: candidates, contexts and refinements are read off the campus's
 feature spaces, so any campus file (and any global feature) works. Deviations from the reference implementation
@@ -24,14 +35,22 @@ whole action data set), the split is seeded, the current profile never sees vali
 from __future__ import annotations
 
 import logging
-from collections.abc import Mapping, Sequence
-from dataclasses import replace
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from multicas.campus import GLOBAL, Campus
-from multicas.discovery.checks import _tables, accuracy, indiscriminate_states, newly_indiscriminate, split
-from multicas.discovery.scoring import _ordered, active_features, candidate_sets, discrimination_scores, rank_candidates
+from multicas.discovery import ties
+from multicas.discovery.checks import _tables, correct, indiscriminate_states, newly_indiscriminate, sign_test, split
+from multicas.discovery.scoring import (
+    _ordered,
+    active_features,
+    candidate_sets,
+    discrimination_scores,
+    loo_accuracy,
+    rank_candidates,
+)
 from multicas.discovery.types import Candidate, DiscoveryResult, DiscoverySettings, ProfileFactory
 from multicas.domain import DomainModel, FeatureSet, normalise_features
 from multicas.feedback import KIND_OF_ACTION, FeedbackLog, FeedbackProfile, FeedbackTable, state_codes
@@ -55,12 +74,13 @@ def _broken_by(
     rng: np.random.Generator,
     settings: DiscoverySettings,
 ) -> np.ndarray:
-    """States broken by ``added``: in the sampled action, and, for a global feature, in every other action."""
+    """States broken by ``added``: in the sampled action, and, for a global feature, in every other action
+    that has feedback (however little: the check guards small contexts too)."""
     broken = [newly_indiscriminate(domain, tables[action], current, new, settings)]
     if any(f in domain.campus.global_features for f in added):
         for other, kind in KIND_OF_ACTION.items():
             table = tables.get(other)
-            if other == action or table is None or len(table) < settings.m:
+            if other == action or table is None or len(table) == 0:
                 continue
             if not (domain.obstacle_action == ACTION_INDEX[other]).any():
                 continue
@@ -73,41 +93,70 @@ def _broken_by(
     return np.unique(np.concatenate(broken))
 
 
+@dataclass(frozen=True, slots=True, eq=False)
+class Evaluated:
+    """A candidate trained and validated in steps 4 and 5.
+
+    Attributes:
+        candidate, score: the candidate and its discrimination score on the sampled context.
+        accuracy: its validation accuracy on the rows the pass validates on.
+        accuracy_all: its accuracy on all of the action's validation rows.
+        explains: :func:`~multicas.discovery.scoring.loo_accuracy` on the action's training rows.
+        values: its number of values (the product of its features' cardinalities).
+        priority: the pass's seeded draw for it.
+        profile: the profile trained on active + candidate.
+        right: per validation row, whether ``profile`` predicts the row's answer.
+    """
+
+    candidate: Candidate
+    score: float
+    accuracy: float
+    accuracy_all: float
+    explains: float
+    values: int
+    priority: float
+    profile: FeedbackProfile
+    right: np.ndarray
+
+
+def validation_order(evaluated: Sequence[Evaluated]) -> list[int]:
+    """Indices into ``evaluated``, best first (the rule of :mod:`multicas.discovery.ties`): validation
+    accuracy, accuracy on all of the action's validation rows, leave-one-out accuracy on the training rows,
+    fewer values, the seeded draw."""
+    keys: list[ties.Key] = [
+        [e.accuracy for e in evaluated],
+        [e.accuracy_all for e in evaluated],
+        [e.explains for e in evaluated],
+        [-float(e.values) for e in evaluated],
+        [e.priority for e in evaluated],
+    ]
+    return ties.rank([e.candidate for e in evaluated], keys)
+
+
 def _prefer_singles(
-    fitted: list[tuple[Candidate, float, float, FeedbackProfile]],
-    ranked: Sequence[tuple[Candidate, float]],
-    train_table: FeedbackTable,
-    table: FeedbackTable,
-    val: np.ndarray,
-    feats: Sequence[str],
-    profile_factory: ProfileFactory,
-    alpha: float,
-) -> list[tuple[Candidate, float, float, FeedbackProfile]]:
+    evaluated: Sequence[Evaluated], evaluate: Callable[[Candidate], Evaluated], alpha: float
+) -> list[Evaluated]:
     """Drop a winning pair when one of its own features alone is within ``alpha`` of it (repeatedly).
 
     A pair is a cross product of two features; it should be added only if it explains the feedback clearly
     better (by the margin alpha that any discriminator must gain) than each of its features on its own.
-    Otherwise a causal feature drags a correlated distractor in with it ("visibility+street"). Singles that
-    were not among the top k are fitted here.
+    Otherwise a causal feature drags a correlated distractor in with it ("visibility+street"). The winner
+    and the better of the pair's two features are chosen by :func:`validation_order`; singles that were
+    not among the top k are trained and validated here (``evaluate``).
     """
-    fitted = list(fitted)
-    scores = dict(ranked)
+    out = list(evaluated)
     while True:
-        best = max(fitted, key=lambda t: t[2])
-        pair, pair_acc = best[0], best[2]
-        if len(pair) < 2:
-            return fitted
+        best = out[validation_order(out)[0]]
+        if len(best.candidate) < 2:
+            return out
         singles = []
-        for f in pair:
-            known = next((t for t in fitted if t[0] == (f,)), None)
-            if known is None:
-                prof = profile_factory().fit(train_table, _ordered(table.columns, (*feats, f)))
-                known = ((f,), scores.get((f,), 0.0), accuracy(prof, table, val), prof)
-            singles.append(known)
-        single = max(singles, key=lambda t: (t[2], t[1]))
-        if single[2] < pair_acc - alpha + 1e-12:
-            return fitted
-        fitted = [t for t in fitted if t[0] not in (pair, single[0])] + [single]
+        for f in best.candidate:
+            known = next((e for e in out if e.candidate == (f,)), None)
+            singles.append(evaluate((f,)) if known is None else known)
+        single = singles[validation_order(singles)[0]]
+        if single.accuracy < best.accuracy - alpha + 1e-12:
+            return out
+        out = [e for e in out if e.candidate not in (best.candidate, single.candidate)] + [single]
 
 
 def discover(
@@ -125,7 +174,7 @@ def discover(
         log: the feedback log (or its tables per action).
         domain: the current domain model (its active features are the active feature space).
         profile_factory: builds an unfitted profile (e.g. ``lambda: GA2MProfile(seed=7)``).
-        rng: the pass's randomness (state sample and split).
+        rng: the pass's randomness (state sample, split and the draw that breaks remaining ties).
         settings: Algorithm 1's parameters (defaults: :class:`DiscoverySettings`).
         profiles: the current profiles per action, fitted on all rows with the active features, used to
             find indiscriminate states; an action without one (with >= m rows) gets one fitted here
@@ -152,55 +201,116 @@ def discover(
     cands = candidate_sets(domain, kind, settings.pairs)
     if not cands:
         return replace(where, reason=f"no inactive {kind} feature left")
-    train, val = split(len(table), rng, settings.train_fraction)
-    if train.size == 0 or val.size == 0:
+    train, val_all = split(len(table), rng, settings.train_fraction)
+    if train.size == 0 or val_all.size == 0:
         return replace(where, reason="too few rows to split")
+    drawn = ties.draw(cands, rng)
     feats = active_features(domain, kind)
     here = state_codes(domain, feats, np.array([state]), kind)[0]
     feat_idx = table.column_indices(feats)
     ctx = train[(table.codes[train][:, feat_idx] == here).all(axis=1)]
-    val_ctx = val[(table.codes[val][:, feat_idx] == here).all(axis=1)]
-    if settings.validate_on == "context" and len(val_ctx) >= settings.min_validation_rows:
-        val = val_ctx
-    ranked = rank_candidates(cands, discrimination_scores(table, ctx, cands))
+    val_ctx = val_all[(table.codes[val_all][:, feat_idx] == here).all(axis=1)]
+    on_context = settings.validate_on == "context" and len(val_ctx) >= settings.context_rows
+    val = val_ctx if on_context else val_all
+    explained: dict[Candidate, float] = {}
+
+    def explains(group: Sequence[Candidate]) -> np.ndarray:
+        missing = [d for d in group if d not in explained]
+        if missing:
+            explained.update(zip(missing, loo_accuracy(table, train, missing, feats).tolist(), strict=True))
+        return np.array([explained[d] for d in group])
+
+    def n_values(d: Candidate) -> int:
+        return ties.n_values(table.cardinality, table.columns, d)
+
+    ranked = rank_candidates(
+        cands,
+        discrimination_scores(table, ctx, cands),
+        explains=lambda idx: explains([cands[int(i)] for i in idx]),
+        values=[n_values(d) for d in cands],
+        priority=ties.priorities(cands, drawn),
+    )
     top = [(d, s) for d, s in ranked if s > 0.0][: settings.k]
     where = replace(where, candidates=tuple(ranked))
     if not top:
         return replace(where, reason="no candidate correlates with the feedback here")
     train_table = table.subset(train)
     current = profile_factory().fit(train_table, feats)
-    acc_current = accuracy(current, table, val)
-    fitted: list[tuple[Candidate, float, float, FeedbackProfile]] = []
-    for d, s in top:
+    right_current = correct(current, table, val)
+    acc_current = float(np.mean(right_current))
+    scores = dict(ranked)
+
+    def evaluate(d: Candidate) -> Evaluated:
         prof = profile_factory().fit(train_table, _ordered(table.columns, (*feats, *d)))
-        fitted.append((d, s, accuracy(prof, table, val), prof))
+        right = correct(prof, table, val)
+        right_all = right if not on_context else correct(prof, table, val_all)
+        return Evaluated(
+            candidate=d,
+            score=scores.get(d, 0.0),
+            accuracy=float(np.mean(right)),
+            accuracy_all=float(np.mean(right_all)),
+            explains=float(explains([d])[0]),
+            values=n_values(d),
+            priority=float(ties.priorities([d], drawn)[0]),
+            profile=prof,
+            right=right,
+        )
+
+    evaluated = [evaluate(d) for d, _ in top]
     if settings.parsimony:
-        fitted = _prefer_singles(fitted, ranked, train_table, table, val, feats, profile_factory, settings.alpha)
-    where = replace(where, evaluated=tuple((d, acc) for d, _, acc, _ in fitted))
-    order = sorted(range(len(fitted)), key=lambda i: (-fitted[i][2], i))
+        evaluated = _prefer_singles(evaluated, evaluate, settings.alpha)
+    order = validation_order(evaluated)
+    where = replace(
+        where,
+        evaluated=tuple((evaluated[i].candidate, evaluated[i].accuracy) for i in order),
+        validated_on="context" if on_context else "action",
+        validation_rows=len(val),
+    )
     rejected: list[DiscoveryResult] = []
     for i in order if settings.try_all else order[:1]:
-        d, s, acc, prof = fitted[i]
-        gain = acc - acc_current
-        scored = replace(where, best=d, score=s, gain=gain, accuracy_current=acc_current, accuracy_new=acc)
+        e = evaluated[i]
+        d, name = e.candidate, "+".join(e.candidate)
+        gain = e.accuracy - acc_current
+        b, c, p = sign_test(e.right, right_current)
+        scored = replace(
+            where,
+            best=d,
+            score=e.score,
+            gain=gain,
+            accuracy_current=acc_current,
+            accuracy_new=e.accuracy,
+            improved=b,
+            worsened=c,
+            p_value=p,
+        )
         if gain < settings.alpha - 1e-12:
-            rejected.append(replace(scored, reason=f"{'+'.join(d)}: accuracy gain {gain:.3f} < alpha {settings.alpha}"))
+            rejected.append(replace(scored, reason=f"{name}: accuracy gain {gain:.3f} < alpha {settings.alpha}"))
             break  # the remaining candidates have no higher accuracy
-        broken = _broken_by(domain, tables, action, current, prof, d, profile_factory, rng, settings)
+        if p > settings.level:
+            rejected.append(
+                replace(
+                    scored,
+                    reason=f"{name}: gain {gain:.3f} not significant ({b} rows better, {c} worse of {len(val)}: "
+                    f"p = {p:.3g} > {settings.level})",
+                )
+            )
+            continue
+        broken = _broken_by(domain, tables, action, current, e.profile, d, profile_factory, rng, settings)
         if broken.size:
             rejected.append(
                 replace(
                     scored,
-                    reason=f"{'+'.join(d)}: would make {broken.size} discriminate state(s) indiscriminate",
-                    broken=tuple(domain.states[int(b)] for b in broken),
+                    reason=f"{name}: would make {broken.size} discriminate state(s) indiscriminate",
+                    broken=tuple(domain.states[int(s)] for s in broken),
                 )
             )
             continue
-        logger.info("discovery: add %s for %s (accuracy %.3f -> %.3f)", d, action, acc_current, acc)
+        logger.info("discovery: add %s for %s (accuracy %.3f -> %.3f, p = %.3g)", d, action, acc_current, e.accuracy, p)
         return replace(
             scored,
             accepted=True,
-            reason=f"{'+'.join(d)}: accuracy {acc_current:.3f} -> {acc:.3f}",
+            reason=f"{name}: accuracy {acc_current:.3f} -> {e.accuracy:.3f} on {len(val)} validation rows "
+            f"({b} better, {c} worse, p = {p:.3g})",
             features=d,
             feature_kinds=_feature_kinds(domain.campus, kind, d),
         )

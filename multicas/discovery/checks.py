@@ -1,16 +1,34 @@
 """The tests Algorithm 1 makes on feedback: indiscriminate states (step 1), the seeded split (step 2),
-validation accuracy and the "no new indiscriminate states" check (steps 4 and 5)."""
+validation accuracy, the significance of a gain and the "no new indiscriminate states" check (steps 4-6).
+
+Significance (:func:`sign_test`): a discriminator's gain is measured on the same validation rows as the
+current profile's, so the two are paired. Only the rows where their correctness differs carry evidence:
+``b`` rows the new profile gets right and the current one wrong, ``c`` the reverse. Under "no
+improvement" each of those ``b + c`` rows is as likely to go either way, so the one-sided exact p-value
+(McNemar's exact test, a sign test) is ``P(Binomial(b + c, 1/2) >= b)``. A net gain of one row
+(``b = c + 1``) has p = 1/2 exactly.
+
+Credible ambiguity (:func:`credibly_ambiguous`): with ``n`` answers at a level of a context, ``y`` of
+them yes, the posterior of P(yes) under a Beta(a, a) prior is Beta(a + y, a + n - y). The context is
+credibly ambiguous at that level when this posterior puts at least ``1 - delta`` of its mass on
+``[delta, 1 - delta]``, the band where Definition 1 calls a state indiscriminate. The prior alone (no
+answers) puts ``1 - 2 delta`` there, less than ``1 - delta``, so an unseen context is never credibly
+ambiguous; under the uniform prior (a = 1) a single answer is not either, while two answers that
+disagree are (Beta(2, 2) puts 0.944 on [0.1, 0.9]).
+"""
 
 from __future__ import annotations
 
 import itertools
 import math
 from collections.abc import Mapping, Sequence
+from fractions import Fraction
 
 import numpy as np
+from scipy.special import betainc
 
 from multicas.campus import Campus
-from multicas.discovery.scoring import _ordered, active_features
+from multicas.discovery.scoring import _ordered, active_features, context_keys
 from multicas.discovery.types import DiscoverySettings
 from multicas.domain import DomainModel
 from multicas.errors import ConfigError
@@ -25,14 +43,6 @@ from multicas.feedback import (
 from multicas.types import ACTION_INDEX
 
 
-def _keys(codes: np.ndarray, cardinality: Sequence[int]) -> np.ndarray:
-    """Mixed-radix integer per row of codes (-1 = unknown gets its own digit)."""
-    key = np.zeros(codes.shape[0], dtype=np.int64)
-    for j, card in enumerate(cardinality):
-        key = key * (card + 1) + (codes[:, j].astype(np.int64) + 1)
-    return key
-
-
 def context_counts(table: FeedbackTable, features: Sequence[str], query: np.ndarray) -> np.ndarray:
     """How many rows of ``table`` (levels pooled) match each row of ``query`` (codes over ``features``)."""
     query = np.asarray(query)
@@ -40,10 +50,49 @@ def context_counts(table: FeedbackTable, features: Sequence[str], query: np.ndar
         return np.zeros(query.shape[0], dtype=np.int64)
     idx = table.column_indices(features)
     card = [table.cardinality[i] for i in idx]
-    uniq, counts = np.unique(_keys(table.codes[:, idx], card), return_counts=True)
-    qkeys = _keys(query, card)
+    uniq, counts = np.unique(context_keys(table.codes[:, idx], card), return_counts=True)
+    qkeys = context_keys(query, card)
     pos = np.clip(np.searchsorted(uniq, qkeys), 0, len(uniq) - 1)
     return np.where(uniq[pos] == qkeys, counts[pos], 0)
+
+
+def level_counts(table: FeedbackTable, features: Sequence[str], query: np.ndarray) -> np.ndarray:
+    """Per row of ``query`` (codes over ``features``), the rows of ``table`` in that context by level.
+
+    Returns:
+        Shape ``(len(query), 2, 2)``: ``[i, level - 1] = (answers, yes answers)``.
+    """
+    query = np.asarray(query)
+    out = np.zeros((query.shape[0], 2, 2))
+    if len(table) == 0 or query.shape[0] == 0:
+        return out
+    idx = table.column_indices(features)
+    card = [table.cardinality[i] for i in idx]
+    uniq, inverse = np.unique(context_keys(table.codes[:, idx], card), return_inverse=True)
+    qkeys = context_keys(query, card)
+    pos = np.clip(np.searchsorted(uniq, qkeys), 0, len(uniq) - 1)
+    hit = uniq[pos] == qkeys
+    for slot, level in ((0, 1), (1, 2)):
+        sel = table.level == level
+        n = np.bincount(inverse[sel], minlength=len(uniq))
+        yes = np.bincount(inverse[sel], weights=table.yes[sel].astype(float), minlength=len(uniq))
+        out[:, slot, 0] = np.where(hit, n[pos], 0)
+        out[:, slot, 1] = np.where(hit, yes[pos], 0)
+    return out
+
+
+def credibly_ambiguous(counts: np.ndarray, delta: float, prior: float = 1.0) -> np.ndarray:
+    """Whether each context is credibly ambiguous at level 1 or level 2 (see the module docstring).
+
+    Args:
+        counts: ``(n, 2, 2)`` answers and yes answers per level, as :func:`level_counts` returns them.
+        delta: the band ``[delta, 1 - delta]`` and the credibility ``1 - delta``.
+        prior: the Beta(prior, prior) prior's pseudo-answers per outcome (1 = uniform).
+    """
+    a = prior + counts[:, :, 1]
+    b = prior + counts[:, :, 0] - counts[:, :, 1]
+    mass = betainc(a, b, 1.0 - delta) - betainc(a, b, delta)
+    return np.asarray((mass >= 1.0 - delta - 1e-12).any(axis=1), dtype=bool)
 
 
 def _tables(source: FeedbackLog | Mapping[str, FeedbackTable]) -> dict[str, FeedbackTable]:
@@ -114,14 +163,46 @@ def split(n_rows: int, rng: np.random.Generator, train_fraction: float = 0.75) -
     return np.sort(perm[:n_train]), np.sort(perm[n_train:])
 
 
-def accuracy(profile: FeedbackProfile, table: FeedbackTable, rows: np.ndarray | slice) -> float:
-    """Share of the selected rows whose answer the profile predicts (yes when P(yes) >= 0.5); NaN if none."""
+def correct(profile: FeedbackProfile, table: FeedbackTable, rows: np.ndarray | slice) -> np.ndarray:
+    """Per selected row, whether the profile predicts its answer (yes when P(yes) >= 0.5)."""
     yes = table.yes[rows]
     if yes.shape[0] == 0:
-        return math.nan
+        return np.zeros(0, dtype=bool)
     idx = table.column_indices(profile.features)
     p = profile.predict_yes(table.codes[rows][:, idx], table.level[rows])
-    return float(np.mean((p >= 0.5) == yes))
+    return np.asarray((p >= 0.5) == yes, dtype=bool)
+
+
+def accuracy(profile: FeedbackProfile, table: FeedbackTable, rows: np.ndarray | slice) -> float:
+    """Share of the selected rows whose answer the profile predicts (yes when P(yes) >= 0.5); NaN if none."""
+    right = correct(profile, table, rows)
+    return float(np.mean(right)) if right.size else math.nan
+
+
+def sign_test(new: np.ndarray, current: np.ndarray) -> tuple[int, int, float]:
+    """McNemar's exact one-sided test that ``new`` is right more often than ``current`` on the same rows.
+
+    Args:
+        new, current: per validation row, whether each profile predicts the row's answer.
+
+    Returns:
+        ``(b, c, p)``: rows only ``new`` gets right, rows only ``current`` gets right, and
+        ``p = P(Binomial(b + c, 1/2) >= b)`` (1 when ``b = 0``).
+    """
+    b = int(np.count_nonzero(new & ~current))
+    c = int(np.count_nonzero(current & ~new))
+    return b, c, binomial_tail(b, b + c)
+
+
+def binomial_tail(b: int, n: int) -> float:
+    """``P(Binomial(n, 1/2) >= b)``, summed in exact integer arithmetic (so one row of net gain is exactly 1/2)."""
+    if b <= 0:
+        return 1.0
+    term, total = 1, 0  # term = C(n, i), from i = n downwards
+    for i in range(n, b - 1, -1):
+        total += term
+        term = term * i // (n - i + 1)
+    return float(Fraction(total, 1 << n))
 
 
 def _refined_values(domain: DomainModel, state: int, added: Sequence[str]) -> list[dict[str, str]]:
@@ -147,6 +228,24 @@ def _codes(campus: Campus, kind: str, features: Sequence[str], rows: Sequence[Ma
     return out
 
 
+def _unsettled(
+    table: FeedbackTable,
+    profile: FeedbackProfile,
+    features: Sequence[str],
+    codes: np.ndarray,
+    profile_codes: np.ndarray,
+    settings: DiscoverySettings,
+) -> np.ndarray:
+    """Per context: indiscriminate under ``profile`` with >= m rows, or credibly ambiguous on any count."""
+    counts = level_counts(table, features, codes)
+    ones = np.ones(len(codes), dtype=np.int64)
+    p1 = profile.predict_yes(profile_codes, ones)
+    p2 = profile.predict_yes(profile_codes, 2 * ones)
+    visited = counts[:, :, 0].sum(axis=1) >= settings.m
+    definition = visited & _indiscriminate(p1, p2, settings.delta)
+    return definition | credibly_ambiguous(counts, settings.delta, settings.ambiguity_prior)
+
+
 def newly_indiscriminate(
     domain: DomainModel,
     table: FeedbackTable,
@@ -156,12 +255,17 @@ def newly_indiscriminate(
 ) -> np.ndarray:
     """The states a discriminator would make indiscriminate (the second validation check).
 
-    A state of ``table``'s action is *previously discriminate* when its context (the domain's active
-    features) has at least ``m`` rows of ``table`` and ``current`` predicts it discriminately at both
-    levels. The discriminator is ``new.features`` minus the active features. It breaks such a state when
-    one of its refined states (same cell, heading and dynamic value, the context extended by the
-    discriminator's values: the cell's fixed values, every value of an added global feature) has at
-    least ``m`` rows and is indiscriminate under ``new``.
+    A context is *unsettled* when it is indiscriminate in the sense of Definition 1 with the visit
+    requirement (at least ``m`` rows of ``table``, levels pooled, and the profile predicts no answer with
+    probability above ``1 - delta`` at level 1 or level 2), or when its rows, however few, are credibly
+    ambiguous (:func:`credibly_ambiguous` with ``delta`` and ``ambiguity_prior``). A state of ``table``'s
+    action is *previously discriminate* when its context (the domain's active features) is not unsettled
+    under ``current``: a state with few or no rows counts as discriminate unless its rows credibly show
+    ambiguity. The discriminator is ``new.features`` minus the active features. It breaks such a state
+    when one of its refined states (same cell, heading and dynamic value, the context extended by the
+    discriminator's values: the cell's fixed values, every value of an added global feature) is unsettled
+    under ``new``. An unseen or barely seen refined context is not credibly ambiguous, so it never blocks
+    by itself; a small one whose answers credibly disagree does.
 
     Returns:
         The broken state numbers, sorted.
@@ -171,16 +275,12 @@ def newly_indiscriminate(
     states = np.flatnonzero(domain.obstacle_action == ACTION_INDEX[action])
     feats = active_features(domain, kind)
     added = tuple(f for f in new.features if f not in feats)
-    if states.size == 0 or len(table) < settings.m:
+    if states.size == 0 or len(table) == 0:
         return np.empty(0, dtype=np.int64)
     campus = domain.campus
     base = [domain.features(int(s)) for s in states]
-    counts = context_counts(table, feats, _codes(campus, kind, feats, base))
-    cur = _codes(campus, kind, current.features, base)
-    ones = np.ones(len(states), dtype=np.int64)
-    p1 = current.predict_yes(cur, ones)
-    p2 = current.predict_yes(cur, 2 * ones)
-    before = (counts >= settings.m) & ~_indiscriminate(p1, p2, settings.delta)
+    codes = _codes(campus, kind, feats, base)
+    before = ~_unsettled(table, current, feats, codes, _codes(campus, kind, current.features, base), settings)
     owners: list[int] = []
     refined: list[dict[str, str]] = []
     for i in np.flatnonzero(before):
@@ -190,10 +290,6 @@ def newly_indiscriminate(
     if not refined:
         return np.empty(0, dtype=np.int64)
     finer = _ordered(table.columns, (*feats, *added))
-    counts_new = context_counts(table, finer, _codes(campus, kind, finer, refined))
-    codes_new = _codes(campus, kind, new.features, refined)
-    ones = np.ones(len(refined), dtype=np.int64)
-    q1 = new.predict_yes(codes_new, ones)
-    q2 = new.predict_yes(codes_new, 2 * ones)
-    bad = (counts_new >= settings.m) & _indiscriminate(q1, q2, settings.delta)
+    codes_new = _codes(campus, kind, finer, refined)
+    bad = _unsettled(table, new, finer, codes_new, _codes(campus, kind, new.features, refined), settings)
     return np.unique(states[np.asarray(owners, dtype=np.int64)[bad]])

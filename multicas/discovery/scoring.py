@@ -1,4 +1,12 @@
-"""Candidate discriminators and the discrimination matrix (step 3 of Algorithm 1)."""
+"""Candidate discriminators, the discrimination matrix and the ranking of step 3 of Algorithm 1.
+
+Candidates are ranked by their discrimination score on the sampled state's context rows (the paper's
+rule). Candidates whose scores tie (within :data:`~multicas.discovery.ties.TIE_TOLERANCE`) are ordered
+by the rule of :mod:`multicas.discovery.ties`: first by :func:`loo_accuracy`, how well the candidate
+predicts every training row of the action given the active features, each row held out (how well it also
+explains the action's other contexts), then by fewer values, then by a seeded draw; never by the order in
+which the campus declares the features.
+"""
 
 from __future__ import annotations
 
@@ -8,6 +16,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from multicas.campus import GLOBAL
+from multicas.discovery import ties
 from multicas.discovery.types import Candidate
 from multicas.domain import DomainModel
 from multicas.feedback import FeedbackTable
@@ -100,7 +109,69 @@ def discrimination_scores(
     return scores
 
 
-def rank_candidates(candidates: Sequence[Candidate], scores: np.ndarray) -> list[tuple[Candidate, float]]:
-    """Candidates with their scores, best first; ties go to fewer features, then to the given order."""
-    order = sorted(range(len(candidates)), key=lambda i: (-round(float(scores[i]), 12), len(candidates[i]), i))
+def context_keys(codes: np.ndarray, cardinality: Sequence[int]) -> np.ndarray:
+    """Mixed-radix integer per row of codes (-1 = unknown gets its own digit): one key per context."""
+    key = np.zeros(codes.shape[0], dtype=np.int64)
+    for j, card in enumerate(cardinality):
+        key = key * (card + 1) + (codes[:, j].astype(np.int64) + 1)
+    return key
+
+
+def loo_accuracy(
+    table: FeedbackTable, rows: np.ndarray, candidates: Sequence[Candidate], features: Sequence[str]
+) -> np.ndarray:
+    """How well each candidate, given ``features``, predicts the answers of the selected rows, each held out.
+
+    The rows are grouped into cells by their values of ``features`` (the active features), of the
+    candidate and their level; every row is predicted by the majority answer of the OTHER rows of its cell
+    (yes on a tie or an otherwise empty cell, as a counts profile's P(yes) >= 0.5 does). The result is the
+    share of rows predicted right: a leave-one-out accuracy, so a candidate gains nothing by isolating single
+    noisy rows, as a finer partition would on the discrimination score. No rows gives 0.
+    """
+    rows = np.asarray(rows, dtype=np.int64)
+    out = np.zeros(len(candidates))
+    if rows.size == 0:
+        return out
+    yes = table.yes[rows]
+    level = table.level[rows].astype(np.int64)
+    for c, names in enumerate(candidates):
+        idx = table.column_indices(_ordered(table.columns, (*features, *names)))
+        keys = context_keys(table.codes[rows][:, idx], [table.cardinality[i] for i in idx]) * 3 + level
+        _, inverse = np.unique(keys, return_inverse=True)
+        n_yes = np.bincount(inverse, weights=yes.astype(float))
+        n_all = np.bincount(inverse).astype(float)
+        others_yes = n_yes[inverse] - yes
+        others_no = n_all[inverse] - n_yes[inverse] - ~yes
+        out[c] = np.mean((others_yes >= others_no) == yes)
+    return out
+
+
+def rank_candidates(
+    candidates: Sequence[Candidate],
+    scores: np.ndarray,
+    *,
+    explains: ties.Key | None = None,
+    values: Sequence[int] | None = None,
+    priority: Sequence[float] | np.ndarray | None = None,
+) -> list[tuple[Candidate, float]]:
+    """Candidates with their scores, best first (the rule of :mod:`multicas.discovery.ties`).
+
+    Args:
+        candidates, scores: the candidates and their discrimination scores on the sampled context.
+        explains: per candidate (or computed for a tied group), how well it explains the action's other
+            contexts, e.g. :func:`loo_accuracy` on the action's training rows.
+        values: per candidate, its number of values (fewer is preferred on ties).
+        priority: per candidate, the pass's seeded draw (:func:`multicas.discovery.ties.priorities`).
+
+    Keys that are not given are skipped; candidates tied on every given key are listed by their sorted
+    feature names.
+    """
+    keys: list[ties.Key] = [np.asarray(scores, dtype=float)]
+    if explains is not None:
+        keys.append(explains)
+    if values is not None:
+        keys.append(-np.asarray(values, dtype=float))
+    if priority is not None:
+        keys.append(np.asarray(priority, dtype=float))
+    order = ties.rank(candidates, keys)
     return [(tuple(candidates[i]), float(scores[i])) for i in order]

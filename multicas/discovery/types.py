@@ -27,31 +27,48 @@ class DiscoverySettings:
             which only makes sense as that confidence (1 - delta), not as delta itself.
         k: candidates trained and validated per pass (the conference paper used 1, the journal 3).
         alpha: minimum validation-accuracy gain of D* over the current profile.
+        significance: the gain must also be significant: D* is accepted only when McNemar's exact
+            one-sided test (a sign test on the validation rows where the two profiles' correctness differs,
+            ``p = P(Binomial(b + c, 1/2) >= b)`` with ``b`` rows only D* gets right and ``c`` rows only the
+            current profile gets right) gives ``p <= significance``. None (the default) uses ``delta``, the
+            algorithm's confidence 1 - delta. Must lie in (0, 0.5): a net gain of one validation row has
+            p = 1/2 and is therefore never accepted; at 0.1, at least four rows must improve (and more when
+            some get worse).
         train_fraction: share of the action's rows used for training (the rest validates).
         pairs: also consider cross products of two inactive features.
         try_all: an extension, off by default (the paper validates D* only): validate the evaluated
-            candidates in order of validation accuracy and accept the first that passes both checks.
+            candidates in the order of step 5 (validation accuracy, then the tie rule of
+            :mod:`multicas.discovery.ties`) and accept the first that passes every check.
         validate_on: "context" (default) measures the accuracies on the validation rows of the sampled
             indiscriminate state's context, the rows D is meant to discriminate; "action" measures them on
             every validation row of the action. Over the whole action, the rows of contexts that are
             already predicted well dilute the gain (on pyCAS's campus a door feature gained 0.000 over all
             door rows while it turned its ambiguous region from 50% to 100% correct). Falls back to
             "action" when the context has fewer than ``min_validation_rows`` validation rows.
-        min_validation_rows: see ``validate_on``.
+        min_validation_rows: see ``validate_on``. None (the default) is the fewest rows on which the
+            significance test can succeed at all (the smallest n with 2^-n <= significance: 4 at 0.1);
+            on fewer context rows the context could never show a significant gain. A small context above
+            that minimum is safe to validate on: the test, not a row count, decides whether it suffices.
         parsimony: "single features are preferred on ties", made precise: a winning pair gives way to one of
             its two features when that feature alone is within ``alpha`` of the pair's validation accuracy.
+        ambiguity_prior: the Beta(a, a) prior (a pseudo-answers per outcome; 1 = uniform, the prior of
+            :class:`~multicas.feedback.CountsProfile` with its default strength) of the posterior with which
+            the "no new indiscriminate states" check judges contexts of any size (see
+            :func:`multicas.discovery.checks.newly_indiscriminate`).
     """
 
     m: int = 30
     delta: float = 0.1
     k: int = 1
     alpha: float = 0.1
+    significance: float | None = None
     train_fraction: float = 0.75
     pairs: bool = True
     try_all: bool = False
     validate_on: str = "context"
-    min_validation_rows: int = 5
+    min_validation_rows: int | None = None
     parsimony: bool = True
+    ambiguity_prior: float = 1.0
 
     def __post_init__(self) -> None:
         for name in ("m", "k"):
@@ -65,10 +82,31 @@ class DiscoverySettings:
             )
         if not 0.0 <= self.alpha < 1.0:
             raise ConfigError(f"DiscoverySettings.alpha: must lie in [0, 1), got {self.alpha!r}")
+        if self.significance is not None and not 0.0 < self.significance < 0.5:
+            raise ConfigError(
+                f"DiscoverySettings.significance: must lie in (0, 0.5) or be None (= delta), got {self.significance!r}"
+            )
+        rows = self.min_validation_rows
+        if rows is not None and (not isinstance(rows, int) or isinstance(rows, bool) or rows < 1):
+            raise ConfigError(f"DiscoverySettings.min_validation_rows: expected None or an integer >= 1, got {rows!r}")
         if self.validate_on not in ("context", "action"):
             raise ConfigError(f"DiscoverySettings.validate_on: 'context' or 'action', got {self.validate_on!r}")
         if not 0.0 < self.train_fraction < 1.0:
             raise ConfigError(f"DiscoverySettings.train_fraction: must lie in (0, 1), got {self.train_fraction!r}")
+        if not self.ambiguity_prior > 0.0:
+            raise ConfigError(f"DiscoverySettings.ambiguity_prior: must be > 0, got {self.ambiguity_prior!r}")
+
+    @property
+    def level(self) -> float:
+        """The significance level of the gain test: ``significance``, or ``delta`` when that is None."""
+        return self.delta if self.significance is None else self.significance
+
+    @property
+    def context_rows(self) -> int:
+        """The fewest context validation rows ``validate_on="context"`` uses (see ``min_validation_rows``)."""
+        if self.min_validation_rows is not None:
+            return self.min_validation_rows
+        return max(1, math.ceil(math.log2(1.0 / self.level) - 1e-12))
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -86,8 +124,13 @@ class DiscoveryResult:
         score: the discrimination score of ``best``.
         gain: validation accuracy of ``best`` minus that of the current profile.
         accuracy_current, accuracy_new: those two accuracies (NaN when not computed).
+        validated_on: "context" or "action": the validation rows the accuracies were measured on.
+        validation_rows: how many validation rows that was.
+        improved, worsened: validation rows only ``best`` predicts right / only the current profile does.
+        p_value: the one-sided exact sign test of ``improved`` against ``worsened`` (NaN when not computed).
         candidates: every candidate with its discrimination score, best first.
-        evaluated: (candidate, validation accuracy) of the top-k candidates, in rank order.
+        evaluated: (candidate, validation accuracy) of the top-k candidates (after the parsimony rule), in
+            the order of step 5, best first.
         broken: the previously discriminate states that ``best`` would make indiscriminate.
     """
 
@@ -103,6 +146,11 @@ class DiscoveryResult:
     gain: float = math.nan
     accuracy_current: float = math.nan
     accuracy_new: float = math.nan
+    validated_on: str = ""
+    validation_rows: int = 0
+    improved: int = 0
+    worsened: int = 0
+    p_value: float = math.nan
     candidates: tuple[tuple[Candidate, float], ...] = ()
     evaluated: tuple[tuple[Candidate, float], ...] = ()
     broken: tuple[StateKey, ...] = ()

@@ -24,6 +24,7 @@ from multicas.discovery import (
     rank_candidates,
     split,
 )
+from multicas.discovery.algorithm import Evaluated, _prefer_singles, validation_order
 from multicas.domain import DomainModel, build_domain, complete_features
 from multicas.errors import ConfigError
 from multicas.feedback import CountsProfile, FeedbackLog, FeedbackRecord, FeedbackTable
@@ -225,8 +226,9 @@ def test_constant_or_empty_candidates_score_zero_without_nan() -> None:
     np.testing.assert_array_equal(empty, [0.0])
 
 
-def test_ranking_prefers_singles_on_ties() -> None:
-    ranked = rank_candidates([("a", "b"), ("b",), ("a",)], np.array([0.5, 0.5, 0.2]))
+def test_ranking_prefers_fewer_values_on_ties() -> None:
+    # A pair has more values than either of its features (the product of their cardinalities).
+    ranked = rank_candidates([("a", "b"), ("b",), ("a",)], np.array([0.5, 0.5, 0.2]), values=[6, 2, 3])
     assert [d for d, _ in ranked] == [("b",), ("a", "b"), ("a",)]
 
 
@@ -320,7 +322,9 @@ def region_trap_campus(tmp_path: Path) -> tuple[Campus, SimulatedOperator, dict[
 
     In B the rare gamma-off door B0 and one gamma-on door B1 are the only beta-off doors, so refining B by
     beta creates a 50/50 context, while alpha (independent of gamma in B) keeps both halves > 90% yes.
-    beta is declared before alpha, so the tie in A goes to beta.
+    Among single features the tie in A goes to beta whatever the declaration order: given the active
+    features, beta predicts the training rows slightly better than alpha (leave-one-out), as its B0/B1
+    context gets part of B0's answers right.
     """
     doors = [{"region": "A", "beta": v, "alpha": v, "gamma": "on"} for v in ("on", "on", "off", "off")] + [
         {
@@ -370,23 +374,31 @@ def test_no_new_indiscriminate_check_rejects_a_tied_distractor(tmp_path: Path) -
     log = FeedbackLog(campus)
     log.extend(records_over_states(campus, operator, 3000, np.random.default_rng(4), weights=weights))
     domain = build_domain(campus)
-    settings = DiscoverySettings(k=1)
+    settings = DiscoverySettings(k=1, pairs=False)
     result = discover(log, domain, counts_factory, np.random.default_rng(5), settings)
     assert result.state is not None
     assert result.state[1:3] in {(1, 1), (1, 3), (1, 5), (1, 7)}  # only region A is indiscriminate
-    top = [d for d, _ in result.candidates[:2]]
-    assert top == [("beta",), ("alpha",)]
-    assert result.candidates[0][1] == pytest.approx(result.candidates[1][1])  # a perfect tie in A
+    scores = dict(result.candidates)
+    assert result.candidates[0][0] == ("beta",)
+    assert scores[("beta",)] == pytest.approx(scores[("alpha",)])  # a perfect tie in A
     assert not result.accepted
     assert result.best == ("beta",)
     assert result.gain >= 0.1  # the validation gate alone would have let the distractor in
+    assert result.p_value < 1e-10
     assert "indiscriminate" in result.reason
     assert sorted(domain.index[key] for key in result.broken) == states_at(domain, BETA_OFF_B_CELLS)
     assert apply(domain.active, result) == {k: tuple(v) for k, v in domain.active.items()}
     # With both candidates evaluated and validated in turn, the causal feature is accepted.
-    both = discover(log, domain, counts_factory, np.random.default_rng(5), DiscoverySettings(k=2, try_all=True))
+    both = discover(
+        log, domain, counts_factory, np.random.default_rng(5), DiscoverySettings(k=2, pairs=False, try_all=True)
+    )
     assert both.accepted, both.reason
     assert both.features == ("alpha",)
+    # With pairs, alpha+gamma and beta+gamma (the human's rule, and its twin on these doors) tie on every
+    # measure; whichever the draw picks gives way to its single feature, and beta is still never added.
+    for seed in range(5, 10):
+        result = discover(log, domain, counts_factory, np.random.default_rng(seed), DiscoverySettings(k=1))
+        assert result.features in {(), ("alpha",)}, result.reason
 
 
 def test_newly_indiscriminate_flags_exactly_the_broken_states(tmp_path: Path) -> None:
@@ -403,8 +415,11 @@ def test_newly_indiscriminate_flags_exactly_the_broken_states(tmp_path: Path) ->
     broken = newly_indiscriminate(domain, table, current, with_beta, settings)
     np.testing.assert_array_equal(broken, states_at(domain, BETA_OFF_B_CELLS))
     assert newly_indiscriminate(domain, table, current, with_alpha, settings).size == 0
-    # Nothing is "previously discriminate" with m above every context's count: nothing can break.
-    assert newly_indiscriminate(domain, table, current, with_beta, DiscoverySettings(m=10_000)).size == 0
+    # With m above every context's count the definition alone cannot flag anything, but the posterior guard
+    # still does: the beta-off contexts of B0 and B1 are credibly 50/50 on their rows.
+    few = newly_indiscriminate(domain, table, current, with_beta, DiscoverySettings(m=10_000))
+    np.testing.assert_array_equal(few, states_at(domain, BETA_OFF_B_CELLS))
+    assert newly_indiscriminate(domain, table, current, with_alpha, DiscoverySettings(m=10_000)).size == 0
 
 
 def test_newly_indiscriminate_refines_by_every_value_of_a_global_feature(tmp_path: Path) -> None:
@@ -568,14 +583,39 @@ def test_a_pair_the_human_really_needs_is_kept(tmp_path: Path) -> None:
     assert set(result.features) == {"alpha", "gamma"}
 
 
-def test_prefer_singles_replaces_a_pair_only_within_alpha() -> None:
-    from multicas.discovery.algorithm import _prefer_singles
+def _evaluated(candidate: tuple[str, ...], accuracy: float, values: int = 2, priority: float = 0.0) -> Evaluated:
+    return Evaluated(
+        candidate=candidate,
+        score=0.5,
+        accuracy=accuracy,
+        accuracy_all=accuracy,
+        explains=0.0,
+        values=values,
+        priority=priority,
+        profile=CountsProfile(),
+        right=np.zeros(0, dtype=bool),
+    )
 
-    ranked = [(("a", "b"), 0.5), (("a",), 0.4), (("b",), 0.3)]
-    near = [(("a", "b"), 0.5, 0.95, None), (("a",), 0.4, 0.90, None), (("b",), 0.3, 0.60, None)]
-    kept = _prefer_singles(near, ranked, None, None, None, (), counts_factory, alpha=0.1)  # type: ignore[arg-type]
-    assert max(kept, key=lambda t: t[2])[0] == ("a",)  # 0.90 is within 0.1 of 0.95: the pair gives way
-    assert ("a", "b") not in [t[0] for t in kept]
-    far = [(("a", "b"), 0.5, 0.95, None), (("a",), 0.4, 0.80, None), (("b",), 0.3, 0.60, None)]
-    kept = _prefer_singles(far, ranked, None, None, None, (), counts_factory, alpha=0.1)  # type: ignore[arg-type]
-    assert max(kept, key=lambda t: t[2])[0] == ("a", "b")  # the pair is clearly better: it stays
+
+def test_prefer_singles_replaces_a_pair_only_within_alpha() -> None:
+    def never(candidate: tuple[str, ...]) -> Evaluated:
+        raise AssertionError(f"{candidate} was evaluated already")
+
+    near = [_evaluated(("a", "b"), 0.95, 4), _evaluated(("a",), 0.90), _evaluated(("b",), 0.60)]
+    kept = _prefer_singles(near, never, alpha=0.1)
+    assert kept[validation_order(kept)[0]].candidate == ("a",)  # 0.90 is within 0.1 of 0.95: the pair gives way
+    assert ("a", "b") not in [e.candidate for e in kept]
+    far = [_evaluated(("a", "b"), 0.95, 4), _evaluated(("a",), 0.80), _evaluated(("b",), 0.60)]
+    kept = _prefer_singles(far, never, alpha=0.1)
+    assert kept[validation_order(kept)[0]].candidate == ("a", "b")  # the pair is clearly better: it stays
+    # Singles that were not among the top k are evaluated on demand; equal ones are decided by the draw.
+    fitted: list[tuple[str, ...]] = []
+    drawn: dict[tuple[str, ...], float] = {("a",): -1.0, ("b",): 0.0}
+
+    def evaluate(candidate: tuple[str, ...]) -> Evaluated:
+        fitted.append(candidate)
+        return _evaluated(candidate, 0.93, priority=drawn[candidate])
+
+    kept = _prefer_singles([_evaluated(("a", "b"), 0.95, 4)], evaluate, alpha=0.1)
+    assert sorted(fitted) == [("a",), ("b",)]
+    assert [e.candidate for e in kept] == [("b",)]

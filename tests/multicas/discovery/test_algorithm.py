@@ -1,0 +1,272 @@
+"""Tests of one pass of Algorithm 1 (multicas.discovery.algorithm): order-free ties and significant gains."""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import multicas
+from multicas.campus import Campus, load_campus
+from multicas.discovery import DiscoverySettings, active_features, discover, indiscriminate_states, split
+from multicas.domain import build_domain, complete_features
+from multicas.feedback import CountsProfile, FeedbackLog, FeedbackProfile, FeedbackRecord, FeedbackTable
+from multicas.ga2m import GA2MProfile
+from multicas.types import ACTION_INDEX, signal_for
+from operators.pool import SimulatedOperator, load_pool
+
+SMALL = Path(multicas.__file__).parent / "data" / "campuses" / "small.toml"
+
+
+def counts() -> CountsProfile:
+    return CountsProfile()
+
+
+def ga2m() -> GA2MProfile:
+    return GA2MProfile(seed=11)
+
+
+def swap_declarations(text: str, kind: str, first: str, second: str) -> str:
+    """``text`` with the declarations of two features of ``[features.<kind>]`` swapped."""
+    start = text.index(f"[features.{kind}]")
+    end = text.index("\n[", start + 1)
+    section = text[start:end]
+    a = re.search(rf"^{first} = .*$", section, re.MULTILINE)
+    b = re.search(rf"^{second} = .*$", section, re.MULTILINE)
+    assert a is not None
+    assert b is not None
+    swapped = section.replace(a.group(0), "\0").replace(b.group(0), a.group(0)).replace("\0", b.group(0))
+    return text[:start] + swapped + text[end:]
+
+
+def write(tmp_path: Path, name: str, text: str) -> Campus:
+    path = tmp_path / f"{name}.toml"
+    path.write_text(text, encoding="utf-8")
+    return load_campus(path)
+
+
+def door_records(
+    campus: Campus,
+    answer: Callable[[Mapping[str, str], int, np.random.Generator], bool],
+    n: int,
+    rng: np.random.Generator,
+    weights: Mapping[tuple[int, int], float] | None = None,
+) -> list[FeedbackRecord]:
+    """Feedback at door states of the complete-feature domain (by cell weight), levels 1 and 2 uniformly."""
+    domain = build_domain(campus, complete_features(campus))
+    states = np.flatnonzero(domain.obstacle_action == ACTION_INDEX["open"])
+    w = np.array([(weights or {}).get(domain.states[s][1:3], 1.0) for s in states])
+    out = []
+    for step, s in enumerate(rng.choice(states, size=n, p=w / w.sum())):
+        features = domain.features(int(s))
+        level = int(rng.integers(1, 3))
+        out.append(
+            FeedbackRecord(
+                record_id=f"rec-{step}",
+                robot="r0",
+                operator="o",
+                episode=0,
+                step=step,
+                action="open",
+                level=level,
+                signal=signal_for(level, answer(features, level, rng)).value,
+                features=features,
+            )
+        )
+    return out
+
+
+def operator_answer(operator: SimulatedOperator) -> Callable[[Mapping[str, str], int, np.random.Generator], bool]:
+    return lambda features, level, rng: operator.answer("open", level, features, rng).is_yes
+
+
+# -- ties are never decided by declaration order ---------------------------------------------------
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_swapping_two_feature_declarations_discovers_the_same_feature(tmp_path: Path, seed: int) -> None:
+    """Door size and colour map one-to-one in building b1 of the small campus; the human uses size."""
+    text = SMALL.read_text(encoding="utf-8")
+    campuses = [
+        write(tmp_path, "given", text),
+        write(tmp_path, "swapped", swap_declarations(text, "door", "size", "color")),
+    ]
+    assert campuses[1].kind_features("door").index("color") < campuses[1].kind_features("door").index("size")
+    operator = load_pool("paper", campuses[0]).operators[0]
+    records = door_records(campuses[0], operator_answer(operator), 1500, np.random.default_rng(seed))
+    found = []
+    for campus in campuses:
+        log = FeedbackLog(campus)
+        log.extend(records)
+        domain = build_domain(campus, {**campus.active, "door": ("region", "mechanism", "state")})
+        result = discover(log, domain, counts, np.random.default_rng(100 + seed), DiscoverySettings(k=3))
+        assert result.accepted, result.reason
+        found.append((set(result.features), result.state))
+    assert found[0] == found[1]
+    assert found[0][0] == {"size"}
+
+
+def test_swapping_declarations_with_ga2m_profiles(tmp_path: Path) -> None:
+    text = SMALL.read_text(encoding="utf-8")
+    features = []
+    for name, campus_text in (("given", text), ("swapped", swap_declarations(text, "door", "size", "color"))):
+        campus = write(tmp_path, name, campus_text)
+        operator = load_pool("paper", campus).operators[0]
+        log = FeedbackLog(campus)
+        log.extend(
+            door_records(write(tmp_path, "base", text), operator_answer(operator), 1200, np.random.default_rng(3))
+        )
+        domain = build_domain(campus, {**campus.active, "door": ("region", "mechanism", "state")})
+        result = discover(log, domain, ga2m, np.random.default_rng(4), DiscoverySettings(k=1))
+        assert result.accepted, result.reason
+        features.append(result.features)
+    assert features == [("size",), ("size",)]
+
+
+def proxy_campus_text(proxy_first: bool) -> str:
+    """r1: the proxy y equals the cause x on every door. r2: y differs from x (the x-off door has y on)."""
+    features = {"region": '["r1", "r2"]', "y": '["on", "off"]', "x": '["on", "off"]', "state": '["closed", "open"]'}
+    order = ["region", "y", "x", "state"] if proxy_first else ["region", "x", "y", "state"]
+    doors = [("r1", v, v) for v in ("on", "on", "off", "off")]
+    doors += [("r2", "on", "on")] * 7 + [("r2", "on", "off"), ("r2", "off", "on")]  # (region, x, y)
+    width = 2 * len(doors) + 1
+    lines = ['name = "proxy"', "grid = '''"]
+    lines += [" ".join(["a"] + ["."] * (width - 2) + ["b"])]
+    lines += [" ".join("D" if c % 2 else "X" for c in range(width)), " ".join(["."] * width), "'''"]
+    lines += ["[features.door]", *(f"{f} = {features[f]}" for f in order)]
+    lines += ["[features.crosswalk]", 'region = ["r1"]', 'traffic = ["empty", "light", "busy"]']
+    lines += ["[active]", 'door = ["region", "state"]', 'crosswalk = ["region", "traffic"]']
+    for i, (region, x, y) in enumerate(doors):
+        lines += ["[[obstacle]]", f"at = [1, {2 * i + 1}]", f'region = "{region}"', f'x = "{x}"', f'y = "{y}"']
+    return "\n".join(lines) + "\n"
+
+
+#: The r2 door whose x is off (its y is on): rare, so that r2 stays discriminate (> 90% yes).
+PROXY_WEIGHTS = {(1, 1 + 2 * 12): 0.3}
+
+
+@pytest.mark.parametrize("proxy_first", [True, False])
+@pytest.mark.parametrize("k", [1, 3])
+def test_a_proxy_that_fails_in_another_region_loses_to_the_cause(tmp_path: Path, proxy_first: bool, k: int) -> None:
+    campus = write(tmp_path, "proxy", proxy_campus_text(proxy_first))
+    log = FeedbackLog(campus)
+    human = lambda features, level, rng: features["x"] == "on"  # noqa: E731
+    log.extend(door_records(campus, human, 3000, np.random.default_rng(1), PROXY_WEIGHTS))
+    domain = build_domain(campus)
+    result = discover(log, domain, counts, np.random.default_rng(2), DiscoverySettings(k=k))
+    assert result.state is not None
+    assert domain.features(domain.index[result.state])["region"] == "r1"
+    scores = dict(result.candidates)
+    assert scores[("x",)] == pytest.approx(scores[("y",)])  # indistinguishable on the sampled context
+    assert result.accepted, result.reason
+    assert result.features == ("x",)
+
+
+def test_fully_duplicated_features_are_chosen_by_the_seeded_draw(tmp_path: Path) -> None:
+    def text(order: Sequence[str]) -> str:
+        base = proxy_campus_text(True).replace('x = "off"\ny = "on"', 'x = "off"\ny = "off"')
+        base = base.replace('x = "on"\ny = "off"', 'x = "on"\ny = "on"')  # now y = x on every door
+        return swap_declarations(base, "door", "y", "x") if order[0] == "x" else base
+
+    chosen: dict[int, list[tuple[str, ...]]] = {}
+    for order in (("y", "x"), ("x", "y")):
+        campus = write(tmp_path, "".join(order), text(order))
+        log = FeedbackLog(campus)
+        log.extend(door_records(campus, lambda f, level, rng: f["x"] == "on", 1200, np.random.default_rng(5)))
+        for seed in range(8):
+            result = discover(log, build_domain(campus), counts, np.random.default_rng(seed), DiscoverySettings(k=3))
+            assert result.accepted, result.reason
+            chosen.setdefault(seed, []).append(result.features)
+    assert all(a == b for a, b in chosen.values())  # the same seed, the same choice, in either order
+    assert {a for a, _ in chosen.values()} == {("x",), ("y",)}  # and the seed, not the order, decides
+
+
+# -- a gain must be significant --------------------------------------------------------------------
+
+ONE_DOOR = """
+name = "one"
+grid = '''
+a D b
+'''
+[features.door]
+region = ["b1"]
+z = ["a", "b"]
+state = ["closed", "open"]
+[features.crosswalk]
+region = ["r1"]
+traffic = ["empty", "light", "busy"]
+[active]
+door = ["region", "state"]
+crosswalk = ["region", "traffic"]
+[[obstacle]]
+at = [0, 1]
+region = "b1"
+z = "a"
+"""
+
+
+def rare_value_table(campus: Campus, seed: int, flipped: int) -> FeedbackTable:
+    """80 closed-door rows, z = "a" 55% yes; z = "b" rows are all "no": 3 in training, ``flipped`` in validation.
+
+    The current profile predicts yes everywhere, the profile with z predicts no for z = "b" only, so exactly
+    ``flipped`` validation rows change (from wrong to right). The split is the one :func:`discover` draws with
+    ``seed`` (one state sample, then the split).
+    """
+    n = 80
+    domain = build_domain(campus)
+
+    def build(train_b: np.ndarray, val_b: np.ndarray) -> FeedbackTable:
+        rows = []
+        for i in range(n):
+            z = "b" if i in train_b or i in val_b else "a"
+            yes = z == "a" and i % 20 < 11
+            features = {"region": "b1", "z": z, "state": "closed"}
+            level = 1  # level 2 stays unseen, so its prediction backs off to the context's
+            rows.append(
+                FeedbackRecord(
+                    record_id=f"{seed}-{flipped}-{i}",
+                    robot="r0",
+                    operator="o",
+                    episode=0,
+                    step=i,
+                    action="open",
+                    level=level,
+                    signal=signal_for(level, yes).value,
+                    features=features,
+                )
+            )
+        fresh = FeedbackLog(campus)
+        fresh.extend(rows)
+        return fresh.table("open")
+
+    draft = build(np.arange(0), np.arange(0))
+    profiles: dict[str, FeedbackProfile] = {"open": counts().fit(draft, active_features(domain, "door"))}
+    found = indiscriminate_states(domain, profiles, {"open": draft}, DiscoverySettings())
+    rng = np.random.default_rng(seed)
+    rng.integers(len(found))
+    train, val = split(n, rng, 0.75)
+    return build(train[:3], val[:flipped])
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_a_gain_of_one_validation_row_is_not_accepted(tmp_path: Path, seed: int) -> None:
+    campus = write(tmp_path, "one", ONE_DOOR)
+    settings = DiscoverySettings(alpha=0.05)  # one row of 20 is a gain of 0.05: alpha alone would accept it
+    table = rare_value_table(campus, seed, flipped=1)
+    result = discover({"open": table}, build_domain(campus), counts, np.random.default_rng(seed), settings)
+    assert result.best == ("z",)
+    assert (result.improved, result.worsened, result.validation_rows) == (1, 0, 20)
+    assert result.gain == pytest.approx(0.05)
+    assert result.p_value == 0.5
+    assert not result.accepted
+    assert "not significant" in result.reason
+    # Four rows of gain (and none lost) are significant at delta = 0.1: p = 1/16.
+    table = rare_value_table(campus, seed, flipped=4)
+    result = discover({"open": table}, build_domain(campus), counts, np.random.default_rng(seed), settings)
+    assert (result.improved, result.worsened) == (4, 0)
+    assert result.p_value == 0.0625
+    assert result.accepted, result.reason
+    assert result.features == ("z",)
