@@ -7,6 +7,7 @@ import pytest
 import scipy.sparse as sp
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from reference_solver import reference_solve
 
 from multicas.autonomy import initial_allowed_levels, level_mask
 from multicas.campus import Campus
@@ -198,40 +199,6 @@ def test_warm_start_after_a_feedback_change_on_reference(reference_campus: Campu
     np.testing.assert_allclose(warm.values, cold.values, rtol=0, atol=1e-9)
     assert warm.iterations < cold.iterations
     assert (warm.policy == cold.policy).all()
-
-
-def reference_solve(ssp: SSP, warm_start: np.ndarray | None = None, max_iterations: int = 100_000) -> tuple:
-    """Value iteration over every row (the solver before the grid): (values, Q, policy, sweeps, residual)."""
-    n_s, n_a = ssp.n_states, ssp.n_actions
-    coo = ssp.transitions.tocoo()
-    on_diag = coo.col == coo.row // n_a
-    p_self = np.bincount(coo.row[on_diag], weights=coo.data[on_diag], minlength=n_s * n_a)
-    escape = 1.0 - p_self
-    allowed = ssp.allowed.ravel() & (escape > 1e-12)
-    inverse = 1.0 / np.where(allowed, escape, 1.0)
-    cost = np.where(allowed, ssp.costs.ravel() * inverse, np.inf)
-    keep = ~on_diag & allowed[coo.row] & (coo.data != 0)
-    off = sp.csr_matrix((coo.data[keep] * inverse[coo.row[keep]], (coo.row[keep], coo.col[keep])), shape=coo.shape)
-    dead = ~ssp.can_reach_goal()
-    values = np.zeros(n_s) if warm_start is None else np.array(warm_start, dtype=float)
-    values[~np.isfinite(values)] = 0.0
-    values[dead] = np.inf
-    values[ssp.goals] = 0.0
-    sweeps, residual = 0, np.inf
-    with np.errstate(invalid="ignore"):
-        while residual > 1e-10:
-            if sweeps == max_iterations:
-                raise PlanningError("did not converge")
-            sweeps += 1
-            new = (off @ values + cost).reshape(n_s, n_a).min(axis=1)
-            new[dead] = np.inf
-            new[ssp.goals] = 0.0
-            residual = float(np.fmax.reduce(np.abs(new - values)))
-            residual = 0.0 if np.isnan(residual) else residual
-            values = new
-        q = (off @ values + cost).reshape(n_s, n_a)
-    q[np.isnan(q)] = np.inf
-    return values, q, np.argmin(q, axis=1), sweeps, residual
 
 
 def with_dead_ends(ssp: SSP, n_dead: int) -> SSP:
