@@ -225,7 +225,7 @@ def _make_layout(domain: DomainModel) -> _Layout | None:
 
 @dataclass(frozen=True, slots=True, eq=False)
 class _Built:
-    """What :func:`build_cas` keeps about the SSP it returned, for :func:`plan`'s fast path."""
+    """The fast path's data of one :class:`CASModel`, computed with its matrix (arrays read-only)."""
 
     layout: _Layout
     off_data: np.ndarray  # (N_LEVELS, n_off): each level's probability at the off-diagonal T entries
@@ -233,10 +233,48 @@ class _Built:
     self_level2: np.ndarray  # per state-action: level 2's self-loop probability
     approve_one: np.ndarray  # per state-action: P(approve | l1) == 1 (level 1 is a copy of level 3)
     no_override_one: np.ndarray  # per state-action: P(no override | l2) == 1 (level 2 is a copy of level 3)
-    transitions: sp.csr_matrix  # the matrix the SSP was built with (the fast path is off if it was replaced)
+
+    def __post_init__(self) -> None:
+        for array in (self.off_data, self.self_level1, self.self_level2, self.approve_one, self.no_override_one):
+            array.flags.writeable = False
 
 
-_BUILT: weakref.WeakKeyDictionary[SSP, _Built] = weakref.WeakKeyDictionary()
+@dataclass(eq=False)
+class CASModel(SSP):
+    """The augmented SSP of Eq. (1) that :func:`build_cas` returns, with the data :func:`plan`'s fast path needs.
+
+    The transition matrix is read-only: its ``data``, ``indices`` and ``indptr`` arrays are not writeable,
+    so an in-place edit raises ``ValueError`` instead of leaving the fast path's data describing another
+    matrix. ``transitions`` (or one of its arrays) may be replaced by another matrix: :func:`plan` then
+    solves the model with the generic solver. The costs and the allowed mask are read when planning, so
+    changing them after the build is honoured on either path.
+
+    Attributes:
+        fast: the fast path's data (set by :func:`build_cas`; None if the domain does not fit it).
+    """
+
+    fast: _Built | None = field(default=None, repr=False, kw_only=True)
+    _matrix: tuple[sp.csr_matrix, np.ndarray, np.ndarray, np.ndarray] | None = field(
+        default=None, init=False, repr=False
+    )
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        matrix = self.transitions
+        for array in (matrix.data, matrix.indices, matrix.indptr):
+            array.flags.writeable = False
+        self._matrix = (matrix, matrix.data, matrix.indices, matrix.indptr)
+
+    def has_built_matrix(self) -> bool:
+        """Whether ``transitions`` is still the matrix the model was built with (the same arrays)."""
+        matrix, built = self.transitions, self._matrix
+        return (
+            built is not None
+            and built[0] is matrix
+            and built[1] is matrix.data
+            and built[2] is matrix.indices
+            and built[3] is matrix.indptr
+        )
 
 
 def _matrix_generic(domain: DomainModel, feedback: np.ndarray) -> sp.csr_matrix:
@@ -369,11 +407,8 @@ def build_cas(
     goals: np.ndarray,
     start: int,
     costs: CostModel = CostModel(),
-) -> SSP:
+) -> CASModel:
     """The augmented SSP of Eq. (1) as a sparse SSP over S with actions A x L.
-
-    The returned SSP's transitions are treated as read-only by :func:`plan` (replacing the matrix is
-    detected and falls back to the generic solver; changing its entries in place is not).
 
     Args:
         domain: the domain model (T, tau, C).
@@ -385,44 +420,38 @@ def build_cas(
     """
     n_s = domain.n_states
     layout = _layout(domain)
+    fast = None
     if layout is None:
         matrix = _matrix_generic(domain, feedback)
     else:
         pairs = np.asarray(feedback).reshape(-1, 2)  # no dtype change: the arithmetic must match the generic build
         approve, no_override = pairs[:, 0], pairs[:, 1]
         matrix, off_data, self_level1, self_level2 = _fast_matrix(layout, approve, no_override)
+        fast = _Built(layout, off_data, self_level1, self_level2, approve == 1.0, no_override == 1.0)
     level_cost = np.asarray(costs.human_cost) + np.asarray(costs.autonomy_cost)
     cost = np.empty((n_s, N_ACTIONS, N_LEVELS))
     for lvl in range(N_LEVELS):  # level by level: much faster than broadcasting over a short last axis
         np.add(domain.costs, level_cost[lvl], out=cost[:, :, lvl])
     cost[:, :, 2] += costs.override_cost * (1.0 - feedback[..., 1])
-    ssp = SSP(
+    return CASModel(
         transitions=matrix,
         costs=cost.reshape(n_s, N_CAS_ACTIONS),
         goals=goals,
         start=start,
         allowed=allowed.reshape(n_s, N_CAS_ACTIONS).copy(),
+        fast=fast,
     )
-    if layout is not None:
-        _BUILT[ssp] = _Built(
-            layout, off_data, self_level1, self_level2, approve == 1.0, no_override == 1.0, ssp.transitions
-        )
-    return ssp
 
 
-def _prepare(ssp: SSP) -> PreparedSSP | None:
-    """The sweep grid of a CAS from :func:`build_cas`, with the twin levels left out (None: not one)."""
-    built = _BUILT.get(ssp)
-    if (
-        built is None
-        or built.transitions is not ssp.transitions
-        or ssp.costs.shape != (built.layout.n_states, N_CAS_ACTIONS)
-    ):
+def _prepare(model: CASModel) -> PreparedSSP | None:
+    """The sweep grid of ``model`` on the fast path, with the twin levels left out (None: no fast path)."""
+    built = model.fast
+    if built is None or not model.has_built_matrix() or model.costs.shape != (built.layout.n_states, N_CAS_ACTIONS):
         return None
     layout = built.layout
     n_s = layout.n_states
-    costs = ssp.costs.reshape(-1, N_LEVELS)
-    allowed = np.asarray(ssp.allowed, dtype=bool).reshape(-1, N_LEVELS)
+    costs = model.costs.reshape(-1, N_LEVELS)
+    allowed = np.asarray(model.allowed, dtype=bool).reshape(-1, N_LEVELS)
     twins = np.empty(allowed.shape, dtype=bool)
     twins[:, 0] = layout.tau_is_t
     twins[:, 1] = built.approve_one
@@ -438,9 +467,9 @@ def _prepare(ssp: SSP) -> PreparedSSP | None:
         data=built.off_data,
         p_self=lambda rows: _self_loops(layout, built, rows),
         allowed=allowed.ravel(),
-        costs=ssp.costs.ravel(),
-        goals=ssp.goals,
-        dead=_dead_states(layout, built, allowed, ssp.goals),
+        costs=model.costs.ravel(),
+        goals=model.goals,
+        dead=_dead_states(layout, built, allowed, model.goals),
         twins=twins.ravel(),
         cache=layout.grids,
     )
@@ -495,7 +524,7 @@ def _dead_states(layout: _Layout, built: _Built, allowed: np.ndarray, goals: np.
 
 
 def _solve(ssp: SSP, *, warm_start: np.ndarray | None = None, tolerance: float = DEFAULT_TOLERANCE) -> Solution:
-    prepared = _prepare(ssp)
+    prepared = _prepare(ssp) if isinstance(ssp, CASModel) else None
     if prepared is None:
         return solve(ssp, warm_start=warm_start, tolerance=tolerance)
     return solve_prepared(prepared, warm_start=warm_start, tolerance=tolerance)
@@ -521,7 +550,13 @@ class Plan:
 
 
 def plan(ssp: SSP, *, warm_start: np.ndarray | None = None, tolerance: float = DEFAULT_TOLERANCE) -> Plan:
-    """Solve a CAS built by :func:`build_cas` and split its policy into action and level."""
+    """Solve a CAS and split its policy into action and level.
+
+    A :class:`CASModel` from :func:`build_cas` whose matrix is still the one built is solved on the fast
+    path (twin levels left out of the sweeps); any other SSP with ``N_CAS_ACTIONS`` actions (a plain
+    :class:`SSP`, a model whose matrix was replaced) by :func:`multicas.planning.solve`. On the same
+    model both give the same values, Q, policy and sweep count.
+    """
     solution = _solve(ssp, warm_start=warm_start, tolerance=tolerance)
     action, level = np.divmod(solution.policy, N_LEVELS)
     return Plan(solution, action, level)

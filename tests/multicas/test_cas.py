@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -16,6 +17,7 @@ from multicas.autonomy import CostModel, initial_allowed_levels, level_mask
 from multicas.campus import Campus, load_campus
 from multicas.cas import (
     N_CAS_ACTIONS,
+    CASModel,
     all_level_q,
     build_cas,
     competence,
@@ -26,6 +28,7 @@ from multicas.cas import (
     truth_allowed,
 )
 from multicas.domain import DomainModel, build_domain, complete_features
+from multicas.planning import Solution, solve
 from multicas.ssp import SSP
 from multicas.types import ACTION_INDEX, ACTIONS, CROSS, N_ACTIONS, N_LEVELS, OPEN, WAIT
 from operators.pool import load_pool
@@ -424,6 +427,57 @@ def test_fast_path_follows_changes_to_the_ssp_and_falls_back_for_unusual_domains
     for part in ("indptr", "indices", "data"):
         np.testing.assert_array_equal(getattr(ssp.transitions, part), getattr(matrix, part))
     assert_same_plan(plan(ssp), reference_solve(SSP(matrix, cost, goals, start, ssp.allowed.copy())))
+
+
+def test_the_model_owns_its_matrix_and_plans_generically_once_it_is_replaced(
+    reference_campus: Campus, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    domain = build_domain(reference_campus)
+    feedback, allowed = random_case(domain, np.random.default_rng(11), 1)
+    goals = domain.goal_states(*reference_campus.offices["t"])
+    start = domain.cell_state(*reference_campus.offices["b"])
+    model = build_cas(domain, feedback, allowed, goals, start)
+    assert isinstance(model, CASModel)
+    assert model.fast is not None
+    assert model.has_built_matrix()
+    generic: list[SSP] = []
+
+    def spy(ssp: SSP, **kwargs: Any) -> Solution:
+        generic.append(ssp)
+        return solve(ssp, **kwargs)
+
+    monkeypatch.setattr(cas_module, "solve", spy)
+    fast = plan(model)
+    assert generic == []
+    reference = reference_solve(SSP(*reference_build(domain, feedback), goals, start, model.allowed.copy()))
+    assert_same_plan(fast, reference)
+    # The matrix cannot be edited in place (so the fast path's data cannot silently describe another matrix).
+    matrix = model.transitions
+    for array in (matrix.data, matrix.indices, matrix.indptr):
+        with pytest.raises(ValueError, match="read-only"):
+            array[0] = array[0]
+    with pytest.raises(ValueError, match="read-only"):
+        matrix.data *= 2.0
+    with pytest.raises(ValueError, match="read-only"):
+        matrix[0, matrix.indices[0]] = 0.5  # an existing entry: scipy writes into the data array
+    assert model.has_built_matrix()
+    assert_same_plan(plan(model), reference)
+    assert generic == []
+    # A plain SSP with the same matrix is planned by the generic solver, with the same result.
+    plain = SSP(matrix, model.costs, goals, start, model.allowed)
+    assert_same_plan(plan(plain), reference)
+    assert generic == [plain]
+    # Replacing one of the matrix's arrays (here by an edited copy of the data) is followed by the generic
+    # solver: halving the probabilities of the start's chosen row makes that row, and so the start, cheaper.
+    chosen = start * N_CAS_ACTIONS + int(fast.action[start]) * N_LEVELS + int(fast.level[start])
+    edited = matrix.data.copy()
+    edited[matrix.indptr[chosen] : matrix.indptr[chosen + 1]] *= 0.5
+    matrix.data = edited
+    assert not model.has_built_matrix()
+    replanned = plan(model)
+    assert_same_plan(replanned, reference_solve(SSP(matrix.copy(), model.costs, goals, start, model.allowed)))
+    assert replanned.values[start] < fast.values[start]
+    assert generic == [plain, model]
 
 
 def test_competence_uses_the_same_solution_as_the_reference(reference_truth: tuple[DomainModel, np.ndarray]) -> None:
