@@ -8,7 +8,7 @@ sees.
 * ``build_solve_ms``: end to end from the parsed campus: build_domain + feedback_array + build_cas +
   plan; target <= 50 ms. ``validate`` is timed apart.
 * ``plan_ms``: the planner from scratch: build_cas + plan from a built domain and feedback array, on a
-  fresh DomainModel object each run, so the per-domain pattern cache of :mod:`multicas.cas` is rebuilt
+  fresh DomainModel object each run, so the per-domain pattern cache of :mod:`multicas._cas_fast` is rebuilt
   every time (nothing is reused between runs). This is what the dense baseline does too.
 * ``cold_plan_ms``: build_cas + plan without a warm start on the domain already built (what an agent
   does at the start of an episode: the per-domain pattern is cached, the value iteration starts at 0).
@@ -46,10 +46,9 @@ import numpy as np
 
 from multicas.autonomy import CostModel, initial_allowed_levels, level_mask
 from multicas.campus import Campus, load_campus
-from multicas.cas import Plan, build_cas, plan
+from multicas.cas import CASModel, Plan, build_cas, plan
 from multicas.domain import DomainModel, build_domain
 from multicas.feedback import CountsProfile, FeedbackLog, FeedbackProfile, FeedbackRecord, feedback_array
-from multicas.ssp import SSP
 from multicas.types import N_ACTIONS, N_LEVELS, OBSTACLE_ACTION
 
 TARGET_BUILD_SOLVE_MS = 50.0
@@ -123,7 +122,7 @@ class Built:
     domain: DomainModel
     feedback: np.ndarray
     allowed: np.ndarray
-    ssp: SSP
+    ssp: CASModel
     plan: Plan
 
 

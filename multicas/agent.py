@@ -19,11 +19,10 @@ import numpy as np
 
 from multicas.autonomy import CostModel, KappaUpdate, initial_allowed_levels, level_mask, update_allowed_levels
 from multicas.campus import GLOBAL, KINDS, Campus
-from multicas.cas import Plan, all_level_q, build_cas, plan
+from multicas.cas import CASModel, Plan, all_level_q, build_cas, plan
 from multicas.domain import DomainModel, build_domain, normalise_features
 from multicas.errors import ConfigError
 from multicas.feedback import KIND_OF_ACTION, FeedbackLog, FeedbackProfile, FeedbackRecord, feedback_array
-from multicas.ssp import SSP
 from multicas.types import N_ACTIONS, N_LEVELS, OBSTACLE_ACTION
 
 log = logging.getLogger(__name__)
@@ -160,7 +159,7 @@ class CASAgent:
         return True
 
     # ------------------------------------------------------------------ planning
-    def _ssp(self, start: int, bans: bool = True) -> SSP:
+    def _ssp(self, start: int, bans: bool = True) -> CASModel:
         allowed = level_mask(self.allowed_levels)
         if bans:
             allowed &= ~self._ban

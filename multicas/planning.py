@@ -8,7 +8,7 @@ States that cannot reach a goal have infinite value.
 
 The solver only carries *useful* rows: a disallowed action or a pure self-loop is worth ``inf`` and is
 left out, and a caller may name *twin* rows (an exact copy of another row of the same state with a
-cost at least as high, so never strictly better; see :func:`multicas.cas.build_cas`), which are left
+cost at least as high, so never strictly better; see :mod:`multicas._cas_fast`), which are left
 out of the sweeps and get their Q once at the end. The useful rows are laid out slot-major on a grid
 of ``n_slots x n_states`` rows (row ``slot * n_states + s``; slots a state does not use are empty with
 cost ``inf``), so the min over a state's rows is an element-wise minimum of contiguous blocks. Every

@@ -18,7 +18,7 @@ import numpy as np
 
 from multicas.agent import AgentSettings, CASAgent, format_features
 from multicas.campus import Campus, load_campus
-from multicas.cas import level_optimality, obstacle_level_optimality
+from multicas.competence import level_optimality, obstacle_level_optimality
 from multicas.domain import DomainModel, build_domain, normalise_features
 from multicas.errors import ConfigError
 from multicas.feedback import CountsProfile, FeedbackLog, FeedbackProfile, FeedbackRecord

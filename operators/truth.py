@@ -16,7 +16,7 @@ import numpy as np
 
 from multicas.autonomy import CostModel
 from multicas.campus import Campus
-from multicas.cas import Competence, competence
+from multicas.competence import Competence, competence
 from multicas.domain import DomainModel, build_domain, complete_features
 from multicas.types import ACTIONS, N_ACTIONS
 from operators.pool import OperatorPool, true_feedback

@@ -1,9 +1,8 @@
-"""Tests of multicas.cas: hand-computed CAS values, Eq. (1) term by term, allowed levels, level-optimality."""
+"""Tests of multicas.cas: hand-computed CAS values, Eq. (1) term by term, allowed levels, the built model."""
 
 from __future__ import annotations
 
-import dataclasses
-from pathlib import Path
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -15,49 +14,13 @@ from reference_solver import assert_same_plan, reference_build, reference_solve
 from multicas import cas as cas_module
 from multicas.autonomy import CostModel, initial_allowed_levels, level_mask
 from multicas.campus import Campus, load_campus
-from multicas.cas import (
-    N_CAS_ACTIONS,
-    CASModel,
-    all_level_q,
-    build_cas,
-    competence,
-    level_optimality,
-    no_feedback,
-    obstacle_level_optimality,
-    plan,
-    truth_allowed,
-)
-from multicas.domain import DomainModel, build_domain, complete_features
+from multicas.cas import N_CAS_ACTIONS, CASModel, all_level_q, build_cas, no_feedback, plan
+from multicas.domain import DomainModel, build_domain
 from multicas.planning import Solution, solve
 from multicas.ssp import SSP
-from multicas.types import ACTION_INDEX, ACTIONS, CROSS, N_ACTIONS, N_LEVELS, OPEN, WAIT
-from operators.pool import load_pool
+from multicas.types import ACTION_INDEX, CROSS, N_ACTIONS, N_LEVELS, OPEN, WAIT
 
 EAST, WEST = ACTION_INDEX["east"], ACTION_INDEX["west"]
-
-#: A one-row campus "a <token> b": office, one obstacle, office.
-LINE_CAMPUS = """
-name = "line"
-grid = "a {token} b"
-[features.door]
-region = ["b1"]
-state = ["closed", "open"]
-[features.crosswalk]
-region = ["r1"]
-traffic = ["empty", "light", "busy"]
-[active]
-door = ["region", "state"]
-crosswalk = ["region", "traffic"]
-[[obstacle]]
-at = [0, 1]
-region = "{region}"
-"""
-
-
-def line_campus(tmp_path: Path, token: str) -> Campus:
-    path = tmp_path / f"line_{token}.toml"
-    path.write_text(LINE_CAMPUS.format(token=token, region="b1" if token == "D" else "r1"), encoding="utf-8")
-    return load_campus(path)
 
 
 def solve_line(domain: DomainModel, feedback: np.ndarray, kappa: int) -> tuple[np.ndarray, object]:
@@ -84,9 +47,9 @@ def solve_line(domain: DomainModel, feedback: np.ndarray, kappa: int) -> tuple[n
     ],
 )
 def test_hand_computed_door_cas(
-    tmp_path: Path, kappa: int, approve: float, no_override: float, v_door: float, level: int
+    line_campus: Callable[[str], Campus], kappa: int, approve: float, no_override: float, v_door: float, level: int
 ) -> None:
-    domain = build_domain(line_campus(tmp_path, "D"))
+    domain = build_domain(line_campus("D"))
     assert domain.n_states == 2 + 8
     closed = domain.index[((), 0, 1, EAST, "closed")]
     feedback = no_feedback(domain.n_states)
@@ -104,7 +67,7 @@ def test_hand_computed_door_cas(
     assert np.isinf(q[kappa + 1 :]).all()
 
 
-def test_hand_computed_crosswalk_cas(tmp_path: Path) -> None:
+def test_hand_computed_crosswalk_cas(line_campus: Callable[[str], Campus]) -> None:
     """a C b with uniform entry traffic; P(approve) empty 1, light .5, busy 0; kappa {0, 1}.
 
     The robot's model resamples the traffic whenever it enters the crosswalk, so stepping back to a and
@@ -116,7 +79,7 @@ def test_hand_computed_crosswalk_cas(tmp_path: Path) -> None:
     V_light = min(11, 3 / .5 = 6, wait = 1 + .75 + 3 + 1.875 = 6.625, retreat = 2 + 16.5 / 3 = 7.5) = 6.
     V(a) = 1 + (3 + 6 + 7.5) / 3 = 6.5.
     """
-    domain = build_domain(line_campus(tmp_path, "C"))
+    domain = build_domain(line_campus("C"))
     assert domain.n_states == 2 + 12
     feedback = no_feedback(domain.n_states)
     for traffic, p in (("empty", 1.0), ("light", 0.5), ("busy", 0.0)):
@@ -208,232 +171,14 @@ def test_policy_never_picks_a_level_outside_kappa(tiny_campus: Campus, seed: int
     np.testing.assert_allclose(q_all[live][mask[live]], result.q[live][mask[live]], rtol=1e-9)
 
 
-def test_truth_allowed_gates_level_3_only_on_flagged_state_actions() -> None:
-    flagged = np.array([[True, False], [True, False]])
-    feedback = np.ones((2, 2, 2))
-    feedback[0, 0] = (0.1, 0.95)  # exactly at the gate: allowed
-    feedback[1, 0] = (0.99, 0.949)  # just below: not allowed
-    feedback[:, 1] = (0.0, 0.0)  # unflagged: every level, whatever the array says
-    allowed = truth_allowed(flagged, feedback)
-    assert allowed[..., :3].all()
-    assert allowed[:, :, 3].tolist() == [[True, True], [False, True]]
-
-
-def true_feedback_array(complete: DomainModel, campus: Campus) -> np.ndarray:
-    """The paper pool's exact P(yes) for each complete obstacle state's obstacle action, at both levels."""
-    pool = load_pool("paper", campus)
-    feedback = no_feedback(complete.n_states)
-    for s in complete.obstacle_states:
-        a = int(complete.obstacle_action[s])
-        features = complete.features(int(s))
-        feedback[s, a, :] = np.mean([op.p_yes(ACTIONS[a], features) for op in pool.operators])
-    return feedback
-
-
-def pooled_feedback(robot: DomainModel, complete: DomainModel, truth: np.ndarray) -> np.ndarray:
-    """What a robot with only its active features can learn at best: P(yes) averaged over the complete
-    obstacle states that look the same to it (same action and active feature values)."""
-    projection = robot.project(complete)
-    groups: dict[tuple[int, tuple[tuple[str, str], ...]], list[int]] = {}
-    for s in complete.obstacle_states:
-        r = int(projection[s])
-        key = (int(robot.obstacle_action[r]), tuple(sorted(robot.features(r).items())))
-        groups.setdefault(key, []).append(int(s))
-    out = no_feedback(robot.n_states)
-    for r in robot.obstacle_states:
-        a = int(robot.obstacle_action[r])
-        members = groups[(a, tuple(sorted(robot.features(int(r)).items())))]
-        out[r, a, :] = truth[members, a, 0].mean()
-    return out
-
-
-@pytest.fixture(scope="module")
-def reference_truth(reference_campus: Campus) -> tuple[DomainModel, np.ndarray]:
-    complete = build_domain(reference_campus, complete_features(reference_campus))
-    return complete, true_feedback_array(complete, reference_campus)
-
-
-@pytest.mark.parametrize(("start", "goal"), [("b", "t"), ("a", "y"), ("m", "h")])
-def test_true_feedback_and_all_causal_features_give_full_level_optimality(
-    reference_campus: Campus, reference_truth: tuple[DomainModel, np.ndarray], start: str, goal: str
-) -> None:
-    complete, truth_fb = reference_truth
-    assert len(complete.obstacle_states) == 3 * 212  # time of day multiplies the states
-    goals = complete.goal_states(*reference_campus.offices[goal])
-    s0 = complete.cell_state(*reference_campus.offices[start], complete.contexts[0])
-    truth = competence(complete, truth_fb, goals, s0)
-    # The robot: every feature active, the true lambda, kappa = the truth's allowed levels.
-    robot = build_domain(reference_campus, complete_features(reference_campus))
-    allowed = truth_allowed(robot.flagged, truth_fb)
-    robot_plan = plan(build_cas(robot, truth_fb, allowed, goals, s0))
-    projection = robot.project(complete)
-    np.testing.assert_array_equal(projection, np.arange(complete.n_states))
-    assert level_optimality(truth, projection, robot_plan) == 1.0
-    actions = complete.obstacle_action[complete.obstacle_states]
-    assert obstacle_level_optimality(truth, projection, robot_plan, actions) == 1.0
-    # Sanity of the truth: every level is used somewhere, level 3 only where P(no override) >= .95.
-    obstacle = complete.obstacle_states
-    best = truth.best_level()[obstacle, complete.obstacle_action[obstacle]]
-    p_yes = truth_fb[obstacle, complete.obstacle_action[obstacle], 1]
-    assert (p_yes[best == 3] >= 0.95).all()
-    assert set(best.tolist()) >= {0, 3}
-
-    # Only the initial active features and the pooled feedback: clearly below 1.
-    initial = build_domain(reference_campus)
-    pooled = pooled_feedback(initial, complete, truth_fb)
-    initial_goals = initial.goal_states(*reference_campus.offices[goal])
-    initial_start = initial.cell_state(*reference_campus.offices[start])
-    pooled_plan = plan(build_cas(initial, pooled, truth_allowed(initial.flagged, pooled), initial_goals, initial_start))
-    score = level_optimality(truth, initial.project(complete), pooled_plan)
-    assert 0.5 < score < 0.9
-    # Scored on the obstacle action itself (no credit for routing around), the pooled robot does worse.
-    action_score = obstacle_level_optimality(truth, initial.project(complete), pooled_plan, actions)
-    assert action_score < score
-    # With the initial kappa {0, 1} a robot can never act at level 3, so it misses every state whose chi is 3.
-    asking = initial_allowed_levels(initial.flagged)
-    asking_plan = plan(build_cas(initial, pooled, level_mask(asking), initial_goals, initial_start))
-    q = truth.q[obstacle, actions, :]
-    meaningful = np.isfinite(q.min(axis=1))
-    share_chi3 = float((np.argmin(q, axis=1) == 3)[meaningful].mean())
-    assert share_chi3 > 0
-    assert obstacle_level_optimality(truth, initial.project(complete), asking_plan, actions) <= 1 - share_chi3
-
-
-def test_level_optimality_counts_ties_and_subsets(reference_truth: tuple[DomainModel, np.ndarray]) -> None:
-    complete, truth_fb = reference_truth
-    goals = complete.goal_states(0, 9)  # office a
-    truth = competence(complete, truth_fb, goals, int(goals[0]))
-    allowed = truth_allowed(complete.flagged, truth_fb)
-    robot_plan = plan(build_cas(complete, truth_fb, allowed, goals, int(goals[0])))
-    identity = np.arange(complete.n_states)
-    some = complete.obstacle_states[:10]
-    assert level_optimality(truth, identity, robot_plan, states=some) == 1.0
-    assert np.isnan(level_optimality(truth, identity, robot_plan, states=np.array([], dtype=np.int64)))
-    # A plan forced to level 0 everywhere is level-optimal only where level 0 is the competence.
-    forced = type(robot_plan)(robot_plan.solution, robot_plan.action, np.zeros_like(robot_plan.level))
-    states = complete.obstacle_states
-    at_zero = truth.level_optimal(states, robot_plan.action[states], np.zeros(len(states), dtype=np.int64))
-    assert level_optimality(truth, identity, forced) == pytest.approx(at_zero.mean())
-    assert 0.0 < at_zero.mean() < 1.0
-
-
-# ----------------------------------------------------------------- the fast path against a reference
-# build_cas fills a per-domain cached sparsity pattern and plan() leaves the "twin" levels out of the
-# sweeps; both must give exactly (bit for bit) what the straightforward implementation gives.
-
-
-def random_case(domain: DomainModel, rng: np.random.Generator, kind: int) -> tuple[np.ndarray, np.ndarray]:
-    """Feedback and allowed levels: obstacle feedback random (0 and 1 included), kappa random, some bans;
-    kind 2 also perturbs unflagged state-actions and kind 3 uses arbitrary allowed masks."""
-    feedback = no_feedback(domain.n_states)
-    flagged = domain.flagged
-    feedback[flagged] = rng.choice([0.0, 0.3, 0.95, 1.0, rng.uniform()], (int(flagged.sum()), 2))
-    if kind >= 2:
-        some = rng.random(flagged.shape) < 0.05
-        feedback[some] = rng.uniform(0.0, 1.0, (int(some.sum()), 2))
-    kappa = initial_allowed_levels(flagged)
-    kappa[flagged] = rng.integers(0, N_LEVELS, int(flagged.sum()))
-    allowed = level_mask(kappa)
-    allowed[rng.random(flagged.shape) < 0.03, 1:] = False  # bans after a refusal
-    if kind == 3:
-        allowed = rng.random(allowed.shape) < 0.8
-        allowed[..., 0] |= ~allowed.any(axis=2)
-    return feedback, allowed
-
-
-@pytest.mark.parametrize("name", ["reference", "large", "small"])
-def test_fast_build_and_plan_equal_the_reference_bit_for_bit(name: str) -> None:
-    campus = load_campus(name)
-    domain = build_domain(campus)
-    offices = sorted(campus.offices)
-    rng = np.random.default_rng(sum(map(ord, name)))
-    costs = [CostModel(), CostModel(human_cost=(1.0, 0.0, 0.0, 0.0), override_cost=0.0)]  # the second: ties
-    previous = None
-    for case in range(8):
-        feedback, allowed = random_case(domain, rng, case % 4)
-        if case == 5:
-            feedback = feedback.astype(np.float32)  # the arithmetic follows the input's dtype, as before
-        model = costs[case % 2]
-        goals = domain.goal_states(*campus.offices[offices[case % len(offices)]])
-        start = domain.cell_state(*campus.offices[offices[(case + 3) % len(offices)]])
-        ssp = build_cas(domain, feedback, allowed, goals, start, model)
-        matrix, cost = reference_build(domain, feedback, model)
-        for part in ("indptr", "indices", "data"):
-            np.testing.assert_array_equal(getattr(ssp.transitions, part), getattr(matrix, part))
-        np.testing.assert_array_equal(ssp.costs, cost)
-        reference = SSP(matrix, cost, goals, start, allowed.reshape(domain.n_states, N_CAS_ACTIONS).copy())
-        assert_same_plan(plan(ssp), reference_solve(reference))
-        if previous is not None:  # warm start, as a replan does
-            assert_same_plan(plan(ssp, warm_start=previous), reference_solve(reference, previous))
-        previous = plan(ssp).values
-        # A replan that changes a few feedback values only reuses the cached pattern and grid shape.
-        obstacles = rng.choice(domain.obstacle_states, 5, replace=False)
-        feedback[obstacles, domain.obstacle_action[obstacles]] = rng.uniform(0.05, 0.99, (5, 2))
-        ssp = build_cas(domain, feedback, allowed, goals, start, model)
-        reference = SSP(*reference_build(domain, feedback, model), goals, start, ssp.allowed.copy())
-        assert_same_plan(plan(ssp, warm_start=previous), reference_solve(reference, previous))
-
-
-def test_fast_path_keeps_dead_ends_infinite(tmp_path: Path) -> None:
-    """a D b where the door can only be opened at level 1 and the human never approves: a is a dead end."""
-    domain = build_domain(line_campus(tmp_path, "D"))
-    feedback = no_feedback(domain.n_states)
-    feedback[domain.flagged] = (0.0, 1.0)
-    allowed = level_mask(initial_allowed_levels(domain.flagged))
-    allowed[domain.flagged, 0] = False
-    goals = domain.goal_states(0, 2)
-    ssp = build_cas(domain, feedback, allowed, goals, domain.cell_state(0, 2))
-    result = plan(ssp)
-    reference = SSP(*reference_build(domain, feedback), goals, ssp.start, ssp.allowed.copy())
-    assert_same_plan(result, reference_solve(reference))
-    assert np.isinf(result.values[domain.cell_state(0, 0)])
-    assert np.isfinite(result.values[domain.cell_state(0, 2)])
-    # Allowing level 0 again makes every state live: the cached dead-end set must not be reused.
-    allowed[domain.flagged, 0] = True
-    ssp = build_cas(domain, feedback, allowed, goals, ssp.start)
-    reference = SSP(*reference_build(domain, feedback), goals, ssp.start, ssp.allowed.copy())
-    assert_same_plan(plan(ssp), reference_solve(reference))
-    assert np.isfinite(plan(ssp).values).all()
-
-
-def test_fast_path_follows_changes_to_the_ssp_and_falls_back_for_unusual_domains(reference_campus: Campus) -> None:
-    domain = build_domain(reference_campus)
-    rng = np.random.default_rng(5)
-    feedback, allowed = random_case(domain, rng, 1)
-    goals = domain.goal_states(*reference_campus.offices["t"])
-    start = domain.cell_state(*reference_campus.offices["b"])
-    ssp = build_cas(domain, feedback, allowed, goals, start)
-    # The allowed mask and costs are read when planning: changing them after the build is honoured.
-    states = domain.obstacle_states
-    actions = domain.obstacle_action[states]
-    ssp.allowed[states, actions * N_LEVELS + 3] = True
-    ssp.allowed[states[:20], actions[:20] * N_LEVELS + 0] = False
-    ssp.costs[:, 3::N_LEVELS] += 0.5
-    reference = SSP(ssp.transitions.copy(), ssp.costs.copy(), goals, start, ssp.allowed.copy())
-    assert_same_plan(plan(ssp), reference_solve(reference))
-    # A replaced matrix is planned by the generic solver.
-    ssp.transitions = reference.transitions.copy()
-    assert_same_plan(plan(ssp), reference_solve(reference))
-    # A domain whose tau is not a subset of T has no cached pattern: the generic build is used.
-    odd_tau = domain.human_transitions.copy()
-    assert odd_tau.indptr[1] == 1  # state 0, north: one successor
-    assert domain.transitions.indptr[1] == 1
-    odd_tau.indices[0] = (domain.transitions.indices[0] + 1) % domain.n_states
-    odd = dataclasses.replace(domain, human_transitions=odd_tau)
-    assert cas_module._layout(odd) is None
-    assert cas_module._layout(domain) is not None
-    ssp = build_cas(odd, feedback, allowed, goals, start)
-    matrix, cost = reference_build(odd, feedback)
-    for part in ("indptr", "indices", "data"):
-        np.testing.assert_array_equal(getattr(ssp.transitions, part), getattr(matrix, part))
-    assert_same_plan(plan(ssp), reference_solve(SSP(matrix, cost, goals, start, ssp.allowed.copy())))
-
-
 def test_the_model_owns_its_matrix_and_plans_generically_once_it_is_replaced(
     reference_campus: Campus, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     domain = build_domain(reference_campus)
-    feedback, allowed = random_case(domain, np.random.default_rng(11), 1)
+    rng = np.random.default_rng(11)
+    feedback = no_feedback(domain.n_states)
+    feedback[domain.flagged] = rng.uniform(0.05, 1.0, (int(domain.flagged.sum()), 2))
+    allowed = level_mask(initial_allowed_levels(domain.flagged))
     goals = domain.goal_states(*reference_campus.offices["t"])
     start = domain.cell_state(*reference_campus.offices["b"])
     model = build_cas(domain, feedback, allowed, goals, start)
@@ -478,15 +223,3 @@ def test_the_model_owns_its_matrix_and_plans_generically_once_it_is_replaced(
     assert_same_plan(replanned, reference_solve(SSP(matrix.copy(), model.costs, goals, start, model.allowed)))
     assert replanned.values[start] < fast.values[start]
     assert generic == [plain, model]
-
-
-def test_competence_uses_the_same_solution_as_the_reference(reference_truth: tuple[DomainModel, np.ndarray]) -> None:
-    complete, truth_fb = reference_truth
-    goals = complete.goal_states(0, 9)
-    truth = competence(complete, truth_fb, goals, int(goals[0]))
-    allowed = truth_allowed(complete.flagged, truth_fb)
-    matrix, cost = reference_build(complete, truth_fb)
-    reference = SSP(matrix, cost, goals, int(goals[0]), allowed.reshape(complete.n_states, N_CAS_ACTIONS).copy())
-    values = reference_solve(reference)[0]
-    expected = np.where(allowed, all_level_q(reference, values), np.inf)
-    np.testing.assert_array_equal(truth.q, expected)

@@ -1,0 +1,114 @@
+"""The truth side of a CAS: the true competence chi and how close a robot's plan comes to it.
+
+The competence chi (Basich et al. 2020) gives each state-action its optimal level of autonomy under
+the humans' TRUE feedback profile. :func:`competence` reads it from Q of the CAS of the complete model
+planned under the true feedback, over the levels :func:`truth_allowed` permits. A robot's plan is
+*level-optimal* in a state where it acts at chi (:func:`level_optimality`);
+:func:`obstacle_level_optimality` asks the same of the obstacle action of every obstacle state,
+whichever action the plan picks there. These only measure; the learning code never reads them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from multicas.autonomy import CostModel
+from multicas.cas import Plan, all_level_q, build_cas, plan
+from multicas.domain import DomainModel
+from multicas.types import N_LEVELS
+
+
+def truth_allowed(flagged: np.ndarray, true_feedback: np.ndarray, raise_gate: float = 0.95) -> np.ndarray:
+    """The levels the truth may use: 0-2 everywhere, 3 where the human would not override (>= raise_gate).
+
+    Under Eq. (1) an unsupervised action has no consequence in the model, so without a gate level 3
+    would always look best; the truth uses the same gate as the kappa update, applied to the TRUE
+    feedback distribution. Unflagged state-actions allow every level.
+    """
+    allowed = np.ones((*flagged.shape, N_LEVELS), dtype=bool)
+    allowed[..., N_LEVELS - 1] = ~flagged | (true_feedback[..., 1] >= raise_gate)
+    return allowed
+
+
+@dataclass(frozen=True, slots=True)
+class Competence:
+    """The true competence chi for one goal: Q under the true feedback and the truth's levels."""
+
+    q: np.ndarray  # (n_complete_states, N_ACTIONS, N_LEVELS), inf where the truth forbids a level
+    obstacle_states: np.ndarray  # complete-model obstacle state numbers
+
+    def best_level(self) -> np.ndarray:
+        """chi(s, a): the least-cost level per (state, action)."""
+        return np.argmin(self.q, axis=2)
+
+    def level_optimal(self, states: np.ndarray, actions: np.ndarray, levels: np.ndarray) -> np.ndarray:
+        """Whether (a, l) is at the competence level of ``states`` (ties within 1e-9 count as optimal)."""
+        q = self.q[states, actions, :]
+        chosen = q[np.arange(len(states)), levels]
+        return np.isfinite(chosen) & (chosen <= q.min(axis=1) + 1e-9)
+
+
+def competence(
+    complete: DomainModel,
+    true_feedback: np.ndarray,
+    goals: np.ndarray,
+    start: int,
+    costs: CostModel = CostModel(),
+    raise_gate: float = 0.95,
+) -> Competence:
+    """Solve the CAS of the complete model under the TRUE feedback and return chi (via its Q)."""
+    allowed = truth_allowed(complete.flagged, true_feedback, raise_gate)
+    ssp = build_cas(complete, true_feedback, allowed, goals, start, costs)
+    q = all_level_q(ssp, plan(ssp).values)
+    q = np.where(allowed, q, np.inf)
+    return Competence(q=q, obstacle_states=complete.obstacle_states)
+
+
+def level_optimality(
+    truth: Competence, projection: np.ndarray, robot_plan: Plan, states: np.ndarray | None = None
+) -> float:
+    """Share of complete obstacle states (or of ``states``) where the robot's plan acts at its competence.
+
+    Args:
+        truth: the competence on the complete model.
+        projection: complete state -> robot state (:meth:`DomainModel.project`).
+        robot_plan: the robot's current plan on its own model.
+        states: complete state numbers to score (all obstacle states by default).
+    """
+    states = truth.obstacle_states if states is None else np.asarray(states, dtype=np.int64)
+    if states.size == 0:
+        return float("nan")
+    robot_states = projection[states]
+    ok = truth.level_optimal(states, robot_plan.action[robot_states], robot_plan.level[robot_states])
+    return float(ok.mean())
+
+
+def obstacle_level_optimality(
+    truth: Competence, projection: np.ndarray, robot_plan: Plan, obstacle_actions: np.ndarray
+) -> float:
+    """Share of obstacle states where the level the robot would use FOR THE OBSTACLE ACTION is its competence.
+
+    :func:`level_optimality` (the paper's definition) scores the action the policy picks, so a robot that
+    routes around a door it has learned to hand to the human scores as level-optimal there (level 3 is the
+    competence of a move). This variant asks, at every closed door and crosswalk, which level the robot's
+    plan would pick for ``open`` / ``cross`` (the least-Q allowed level) and compares it with chi; it
+    measures what the robot knows about its competence, independently of the route it takes. States in
+    which the obstacle action is physically impossible (a heading facing a wall) are left out.
+
+    Args:
+        truth: the competence on the complete model.
+        projection: complete state -> robot state.
+        robot_plan: the robot's current plan.
+        obstacle_actions: the obstacle action of each of ``truth.obstacle_states`` (complete model).
+    """
+    # Only where the obstacle action can be taken at all (crossing into a wall is a no-op: Q inf at every level).
+    meaningful = np.isfinite(truth.q[truth.obstacle_states, obstacle_actions, :].min(axis=1))
+    states, actions = truth.obstacle_states[meaningful], obstacle_actions[meaningful]
+    if states.size == 0:
+        return float("nan")
+    q = robot_plan.q[projection[states], actions, :]
+    levels = np.argmin(q, axis=1)
+    ok = truth.level_optimal(states, actions, levels) & np.isfinite(q.min(axis=1))
+    return float(ok.mean())

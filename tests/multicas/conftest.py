@@ -1,0 +1,40 @@
+"""Fixtures of the multicas tests: a one-row campus with one obstacle between two offices."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+
+from multicas.campus import Campus, load_campus
+
+#: A one-row campus "a <token> b": office, one obstacle, office.
+LINE_CAMPUS = """
+name = "line"
+grid = "a {token} b"
+[features.door]
+region = ["b1"]
+state = ["closed", "open"]
+[features.crosswalk]
+region = ["r1"]
+traffic = ["empty", "light", "busy"]
+[active]
+door = ["region", "state"]
+crosswalk = ["region", "traffic"]
+[[obstacle]]
+at = [0, 1]
+region = "{region}"
+"""
+
+
+@pytest.fixture
+def line_campus(tmp_path: Path) -> Callable[[str], Campus]:
+    """``line_campus(token)``: the campus "a <token> b" with a door ("D") or a crosswalk ("C") in the middle."""
+
+    def make(token: str) -> Campus:
+        path = tmp_path / f"line_{token}.toml"
+        path.write_text(LINE_CAMPUS.format(token=token, region="b1" if token == "D" else "r1"), encoding="utf-8")
+        return load_campus(path)
+
+    return make
