@@ -292,10 +292,10 @@ def main() -> None:
         )
     main_result = results[main_campus]
     checks = {
-        "build_solve_ok": main_result["build_solve_ms"] <= TARGET_BUILD_SOLVE_MS,
-        "ratio_ok": main_result["ratio"] >= TARGET_RATIO,
-        "replan_ok": main_result["replan_ms"] <= TARGET_REPLAN_MS,
-        "agreement_ok": all(r["max_abs_diff"] <= 1e-6 for r in results.values()),
+        "build_solve_ok": float(main_result["build_solve_ms"]) <= TARGET_BUILD_SOLVE_MS,
+        "ratio_ok": float(main_result["ratio"]) >= TARGET_RATIO,
+        "replan_ok": float(main_result["replan_ms"]) <= TARGET_REPLAN_MS,
+        "agreement_ok": all(float(r["max_abs_diff"]) <= 1e-6 for r in results.values()),
     }
     for key, ok in checks.items():
         print(f"{key}: {'yes' if ok else 'NO'}")

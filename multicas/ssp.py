@@ -93,6 +93,8 @@ class SSP:
     def can_reach_goal(self) -> np.ndarray:
         """Boolean mask of the states from which some allowed policy reaches a goal with positive probability."""
         if self._reach is None:
+            if self.allowed is None:  # __post_init__ sets it; only a later assignment can clear it
+                raise ModelError("allowed mask must have shape (n_states, n_actions)")
             n_s, n_a = self.n_states, self.n_actions
             rows = self.transitions.tocoo()
             keep = self.allowed.ravel()[rows.row] & (rows.data > 0)

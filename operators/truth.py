@@ -46,7 +46,7 @@ class TrueFeedback:
             return w
         return np.full(n, 1.0 / n)
 
-    def feedback(self, weights: Sequence[float]) -> np.ndarray:
+    def feedback(self, weights: Sequence[float] | np.ndarray) -> np.ndarray:
         """The true feedback array (n_states, N_ACTIONS, 2) of an operator mixture (same at both levels)."""
         out = np.ones((self.complete.n_states, N_ACTIONS, 2))
         p = np.asarray(weights) @ self.p_yes
