@@ -1,4 +1,4 @@
-"""Planning benchmark (issue 2 targets): build + solve a campus CAS, a dense baseline, and a replan.
+"""Planning benchmark against its targets: build + solve a campus CAS, a dense baseline, and a replan.
 
 Measures, on the large campus (``reference`` if ``large`` does not exist) and on ``reference``; every
 timing is reported as the median and the minimum over its runs (``*_ms`` / ``*_min_ms``): the VM this

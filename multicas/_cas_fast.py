@@ -19,8 +19,8 @@ weakly by the :class:`DomainModel` object: a DomainModel is frozen and compares 
 layout lives exactly as long as it does, every build and replan over it shares the layout, and another
 DomainModel (even with equal arrays) gets its own. It is not an attribute of DomainModel because it is
 the planner's representation of the augmented SSP (levels, twin rows, sweep-grid caches), which
-:mod:`multicas.domain` does not depend on. Like every other user of a DomainModel, the layout assumes
-that T and tau are not edited after :func:`multicas.domain.build_domain`.
+:mod:`multicas.domain` does not depend on. The layout assumes that the domain's T and tau are not
+edited in place after :func:`multicas.domain.build_domain` (nothing in the package edits them).
 """
 
 from __future__ import annotations

@@ -52,7 +52,7 @@ def test_fast_build_and_plan_equal_the_reference_bit_for_bit(name: str) -> None:
     for case in range(8):
         feedback, allowed = random_case(domain, rng, case % 4)
         if case == 5:
-            feedback = feedback.astype(np.float32)  # the arithmetic follows the input's dtype, as before
+            feedback = feedback.astype(np.float32)  # the arithmetic follows the input's dtype, as the reference's does
         model = costs[case % 2]
         goals = domain.goal_states(*campus.offices[offices[case % len(offices)]])
         start = domain.cell_state(*campus.offices[offices[(case + 3) % len(offices)]])
