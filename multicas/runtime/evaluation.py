@@ -15,7 +15,7 @@ import numpy as np
 from multicas.agent import CASAgent
 from multicas.autonomy import CostModel
 from multicas.campus import Campus
-from multicas.cas import level_optimality, obstacle_level_optimality
+from multicas.competence import level_optimality, obstacle_level_optimality
 from multicas.domain import DomainModel
 from multicas.errors import ConfigError
 from multicas.types import Pose
