@@ -94,6 +94,8 @@ class CASAgent:
         self.active = normalise_features(campus, campus.active)
         self.feature_version = 0
         self.signals_total = 0
+        #: False for a frozen (baseline) robot: see :meth:`freeze`.
+        self.learning = True
         self.domain: DomainModel = build_domain(campus, self.active)
         self.allowed_levels = initial_allowed_levels(self.domain.flagged)
         self.profiles: dict[str, FeedbackProfile] = {}
@@ -147,7 +149,7 @@ class CASAgent:
         Returns False (and does nothing) if the set is unchanged or not newer than the current version.
         """
         new_active = normalise_features(self.campus, active)
-        if version is not None and version <= self.feature_version:
+        if not self.learning or (version is not None and version <= self.feature_version):
             return False
         if version is not None:
             self.feature_version = version
@@ -176,6 +178,14 @@ class CASAgent:
         if bans:
             allowed &= ~self._ban
         return build_cas(self.domain, self.feedback, allowed, self.goals, start, self.settings.costs)
+
+    def plan_for(self, goal: tuple[int, int]) -> Plan:
+        """The plan this robot would start an episode towards ``goal`` with (no bans; nothing is changed)."""
+        goals = self.domain.goal_states(*goal)
+        ssp = build_cas(
+            self.domain, self.feedback, level_mask(self.allowed_levels), goals, int(goals[0]), self.settings.costs
+        )
+        return plan(ssp, tolerance=self.settings.tolerance)
 
     def replan(self, start: int, *, warm: bool = True) -> Plan:
         """Solve the CAS from scratch or warm-started from the current plan's values."""
@@ -251,8 +261,41 @@ class CASAgent:
             self.replan(s)
         return record
 
+    def freeze(
+        self,
+        *,
+        domain: DomainModel | None = None,
+        feedback: np.ndarray | None = None,
+        allowed_levels: np.ndarray | None = None,
+    ) -> None:
+        """Stop learning for good, keeping the given (or current) domain, lambda and kappa: a baseline robot.
+
+        A frozen robot still acts, asks and counts its signals, but never refits, never moves kappa and
+        ignores feature updates. The runtime uses it for the never-learning baselines (and, handed the
+        truth by the runtime, for the oracle); the learning code itself never reads the truth.
+
+        Raises:
+            ConfigError: arrays whose shapes do not fit the domain.
+        """
+        if domain is not None:
+            self.domain = domain
+            self._ban = np.zeros((domain.n_states, N_ACTIONS, N_LEVELS), dtype=bool)
+        shape = (self.domain.n_states, N_ACTIONS)
+        if feedback is not None:
+            if feedback.shape != (*shape, 2):
+                raise ConfigError(f"{self.name}: frozen feedback has shape {feedback.shape}, expected {(*shape, 2)}")
+            self.feedback = feedback
+        if allowed_levels is not None:
+            if allowed_levels.shape != shape:
+                raise ConfigError(f"{self.name}: frozen kappa has shape {allowed_levels.shape}, expected {shape}")
+            self.allowed_levels = allowed_levels.astype(np.int8)
+        self.learning = False
+        self.current_plan = None
+
     def end_episode(self) -> None:
         """After an episode: refit the profiles on new data and update kappa (gated, no oracle)."""
+        if not self.learning:
+            return
         self.refit()
         if self.goals.size == 0:
             return

@@ -24,19 +24,26 @@ class CostModel:
         override_cost: extra human cost of an override at level 2: the human takes over, which is the
             work of level 0; so supervising an action the human would stop is not free.
         autonomy_cost: mu per level 0..3 (0 by default, as in the paper's experiments).
+        failure_cost: what acting alone costs where the human would have overridden, charged by the
+            truth-side evaluation only (the world does not simulate failures; see
+            :func:`multicas.competence.policy_values`). 20 = the work of an override (10) plus the work
+            of doing the action again (rho at level 0, 10): an unprevented failure is at least as bad as a
+            prevented one.
     """
 
     human_cost: tuple[float, float, float, float] = (10.0, 2.0, 1.0, 0.0)
     override_cost: float = 10.0
     autonomy_cost: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    failure_cost: float = 20.0
 
     def __post_init__(self) -> None:
         for name in ("human_cost", "autonomy_cost"):
             value = getattr(self, name)
             if len(value) != N_LEVELS or any(v < 0 for v in value):
                 raise ConfigError(f"{name} must be {N_LEVELS} non-negative numbers, got {value!r}")
-        if self.override_cost < 0:
-            raise ConfigError(f"override_cost must be >= 0, got {self.override_cost!r}")
+        for name in ("override_cost", "failure_cost"):
+            if not getattr(self, name) >= 0:
+                raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)!r}")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

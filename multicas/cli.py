@@ -22,7 +22,7 @@ EXIT_USAGE = 2
 def _add_run_arguments(p: argparse.ArgumentParser) -> None:
     from multicas.exploration import EXPLORE_MODES
     from multicas.profiles import PROFILES
-    from multicas.runtime import DISCOVERY_ALIASES, DISCOVERY_MODES, TRANSPORTS, RunConfig
+    from multicas.runtime import DISCOVERY_ALIASES, DISCOVERY_MODES, LEARNERS, TRANSPORTS, RunConfig
 
     d = RunConfig()
     p.add_argument(
@@ -52,6 +52,18 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
         help="keep asking where answers are scarce: optimistic, credible-bound gates only, or off "
         "(the paper's point estimates) (default %(default)s)",
     )
+    p.add_argument(
+        "--learner",
+        choices=LEARNERS,
+        default=d.learner,
+        help="cas learns; level0, initial and oracle are the never-learning baselines (default %(default)s)",
+    )
+    p.add_argument(
+        "--checkpoint-every",
+        type=int,
+        default=d.checkpoint_every,
+        help="every N episodes also score the mean regret over every task; 0 = never (default %(default)s)",
+    )
     p.add_argument("--task", default="", metavar="START:GOAL", help="a fixed task (office letters), default random")
     p.add_argument("--max-cycles", type=int, default=d.max_cycles, help="steps per episode (default %(default)s)")
     p.add_argument(
@@ -69,7 +81,7 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from multicas.report import format_tables, robot_summary
+    from multicas.report import baseline_summary, format_tables, robot_summary
     from multicas.runtime import RunConfig, run
 
     stamp = time.strftime("%Y%m%d-%H%M%S")
@@ -86,13 +98,16 @@ def _run(args: argparse.Namespace) -> int:
         task=args.task,
         max_cycles=args.max_cycles,
         explore=args.explore,
+        learner=args.learner,
+        checkpoint_every=args.checkpoint_every,
         trials=args.trials,
         out=out,
         operators_at=args.operators_at,
         run_id=args.run_id,
     )
     result = run(config, progress=not args.quiet)
-    print(format_tables(robot_summary(result.metrics, result.discoveries), result.operators))
+    robots = robot_summary(result.metrics, result.discoveries)
+    print(format_tables(robots, result.operators, baseline_summary(result.baselines)))
     print(f"\nwrote {result.out} in {result.wall_s:.1f} s")
     return 0
 

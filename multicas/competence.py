@@ -5,7 +5,8 @@ the humans' TRUE feedback profile. :func:`competence` reads it from Q of the CAS
 planned under the true feedback, over the levels :func:`truth_allowed` permits. A robot's plan is
 *level-optimal* in a state where it acts at chi (:func:`level_optimality`);
 :func:`obstacle_level_optimality` asks the same of the obstacle action of every obstacle state,
-whichever action the plan picks there. These only measure; the learning code never reads them.
+whichever action the plan picks there. :func:`policy_values` and :func:`policy_regret` price what a
+robot's plan costs under the truth. These only measure; the learning code never reads them.
 """
 
 from __future__ import annotations
@@ -15,8 +16,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from multicas.autonomy import CostModel
-from multicas.cas import Plan, all_level_q, build_cas, plan
+from multicas.cas import CASModel, Plan, all_level_q, build_cas, plan
 from multicas.domain import DomainModel
+from multicas.ssp import policy_values as ssp_policy_values
 from multicas.types import N_LEVELS
 
 
@@ -34,10 +36,25 @@ def truth_allowed(flagged: np.ndarray, true_feedback: np.ndarray, raise_gate: fl
 
 @dataclass(frozen=True, slots=True)
 class Competence:
-    """The true competence chi for one goal: Q under the true feedback and the truth's levels."""
+    """The true competence chi for one goal: Q under the true feedback and the truth's levels.
 
-    q: np.ndarray  # (n_complete_states, N_ACTIONS, N_LEVELS), inf where the truth forbids a level
-    obstacle_states: np.ndarray  # complete-model obstacle state numbers
+    Attributes:
+        q: (n_complete_states, N_ACTIONS, N_LEVELS), inf where the truth forbids a level.
+        obstacle_states: complete-model obstacle state numbers.
+        values: V* per complete state (the optimal expected cost to the goal under the truth).
+        model: the CAS of the complete model under the true feedback (every row, whatever is allowed).
+        true_feedback: the true lambda it was built with, (n_complete_states, N_ACTIONS, 2).
+        flagged: the obstacle state-actions, (n_complete_states, N_ACTIONS).
+        raise_gate: the truth allows level 3 where the true P(no override) is at least this.
+    """
+
+    q: np.ndarray
+    obstacle_states: np.ndarray
+    values: np.ndarray
+    model: CASModel
+    true_feedback: np.ndarray
+    flagged: np.ndarray
+    raise_gate: float
 
     def best_level(self) -> np.ndarray:
         """chi(s, a): the least-cost level per (state, action)."""
@@ -61,9 +78,17 @@ def competence(
     """Solve the CAS of the complete model under the TRUE feedback and return chi (via its Q)."""
     allowed = truth_allowed(complete.flagged, true_feedback, raise_gate)
     ssp = build_cas(complete, true_feedback, allowed, goals, start, costs)
-    q = all_level_q(ssp, plan(ssp).values)
-    q = np.where(allowed, q, np.inf)
-    return Competence(q=q, obstacle_states=complete.obstacle_states)
+    values = plan(ssp).values
+    q = np.where(allowed, all_level_q(ssp, values), np.inf)
+    return Competence(
+        q=q,
+        obstacle_states=complete.obstacle_states,
+        values=values,
+        model=ssp,
+        true_feedback=true_feedback,
+        flagged=complete.flagged,
+        raise_gate=raise_gate,
+    )
 
 
 def level_optimality(
@@ -86,7 +111,11 @@ def level_optimality(
 
 
 def obstacle_level_optimality(
-    truth: Competence, projection: np.ndarray, robot_plan: Plan, obstacle_actions: np.ndarray
+    truth: Competence,
+    projection: np.ndarray,
+    robot_plan: Plan,
+    obstacle_actions: np.ndarray,
+    occurs: np.ndarray | None = None,
 ) -> float:
     """Share of obstacle states where the level the robot would use FOR THE OBSTACLE ACTION is its competence.
 
@@ -102,9 +131,14 @@ def obstacle_level_optimality(
         projection: complete state -> robot state.
         robot_plan: the robot's current plan.
         obstacle_actions: the obstacle action of each of ``truth.obstacle_states`` (complete model).
+        occurs: per complete state, whether a robot can be in it (:attr:`DomainModel.heading_occurs`);
+            states that cannot occur are left out too (half of the obstacle states have a heading out of
+            a wall). None keeps every state.
     """
     # Only where the obstacle action can be taken at all (crossing into a wall is a no-op: Q inf at every level).
     meaningful = np.isfinite(truth.q[truth.obstacle_states, obstacle_actions, :].min(axis=1))
+    if occurs is not None:
+        meaningful &= occurs[truth.obstacle_states]
     states, actions = truth.obstacle_states[meaningful], obstacle_actions[meaningful]
     if states.size == 0:
         return float("nan")
@@ -112,3 +146,40 @@ def obstacle_level_optimality(
     levels = np.argmin(q, axis=1)
     ok = truth.level_optimal(states, actions, levels) & np.isfinite(q.min(axis=1))
     return float(ok.mean())
+
+
+# -- what the robot's policy costs under the truth ----------------------------------------------------
+
+
+def executed_policy(projection: np.ndarray, robot_plan: Plan) -> tuple[np.ndarray, np.ndarray]:
+    """The (action, level) a robot's plan takes in every complete state (through ``projection``)."""
+    return robot_plan.action[projection], robot_plan.level[projection]
+
+
+def policy_values(truth: Competence, action: np.ndarray, level: np.ndarray, costs: CostModel) -> np.ndarray:
+    """V of a policy (one action and level per complete state) under the TRUE feedback, from every state.
+
+    The policy is evaluated in the CAS of Eq. (1) with the true lambda, as the robot plans it (a level-1
+    request that is refused stays and is asked again: the model both the robot and chi are defined in;
+    within an episode the agent also stops asking after a refusal, which this value does not credit). One
+    subtlety of Eq. (1): acting alone (level 3) has no feedback consequence, so acting alone where the
+    human would have overridden would look free. Where the truth forbids level 3 (true P(no override)
+    below the raising gate) a level-3 action is therefore charged ``costs.failure_cost`` times the
+    probability that the human would have overridden: the failure the supervising human would have
+    prevented, stated as a penalty because the world does not simulate it.
+    """
+    states = np.arange(truth.values.size)
+    flagged = truth.flagged[states, action]
+    p_no_override = truth.true_feedback[states, action, 1]
+    unsafe = (level == N_LEVELS - 1) & flagged & (p_no_override < truth.raise_gate)
+    charge = np.where(unsafe, (1.0 - p_no_override) * costs.failure_cost, 0.0)
+    return ssp_policy_values(truth.model, action * N_LEVELS + level, charge)
+
+
+def policy_regret(truth: Competence, values: np.ndarray, states: np.ndarray) -> np.ndarray:
+    """``(V_policy - V*) / V*`` at ``states`` (complete state numbers); 0 at a goal, inf if it never arrives."""
+    states = np.asarray(states, dtype=np.int64)
+    best = truth.values[states]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = (values[states] - best) / best
+    return np.where(best > 0, out, 0.0)

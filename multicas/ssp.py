@@ -165,8 +165,10 @@ def _reached(reverse: sp.csr_matrix, sources: np.ndarray) -> np.ndarray:
     mask = np.zeros(n, dtype=bool)
     if sources.size == 0:
         return mask
-    virtual = sp.csr_matrix((np.ones(sources.size), (np.full(sources.size, n), sources)), shape=(n + 1, n + 1))
-    graph = sp.bmat([[reverse, None], [None, sp.csr_matrix((1, 1))]], format="csr") + virtual
+    edges = reverse.tocoo()
+    rows = np.concatenate([edges.row, np.full(sources.size, n)])  # node n: a virtual node linked to every source
+    cols = np.concatenate([edges.col, sources])
+    graph = sp.csr_matrix((np.ones(rows.size), (rows, cols)), shape=(n + 1, n + 1))
     order = breadth_first_order(graph, n, directed=True, return_predecessors=False)
     mask[order[order < n]] = True
     return mask

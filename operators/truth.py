@@ -15,7 +15,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from multicas.autonomy import CostModel
-from multicas.campus import Campus
+from multicas.campus import KINDS, Campus
 from multicas.competence import Competence, competence
 from multicas.domain import DomainModel, build_domain, complete_features
 from multicas.types import ACTIONS, N_ACTIONS
@@ -69,3 +69,16 @@ class TrueFeedback:
 def complete_model(campus: Campus) -> DomainModel:
     """The complete model of ``campus``: every feature of its complete feature space active."""
     return build_domain(campus, complete_features(campus))
+
+
+def causal_features(pool: OperatorPool, campus: Campus) -> dict[str, frozenset[str]]:
+    """Per obstacle kind, the features some operator's rules use that the robots do not start with.
+
+    This is what a correct discovery adds (and nothing else): read off the pool file on the truth side,
+    for measuring only. A global feature named in a kind's rules counts for that kind.
+    """
+    out: dict[str, frozenset[str]] = {}
+    for kind in KINDS:
+        named = {f for op in pool.operators for clause in op.rules.get(kind, ()) for f in clause}
+        out[kind] = frozenset(named - set(campus.active_features(kind)))
+    return out

@@ -1,38 +1,53 @@
-"""Reproduce the seed paper's experiments side by side with the published figures.
+"""Reproduce the seed paper's experiments, measured honestly, next to the never-learning baselines.
 
-Question: does a CAS that discovers missing features (the "modified" CAS, Algorithm 1) become
-competent where the "standard" CAS does not, with fewer feedback signals, and do its expected and
-incurred costs converge? Set-up as in the paper: one robot, the paper's human (5% noise), the
-fixed-task and random-task experiments, modified vs standard, ``trials`` independent seeds, mean +-
-standard error; on the reference campus (the original map) and on the project's large campus.
+Question: does a CAS that discovers missing features (the "modified" CAS, Algorithm 1) become competent
+where the "standard" CAS does not, with fewer feedback signals, and do its expected and incurred costs
+converge? Set-up as in the paper: one robot, the paper's human (5% noise), the fixed-task and random-task
+experiments, the GA2M feedback profile, ``trials`` independent seeds, mean +- standard error; on the
+reference campus (the original map) and on the project's large campus. Every learning CAS is shown next to
+the never-learning baselines on the same seeds (``level0``: every obstacle to the human; ``initial``: the
+initial kappa and the uniform prior; ``oracle``: chi itself), on policy regret and obstacle
+level-optimality first and on the paper's level-optimality for comparison.
 
 Command: ``multicas study reproduce-seed [--quick] [--trials N] [--episodes N] [--jobs N]``.
 Outputs (``runs/reproduce-seed/`` by default): ``raw.csv`` (every run's metrics), ``discoveries.csv``,
-``competence_<campus>.png`` (level-optimality over all / visited states per episode with vertical lines
-where discriminators were added, cumulative signals), ``cost_<campus>.png`` (percent difference between
-incurred and expected cost), and ``summary.md`` (published figures next to ours). ``--plot`` redraws the
-figures and the summary from the CSVs without rerunning.
+``summary.json`` (one row per campus x experiment x CAS), ``summary.md`` (the table, the published
+figures, the targets), ``competence_<campus>.png`` (obstacle level-optimality and regret per episode,
+signals) and ``cost_<campus>.png`` (incurred against expected cost). ``--plot`` redraws the figures and
+the summaries from the CSVs without rerunning.
 """
 
 from __future__ import annotations
 
+import json
 import math
-import os
 from collections import defaultdict
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
-from multicas.report import nanmean, read_csv, write_csv
+from multicas.campus import load_campus
+from multicas.report import read_csv, write_csv
 from multicas.runtime import DISCOVERY_COLUMNS, METRIC_COLUMNS
-from studies.common import arg, parse_args
+from operators.pool import load_pool
+from operators.truth import causal_features
+from studies.common import arg, mean_se, number, parse_args, run_jobs, tail_mean, write_json
 
-#: The fixed task of the paper's fixed-task experiment on the reference campus (pyCAS: b -> t).
+#: The fixed task of the paper's fixed-task experiment on each campus (pyCAS: b -> t on the reference map).
 FIXED_TASKS = {"reference": "b:t", "large": "q:i", "small": "a:j"}
-CAUSAL = {"door": {"size", "mechanism"}, "crosswalk": {"visibility"}}
+#: Every CAS of the study: the two learning ones, then the never-learning baselines.
+VARIANTS: dict[str, dict[str, str]] = {
+    "modified": {"discovery": "shared", "learner": "cas"},
+    "standard": {"discovery": "off", "learner": "cas"},
+    "level0": {"discovery": "off", "learner": "level0"},
+    "initial": {"discovery": "off", "learner": "initial"},
+    "oracle": {"discovery": "off", "learner": "oracle"},
+}
+LEARNING = ("modified", "standard")
+POOL = "paper"
+TAGS = ["campus", "experiment", "variant", "trial"]
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -43,34 +58,42 @@ class Args:
     episodes: int = arg(400, "episodes of the random-task experiment")
     fixed_episodes: int = arg(150, "episodes of the fixed-task experiment")
     campuses: str = arg("reference,large", "comma-separated campuses")
-    profile: str = arg("counts", "feedback profile: counts or ga2m")
+    profile: str = arg("ga2m", "feedback profile: ga2m (the paper's) or counts")
+    explore: str = arg("optimistic", "exploration of the learning CAS: optimistic, bounds or off (the paper)")
+    checkpoint_every: int = arg(50, "random tasks: score the mean regret over every task every N episodes")
     jobs: int = arg(2, "worker processes")
     out: str = arg("runs/reproduce-seed", "output folder")
-    quick: bool = arg(False, "a version of a few seconds for tests: 2 trials, few episodes, the small campus")
-    plot: bool = arg(False, "only redraw the figures and the summary from the CSVs in --out")
+    quick: bool = arg(False, "a version of under a minute for tests: 2 trials, few episodes, the small campus")
+    plot: bool = arg(False, "only redraw the figures and the summaries from the CSVs in --out")
 
 
 def _parse(argv: Sequence[str]) -> Args:
     args = parse_args(Args, argv, prog="multicas study reproduce-seed", description=__doc__.split("\n\n")[0])
     if args.quick:
-        args = replace(args, trials=2, episodes=40, fixed_episodes=20, campuses="small")
+        args = replace(args, trials=2, episodes=30, fixed_episodes=15, campuses="small", checkpoint_every=10)
     return args
 
 
-def _one(job: tuple[str, str, str, int, int, str]) -> tuple[list[dict[str, object]], list[dict[str, object]]]:
+Job = tuple[str, str, str, int, int, Args]
+
+
+def _one(job: Job) -> tuple[list[dict[str, object]], list[dict[str, object]]]:
     from multicas.runtime import RunConfig, run
 
-    campus, experiment, variant, seed, episodes, profile = job
+    campus, experiment, variant, seed, episodes, args = job
     config = RunConfig(
         campus=campus,
-        pool="paper",
+        pool=POOL,
         robots=1,
         episodes=episodes,
         seed=seed,
-        discovery="shared" if variant == "modified" else "off",
-        profile=profile,
+        profile=args.profile,
+        explore=args.explore,
         transport="memory",
         task=FIXED_TASKS.get(campus, "") if experiment == "fixed" else "",
+        checkpoint_every=args.checkpoint_every if experiment == "random" else 0,
+        discovery=VARIANTS[variant]["discovery"],
+        learner=VARIANTS[variant]["learner"],
     )
     result = run(config, progress=False, name=f"{campus}-{experiment}-{variant}-{seed}")
     tag = {"campus": campus, "experiment": experiment, "variant": variant, "trial": seed}
@@ -78,49 +101,25 @@ def _one(job: tuple[str, str, str, int, int, str]) -> tuple[list[dict[str, objec
 
 
 def run_study(args: Args) -> Path:
-    """Run every (campus, experiment, variant, trial) and write the raw CSVs."""
+    """Run every (campus, experiment, variant, trial) and write the raw CSVs and the study's settings."""
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    jobs = [
-        (
-            campus,
-            experiment,
-            variant,
-            trial,
-            args.episodes if experiment == "random" else args.fixed_episodes,
-            args.profile,
-        )
+    jobs: list[Job] = [
+        (campus, experiment, variant, trial, args.episodes if experiment == "random" else args.fixed_episodes, args)
         for campus in args.campuses.split(",")
         for experiment in ("random", "fixed")
-        for variant in ("modified", "standard")
+        for variant in VARIANTS
         for trial in range(args.trials)
     ]
     raw: list[dict[str, object]] = []
     disc: list[dict[str, object]] = []
-    workers = max(1, min(args.jobs, os.cpu_count() or 1))
-    if workers == 1:
-        results = list(map(_one, jobs))
-    else:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
-            results = list(pool.map(_one, jobs))
-    for metrics, discoveries in results:
+    for metrics, discoveries in run_jobs(_one, jobs, args.jobs):
         raw.extend(metrics)
         disc.extend(discoveries)
-    tags = ["campus", "experiment", "variant", "trial"]
-
-    write_csv(out / "raw.csv", [*tags, *METRIC_COLUMNS], raw)
-    write_csv(out / "discoveries.csv", [*tags, *DISCOVERY_COLUMNS], disc)
+    write_csv(out / "raw.csv", [*TAGS, *METRIC_COLUMNS], raw)
+    write_csv(out / "discoveries.csv", [*TAGS, *DISCOVERY_COLUMNS], disc)
+    (out / "study.json").write_text(json.dumps(asdict(args), indent=1) + "\n", encoding="utf-8")
     return out
-
-
-def _mean_se(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Mean and standard error over axis 0 (trials), ignoring NaN."""
-    mean = nanmean(values, axis=0)
-    n = np.sum(~np.isnan(values), axis=0)
-    dev = np.where(np.isnan(values), 0.0, values - mean) ** 2
-    with np.errstate(invalid="ignore", divide="ignore"):
-        se = np.sqrt(dev.sum(axis=0) / np.maximum(n - 1, 1)) / np.sqrt(np.maximum(n, 1))
-    return mean, np.where(n > 1, se, 0.0)
 
 
 def _series(raw: list[dict[str, str]], campus: str, experiment: str, variant: str, key: str) -> np.ndarray:
@@ -128,7 +127,7 @@ def _series(raw: list[dict[str, str]], campus: str, experiment: str, variant: st
     by_trial: dict[str, dict[int, float]] = defaultdict(dict)
     for r in raw:
         if (r["campus"], r["experiment"], r["variant"]) == (campus, experiment, variant):
-            by_trial[r["trial"]][int(r["episode"])] = float(r[key]) if r[key] not in ("", "nan") else math.nan
+            by_trial[r["trial"]][int(r["episode"])] = number(r[key])
     if not by_trial:
         return np.zeros((0, 0))
     n_ep = max(max(d) for d in by_trial.values()) + 1
@@ -142,126 +141,119 @@ def _cost_diff(raw: list[dict[str, str]], campus: str, experiment: str, variant:
         return 100.0 * (inc - exp) / exp
 
 
-def plot_study(out: Path) -> Path:
-    """Draw the figures and write summary.md from raw.csv and discoveries.csv."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    raw = read_csv(out / "raw.csv")
-    disc = read_csv(out / "discoveries.csv")
-    campuses = sorted({r["campus"] for r in raw})
-    colours = {"modified": "tab:blue", "standard": "tab:orange"}
-    for campus in campuses:
-        fig, axes = plt.subplots(1, 2, figsize=(12, 4.2), sharey=True)
-        for ax, experiment in zip(axes, ("random", "fixed"), strict=True):
-            twin = ax.twinx()
-            for variant in ("modified", "standard"):
-                for key, style in (("level_optimality_all", "-"), ("level_optimality_visited", ":")):
-                    series = _series(raw, campus, experiment, variant, key)
-                    if series.size == 0:
-                        continue
-                    mean, se = _mean_se(100 * series)
-                    x = np.arange(len(mean))
-                    label = f"{variant}, {'all' if key.endswith('all') else 'visited'} states"
-                    ax.plot(x, mean, style, color=colours[variant], label=label)
-                    ax.fill_between(x, mean - se, mean + se, color=colours[variant], alpha=0.15)
-                signals = _series(raw, campus, experiment, variant, "signals_cumulative")
-                if signals.size:
-                    mean, _ = _mean_se(signals)
-                    twin.plot(
-                        np.arange(len(mean)),
-                        mean,
-                        "--",
-                        color=colours[variant],
-                        alpha=0.6,
-                        label=f"{variant}, cumulative signals",
-                    )
-            added = [int(d["episode"]) + 1 for d in disc if (d["campus"], d["experiment"]) == (campus, experiment)]
-            for e in sorted(set(added)):
-                ax.axvline(e, color="grey", lw=0.5, alpha=0.4)
-            ax.set(
-                title=f"{campus}: {experiment} task{'s' if experiment == 'random' else ''}",
-                xlabel="episode",
-                ylabel="level-optimality (%)",
-                ylim=(0, 102),
-            )
-            twin.set_ylabel("cumulative feedback signals")
-            if experiment == "random":
-                ax.legend(loc="lower left", fontsize=7)
-                twin.legend(loc="lower right", fontsize=7)
-        fig.tight_layout()
-        fig.savefig(out / f"competence_{campus}.png", dpi=110)
-        plt.close(fig)
-
-        fig, axes = plt.subplots(1, 2, figsize=(12, 3.8), sharey=True)
-        for ax, experiment in zip(axes, ("random", "fixed"), strict=True):
-            for variant in ("modified", "standard"):
-                diff = _cost_diff(raw, campus, experiment, variant)
-                if diff.size == 0:
-                    continue
-                mean, se = _mean_se(diff)
-                x = np.arange(len(mean))
-                ax.plot(x, mean, color=colours[variant], label=variant)
-                ax.fill_between(x, mean - se, mean + se, color=colours[variant], alpha=0.15)
-            ax.axhline(0, color="black", lw=0.6)
-            ax.set(title=f"{campus}: {experiment}", xlabel="episode", ylabel="(incurred - expected) / expected (%)")
-            ax.legend(fontsize=8)
-        fig.tight_layout()
-        fig.savefig(out / f"cost_{campus}.png", dpi=110)
-        plt.close(fig)
-    (out / "summary.md").write_text(summary_markdown(raw, disc), encoding="utf-8")
-    return out
-
-
-def _tail_mean(series: np.ndarray, tail: int = 10) -> tuple[float, float]:
-    """Mean and SE over trials of each trial's mean over its last ``tail`` episodes."""
-    if series.size == 0:
+def _last_checkpoint(series: np.ndarray) -> tuple[float, float]:
+    """Mean and SE over trials of each trial's last non-NaN value (checkpoint columns are sparse)."""
+    last = [row[~np.isnan(row)][-1] for row in series if (~np.isnan(row)).any()]
+    if not last:
         return math.nan, math.nan
-    per_trial = nanmean(series[:, -tail:], axis=1)
-    se = float(np.std(per_trial, ddof=1) / np.sqrt(len(per_trial))) if len(per_trial) > 1 else 0.0
-    return float(np.mean(per_trial)), se
+    se = float(np.std(last, ddof=1) / np.sqrt(len(last))) if len(last) > 1 else 0.0
+    return float(np.mean(last)), se
 
 
-def summary_markdown(raw: list[dict[str, str]], disc: list[dict[str, str]]) -> str:
-    """The side-by-side table: the published figures next to ours."""
-    lines = ["# Reproducing 'Improving Competence for Reliable Autonomy'", ""]
-    lines.append("Ours: mean +- standard error over trials; 'end' = mean of the last 10 episodes of each trial.")
-    lines.append("LO all / visited = the paper's level-optimality (the level of the action the policy takes);")
-    lines.append("LO obstacle action = the level the robot would use for open / cross at every closed door and")
-    lines.append("crosswalk (no credit for routing around an obstacle).")
-    lines.append("")
-    lines.append(
-        "| campus | experiment | CAS | LO all: start -> end | LO visited: end | LO obstacle action: end | "
-        "signals | cost diff end | features added (trials) |"
-    )
-    lines.append("|---|---|---|---|---|---|---|---|---|")
+def _found(disc: list[dict[str, str]], campus: str, experiment: str, variant: str) -> dict[str, dict[str, set[str]]]:
+    """Per trial: the features each obstacle kind gained."""
+    found: dict[str, dict[str, set[str]]] = defaultdict(lambda: defaultdict(set))
+    for d in disc:
+        if (d["campus"], d["experiment"], d["variant"]) == (campus, experiment, variant):
+            found[d["trial"]][d["obstacle"]].update(d["features"].split("+"))
+    return found
+
+
+def summary_rows(raw: list[dict[str, str]], disc: list[dict[str, str]], profile: str) -> list[dict[str, object]]:
+    """One row per campus x experiment x CAS (the rows of ``summary.json``)."""
+    rows: list[dict[str, object]] = []
     for campus in sorted({r["campus"] for r in raw}):
+        loaded = load_campus(campus)
+        causal = causal_features(load_pool(POOL, loaded), loaded)
         for experiment in ("random", "fixed"):
-            for variant in ("modified", "standard"):
+            for variant in VARIANTS:
                 lo = _series(raw, campus, experiment, variant, "level_optimality_all")
                 if lo.size == 0:
                     continue
-                vis = _series(raw, campus, experiment, variant, "level_optimality_visited")
-                act = _series(raw, campus, experiment, variant, "level_optimality_obstacle_action")
-                sig = _series(raw, campus, experiment, variant, "signals_cumulative")
-                diff = np.abs(_cost_diff(raw, campus, experiment, variant))
-                start = float(nanmean(lo[:, 0]))
-                end, end_se = _tail_mean(lo)
-                vis_end, vis_se = _tail_mean(vis)
-                act_end, act_se = _tail_mean(act)
-                sig_mean = float(nanmean(sig[:, -1]))
-                cost_end, cost_se = _tail_mean(diff)
-                added = _added_features(disc, campus, experiment, variant)
-                lines.append(
-                    f"| {campus} | {experiment} | {variant} "
-                    f"| {100 * start:.1f} -> {100 * end:.1f} +- {100 * end_se:.1f} "
-                    f"| {100 * vis_end:.1f} +- {100 * vis_se:.1f} | {100 * act_end:.1f} +- {100 * act_se:.1f} "
-                    f"| {sig_mean:.0f} | {cost_end:.1f}% +- {cost_se:.1f} "
-                    f"| {added} |"
+                regret, regret_se = tail_mean(_series(raw, campus, experiment, variant, "policy_regret"))
+                obstacle, obstacle_se = tail_mean(
+                    _series(raw, campus, experiment, variant, "level_optimality_obstacle")
                 )
+                tasks, tasks_se = _last_checkpoint(_series(raw, campus, experiment, variant, "policy_regret_tasks"))
+                lo_end, lo_se = tail_mean(lo)
+                signals, signals_se = tail_mean(
+                    _series(raw, campus, experiment, variant, "signals_cumulative")[:, -1:], tail=1
+                )
+                cost, cost_se = tail_mean(np.abs(_cost_diff(raw, campus, experiment, variant)) / 100.0)
+                trials = _found(disc, campus, experiment, variant)
+                n = lo.shape[0]
+                exact = sum(all(trials[t].get(k, set()) == set(v) for k, v in causal.items()) for t in trials)
+                distractor = sum(any(trials[t].get(k, set()) - set(v) for k, v in causal.items()) for t in trials)
+                rows.append(
+                    {
+                        "campus": campus,
+                        "experiment": experiment,
+                        "cas": variant,
+                        "profile": profile if variant in LEARNING else "none",
+                        "trials": n,
+                        "regret_end": regret,
+                        "regret_end_se": regret_se,
+                        "regret_tasks_end": tasks,
+                        "regret_tasks_end_se": tasks_se,
+                        "lo_obstacle_end": obstacle,
+                        "lo_obstacle_end_se": obstacle_se,
+                        "lo_all_start": float(np.nanmean(lo[:, 0])),
+                        "lo_all_end": lo_end,
+                        "lo_all_end_se": lo_se,
+                        "signals": signals,
+                        "signals_se": signals_se,
+                        "cost_error_end": cost,
+                        "cost_error_end_se": cost_se,
+                        "causal_trials": exact if variant == "modified" else 0,
+                        "distractor_trials": distractor,
+                        "causal_set": "; ".join(f"{k}: {'+'.join(sorted(v)) or '-'}" for k, v in causal.items()),
+                    }
+                )
+    return rows
+
+
+def _num(value: object) -> float:
+    """A summary value as a float (NaN for anything that is not a number)."""
+    return float(value) if isinstance(value, int | float) else math.nan
+
+
+def _pm(mean: object, se: object, scale: float = 100.0, digits: int = 1) -> str:
+    m, s = _num(mean), _num(se)
+    return "n/a" if math.isnan(m) else f"{scale * m:.{digits}f} +- {scale * s:.{digits}f}"
+
+
+def summary_markdown(rows: list[dict[str, object]]) -> str:
+    """The table (ours, with the baselines), the published figures, and the targets."""
+    lines = [
+        "# Reproducing 'Improving Competence for Reliable Autonomy'",
+        "",
+        "Mean +- standard error over trials; 'end' = the mean of each trial's last 10 episodes. Regret = what the",
+        "plan the robot starts an episode with costs under the human's true feedback, relative to the optimum (%);",
+        "regret (all tasks) = its mean over every start and goal at the last checkpoint; LO obstacle = the share of",
+        "door and crosswalk states a robot can be in where it would use its competence level for the obstacle",
+        "action (%). LO all is the paper's level-optimality (%), kept for comparison: it scores the level of",
+        "whatever action the plan picks, and moves and waits are always competent, so a robot that hands every",
+        "obstacle to the human and never learns (level0) scores high on it.",
+        "",
+        "| campus | experiment | CAS | profile | regret end | regret (all tasks) | LO obstacle end | "
+        "LO all: start -> end | signals | cost error end | exactly causal / distractor (trials) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        found = f"{r['causal_trials']} / {r['distractor_trials']} of {r['trials']}" if r["cas"] in LEARNING else "-"
+        lines.append(
+            f"| {r['campus']} | {r['experiment']} | {r['cas']} | {r['profile']} "
+            f"| {_pm(r['regret_end'], r['regret_end_se'])} "
+            f"| {_pm(r['regret_tasks_end'], r['regret_tasks_end_se'])} "
+            f"| {_pm(r['lo_obstacle_end'], r['lo_obstacle_end_se'])} "
+            f"| {100 * _num(r['lo_all_start']):.1f} -> {_pm(r['lo_all_end'], r['lo_all_end_se'])} "
+            f"| {_pm(r['signals'], r['signals_se'], 1.0, 0)} | {_pm(r['cost_error_end'], r['cost_error_end_se'])} "
+            f"| {found} |"
+        )
     lines += [
+        "",
+        f"Causal features (from the pool file `{POOL}`, the features its rules use that the robot starts without): "
+        + (str(rows[0]["causal_set"]) if rows else "-"),
         "",
         "## Published figures (the paper and the pyCAS reference implementation)",
         "",
@@ -276,77 +268,131 @@ def summary_markdown(raw: list[dict[str, str]], disc: list[dict[str, str]]) -> s
         "",
         "Expected vs incurred cost, pyCAS Exp 5, last 50 episodes: +6.0% with discovery, +24.8% without.",
         "",
-        _targets(raw, disc),
+        _targets(rows),
     ]
     return "\n".join(lines) + "\n"
 
 
-def _added_features(disc: list[dict[str, str]], campus: str, experiment: str, variant: str) -> str:
-    per_trial: dict[str, set[str]] = defaultdict(set)
-    for d in disc:
-        if (d["campus"], d["experiment"], d["variant"]) == (campus, experiment, variant):
-            per_trial[d["trial"]].update(f"{d['obstacle']}.{f}" for f in d["features"].split("+"))
-    if not per_trial:
-        return "none"
-    counts: dict[str, int] = defaultdict(int)
-    for feats in per_trial.values():
-        for f in feats:
-            counts[f] += 1
-    return ", ".join(f"{f} ({n})" for f, n in sorted(counts.items()))
-
-
-def _targets(raw: list[dict[str, str]], disc: list[dict[str, str]]) -> str:
-    """The issue's targets, checked on the random-task experiment of every campus."""
+def _targets(rows: list[dict[str, object]]) -> str:
+    """The targets of the random-task experiment, checked on every campus."""
     lines = ["## Targets (random tasks)", "", "| campus | target | value | met |", "|---|---|---|---|"]
-    for campus in sorted({r["campus"] for r in raw}):
-        mod = _series(raw, campus, "random", "modified", "level_optimality_all")
-        std = _series(raw, campus, "random", "standard", "level_optimality_all")
-        if mod.size == 0 or std.size == 0:
+    for campus in sorted({str(r["campus"]) for r in rows}):
+        by = {str(r["cas"]): r for r in rows if r["campus"] == campus and r["experiment"] == "random"}
+        if "modified" not in by or "standard" not in by:
             continue
-        end, _ = _tail_mean(mod)
-        std_start, std_end = float(nanmean(std[:, 0])), _tail_mean(std)[0]
-        sig_mod = float(nanmean(_series(raw, campus, "random", "modified", "signals_cumulative")[:, -1]))
-        sig_std = float(nanmean(_series(raw, campus, "random", "standard", "signals_cumulative")[:, -1]))
-        cost_end, _ = _tail_mean(np.abs(_cost_diff(raw, campus, "random", "modified")))
-        trials = sorted({r["trial"] for r in raw if r["campus"] == campus and r["experiment"] == "random"})
-        exact = 0
-        doors_exact = 0
-        distractor = 0
-        for t in trials:
-            found: dict[str, set[str]] = defaultdict(set)
-            for d in disc:
-                if (d["campus"], d["experiment"], d["variant"], d["trial"]) == (campus, "random", "modified", t):
-                    found[d["obstacle"]].update(d["features"].split("+"))
-            exact += all(found.get(k, set()) == v for k, v in CAUSAL.items())
-            doors_exact += found.get("door", set()) == CAUSAL["door"]
-            distractor += any(found.get(k, set()) - v for k, v in CAUSAL.items())
-        rows = [
-            ("modified LO all at the end >= 95%", f"{100 * end:.1f}%", end >= 0.95),
+        mod, std = by["modified"], by["standard"]
+
+        def f(row: dict[str, object], key: str) -> float:
+            return _num(row[key])
+
+        best_baseline_regret = min(f(by[b], "regret_end") for b in ("level0", "initial") if b in by)
+        best_baseline_lo = max(f(by[b], "lo_obstacle_end") for b in ("level0", "initial") if b in by)
+        checks = [
             (
-                "exactly the causal features added in >= 90% of trials",
-                f"{exact}/{len(trials)}",
-                exact >= 0.9 * len(trials),
+                "exactly the causal features in >= 9 of 10 trials",
+                f"{mod['causal_trials']}/{mod['trials']}",
+                int(str(mod["causal_trials"])) >= 0.9 * int(str(mod["trials"])),
+            ),
+            ("no distractor trial", f"{mod['distractor_trials']}/{mod['trials']}", mod["distractor_trials"] == 0),
+            ("modified regret_end <= 2%", f"{100 * f(mod, 'regret_end'):.1f}%", f(mod, "regret_end") <= 0.02),
+            (
+                "modified regret_end <= 1/5 of standard's",
+                f"{100 * f(mod, 'regret_end'):.1f}% vs {100 * f(std, 'regret_end'):.1f}%",
+                f(mod, "regret_end") <= f(std, "regret_end") / 5,
             ),
             (
-                "(of which: exactly the door features size + mechanism)",
-                f"{doors_exact}/{len(trials)}",
-                doors_exact >= 0.9 * len(trials),
-            ),
-            ("a distractor is never added", f"{distractor}/{len(trials)} trials", distractor == 0),
-            (
-                "standard CAS within a few points of its start",
-                f"{100 * std_start:.1f} -> {100 * std_end:.1f}",
-                abs(std_end - std_start) <= 0.05,
+                "modified lo_obstacle_end >= 95%",
+                f"{100 * f(mod, 'lo_obstacle_end'):.1f}%",
+                f(mod, "lo_obstacle_end") >= 0.95,
             ),
             (
-                "modified uses <= 60% of standard's signals",
-                f"{sig_mod:.0f} / {sig_std:.0f} = {100 * sig_mod / sig_std if sig_std else math.nan:.0f}%",
-                sig_std > 0 and sig_mod <= 0.6 * sig_std,
+                "modified signals <= 40% of standard's",
+                f"{f(mod, 'signals'):.0f} / {f(std, 'signals'):.0f}",
+                f(mod, "signals") <= 0.4 * f(std, "signals"),
             ),
-            ("final mean |incurred - expected| <= 5% (modified)", f"{cost_end:.1f}%", cost_end <= 5.0),
+            (
+                "modified beats the never-learning baselines on regret",
+                f"{100 * f(mod, 'regret_end'):.1f}% vs best {100 * best_baseline_regret:.1f}%",
+                f(mod, "regret_end") < best_baseline_regret,
+            ),
+            (
+                "modified beats the never-learning baselines on LO obstacle",
+                f"{100 * f(mod, 'lo_obstacle_end'):.1f}% vs best {100 * best_baseline_lo:.1f}%",
+                f(mod, "lo_obstacle_end") > best_baseline_lo,
+            ),
         ]
-        lines += [f"| {campus} | {t} | {v} | {'yes' if ok else 'NO'} |" for t, v, ok in rows]
+        lines += [f"| {campus} | {t} | {v} | {'yes' if ok else 'NO'} |" for t, v, ok in checks]
     return "\n".join(lines)
+
+
+def plot_study(out: Path) -> Path:
+    """Draw the figures and write summary.json and summary.md from raw.csv and discoveries.csv."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    raw = read_csv(out / "raw.csv")
+    disc = read_csv(out / "discoveries.csv")
+    settings = json.loads((out / "study.json").read_text(encoding="utf-8")) if (out / "study.json").exists() else {}
+    colours = {"modified": "tab:blue", "standard": "tab:orange", "level0": "tab:grey", "initial": "tab:brown"}
+    for campus in sorted({r["campus"] for r in raw}):
+        fig, axes = plt.subplots(2, 2, figsize=(12, 7.5), sharex="col")
+        for col, experiment in enumerate(("random", "fixed")):
+            top, bottom = axes[0, col], axes[1, col]
+            twin = top.twinx()
+            for variant, colour in colours.items():
+                for ax, key in ((top, "level_optimality_obstacle"), (bottom, "policy_regret")):
+                    series = _series(raw, campus, experiment, variant, key)
+                    if series.size == 0:
+                        continue
+                    mean, se = mean_se(100 * series)
+                    x = np.arange(len(mean))
+                    style = "-" if variant in LEARNING else "--"
+                    ax.plot(x, mean, style, color=colour, label=variant)
+                    ax.fill_between(x, mean - se, mean + se, color=colour, alpha=0.15)
+                if variant in LEARNING:
+                    signals = _series(raw, campus, experiment, variant, "signals_cumulative")
+                    if signals.size:
+                        twin.plot(np.arange(signals.shape[1]), mean_se(signals)[0], ":", color=colour, alpha=0.7)
+            for e in sorted(
+                {int(d["episode"]) + 1 for d in disc if (d["campus"], d["experiment"]) == (campus, experiment)}
+            ):
+                top.axvline(e, color="grey", lw=0.5, alpha=0.3)
+            top.set(
+                title=f"{campus}: {experiment} task{'s' if experiment == 'random' else ''}",
+                ylabel="LO obstacle (%)",
+                ylim=(0, 102),
+            )
+            twin.set_ylabel("cumulative signals (dotted)")
+            bottom.set(xlabel="episode", ylabel="policy regret (%)")
+            bottom.set_yscale("symlog", linthresh=10)
+            bottom.set_ylim(bottom=0)
+            top.legend(loc="lower right", fontsize=7)
+        fig.tight_layout()
+        fig.savefig(out / f"competence_{campus}.png", dpi=110)
+        plt.close(fig)
+
+        fig, axes = plt.subplots(1, 2, figsize=(12, 3.8), sharey=True)
+        for ax, experiment in zip(axes, ("random", "fixed"), strict=True):
+            for variant in LEARNING:
+                diff = _cost_diff(raw, campus, experiment, variant)
+                if diff.size == 0:
+                    continue
+                mean, se = mean_se(diff)
+                x = np.arange(len(mean))
+                ax.plot(x, mean, color=colours[variant], label=variant)
+                ax.fill_between(x, mean - se, mean + se, color=colours[variant], alpha=0.15)
+            ax.axhline(0, color="black", lw=0.6)
+            ax.set(title=f"{campus}: {experiment}", xlabel="episode", ylabel="(incurred - expected) / expected (%)")
+            ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(out / f"cost_{campus}.png", dpi=110)
+        plt.close(fig)
+    rows = summary_rows(raw, disc, str(settings.get("profile", "ga2m")))
+    write_json(out / "summary.json", rows)
+    (out / "summary.md").write_text(summary_markdown(rows), encoding="utf-8")
+    return out
 
 
 def main(argv: Sequence[str] = ()) -> int:

@@ -18,7 +18,7 @@ and :mod:`operators`; the truth it takes from :mod:`operators.truth` goes to the
 
 from __future__ import annotations
 
-from multicas.runtime.config import DISCOVERY_ALIASES, DISCOVERY_MODES, TRANSPORTS, RunConfig
+from multicas.runtime.config import DISCOVERY_ALIASES, DISCOVERY_MODES, LEARNERS, TRANSPORTS, RunConfig
 from multicas.runtime.loop import run
 from multicas.runtime.outputs import DISCOVERY_COLUMNS, METRIC_COLUMNS, RunResult
 
@@ -26,6 +26,7 @@ __all__ = [
     "DISCOVERY_ALIASES",
     "DISCOVERY_COLUMNS",
     "DISCOVERY_MODES",
+    "LEARNERS",
     "METRIC_COLUMNS",
     "TRANSPORTS",
     "RunConfig",

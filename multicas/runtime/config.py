@@ -13,6 +13,10 @@ DISCOVERY_MODES: tuple[str, ...] = ("off", "shared", "per-robot")
 #: Other accepted spellings of a discovery mode: ``on`` is the shared service.
 DISCOVERY_ALIASES: dict[str, str] = {"on": "shared"}
 TRANSPORTS: tuple[str, ...] = ("memory", "zenoh")
+#: Who the robots are: ``cas`` learns; the others never learn and are the baselines every learning result
+#: is shown next to: ``level0`` hands every obstacle to the human, ``initial`` keeps the initial kappa and
+#: the uniform prior, ``oracle`` plans with the operators' true feedback on the complete model (chi).
+LEARNERS: tuple[str, ...] = ("cas", "level0", "initial", "oracle")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -36,6 +40,9 @@ class RunConfig:
             operators --listen ...`` in another process) instead of serving the pool in process.
         run_id: the run id in every Zenoh key (must match the external operators' ``--run``); default
             ``<campus>-s<seed>``.
+        learner: ``cas`` or a never-learning baseline (:data:`LEARNERS`); baselines need ``discovery="off"``.
+        checkpoint_every: every this many episodes (and at the last) also score every robot's mean regret
+            over every task (``policy_regret_tasks``); 0 = never (it costs one plan per office and robot).
         explore: how robots keep asking where answers are scarce (:data:`multicas.exploration.EXPLORE_MODES`;
             ``off`` is the paper's behaviour).
     """
@@ -55,6 +62,8 @@ class RunConfig:
     operators_at: str = ""
     run_id: str = ""
     explore: str = "optimistic"
+    checkpoint_every: int = 0
+    learner: str = "cas"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "discovery", DISCOVERY_ALIASES.get(self.discovery, self.discovery))
@@ -64,6 +73,8 @@ class RunConfig:
             raise ConfigError(f"--episodes must be >= 1, got {self.episodes}")
         if self.trials < 1:
             raise ConfigError(f"--trials must be >= 1, got {self.trials}")
+        if self.checkpoint_every < 0:
+            raise ConfigError(f"--checkpoint-every must be >= 0, got {self.checkpoint_every}")
         if self.max_cycles < 1:
             raise ConfigError(f"--max-cycles must be >= 1, got {self.max_cycles}")
         choices = (
@@ -71,10 +82,13 @@ class RunConfig:
             ("profile", PROFILES),
             ("transport", TRANSPORTS),
             ("explore", EXPLORE_MODES),
+            ("learner", LEARNERS),
         )
         for name, allowed in choices:
             if getattr(self, name) not in allowed:
                 raise ConfigError(f"--{name} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}")
+        if self.learner != "cas" and self.discovery != "off":
+            raise ConfigError(f"--learner {self.learner} never learns: it needs --discovery off")
         if self.operators_at and self.transport != "zenoh":
             raise ConfigError("--operators-at needs --transport zenoh")
         if self.task and (self.task.count(":") != 1 or not all(self.task.split(":"))):

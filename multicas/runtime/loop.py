@@ -16,7 +16,7 @@ from multicas.errors import ConfigError
 from multicas.exploration import ExploreSettings
 from multicas.profiles import make_profile_factory
 from multicas.runtime.config import RunConfig
-from multicas.runtime.evaluation import Evaluator, PlanScores
+from multicas.runtime.evaluation import BASELINES, Evaluator, PlanScores
 from multicas.runtime.outputs import MetricsRow, RunResult, write_outputs
 from multicas.runtime.progress import Progress
 from multicas.runtime.wiring import Wiring
@@ -25,13 +25,17 @@ from operators.pool import load_pool
 
 @dataclass(frozen=True, slots=True)
 class EpisodeStart:
-    """A robot at the start of an episode: its task, its active features, its plan's scores and V(s0)."""
+    """A robot at the start of an episode: its task, its active features, its plan's scores and V(s0).
+
+    ``task_regret`` is the mean regret over every task (at checkpoints; NaN otherwise).
+    """
 
     scores: PlanScores
     expected_cost: float
     features: str
     start: str
     goal: str
+    task_regret: float = float("nan")
 
 
 @dataclass(slots=True)
@@ -60,6 +64,9 @@ def metrics_row(
     return {
         "episode": episode,
         "robot": robot,
+        "policy_regret": start.scores.regret,
+        "level_optimality_obstacle": start.scores.obstacle,
+        "policy_regret_tasks": start.task_regret,
         "level_optimality_all": start.scores.all_states,
         "level_optimality_visited": start.scores.visited,
         "expected_cost": start.expected_cost,
@@ -68,11 +75,22 @@ def metrics_row(
         "signals_cumulative": signals_total,
         "active_features": start.features,
         "operator_wait_steps": totals.wait_steps,
-        "level_optimality_obstacle_action": start.scores.obstacle_action,
         "steps": totals.steps,
         "reached_goal": totals.reached_goal / trials,
         "start": start.start,
         "goal": start.goal,
+    }
+
+
+def baseline_row(episode: int, robot: str, baseline: str, scores: PlanScores) -> MetricsRow:
+    """The ``baselines.csv`` row of a never-learning baseline on a robot's task."""
+    return {
+        "episode": episode,
+        "robot": robot,
+        "baseline": baseline,
+        "policy_regret": scores.regret,
+        "level_optimality_obstacle": scores.obstacle,
+        "level_optimality_all": scores.all_states,
     }
 
 
@@ -131,6 +149,8 @@ def run(config: RunConfig, *, progress: bool = True, name: str = "") -> RunResul
             for i, agent_name in enumerate(names)
         }
         evaluator = Evaluator(campus, pool, settings.costs)
+        for agent in agents.values():
+            evaluator.make_baseline(agent, config.learner)
         visited: dict[str, set[int]] = {a: set() for a in names}
         result = RunResult(config=config)
         bar = Progress(config.episodes, enabled=progress)
@@ -154,16 +174,25 @@ def run(config: RunConfig, *, progress: bool = True, name: str = "") -> RunResul
                 poses = {a: infos[a]["pose"] for a in names}
                 for i, a in enumerate(names):
                     agent = agents[a]
-                    agent.begin_episode(number, poses[a], infos[a]["goal"], infos[a]["globals"])
-                    visited[a].add(evaluator.complete_state(poses[a], infos[a]["globals"]))
+                    goal = infos[a]["goal"]
+                    agent.begin_episode(number, poses[a], goal, infos[a]["globals"])
+                    here = evaluator.complete_state(poses[a], infos[a]["globals"])
+                    visited[a].add(here)
                     if trial == 0:
+                        checkpoint = config.checkpoint_every > 0 and (
+                            episode % config.checkpoint_every == 0 or episode == config.episodes - 1
+                        )
                         begin[a] = EpisodeStart(
-                            scores=evaluator.score(agent, infos[a]["goal"], visited[a]),
+                            scores=evaluator.score(agent, goal, here, visited[a]),
                             expected_cost=agent.stats.expected_cost,
                             features=format_features(agent.active),
                             start=episode_tasks[i][0],
                             goal=episode_tasks[i][1],
+                            task_regret=evaluator.task_regret(agent) if checkpoint else float("nan"),
                         )
+                        for baseline in BASELINES:
+                            scored = evaluator.score_baseline(baseline, agent.index, goal, here, visited[a])
+                            result.baselines.append(baseline_row(episode, a, baseline, scored))
                 while env.agents:
                     actions = {a: agents[a].act(poses[a]) for a in env.agents}
                     _, rewards, _, _, step_infos = env.step(actions)
@@ -183,8 +212,9 @@ def run(config: RunConfig, *, progress: bool = True, name: str = "") -> RunResul
                 result.metrics.append(
                     metrics_row(episode, a, begin[a], totals[a], config.trials, agents[a].signals_total)
                 )
-            mean_lo = float(np.mean([begin[a].scores.all_states for a in names]))
-            bar.update(episode + 1, f"LO {mean_lo:.3f}")
+            mean_regret = float(np.mean([begin[a].scores.regret for a in names]))
+            mean_lo = float(np.mean([begin[a].scores.obstacle for a in names]))
+            bar.update(episode + 1, f"regret {mean_regret:.3f} LO obstacle {mean_lo:.3f}")
         result.operators = wiring.authority.stats()
         result.wall_s = time.perf_counter() - started
         if config.out:

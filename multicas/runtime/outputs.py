@@ -10,14 +10,22 @@ from pathlib import Path
 from multicas import __version__
 from multicas.campus import Campus
 from multicas.discovery import DiscoveryResult
-from multicas.report import format_tables, plot_run, robot_summary, write_csv
+from multicas.report import baseline_summary, format_tables, plot_run, robot_summary, write_csv
 from multicas.runtime.config import RunConfig
 from operators.pool import OperatorPool
 
-#: The columns of ``metrics.csv``, one row per episode and robot.
+#: The columns of ``metrics.csv``, one row per episode and robot. The first ones are the honest measures of
+#: competence (:mod:`multicas.runtime.evaluation`): ``policy_regret`` (what the plan the robot starts the
+#: episode with costs under the truth, relative to the optimum), ``level_optimality_obstacle`` (the level it
+#: would use for the obstacle action at every door and crosswalk state that can occur, against chi) and
+#: ``policy_regret_tasks`` (the mean regret over every start and goal, at checkpoints only); the paper's
+#: level-optimality (all obstacle states, visited ones) follows for comparison.
 METRIC_COLUMNS = (
     "episode",
     "robot",
+    "policy_regret",
+    "level_optimality_obstacle",
+    "policy_regret_tasks",
     "level_optimality_all",
     "level_optimality_visited",
     "expected_cost",
@@ -26,14 +34,33 @@ METRIC_COLUMNS = (
     "signals_cumulative",
     "active_features",
     "operator_wait_steps",
-    "level_optimality_obstacle_action",
     "steps",
     "reached_goal",
     "start",
     "goal",
 )
+#: The columns of ``baselines.csv``: the never-learning baselines scored on every robot's task.
+BASELINE_COLUMNS = (
+    "episode",
+    "robot",
+    "baseline",
+    "policy_regret",
+    "level_optimality_obstacle",
+    "level_optimality_all",
+)
 #: The columns of ``discoveries.csv``, one row per accepted discriminator.
-DISCOVERY_COLUMNS = ("episode", "robot", "obstacle", "features", "score", "gain", "accuracy_current", "accuracy_new")
+DISCOVERY_COLUMNS = (
+    "episode",
+    "robot",
+    "obstacle",
+    "features",
+    "score",
+    "gain",
+    "accuracy_current",
+    "accuracy_new",
+    "p_value",
+    "validation_rows",
+)
 
 MetricsRow = dict[str, object]
 
@@ -45,6 +72,7 @@ class RunResult:
     config: RunConfig
     metrics: list[MetricsRow] = field(default_factory=list)
     discoveries: list[MetricsRow] = field(default_factory=list)
+    baselines: list[MetricsRow] = field(default_factory=list)
     operators: dict[str, dict[str, int]] = field(default_factory=dict)
     wall_s: float = 0.0
     out: Path | None = None
@@ -61,6 +89,8 @@ def discovery_row(episode: int, scope: str, result: DiscoveryResult) -> MetricsR
         "gain": round(float(result.gain), 6),
         "accuracy_current": round(float(result.accuracy_current), 6),
         "accuracy_new": round(float(result.accuracy_new), 6),
+        "p_value": round(float(result.p_value), 6),
+        "validation_rows": result.validation_rows,
     }
 
 
@@ -80,10 +110,11 @@ def write_outputs(result: RunResult, campus: Campus, pool: OperatorPool, save_re
     (out / "config.json").write_text(json.dumps(config, indent=2) + "\n", encoding="utf-8")
     write_csv(out / "metrics.csv", METRIC_COLUMNS, result.metrics)
     write_csv(out / "discoveries.csv", DISCOVERY_COLUMNS, result.discoveries)
+    write_csv(out / "baselines.csv", BASELINE_COLUMNS, result.baselines)
     save_records(out / "feedback.sqlite")
-    plot_run(out / "metrics.csv", out / "discoveries.csv", out)
+    plot_run(out / "metrics.csv", out / "discoveries.csv", out, out / "baselines.csv")
     robots = robot_summary(result.metrics, result.discoveries)
-    table = format_tables(robots, result.operators)
+    table = format_tables(robots, result.operators, baseline_summary(result.baselines))
     run = result.config
     summary = [
         f"# multicas run: {campus.name}, {run.robots} robot(s), {run.episodes} episodes",
@@ -95,9 +126,13 @@ def write_outputs(result: RunResult, campus: Campus, pool: OperatorPool, save_re
         table,
         "```",
         "",
-        "LO = level-optimality of the plan each robot starts an episode with, over all obstacle states",
-        "(closed doors and crosswalks) and over the ones it has visited; cost err = mean |incurred - expected| /",
-        "expected over the last 10 episodes. Plots: level_optimality.png, signals.png.",
+        "Regret = what the plan a robot starts an episode with costs under the operators' true feedback, relative",
+        "to the optimum (0 = it knows its competence); LO obstacle = the share of door and crosswalk states (those",
+        "a robot can be in) where it would use its competence level for the obstacle action; LO all = the paper's",
+        "level-optimality over all obstacle states, kept for comparison: it scores the level of whatever action",
+        "the plan picks, and moves and waits are always competent, so a robot that never learns scores well on it",
+        "(see the baselines). 'end' = the mean of each robot's last 10 episodes; cost err = mean |incurred -",
+        "expected| / expected over them. Plots: regret.png, level_optimality.png, signals.png.",
     ]
     (out / "summary.md").write_text("\n".join(summary) + "\n", encoding="utf-8")
     return out

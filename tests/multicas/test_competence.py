@@ -1,4 +1,4 @@
-"""Tests of multicas.competence: the truth's allowed levels, chi and level-optimality."""
+"""Tests of multicas.competence: the truth's allowed levels, chi, level-optimality and policy regret."""
 
 from __future__ import annotations
 
@@ -6,10 +6,18 @@ import numpy as np
 import pytest
 from reference_solver import reference_build, reference_solve
 
-from multicas.autonomy import initial_allowed_levels, level_mask
+from multicas.autonomy import CostModel, initial_allowed_levels, level_mask
 from multicas.campus import Campus
 from multicas.cas import N_CAS_ACTIONS, all_level_q, build_cas, no_feedback, plan
-from multicas.competence import competence, level_optimality, obstacle_level_optimality, truth_allowed
+from multicas.competence import (
+    competence,
+    executed_policy,
+    level_optimality,
+    obstacle_level_optimality,
+    policy_regret,
+    policy_values,
+    truth_allowed,
+)
 from multicas.domain import DomainModel, build_domain, complete_features
 from multicas.ssp import SSP
 from multicas.types import ACTIONS
@@ -135,3 +143,71 @@ def test_competence_uses_the_same_solution_as_the_reference(reference_truth: tup
     values = reference_solve(reference)[0]
     expected = np.where(allowed, all_level_q(reference, values), np.inf)
     np.testing.assert_array_equal(truth.q, expected)
+
+
+def _plan_with(domain: DomainModel, feedback: np.ndarray, kappa: np.ndarray, goals: np.ndarray):
+    return plan(build_cas(domain, feedback, level_mask(kappa), goals, int(goals[0])))
+
+
+def test_the_optimal_policy_has_no_regret_and_matches_v_star(reference_truth: tuple[DomainModel, np.ndarray]) -> None:
+    complete, truth_fb = reference_truth
+    goals = complete.goal_states(*complete.campus.offices["t"])
+    truth = competence(complete, truth_fb, goals, int(goals[0]))
+    kappa = np.where(truth_allowed(complete.flagged, truth_fb)[..., 3], 3, 2).astype(np.int8)
+    oracle = _plan_with(complete, truth_fb, kappa, goals)
+    values = policy_values(truth, oracle.action, oracle.level, CostModel())
+    reachable = np.isfinite(truth.values)
+    np.testing.assert_allclose(values[reachable], truth.values[reachable], rtol=1e-7, atol=1e-7)
+    starts = np.flatnonzero(reachable & (truth.values > 0))
+    assert np.abs(policy_regret(truth, values, starts)).max() < 1e-6
+
+
+def test_never_learning_baselines_score_badly_on_regret_and_obstacle_lo_but_not_on_the_papers_metric(
+    reference_truth: tuple[DomainModel, np.ndarray],
+) -> None:
+    """The old headline metric (all-states level-optimality) is passed by a robot that never learns."""
+    complete, truth_fb = reference_truth
+    campus = complete.campus
+    robot = build_domain(campus)
+    projection = robot.project(complete)
+    actions = complete.obstacle_action[complete.obstacle_states]
+    level0 = initial_allowed_levels(robot.flagged)
+    level0[robot.flagged] = 0
+    regrets, obstacle, paper = [], [], []
+    for goal_office in ("t", "a", "m"):
+        goals = complete.goal_states(*campus.offices[goal_office])
+        truth = competence(complete, truth_fb, goals, int(goals[0]))
+        baseline = _plan_with(
+            robot, no_feedback(robot.n_states) * 0.5, level0, robot.goal_states(*campus.offices[goal_office])
+        )
+        action, level = executed_policy(projection, baseline)
+        values = policy_values(truth, action, level, CostModel())
+        starts = np.array([complete.cell_state(*campus.offices["b"], ctx) for ctx in complete.contexts])
+        regrets.append(policy_regret(truth, values, starts).mean())
+        obstacle.append(obstacle_level_optimality(truth, projection, baseline, actions, complete.heading_occurs))
+        paper.append(level_optimality(truth, projection, baseline))
+    assert min(paper) > 0.9  # the paper's metric: level 0 everywhere looks competent
+    assert max(obstacle) < 0.8  # it is not: doors and crosswalks the human would approve are handed over
+    assert min(regrets) > 0.05  # and it pays for that on the way
+
+
+def test_acting_alone_where_the_human_would_override_is_charged_the_failure_cost(
+    reference_truth: tuple[DomainModel, np.ndarray],
+) -> None:
+    complete, truth_fb = reference_truth
+    goals = complete.goal_states(*complete.campus.offices["t"])
+    truth = competence(complete, truth_fb, goals, int(goals[0]))
+    reckless = np.full(complete.n_states, 3, dtype=np.int8)  # level 3 everywhere: never asks anyone
+    oracle_kappa = np.where(truth_allowed(complete.flagged, truth_fb)[..., 3], 3, 2).astype(np.int8)
+    oracle = _plan_with(complete, truth_fb, oracle_kappa, goals)
+    level3 = _plan_with(complete, truth_fb, np.full_like(oracle_kappa, 3), goals)
+    free = policy_values(truth, level3.action, reckless, CostModel(failure_cost=0.0))
+    charged = policy_values(truth, level3.action, reckless, CostModel())
+    start = int(complete.cell_state(*complete.campus.offices["b"], complete.contexts[0]))
+    # Without the charge, acting alone everywhere would look better than the truth's own optimum.
+    assert free[start] < truth.values[start] - 1e-9
+    assert charged[start] > truth.values[start]
+    assert policy_regret(truth, charged, np.array([start]))[0] > 0
+    np.testing.assert_allclose(
+        policy_values(truth, oracle.action, oracle.level, CostModel())[start], truth.values[start]
+    )

@@ -5,12 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from multicas.campus import Campus
+from multicas.agent import AgentSettings, CASAgent
+from multicas.campus import Campus, load_campus
+from multicas.discovery import DiscoveryEngine
 from multicas.domain import build_domain
 from multicas.errors import ConfigError
 from multicas.exploration import ExploreSettings, feedback_belief
 from multicas.feedback import CountsProfile, FeedbackLog, FeedbackRecord
-from multicas.types import OPEN
+from multicas.types import OPEN, signal_for
 
 
 def _log(campus: Campus, answers: list[bool]) -> FeedbackLog:
@@ -87,3 +89,74 @@ def test_the_gates_read_the_cautious_side_of_the_bounds(tiny_campus: Campus) -> 
 def test_bad_explore_settings_are_clear_errors(kwargs: dict[str, object], message: str) -> None:
     with pytest.raises(ConfigError, match=message):
         ExploreSettings(**kwargs)  # type: ignore[arg-type]
+
+
+def _starving_start(mode: str, seed: int, episodes: int = 20) -> tuple[int, list[tuple[str, ...]]]:
+    """A robot whose first answers at every door region are ten refusals, then an operator who approves
+    push doors (half of each region's doors: the region hides the mechanism). Each episode the robot meets
+    8 random closed doors and asks wherever its plan's level for ``open`` is 1 or 2; a shared engine runs
+    Algorithm 1 after every episode. Returns the answers given after the start and the features added."""
+    campus = load_campus("small")
+    settings = AgentSettings(explore=ExploreSettings(mode=mode))
+    agent = CASAgent(
+        "robot_0", 0, campus, profile_factory=CountsProfile, rng=np.random.default_rng(seed), settings=settings
+    )
+    engine = DiscoveryEngine(campus, CountsProfile, np.random.default_rng(seed))
+    rng = np.random.default_rng(seed + 100)
+    doors = [at for at, obstacle in campus.obstacles.items() if obstacle.kind == "door"]
+    context = {"time_of_day": "morning"}
+    count = iter(range(1_000_000))
+
+    def record(at: tuple[int, int], level: int, yes: bool, episode: int) -> FeedbackRecord:
+        features = {**campus.obstacles[at].features, "state": "closed", **context}
+        return FeedbackRecord(
+            record_id=f"r{next(count)}",
+            robot="robot_0",
+            operator="op",
+            episode=episode,
+            step=0,
+            action="open",
+            level=level,
+            signal=signal_for(level, yes).value,
+            features=features,
+        )
+
+    start = []
+    for region in ("b1", "b2"):
+        mine = [at for at in doors if campus.obstacles[at].features["region"] == region]
+        start += [record(mine[i % len(mine)], 1, False, 0) for i in range(10)]
+    agent.log.extend(start)
+    engine.on_step(0, start)
+    agent.end_episode()
+    asked, added = 0, []
+    for episode in range(1, episodes):
+        agent.begin_episode(episode, (*campus.offices["b"], -1, ""), campus.offices["a"], context)
+        assert agent.current_plan is not None
+        answers = []
+        for i in rng.permutation(len(doors))[:8]:
+            at = doors[int(i)]
+            state = agent.domain.state_at(*at, 1, "closed", context)
+            level = int(np.argmin(agent.current_plan.q[state, OPEN, :]))
+            if level in (1, 2):
+                answers.append(record(at, level, campus.obstacles[at].features["mechanism"] == "push", episode))
+        agent.log.extend(answers)
+        asked += len(answers)
+        agent.end_episode()
+        update = engine.on_step(episode, answers)
+        if update is not None:
+            agent.set_active_features(update.active, update.version)
+            added.append(update.added)
+    return asked, added
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_starving_start_still_leads_to_discovery(seed: int) -> None:
+    # On point estimates ten refusals make every door look hopeless: kappa drops to {0} and nobody is asked again.
+    asked, added = _starving_start("off", seed)
+    assert asked == 0
+    assert added == []
+    # Optimism where answers are scarce keeps asking until the contexts can be judged, and the missing
+    # feature (the door mechanism) is found.
+    asked, added = _starving_start("optimistic", seed)
+    assert asked > 30
+    assert ("mechanism",) in added

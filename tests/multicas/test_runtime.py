@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 
+import numpy as np
 import pytest
 
 from multicas.errors import ConfigError
@@ -76,3 +77,39 @@ def test_bad_run_config_is_a_clear_error(kwargs, message):
 def test_unknown_task_office_is_a_clear_error():
     with pytest.raises(ConfigError, match="no office 'z'"):
         run(RunConfig(campus="small", task="a:z", transport="memory", episodes=1), progress=False)
+
+
+LEARNING_OUTPUTS = (
+    "signals",
+    "signals_cumulative",
+    "active_features",
+    "incurred_cost",
+    "expected_cost",
+    "steps",
+    "reached_goal",
+    "start",
+    "goal",
+    "operator_wait_steps",
+)
+
+
+def test_feeding_the_truth_random_numbers_changes_no_learning_output(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The learner never reads the answer key: scrambling it changes the metrics, and nothing the robots do."""
+    import operators.truth as truth
+
+    config = RunConfig(
+        campus="small", pool="default", robots=2, episodes=15, seed=2, profile="counts", transport="memory"
+    )
+    honest = run(config, progress=False)
+    original = truth.TrueFeedback.__init__
+
+    def scrambled(self: truth.TrueFeedback, *args: object, **kwargs: object) -> None:
+        original(self, *args, **kwargs)
+        self.p_yes = np.random.default_rng(99).random(self.p_yes.shape)
+
+    monkeypatch.setattr(truth.TrueFeedback, "__init__", scrambled)
+    fooled = run(config, progress=False)
+    assert honest.discoveries == fooled.discoveries
+    for a, b in zip(honest.metrics, fooled.metrics, strict=True):
+        assert {k: a[k] for k in LEARNING_OUTPUTS} == {k: b[k] for k in LEARNING_OUTPUTS}
+    assert [m["policy_regret"] for m in honest.metrics] != [m["policy_regret"] for m in fooled.metrics]

@@ -7,7 +7,7 @@ import pytest
 import scipy.sparse as sp
 
 from multicas.errors import ModelError
-from multicas.ssp import SSP
+from multicas.ssp import SSP, policy_values
 
 
 def chain_ssp() -> SSP:
@@ -104,3 +104,14 @@ def test_allowed_mask_of_wrong_shape() -> None:
     ssp.allowed = np.ones((3, 2), dtype=bool)
     with pytest.raises(ModelError, match="allowed mask"):
         ssp.validate()
+
+
+def test_policy_values_solve_the_linear_system_and_mark_what_never_arrives() -> None:
+    # 0 -> 1 with probability 1/2 (else stay) under action 0; action 1 stays in 0 for ever; 1 -> 2 (goal).
+    transitions = sp.csr_matrix(np.array([[0.5, 0.5, 0], [1, 0, 0], [0, 0, 1], [0, 1, 0], [0, 0, 1], [0, 0, 1]]))
+    ssp = SSP(transitions=transitions, costs=np.ones((3, 2)), goals=np.array([2]), start=0)
+    np.testing.assert_allclose(policy_values(ssp, np.array([0, 0, 0])), [3.0, 1.0, 0.0])
+    np.testing.assert_array_equal(policy_values(ssp, np.array([1, 0, 0])), [np.inf, 1.0, 0.0])
+    np.testing.assert_allclose(policy_values(ssp, np.array([0, 0, 0]), np.array([1.0, 2.0, 5.0])), [7.0, 3.0, 0.0])
+    with pytest.raises(ModelError, match="one action"):
+        policy_values(ssp, np.array([0, 2, 0]))

@@ -2,30 +2,76 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import io
+import json
+from pathlib import Path
+
+import pytest
 
 from multicas.cli import main
 
 
-def test_quick_reproduction_writes_figures_and_summary(tmp_path, capsys):
-    out = tmp_path / "rs"
-    assert main(["study", "reproduce-seed", "--quick", "--jobs", "1", "--out", str(out)]) == 0
-    for name in ("raw.csv", "discoveries.csv", "summary.md", "competence_small.png", "cost_small.png"):
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
+    """One quick run of the study for every test here (it takes most of a minute), and what it printed."""
+    out = tmp_path_factory.mktemp("rs") / "rs"
+    buffer = io.StringIO()
+    with contextlib.redirect_stdout(buffer):
+        assert main(["study", "reproduce-seed", "--quick", "--jobs", "2", "--out", str(out)]) == 0
+    return out, buffer.getvalue()
+
+
+def test_quick_reproduction_writes_figures_and_summary(quick: tuple[Path, str]) -> None:
+    out, printed = quick
+    for name in ("raw.csv", "discoveries.csv", "summary.md", "summary.json", "competence_small.png", "cost_small.png"):
         assert (out / name).is_file(), name
     with (out / "raw.csv").open() as fh:
         rows = list(csv.DictReader(fh))
     variants = {(r["experiment"], r["variant"]) for r in rows}
-    assert variants == {("random", "modified"), ("random", "standard"), ("fixed", "modified"), ("fixed", "standard")}
+    assert variants == {
+        (e, v) for e in ("random", "fixed") for v in ("modified", "standard", "level0", "initial", "oracle")
+    }
     summary = (out / "summary.md").read_text()
     assert "Published figures" in summary
-    assert "| small | random | modified |" in summary
+    assert "| small | random | modified | ga2m |" in summary
     assert "pyCAS Exp 5" in summary
-    assert "wrote" in capsys.readouterr().out
+    assert "wrote" in printed
+    table = json.loads((out / "summary.json").read_text())
+    assert {(r["experiment"], r["cas"]) for r in table} == variants
+    keys = {
+        "campus",
+        "experiment",
+        "cas",
+        "trials",
+        "lo_all_end",
+        "lo_obstacle_end",
+        "regret_end",
+        "signals",
+        "cost_error_end",
+        "causal_trials",
+        "distractor_trials",
+        "profile",
+    }
+    for row in table:
+        assert keys <= set(row), row
+        assert row["trials"] == 2
+        assert 0.0 <= row["lo_obstacle_end"] <= 1.0
+        assert 0 <= row["causal_trials"] <= row["trials"]
+    by = {(r["experiment"], r["cas"]): r for r in table}
+    # The oracle is chi: no regret, every obstacle state at its competence level; the baselines never learn.
+    assert by[("random", "oracle")]["regret_end"] == 0.0
+    assert by[("random", "oracle")]["lo_obstacle_end"] == 1.0
+    assert by[("random", "level0")]["signals"] == 0
+    assert by[("random", "modified")]["profile"] == "ga2m"
+    assert by[("random", "level0")]["profile"] == "none"
 
 
-def test_plot_only_redraws_from_the_csvs(tmp_path):
-    out = tmp_path / "rs"
-    assert main(["study", "reproduce-seed", "--quick", "--jobs", "1", "--out", str(out)]) == 0
+def test_plot_only_redraws_from_the_csvs(quick: tuple[Path, str]) -> None:
+    out, _ = quick
     (out / "competence_small.png").unlink()
+    (out / "summary.json").unlink()
     assert main(["study", "reproduce-seed", "--plot", "--out", str(out)]) == 0
     assert (out / "competence_small.png").is_file()
+    assert json.loads((out / "summary.json").read_text())
