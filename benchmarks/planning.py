@@ -1,4 +1,4 @@
-"""Planning benchmark (issue 2 targets): build + solve a campus CAS, a dense baseline, and a replan.
+"""Planning benchmark against its targets: build + solve a campus CAS, a dense baseline, and a replan.
 
 Measures, on the large campus (``reference`` if ``large`` does not exist) and on ``reference``; every
 timing is reported as the median and the minimum over its runs (``*_ms`` / ``*_min_ms``): the VM this
@@ -8,7 +8,7 @@ sees.
 * ``build_solve_ms``: end to end from the parsed campus: build_domain + feedback_array + build_cas +
   plan; target <= 50 ms. ``validate`` is timed apart.
 * ``plan_ms``: the planner from scratch: build_cas + plan from a built domain and feedback array, on a
-  fresh DomainModel object each run, so the per-domain pattern cache of :mod:`multicas.cas` is rebuilt
+  fresh DomainModel object each run, so the per-domain pattern cache of :mod:`multicas._cas_fast` is rebuilt
   every time (nothing is reused between runs). This is what the dense baseline does too.
 * ``cold_plan_ms``: build_cas + plan without a warm start on the domain already built (what an agent
   does at the start of an episode: the per-domain pattern is cached, the value iteration starts at 0).
@@ -46,10 +46,9 @@ import numpy as np
 
 from multicas.autonomy import CostModel, initial_allowed_levels, level_mask
 from multicas.campus import Campus, load_campus
-from multicas.cas import Plan, build_cas, plan
+from multicas.cas import CASModel, Plan, build_cas, plan
 from multicas.domain import DomainModel, build_domain
 from multicas.feedback import CountsProfile, FeedbackLog, FeedbackProfile, FeedbackRecord, feedback_array
-from multicas.ssp import SSP
 from multicas.types import N_ACTIONS, N_LEVELS, OBSTACLE_ACTION
 
 TARGET_BUILD_SOLVE_MS = 50.0
@@ -123,7 +122,7 @@ class Built:
     domain: DomainModel
     feedback: np.ndarray
     allowed: np.ndarray
-    ssp: SSP
+    ssp: CASModel
     plan: Plan
 
 
@@ -293,10 +292,10 @@ def main() -> None:
         )
     main_result = results[main_campus]
     checks = {
-        "build_solve_ok": main_result["build_solve_ms"] <= TARGET_BUILD_SOLVE_MS,
-        "ratio_ok": main_result["ratio"] >= TARGET_RATIO,
-        "replan_ok": main_result["replan_ms"] <= TARGET_REPLAN_MS,
-        "agreement_ok": all(r["max_abs_diff"] <= 1e-6 for r in results.values()),
+        "build_solve_ok": float(main_result["build_solve_ms"]) <= TARGET_BUILD_SOLVE_MS,
+        "ratio_ok": float(main_result["ratio"]) >= TARGET_RATIO,
+        "replan_ok": float(main_result["replan_ms"]) <= TARGET_REPLAN_MS,
+        "agreement_ok": all(float(r["max_abs_diff"]) <= 1e-6 for r in results.values()),
     }
     for key, ok in checks.items():
         print(f"{key}: {'yes' if ok else 'NO'}")

@@ -19,11 +19,11 @@ import numpy as np
 
 from multicas.autonomy import CostModel, KappaUpdate, initial_allowed_levels, level_mask, update_allowed_levels
 from multicas.campus import GLOBAL, KINDS, Campus
-from multicas.cas import Plan, all_level_q, build_cas, plan
+from multicas.cas import CASModel, Plan, all_level_q, build_cas, plan
 from multicas.domain import DomainModel, build_domain, normalise_features
 from multicas.errors import ConfigError
-from multicas.feedback import KIND_OF_ACTION, FeedbackLog, FeedbackProfile, FeedbackRecord, feedback_array
-from multicas.ssp import SSP
+from multicas.exploration import ExploreSettings, feedback_belief
+from multicas.feedback import KIND_OF_ACTION, CountsProfile, FeedbackLog, FeedbackProfile, FeedbackRecord
 from multicas.types import N_ACTIONS, N_LEVELS, OBSTACLE_ACTION, AnswerStatus, Pose, Signal, StepInfo
 
 log = logging.getLogger(__name__)
@@ -38,11 +38,13 @@ class AgentSettings:
     Attributes:
         costs: the linear cost model (rho, mu, override cost).
         kappa: the gated kappa-update settings.
+        explore: how the robot keeps asking where its answers are scarce (:mod:`multicas.exploration`).
         tolerance: value-iteration tolerance.
     """
 
     costs: CostModel = field(default_factory=CostModel)
     kappa: KappaUpdate = field(default_factory=KappaUpdate)
+    explore: ExploreSettings = field(default_factory=ExploreSettings)
     tolerance: float = 1e-9
 
     def __post_init__(self) -> None:
@@ -92,11 +94,14 @@ class CASAgent:
         self.active = normalise_features(campus, campus.active)
         self.feature_version = 0
         self.signals_total = 0
+        #: False for a frozen (baseline) robot: see :meth:`freeze`.
+        self.learning = True
         self.domain: DomainModel = build_domain(campus, self.active)
         self.allowed_levels = initial_allowed_levels(self.domain.flagged)
         self.profiles: dict[str, FeedbackProfile] = {}
+        self._counts: dict[str, CountsProfile] = {}
         self._fitted_rows: dict[str, int] = {}
-        self.feedback = feedback_array(self.domain, self.profiles)
+        self._believe()
         self.episode = -1
         self.stats = EpisodeStats()
         self.goals = np.zeros(0, dtype=np.int64)
@@ -125,11 +130,18 @@ class CASAgent:
                 profile = self.profile_factory()
                 self.profiles[action] = profile
             profile.fit(table, features)
+            self._counts[action] = CountsProfile().fit(table, features)
             self._fitted_rows[action] = len(table)
             changed = True
         if changed:
-            self.feedback = feedback_array(self.domain, self.profiles)
+            self._believe()
         return changed
+
+    def _believe(self) -> None:
+        """Recompute the belief about lambda from the profiles, and what planning and the gates use."""
+        self.belief = feedback_belief(self.domain, self.profiles, self._counts, self.settings.explore)
+        #: lambda as the planner uses it (the estimate, or optimistic where answers are scarce).
+        self.feedback = self.belief.for_planning(self.settings.explore)
 
     def set_active_features(self, active: Mapping[str, tuple[str, ...]], version: int | None = None) -> bool:
         """Adopt a new active feature set; rebuild the states, carry kappa over, refit and forget the plan.
@@ -137,7 +149,7 @@ class CASAgent:
         Returns False (and does nothing) if the set is unchanged or not newer than the current version.
         """
         new_active = normalise_features(self.campus, active)
-        if version is not None and version <= self.feature_version:
+        if not self.learning or (version is not None and version <= self.feature_version):
             return False
         if version is not None:
             self.feature_version = version
@@ -153,18 +165,27 @@ class CASAgent:
         self.allowed_levels = old_kappa[old_domain.project(self.domain)].copy()
         self._ban = np.zeros((self.domain.n_states, *self._ban.shape[1:]), dtype=bool)
         self._fitted_rows.clear()
-        self.feedback = feedback_array(self.domain, {})
+        self._counts.clear()
+        self._believe()
         self.refit()
         self.current_plan = None
         log.info("%s: active features now %s", self.name, format_features(new_active))
         return True
 
     # ------------------------------------------------------------------ planning
-    def _ssp(self, start: int, bans: bool = True) -> SSP:
+    def _ssp(self, start: int, bans: bool = True) -> CASModel:
         allowed = level_mask(self.allowed_levels)
         if bans:
             allowed &= ~self._ban
         return build_cas(self.domain, self.feedback, allowed, self.goals, start, self.settings.costs)
+
+    def plan_for(self, goal: tuple[int, int]) -> Plan:
+        """The plan this robot would start an episode towards ``goal`` with (no bans; nothing is changed)."""
+        goals = self.domain.goal_states(*goal)
+        ssp = build_cas(
+            self.domain, self.feedback, level_mask(self.allowed_levels), goals, int(goals[0]), self.settings.costs
+        )
+        return plan(ssp, tolerance=self.settings.tolerance)
 
     def replan(self, start: int, *, warm: bool = True) -> Plan:
         """Solve the CAS from scratch or warm-started from the current plan's values."""
@@ -240,8 +261,41 @@ class CASAgent:
             self.replan(s)
         return record
 
+    def freeze(
+        self,
+        *,
+        domain: DomainModel | None = None,
+        feedback: np.ndarray | None = None,
+        allowed_levels: np.ndarray | None = None,
+    ) -> None:
+        """Stop learning for good, keeping the given (or current) domain, lambda and kappa: a baseline robot.
+
+        A frozen robot still acts, asks and counts its signals, but never refits, never moves kappa and
+        ignores feature updates. The runtime uses it for the never-learning baselines (and, handed the
+        truth by the runtime, for the oracle); the learning code itself never reads the truth.
+
+        Raises:
+            ConfigError: arrays whose shapes do not fit the domain.
+        """
+        if domain is not None:
+            self.domain = domain
+            self._ban = np.zeros((domain.n_states, N_ACTIONS, N_LEVELS), dtype=bool)
+        shape = (self.domain.n_states, N_ACTIONS)
+        if feedback is not None:
+            if feedback.shape != (*shape, 2):
+                raise ConfigError(f"{self.name}: frozen feedback has shape {feedback.shape}, expected {(*shape, 2)}")
+            self.feedback = feedback
+        if allowed_levels is not None:
+            if allowed_levels.shape != shape:
+                raise ConfigError(f"{self.name}: frozen kappa has shape {allowed_levels.shape}, expected {shape}")
+            self.allowed_levels = allowed_levels.astype(np.int8)
+        self.learning = False
+        self.current_plan = None
+
     def end_episode(self) -> None:
         """After an episode: refit the profiles on new data and update kappa (gated, no oracle)."""
+        if not self.learning:
+            return
         self.refit()
         if self.goals.size == 0:
             return
@@ -254,5 +308,10 @@ class CASAgent:
         )
         q = all_level_q(ssp, solved.values)
         self.allowed_levels = update_allowed_levels(
-            self.allowed_levels, self.domain.flagged, self.feedback, q, self.rng, self.settings.kappa
+            self.allowed_levels,
+            self.domain.flagged,
+            self.belief.for_gates(self.settings.explore),
+            q,
+            self.rng,
+            self.settings.kappa,
         )

@@ -15,8 +15,8 @@ from collections.abc import Sequence
 import numpy as np
 
 from multicas.autonomy import CostModel
-from multicas.campus import Campus
-from multicas.cas import Competence, competence
+from multicas.campus import KINDS, Campus
+from multicas.competence import Competence, competence
 from multicas.domain import DomainModel, build_domain, complete_features
 from multicas.types import ACTIONS, N_ACTIONS
 from operators.pool import OperatorPool, true_feedback
@@ -46,7 +46,7 @@ class TrueFeedback:
             return w
         return np.full(n, 1.0 / n)
 
-    def feedback(self, weights: Sequence[float]) -> np.ndarray:
+    def feedback(self, weights: Sequence[float] | np.ndarray) -> np.ndarray:
         """The true feedback array (n_states, N_ACTIONS, 2) of an operator mixture (same at both levels)."""
         out = np.ones((self.complete.n_states, N_ACTIONS, 2))
         p = np.asarray(weights) @ self.p_yes
@@ -69,3 +69,16 @@ class TrueFeedback:
 def complete_model(campus: Campus) -> DomainModel:
     """The complete model of ``campus``: every feature of its complete feature space active."""
     return build_domain(campus, complete_features(campus))
+
+
+def causal_features(pool: OperatorPool, campus: Campus) -> dict[str, frozenset[str]]:
+    """Per obstacle kind, the features some operator's rules use that the robots do not start with.
+
+    This is what a correct discovery adds (and nothing else): read off the pool file on the truth side,
+    for measuring only. A global feature named in a kind's rules counts for that kind.
+    """
+    out: dict[str, frozenset[str]] = {}
+    for kind in KINDS:
+        named = {f for op in pool.operators for clause in op.rules.get(kind, ()) for f in clause}
+        out[kind] = frozenset(named - set(campus.active_features(kind)))
+    return out
