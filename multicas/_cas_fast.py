@@ -211,7 +211,7 @@ def _make_layout(domain: DomainModel) -> Layout | None:
 
 @dataclass(frozen=True, slots=True, eq=False)
 class FastData:
-    """The fast path's data of one build, computed with its matrix (arrays read-only)."""
+    """The fast path's data of one build, computed with its matrix and never written afterwards."""
 
     layout: Layout
     off_data: np.ndarray  # (N_LEVELS, n_off): each level's probability at the off-diagonal T entries
@@ -219,10 +219,6 @@ class FastData:
     self_level2: np.ndarray  # per state-action: level 2's self-loop probability
     approve_one: np.ndarray  # per state-action: P(approve | l1) == 1 (level 1 is a copy of level 3)
     no_override_one: np.ndarray  # per state-action: P(no override | l2) == 1 (level 2 is a copy of level 3)
-
-    def __post_init__(self) -> None:
-        for array in (self.off_data, self.self_level1, self.self_level2, self.approve_one, self.no_override_one):
-            array.flags.writeable = False
 
 
 @dataclass(frozen=True, slots=True, eq=False)
