@@ -29,3 +29,23 @@ class TransportError(MulticasError):
 
 class FeedbackTimeout(TransportError, TimeoutError):
     """No operator answered a feedback query in time."""
+
+
+class ServiceFailure(TransportError):
+    """A service (or one of its workers) failed and could not recover; the message says why."""
+
+
+class OperatorOutage(TransportError):
+    """The operators a run needs went away and did not come back in time."""
+
+
+class RunInterrupted(MulticasError):
+    """A run was stopped by a signal (SIGINT, SIGTERM) after finishing some episodes.
+
+    Attributes:
+        signum: the signal number (the command exits with ``128 + signum``).
+    """
+
+    def __init__(self, message: str, signum: int) -> None:
+        super().__init__(message)
+        self.signum = signum

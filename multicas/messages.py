@@ -1,9 +1,10 @@
 """Messages between robots, operators and the discovery service, and the authority interface.
 
-Every message is JSON with a ``schema`` version field and is validated on receipt: a payload that is
-not valid JSON, has the wrong schema version, misses a field or has a field of the wrong type raises
-:class:`~multicas.errors.TransportError` with a one-line reason, which services send back (``reply_err``)
-or log and count; they never crash on it.
+Every message is JSON with a ``schema`` version field and is validated on receipt. The decoders are
+total: any bytes either decode or raise :class:`~multicas.errors.TransportError` with a one-line reason
+(too large, not UTF-8, not JSON, nested too deeply, integers out of range, strings that UTF-8 cannot
+hold, wrong schema, missing or mistyped fields), which services send back (``reply_err``) or log and
+count; they never crash on it.
 """
 
 from __future__ import annotations
@@ -16,14 +17,44 @@ from typing import Any, Protocol, runtime_checkable
 
 from multicas.errors import TransportError
 from multicas.feedback import FeedbackRecord
-from multicas.types import AnswerStatus, Signal
+from multicas.types import ACTIONS, AnswerStatus, Signal
+from multicas.validation import (
+    MAX_COUNTER,
+    MAX_FEATURES,
+    MAX_ID_LENGTH,
+    RecordRules,
+    clean_text,
+    counter,
+    is_clean,
+    text_map,
+    validate_id,
+)
 
 SCHEMA_VERSION = 1
+_VALID_SIGNALS = frozenset(s.value for s in Signal)
 MAX_PAYLOAD_BYTES = 64 * 1024
+#: JSON nesting deeper than this is refused before parsing (no message of ours nests more than 3 levels).
+MAX_DEPTH = 16
 
 
-def decode_message(payload: bytes | str, kind: str) -> dict[str, Any]:
-    """Parse a JSON message of type ``kind`` and check its size and schema; TransportError with the reason."""
+def _too_deep(text: str) -> bool:
+    """Whether brackets nest deeper than :data:`MAX_DEPTH` (brackets inside strings count too: a cheap
+    upper bound that only ever refuses payloads no multicas message produces)."""
+    if text.count("[") + text.count("{") <= MAX_DEPTH:
+        return False
+    depth = 0
+    for char in text:
+        if char in "[{":
+            depth += 1
+            if depth > MAX_DEPTH:
+                return True
+        elif char in "]}":
+            depth -= 1
+    return False
+
+
+def parse_json(payload: bytes | str, kind: str) -> object:
+    """Parse JSON of at most :data:`MAX_PAYLOAD_BYTES` and :data:`MAX_DEPTH` levels; TransportError otherwise."""
     if isinstance(payload, bytes | bytearray | memoryview):
         if len(payload) > MAX_PAYLOAD_BYTES:
             raise TransportError(f"{kind}: payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
@@ -31,12 +62,23 @@ def decode_message(payload: bytes | str, kind: str) -> dict[str, Any]:
             payload = bytes(payload).decode("utf-8")
         except UnicodeDecodeError as err:
             raise TransportError(f"{kind}: payload is not UTF-8") from err
+    elif not isinstance(payload, str):
+        raise TransportError(f"{kind}: payload must be bytes or text, got {type(payload).__name__}")
     elif len(payload) > MAX_PAYLOAD_BYTES:
         raise TransportError(f"{kind}: payload of {len(payload)} characters exceeds {MAX_PAYLOAD_BYTES}")
+    if _too_deep(payload):
+        raise TransportError(f"{kind}: JSON nested deeper than {MAX_DEPTH} levels")
     try:
-        data = json.loads(payload)
+        return json.loads(payload)
     except json.JSONDecodeError as err:
         raise TransportError(f"{kind}: not JSON ({err.msg} at char {err.pos})") from err
+    except (ValueError, RecursionError) as err:  # e.g. an integer of more than 4300 digits
+        raise TransportError(f"{kind}: not usable JSON ({type(err).__name__})") from err
+
+
+def decode_message(payload: bytes | str, kind: str) -> dict[str, Any]:
+    """Parse a JSON message of type ``kind`` and check its size and schema; TransportError with the reason."""
+    data = parse_json(payload, kind)
     if not isinstance(data, dict):
         raise TransportError(f"{kind}: expected a JSON object")
     if data.get("schema") != SCHEMA_VERSION:
@@ -47,7 +89,11 @@ def decode_message(payload: bytes | str, kind: str) -> dict[str, Any]:
 
 
 def message_field(data: Mapping[str, Any], kind: str, name: str, types: type | tuple[type, ...]) -> Any:
-    """The field ``name`` of a decoded message, checked against ``types`` (bool is not an int here)."""
+    """The field ``name`` of a decoded message, checked against ``types`` (bool is not an int here).
+
+    Strings must be clean (:func:`multicas.validation.is_clean`) and integers within ``0 .. MAX_COUNTER``
+    in absolute value (SQLite holds 64-bit integers only).
+    """
     if name not in data:
         raise TransportError(f"{kind}: missing field {name!r}")
     value = data[name]
@@ -55,14 +101,29 @@ def message_field(data: Mapping[str, Any], kind: str, name: str, types: type | t
         raise TransportError(f"{kind}: field {name!r} has the wrong type bool")
     if not isinstance(value, types):
         raise TransportError(f"{kind}: field {name!r} has the wrong type {type(value).__name__}")
+    if isinstance(value, str) and not is_clean(value):
+        raise TransportError(f"{kind}: field {name!r} is too long or not valid UTF-8 text")
+    if type(value) is int and not -MAX_COUNTER <= value <= MAX_COUNTER:
+        raise TransportError(f"{kind}: field {name!r} is outside -{MAX_COUNTER}..{MAX_COUNTER}")
     return value
 
 
+def message_id(data: Mapping[str, Any], kind: str, name: str) -> str:
+    """A string field that must be a single-chunk id (see :func:`multicas.transport.keys.validate_id`)."""
+    value = message_field(data, kind, name, str)
+    try:
+        return validate_id(value, name)
+    except ValueError as err:
+        raise TransportError(f"{kind}: {err}") from None
+
+
+def message_counter(data: Mapping[str, Any], kind: str, name: str) -> int:
+    """An integer field in ``0 .. MAX_COUNTER``."""
+    return counter(message_field(data, kind, name, int), f"{kind}: field {name!r}")
+
+
 def _features(data: Mapping[str, Any], kind: str) -> dict[str, str]:
-    features = message_field(data, kind, "features", dict)
-    if not all(isinstance(k, str) and isinstance(v, str) for k, v in features.items()):
-        raise TransportError(f"{kind}: features must map strings to strings")
-    return features
+    return text_map(message_field(data, kind, "features", dict), f"{kind}: features")
 
 
 def encode_message(kind: str, body: Mapping[str, Any]) -> bytes:
@@ -98,13 +159,16 @@ class FeedbackQuery:
         level = message_field(data, cls.KIND, "level", int)
         if level not in (0, 1, 2):
             raise TransportError(f"{cls.KIND}: level must be 0, 1 or 2, got {level}")
+        action = message_field(data, cls.KIND, "action", str)
+        if action not in ACTIONS:
+            raise TransportError(f"{cls.KIND}: unknown action {action[:40]!r} (actions: {', '.join(ACTIONS)})")
         return cls(
-            run=message_field(data, cls.KIND, "run", str),
-            robot=message_field(data, cls.KIND, "robot", str),
-            robot_index=message_field(data, cls.KIND, "robot_index", int),
-            episode=message_field(data, cls.KIND, "episode", int),
-            step=message_field(data, cls.KIND, "step", int),
-            action=message_field(data, cls.KIND, "action", str),
+            run=message_id(data, cls.KIND, "run"),
+            robot=message_id(data, cls.KIND, "robot"),
+            robot_index=message_counter(data, cls.KIND, "robot_index"),
+            episode=message_counter(data, cls.KIND, "episode"),
+            step=message_counter(data, cls.KIND, "step"),
+            action=action,
             level=level,
             features=_features(data, cls.KIND),
         )
@@ -137,15 +201,16 @@ class FeedbackAnswer:
         data = decode_message(payload, cls.KIND)
         signal = data.get("signal")
         operator = data.get("operator")
-        if signal is not None and not isinstance(signal, str):
-            raise TransportError(f"{cls.KIND}: field 'signal' must be a string or null")
-        if operator is not None and not isinstance(operator, str):
-            raise TransportError(f"{cls.KIND}: field 'operator' must be a string or null")
+        reason = data.get("reason", "")
+        if signal is not None and signal not in _VALID_SIGNALS:
+            raise TransportError(f"{cls.KIND}: field 'signal' must be a signal ({', '.join(_VALID_SIGNALS)}) or null")
+        if operator is not None:
+            operator = message_id(data, cls.KIND, "operator")
         return cls(
             status=message_field(data, cls.KIND, "status", str),
             signal=signal,
             operator=operator,
-            reason=str(data.get("reason", "")),
+            reason=clean_text(reason, f"{cls.KIND}: field 'reason'"),
         )
 
 
@@ -153,8 +218,6 @@ class FeedbackAnswer:
 
 RECORD_KIND = "feedback_record"
 _RECORD_FIELDS = tuple(f.name for f in dataclasses.fields(FeedbackRecord))
-_VALID_SIGNALS = frozenset(s.value for s in Signal)
-_STR_FIELDS = ("record_id", "operator", "action", "signal")
 _INT_FIELDS = ("episode", "step", "level")
 
 
@@ -171,57 +234,87 @@ def encode_record(record: FeedbackRecord) -> bytes:
     return json.dumps(body, separators=(",", ":")).encode("utf-8")
 
 
-def decode_record(payload: bytes | str) -> FeedbackRecord:
-    """Decode and validate a feedback record; raises TransportError with the reason."""
+def decode_record(payload: bytes | str, rules: RecordRules | None = None) -> FeedbackRecord:
+    """Decode and validate a feedback record (against ``rules`` too, if given); TransportError with the reason.
+
+    Ids (record, robot, operator, run) are single key chunks of at most 128 characters, episode and
+    step lie in ``0 .. MAX_COUNTER``; ``run`` may be empty.
+    """
     kind = RECORD_KIND
     data = decode_message(payload, kind)
+    run = data.get("run", "")
+    if run != "":
+        run = message_id(data, kind, "run")
     try:
-        return FeedbackRecord(
-            record_id=message_field(data, kind, "record_id", str),
-            robot=message_field(data, kind, "robot", str),
-            operator=message_field(data, kind, "operator", str),
-            episode=message_field(data, kind, "episode", int),
-            step=message_field(data, kind, "step", int),
+        record = FeedbackRecord(
+            record_id=message_id(data, kind, "record_id"),
+            robot=message_id(data, kind, "robot"),
+            operator=message_id(data, kind, "operator"),
+            episode=message_counter(data, kind, "episode"),
+            step=message_counter(data, kind, "step"),
             action=message_field(data, kind, "action", str),
             level=message_field(data, kind, "level", int),
             signal=message_field(data, kind, "signal", str),
             features=_features(data, kind),
-            run=str(data.get("run", "")),
+            run=run,
         )
     except ValueError as err:  # ConfigError from the record's own validation
         raise TransportError(f"{kind}: {err}") from err
+    return record if rules is None else rules.check(record)
 
 
-def decode_record_row(payload: bytes, robot: str | None) -> tuple[object, ...] | None:
+def _fast_id(value: object) -> bool:
+    """A cheap test that implies :func:`multicas.transport.keys.validate_id` accepts ``value``."""
+    return (
+        type(value) is str
+        and 0 < len(value) <= MAX_ID_LENGTH
+        and value.isascii()
+        and value.isprintable()
+        and " " not in value
+        and not any(c in value for c in "/*?#$")
+        and not value.startswith("@")
+    )
+
+
+def decode_record_row(payload: bytes, robot: str | None, rules: RecordRules | None = None) -> tuple[object, ...] | None:
     """The store row (:meth:`FeedbackRecord.to_row`) of a plain, well-formed record payload from ``robot``.
 
     The fast path of the discovery service's writer: about twice as fast as
     ``decode_record(payload).to_row()`` because it builds no FeedbackRecord. It is stricter, never
-    looser: whatever it accepts, :func:`decode_record` accepts with the same row; on None the caller
-    runs :func:`decode_record`, which also gives the reason.
+    looser: whatever it accepts, :func:`decode_record` accepts with the same row (with the same
+    ``rules``); on None the caller runs :func:`decode_record`, which also gives the reason.
     """
     if robot is None or len(payload) > MAX_PAYLOAD_BYTES:
         return None
     try:
-        data = json.loads(payload.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError):
+        text = payload.decode("utf-8")
+        if _too_deep(text):
+            return None
+        data = json.loads(text)
+    except (UnicodeDecodeError, ValueError, RecursionError):
         return None
     if type(data) is not dict or data.get("schema") != SCHEMA_VERSION or data.get("type") != RECORD_KIND:
         return None
-    for name in _STR_FIELDS:
+    for name in ("record_id", "operator"):
+        if not _fast_id(data.get(name)):
+            return None
+    for name in ("action", "signal"):
         if type(data.get(name)) is not str:
             return None
     for name in _INT_FIELDS:
-        if type(data.get(name)) is not int:
+        value = data.get(name)
+        if type(value) is not int or not 0 <= value <= MAX_COUNTER:
             return None
     features, run = data.get("features"), data.get("run", "")
-    if data.get("robot") != robot or type(run) is not str or type(features) is not dict:
+    if data.get("robot") != robot or (run != "" and not _fast_id(run)) or type(features) is not dict:
         return None
-    if data["level"] not in (1, 2) or data["signal"] not in _VALID_SIGNALS:
+    if data["level"] not in (1, 2) or data["signal"] not in _VALID_SIGNALS or len(features) > MAX_FEATURES:
         return None
-    for value in features.values():
-        if type(value) is not str:  # keys of a JSON object are always strings
+    for key, value in features.items():  # keys of a JSON object are always strings
+        if type(value) is not str or not (key.isascii() and value.isascii()) or len(key) > 512 or len(value) > 512:
             return None
+    if rules is not None and rules.problem(data["action"], data["level"], data["signal"], features) is not None:
+        return None
     return (
         data["record_id"],
         run,

@@ -3,9 +3,13 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 from multicas.errors import ConfigError
 from multicas.feedback import CountsProfile, FeedbackProfile
+
+if TYPE_CHECKING:
+    from multicas.ga2m import GA2MSettings
 
 #: The profile kinds: ``counts`` (Dirichlet counts over the active-feature context) and ``ga2m`` (an EBM).
 PROFILES: tuple[str, ...] = ("counts", "ga2m")
@@ -27,8 +31,23 @@ def make_profile_factory(kind: str, seed: int, *, search: bool = False) -> Calla
         return CountsProfile
     if kind != "ga2m":
         raise ConfigError(f"unknown feedback profile {kind!r} (allowed: {', '.join(PROFILES)})")
-    from multicas.ga2m import GA2MProfile, GA2MSettings  # imported lazily: interpret takes a second to import
+    from multicas.ga2m import GA2MSettings  # imported lazily: interpret takes a second to import
 
-    settings = GA2MSettings(search=search)
-    counter = iter(range(1_000_000))
-    return lambda: GA2MProfile(settings=settings, seed=seed + next(counter))
+    return _GA2MFactory(GA2MSettings(search=search), seed)
+
+
+class _GA2MFactory:
+    """Fresh GA2M profiles with seeds counting up from ``seed`` (a class, not a closure, so that a run's
+    resume point can hold the factory and how many profiles it made)."""
+
+    def __init__(self, settings: GA2MSettings, seed: int) -> None:
+        self.settings = settings
+        self.seed = seed
+        self.made = 0
+
+    def __call__(self) -> FeedbackProfile:
+        from multicas.ga2m import GA2MProfile
+
+        profile = GA2MProfile(settings=self.settings, seed=self.seed + self.made)
+        self.made += 1
+        return profile

@@ -26,6 +26,7 @@ import threading
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from types import TracebackType
+from typing import Any
 
 from multicas.errors import ConfigError
 from multicas.feedback import RECORD_COLUMNS, FeedbackRecord
@@ -51,6 +52,16 @@ _CREATE = (
     "CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL)",
 )
 _INSERT = f"INSERT OR IGNORE INTO feedback ({', '.join(COLUMNS)}) VALUES ({', '.join('?' * len(COLUMNS))})"
+#: What a single bad row can raise (as opposed to the database failing as a whole).
+_ROW_ERRORS = (
+    OverflowError,
+    UnicodeEncodeError,
+    ValueError,
+    TypeError,
+    sqlite3.IntegrityError,
+    sqlite3.InterfaceError,
+    sqlite3.ProgrammingError,
+)
 _SELECT = f"SELECT {', '.join(COLUMNS)} FROM feedback ORDER BY rowid"
 
 
@@ -138,13 +149,46 @@ class FeedbackStore:
         The fast path of the discovery service's writer; rows must come from :meth:`FeedbackRecord.to_row` or be
         exactly what it would produce for a valid record. Returns how many were new.
         """
+        return self.add_rows_checked(rows)[0]
+
+    def add_rows_checked(self, rows: Sequence[tuple[object, ...]]) -> tuple[int, list[tuple[int, str]]]:
+        """Like :meth:`add_rows`, but a row SQLite cannot hold is skipped instead of failing the batch.
+
+        A batch is one transaction; if one of its rows is refused (an integer beyond 64 bits, text that is
+        not UTF-8, a wrong column count) the batch is stored row by row in one transaction and the refused
+        rows are left out. Errors of the database itself (disk full, read-only file, closed store) are
+        raised with nothing stored, so that the caller can retry the batch.
+
+        Returns:
+            (how many rows were new, [(index of a refused row, reason)]).
+        """
         if not rows:
-            return 0
+            return 0, []
+        with self._lock:
+            self._check_open()
+            before = self._conn.total_changes
+            try:
+                with self._transaction():
+                    self._conn.executemany(_INSERT, rows)
+                return self._conn.total_changes - before, []
+            except _ROW_ERRORS:
+                before = self._conn.total_changes
+            refused: list[tuple[int, str]] = []
+            with self._transaction():
+                for i, row in enumerate(rows):
+                    try:
+                        self._conn.execute(_INSERT, row)
+                    except _ROW_ERRORS as err:
+                        refused.append((i, f"{type(err).__name__}: {err}"))
+            return self._conn.total_changes - before, refused
+
+    def rollback_from(self, episode: int) -> int:
+        """Delete every record of ``episode`` or later (a resumed run redoes them); returns how many."""
         with self._lock:
             self._check_open()
             before = self._conn.total_changes
             with self._transaction():
-                self._conn.executemany(_INSERT, rows)
+                self._conn.execute("DELETE FROM feedback WHERE episode >= ?", (int(episode),))
             return self._conn.total_changes - before
 
     def count(self) -> int:
@@ -161,6 +205,12 @@ class FeedbackStore:
             self._check_open()
             row = self._conn.execute("SELECT 1 FROM feedback WHERE record_id = ?", (str(record_id),)).fetchone()
         return row is not None
+
+    def rows(self, offset: int = 0) -> list[tuple[Any, ...]]:
+        """Stored rows (:data:`COLUMNS`, features as JSON text) in arrival order, skipping the first ``offset``."""
+        with self._lock:
+            self._check_open()
+            return [tuple(r) for r in self._conn.execute(f"{_SELECT} LIMIT -1 OFFSET ?", (int(offset),)).fetchall()]
 
     def records(self, offset: int = 0) -> list[FeedbackRecord]:
         """Stored records in arrival order, skipping the first ``offset`` (for incremental reads)."""

@@ -15,11 +15,13 @@ from multicas.campus import BUILTIN_CAMPUSES, load_campus
 from multicas.discovery.core import OnStep
 from multicas.discovery.engine import DiscoveryEngine
 from multicas.discovery.service import DiscoveryService
+from multicas.errors import ServiceFailure
 from multicas.profiles import PROFILES, make_profile_factory
 from multicas.store import FeedbackStore
 from multicas.transport import keys
 from multicas.transport.config import add_zenoh_arguments, config_from_args, open_session
-from multicas.transport.process import run_service, service_parser, wait_stopped
+from multicas.transport.process import MAX_SEED, bounded_int, run_service, service_parser, wait_stopped
+from multicas.validation import RecordRules
 
 log = logging.getLogger(__name__)
 
@@ -29,6 +31,16 @@ DESCRIPTION = (
     "stored so far and publishes the versioned feature update when a discriminator is accepted. With the "
     "run's --seed, the service draws exactly what the in-process service of `multicas run` draws."
 )
+
+
+def _seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"invalid number of seconds {text!r}") from None
+    if not 0 < value <= 3600:
+        raise argparse.ArgumentTypeError(f"{value:g} s is outside (0, 3600]")
+    return value
 
 
 def engine_for(campus: str, profile: str, seed: int) -> DiscoveryEngine:
@@ -45,7 +57,8 @@ def main(
     """Run the service; ``on_step`` replaces the algorithm (tests), ``stop`` ends it (tests, from a thread).
 
     Returns:
-        0 on a clean stop, 2 for bad input (one-line error on stderr), 1 if Zenoh cannot open.
+        0 on a clean stop, 2 for bad input (one-line error on stderr), 1 if Zenoh cannot open or the
+        service gave up (a worker kept failing, e.g. the store cannot be written).
     """
     parser = service_parser("multicas discovery", DESCRIPTION)
     parser.add_argument("--store", required=True, type=Path, help="the SQLite feedback store (created if missing)")
@@ -58,26 +71,54 @@ def main(
     parser.add_argument(
         "--profile", choices=PROFILES, default="ga2m", help="the profile Algorithm 1 trains (default %(default)s)"
     )
-    parser.add_argument("--seed", type=int, default=0, help="the run's root seed (default %(default)s)")
+    parser.add_argument(
+        "--seed", type=bounded_int(0, MAX_SEED), default=0, help="the run's root seed (default %(default)s)"
+    )
     parser.add_argument(
         "--wait-timeout",
-        type=float,
+        type=_seconds,
         default=10.0,
         help="seconds a step waits for the records it expects (default %(default)s)",
+    )
+    parser.add_argument(
+        "--store-only",
+        action="store_true",
+        help="store and acknowledge records, answer every step with no update (no Algorithm 1)",
     )
     add_zenoh_arguments(parser)
 
     def serve(args: argparse.Namespace, event: threading.Event) -> None:
         keys.validate_id(args.run, "run")
         config = config_from_args(args)
-        algorithm = on_step if on_step is not None else engine_for(args.campus, args.profile, args.seed).on_step
+        campus = load_campus(args.campus)
+        algorithm = on_step
+        if algorithm is None and not args.store_only:
+            algorithm = engine_for(args.campus, args.profile, args.seed).on_step
+        failures: list[str] = []
+
+        def give_up(reason: str) -> None:
+            failures.append(reason)
+            event.set()
+
         with (
             FeedbackStore(args.store) as store,
             open_session(config) as session,
-            DiscoveryService(session, store, run=args.run, on_step=algorithm, wait_timeout_s=args.wait_timeout),
+            DiscoveryService(
+                session,
+                store,
+                run=args.run,
+                on_step=algorithm,
+                rules=RecordRules.for_campus(campus),
+                wait_timeout_s=args.wait_timeout,
+                on_fatal=give_up,
+                instance=str(session.zid()),
+            ) as service,
         ):
             log.info("ready: discovery service for run %s, store %s", args.run, args.store)
             wait_stopped(event)
+            log.info("stopping: %s", service.stats())
+        if failures:
+            raise ServiceFailure(failures[0])
 
     return run_service(parser, argv, stop, serve)
 

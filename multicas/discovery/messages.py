@@ -3,16 +3,17 @@
 Step request: ``{"schema": 1, "type": "discovery_step", "episode": n, "expected_records": k}``.
 Replies: a ``feature_update`` message, ``{"schema": 1, "type": "no_update", "episode": n}``, or an error
 reply with a reason (bad request, fewer than k records within the deadline, the algorithm failed).
+Every decoder here is total: any bytes decode or raise :class:`~multicas.errors.TransportError`.
 """
 
 from __future__ import annotations
 
-import json
 from collections.abc import Mapping
 from dataclasses import dataclass
 
 from multicas.errors import TransportError
-from multicas.messages import decode_message, encode_message, message_field
+from multicas.messages import decode_message, encode_message, message_counter, message_field, parse_json
+from multicas.validation import MAX_COUNTER, MAX_FEATURES, clean_text, counter
 
 STEP_KIND = "discovery_step"
 NO_UPDATE_KIND = "no_update"
@@ -54,16 +55,25 @@ class FeatureUpdate:
     @classmethod
     def from_json(cls, payload: bytes | str) -> FeatureUpdate:
         """Decode and validate; raises TransportError with the reason."""
-        data = decode_message(payload, cls.KIND)
-        active = message_field(data, cls.KIND, "active", dict)
-        if not all(isinstance(v, list) and all(isinstance(x, str) for x in v) for v in active.values()):
-            raise TransportError(f"{cls.KIND}: active must map kinds to lists of names")
+        kind = cls.KIND
+        data = decode_message(payload, kind)
+        active = message_field(data, kind, "active", dict)
+        lists = active.values()
+        if len(active) > MAX_FEATURES or not all(isinstance(v, list) and len(v) <= MAX_FEATURES for v in lists):
+            raise TransportError(f"{kind}: active must map kinds to lists of names (at most {MAX_FEATURES})")
+        names = {
+            clean_text(k, f"{kind}: active kind"): tuple(clean_text(x, f"{kind}: active name") for x in v)
+            for k, v in active.items()
+        }
+        added = message_field(data, kind, "added", list)
+        if len(added) > MAX_FEATURES:
+            raise TransportError(f"{kind}: added names more than {MAX_FEATURES} features")
         return cls(
-            version=message_field(data, cls.KIND, "version", int),
-            active={k: tuple(v) for k, v in active.items()},
-            scope=message_field(data, cls.KIND, "scope", str),
-            episode=message_field(data, cls.KIND, "episode", int),
-            added=tuple(message_field(data, cls.KIND, "added", list)),
+            version=message_counter(data, kind, "version"),
+            active=names,
+            scope=message_field(data, kind, "scope", str),
+            episode=counter(message_field(data, kind, "episode", int), f"{kind}: field 'episode'", low=-1),
+            added=tuple(clean_text(x, f"{kind}: added name") for x in added),
         )
 
 
@@ -75,8 +85,10 @@ class DiscoveryStepRequest:
     expected_records: int
 
     def __post_init__(self) -> None:
-        if self.episode < 0 or self.expected_records < 0:
-            raise TransportError(f"{STEP_KIND}: episode and expected_records must be >= 0")
+        for name in ("episode", "expected_records"):
+            value = getattr(self, name)
+            if type(value) is not int or not 0 <= value <= MAX_COUNTER:
+                raise TransportError(f"{STEP_KIND}: {name} must be an integer >= 0 and <= {MAX_COUNTER}, got {value!r}")
 
     def to_json(self) -> bytes:
         """Encode as JSON bytes."""
@@ -99,11 +111,10 @@ def no_update_json(episode: int) -> bytes:
 
 def decode_step_reply(payload: bytes | str) -> FeatureUpdate | None:
     """A step reply: the FeatureUpdate, or None for ``no_update``; raises TransportError if malformed."""
-    try:
-        kind = json.loads(payload).get("type") if payload else None
-    except (json.JSONDecodeError, UnicodeDecodeError, AttributeError) as err:
-        raise TransportError(f"discovery reply: not a JSON object ({err})") from err
-    if kind == NO_UPDATE_KIND:
-        decode_message(payload, NO_UPDATE_KIND)
+    data = parse_json(payload, "discovery reply")
+    if not isinstance(data, dict):
+        raise TransportError("discovery reply: not a JSON object")
+    if data.get("type") == NO_UPDATE_KIND:
+        message_counter(decode_message(payload, NO_UPDATE_KIND), NO_UPDATE_KIND, "episode")
         return None
     return FeatureUpdate.from_json(payload)

@@ -8,6 +8,9 @@ seeing each other::
     multicas/{run}/feedback/{robot}                FeedbackRecord stream of one robot
     multicas/{run}/discovery/features              FeatureUpdate stream (with history)
     multicas/{run}/discovery/step                  queryable: run feature discovery now
+    multicas/{run}/discovery/alive                 liveliness token of the discovery service
+    multicas/{run}/acks/{robot}                    the store's acknowledgements of a robot's records
+    multicas/{run}/status/{service}/{instance}     queryable: a service's health and counters
 
 Ids (run, robot, operator) are single key chunks: non-empty, at most :data:`MAX_ID_LENGTH`
 characters, no ``/``, no wildcard or reserved character (``*``, ``?``, ``#``, ``$``), no whitespace,
@@ -17,33 +20,11 @@ and not starting with ``@`` (Zenoh's admin space). An invalid id raises
 
 from __future__ import annotations
 
-from multicas.errors import ConfigError
+from multicas.validation import MAX_ID_LENGTH, validate_id
+
+__all__ = ["MAX_ID_LENGTH", "PREFIX", "validate_id"]
 
 PREFIX = "multicas"
-MAX_ID_LENGTH = 128
-_FORBIDDEN = frozenset("/*?#$")
-
-
-def validate_id(value: object, what: str = "id") -> str:
-    """Return ``value`` if it is a valid single-chunk id, else raise ConfigError.
-
-    Args:
-        value: the candidate id.
-        what: what the id names ("run", "robot", "operator"), for the message.
-
-    Raises:
-        ConfigError: the id is not a non-empty string or contains a forbidden character.
-    """
-    if not isinstance(value, str) or not value:
-        raise ConfigError(f"{what} id must be a non-empty string, got {value!r}")
-    if len(value) > MAX_ID_LENGTH:
-        raise ConfigError(f"{what} id {value[:20]!r}... is longer than {MAX_ID_LENGTH} characters")
-    bad = sorted({c for c in value if c in _FORBIDDEN or c.isspace() or not c.isprintable()})
-    if bad:
-        raise ConfigError(f"{what} id {value!r} contains forbidden characters {''.join(bad)!r}")
-    if value.startswith("@"):
-        raise ConfigError(f"{what} id {value!r} must not start with '@' (reserved by Zenoh)")
-    return value
 
 
 def _run(run: str) -> str:
@@ -108,3 +89,23 @@ def discovery_features(run: str) -> str:
 def discovery_step(run: str) -> str:
     """The discovery service's queryable: ``multicas/{run}/discovery/step``."""
     return f"{_run(run)}/discovery/step"
+
+
+def discovery_alive(run: str) -> str:
+    """The discovery service's liveliness token: ``multicas/{run}/discovery/alive``."""
+    return f"{_run(run)}/discovery/alive"
+
+
+def record_acks(run: str, robot: str) -> str:
+    """The acknowledgements of one robot's records: ``multicas/{run}/acks/{robot}``."""
+    return f"{_run(run)}/acks/{validate_id(robot, 'robot')}"
+
+
+def status(run: str, service: str, instance: str) -> str:
+    """A service's status queryable: ``multicas/{run}/status/{service}/{instance}``."""
+    return f"{_run(run)}/status/{validate_id(service, 'service')}/{validate_id(instance, 'instance')}"
+
+
+def status_all(run: str) -> str:
+    """Every status queryable of a run: ``multicas/{run}/status/**``."""
+    return f"{_run(run)}/status/**"

@@ -42,11 +42,36 @@ class OneLineParser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
+#: The seeds every entry point accepts (numpy's SeedSequence takes any integer >= 0; 2**63 - 1 keeps
+#: every seed a 64-bit SQLite and JSON integer).
+MAX_SEED = 2**63 - 1
+
+
+def bounded_int(low: int, high: int) -> Callable[[str], int]:
+    """An argparse ``type``: an integer in ``low .. high`` (argparse turns the ValueError into one line)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text, 10)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"invalid integer {text!r}") from None
+        if not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"{value} is outside {low}..{high}")
+        return value
+
+    parse.__name__ = "integer"
+    return parse
+
+
 def service_parser(prog: str, description: str) -> OneLineParser:
     """The parser of a service entry point, with ``--log-level``."""
     parser = OneLineParser(prog=prog, description=description)
     parser.add_argument(
-        "--log-level", choices=LOG_LEVELS, default="INFO", help="what the service logs on stderr (default %(default)s)"
+        "--log-level",
+        type=str.upper,
+        choices=LOG_LEVELS,
+        default="INFO",
+        help="what the service logs on stderr (default %(default)s)",
     )
     return parser
 
@@ -163,6 +188,30 @@ class ServiceProcess:
     def returncode(self) -> int | None:
         """The exit code, or None while it runs."""
         return self._proc.poll()
+
+    @property
+    def pid(self) -> int:
+        """The child's process id."""
+        return int(self._proc.pid)
+
+    def kill(self, timeout_s: float = 10.0) -> int:
+        """SIGKILL (no chance to clean up, as in a crash) and wait; returns the exit code."""
+        if self._proc.poll() is None:
+            self._proc.kill()
+        return self.wait(timeout_s)
+
+    def wait(self, timeout_s: float) -> int:
+        """Wait for the child to exit by itself; returns the exit code.
+
+        Raises:
+            TransportError: it is still running after ``timeout_s``.
+        """
+        try:
+            code = self._proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            raise TransportError(f"service {' '.join(self.args)} still runs after {timeout_s} s") from None
+        self._reader.join(timeout=1.0)
+        return int(code)
 
     def stop(self, timeout_s: float = 10.0) -> int:
         """SIGTERM, wait (SIGKILL after ``timeout_s``); returns the exit code."""

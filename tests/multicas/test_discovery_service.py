@@ -33,6 +33,16 @@ from multicas.transport.memory import (
 from multicas.transport.process import ServiceProcess
 
 _runs = itertools.count()
+#: Complete feature values that fit every built-in campus (the CLI checks records against its campus).
+DOOR = {
+    "region": "b1",
+    "size": "small",
+    "color": "red",
+    "mechanism": "push",
+    "state": "closed",
+    "time_of_day": "morning",
+}
+CROSSWALK = {"region": "r1", "visibility": "high", "street": "one_way", "traffic": "light", "time_of_day": "morning"}
 
 
 def record(i: int, robot: str = "robot_0", run: str = "run") -> FeedbackRecord:
@@ -45,7 +55,7 @@ def record(i: int, robot: str = "robot_0", run: str = "run") -> FeedbackRecord:
         action="open" if i % 2 else "cross",
         level=1 + i % 2,
         signal=("approve", "none")[i % 2] if i % 5 else ("disapprove", "override")[i % 2],
-        features={"region": "b1", "size": ("small", "large")[i % 2], "time_of_day": "morning"},
+        features=DOOR | {"size": ("small", "large")[i // 2 % 2]} if i % 2 else CROSSWALK,
         run=run,
     )
 
@@ -310,7 +320,7 @@ def test_closing_the_service_ends_a_waiting_step_promptly(pair, run) -> None:
 
         asker = threading.Thread(target=ask)
         asker.start()
-        assert wait_until(lambda: service.core.stepping, 5.0)
+        assert wait_until(lambda: service.stats()["pending_steps"] == 1, 5.0)
         start = time.monotonic()
         service.close()
         asker.join(10.0)
