@@ -1,7 +1,9 @@
 """The ``multicas`` command: ``run`` (the main job), ``study NAME`` and the distributed pieces.
 
-Bad input (an unknown flag, a broken campus or pool file) prints ONE line ``multicas: error: ...`` on
-stderr and exits with code 2, without a traceback.
+Bad input (an unknown flag, a broken campus or pool file, an output folder that holds a run) prints ONE
+line ``multicas: error: ...`` on stderr and exits with code 2, without a traceback. A run that fails
+(its operators went away, its records were not stored) prints one line and exits 1; SIGINT / SIGTERM
+stop a run after writing the outputs of its finished episodes, with one line and exit 130 / 143.
 """
 
 from __future__ import annotations
@@ -12,104 +14,135 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
-from multicas.errors import MulticasError
-from multicas.transport.process import LOG_LEVELS, OneLineParser
+from multicas.errors import ConfigError, MulticasError, RunInterrupted, TransportError
+from multicas.transport.process import LOG_LEVELS, OneLineParser, bounded_int
+
+if TYPE_CHECKING:
+    from multicas.runtime import RunConfig
 
 EXIT_USAGE = 2
+#: A run that failed (operators gone, records not acknowledged, a service gave up).
+EXIT_FAILURE = 1
 
 
 def _add_run_arguments(p: argparse.ArgumentParser) -> None:
+    """The run's flags. Only the flags given land in the namespace (the others are SUPPRESSed), so that
+    ``--resume`` can take the rest from the run's ``config.json``."""
     from multicas.exploration import EXPLORE_MODES
     from multicas.profiles import PROFILES
     from multicas.runtime import DISCOVERY_ALIASES, DISCOVERY_MODES, LEARNERS, TRANSPORTS, RunConfig
+    from multicas.runtime.config import LIMITS
 
     d = RunConfig()
-    p.add_argument(
-        "--campus", default=d.campus, help="small, large, reference, or a campus TOML file (default %(default)s)"
-    )
-    p.add_argument("--pool", default=d.pool, help="paper, default, or an operator pool TOML file (default %(default)s)")
-    p.add_argument("--robots", type=int, default=d.robots, help="number of robots (default %(default)s)")
-    p.add_argument("--episodes", type=int, default=d.episodes, help="number of episodes (default %(default)s)")
-    p.add_argument("--seed", type=int, default=d.seed, help="root seed (default %(default)s)")
-    p.add_argument(
+
+    def count(name: str) -> Callable[[str], int]:
+        return bounded_int(*LIMITS[name])
+
+    def add(flag: str, help_text: str, **kwargs: Any) -> None:
+        name = flag[2:].replace("-", "_")
+        default = getattr(d, name, None)
+        shown = f" (default {default})" if default not in (None, "") else ""
+        p.add_argument(flag, default=argparse.SUPPRESS, help=help_text + shown, **kwargs)
+
+    add("--campus", "small, large, reference, or a campus TOML file")
+    add("--pool", "paper, default, or an operator pool TOML file")
+    add("--robots", "number of robots", type=count("robots"))
+    add("--episodes", "number of episodes", type=count("episodes"))
+    add("--seed", "root seed", type=count("seed"))
+    add(
         "--discovery",
+        "feature discovery: shared service (alias on), per robot, or off",
         choices=(*DISCOVERY_MODES, *DISCOVERY_ALIASES),
-        default=d.discovery,
-        help="feature discovery: shared service (alias on), per robot, or off (default %(default)s)",
     )
-    p.add_argument("--profile", choices=PROFILES, default=d.profile, help="feedback profile (default %(default)s)")
-    p.add_argument(
-        "--transport",
-        choices=TRANSPORTS,
-        default=d.transport,
-        help="zenoh = real sessions on 127.0.0.1; memory = in process (default %(default)s)",
-    )
-    p.add_argument(
+    add("--profile", "feedback profile", choices=PROFILES)
+    add("--transport", "zenoh = real sessions on 127.0.0.1; memory = in process", choices=TRANSPORTS)
+    add(
         "--explore",
+        "keep asking where answers are scarce: optimistic, credible-bound gates only, or off "
+        "(the paper's point estimates)",
         choices=EXPLORE_MODES,
-        default=d.explore,
-        help="keep asking where answers are scarce: optimistic, credible-bound gates only, or off "
-        "(the paper's point estimates) (default %(default)s)",
     )
-    p.add_argument(
-        "--learner",
-        choices=LEARNERS,
-        default=d.learner,
-        help="cas learns; level0, initial and oracle are the never-learning baselines (default %(default)s)",
-    )
-    p.add_argument(
+    add("--learner", "cas learns; level0, initial and oracle are the never-learning baselines", choices=LEARNERS)
+    add(
         "--checkpoint-every",
-        type=int,
-        default=d.checkpoint_every,
-        help="every N episodes also score the mean regret over every task; 0 = never (default %(default)s)",
+        "every N episodes also score the mean regret over every task; 0 = never",
+        type=count("checkpoint_every"),
     )
-    p.add_argument("--task", default="", metavar="START:GOAL", help="a fixed task (office letters), default random")
-    p.add_argument("--max-cycles", type=int, default=d.max_cycles, help="steps per episode (default %(default)s)")
-    p.add_argument(
-        "--trials", type=int, default=d.trials, help="executions of each episode's plan (default %(default)s)"
-    )
-    p.add_argument("--out", default="", help="output folder (default runs/<campus>-r<robots>-s<seed>-<time>)")
-    p.add_argument(
+    add("--task", "a fixed task (office letters), default random", metavar="START:GOAL")
+    add("--max-cycles", "steps per episode", type=count("max_cycles"))
+    add("--trials", "executions of each episode's plan", type=count("trials"))
+    add("--out", "output folder (default runs/<campus>-r<robots>-s<seed>-<time>); one run per folder")
+    add(
         "--operators-at",
-        default="",
+        "use the operators a `multicas operators --listen` process serves there (zenoh only)",
         metavar="tcp/127.0.0.1:PORT",
-        help="use the operators a `multicas operators --listen` process serves there (zenoh only)",
     )
-    p.add_argument("--run-id", default="", help="run id in the Zenoh keys (match the operators' --run)")
+    add("--run-id", "run id in the Zenoh keys (match the operators' --run)")
+    existing = p.add_mutually_exclusive_group()
+    existing.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the run in --out from its last resume point (its settings; --episodes may grow)",
+    )
+    existing.add_argument("--overwrite", action="store_true", help="replace the run in --out")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _run_config(args: argparse.Namespace) -> RunConfig:
+    from dataclasses import asdict, fields
+
+    from multicas.runtime import RunConfig
+    from multicas.runtime.folder import stored_config
+
+    names = {f.name for f in fields(RunConfig)}
+    given = {k: v for k, v in vars(args).items() if k in names}
+    if args.resume:
+        if "out" not in given:
+            raise ConfigError("--resume needs --out DIR (the folder of the run to continue)")
+        return RunConfig(**{**asdict(stored_config(Path(given["out"]))), **given})
+    if "out" not in given:
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        campus, robots, seed = (given.get(k, getattr(RunConfig(), k)) for k in ("campus", "robots", "seed"))
+        given["out"] = str(Path("runs") / f"{Path(str(campus)).stem}-r{robots}-s{seed}-{stamp}")
+    return RunConfig(**given)
 
 
 def _run(args: argparse.Namespace) -> int:
     from multicas.report import baseline_summary, format_tables, robot_summary
-    from multicas.runtime import RunConfig, run
+    from multicas.runtime import run
+    from multicas.runtime.signals import stop_on_signals
 
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    out = args.out or str(Path("runs") / f"{Path(args.campus).stem}-r{args.robots}-s{args.seed}-{stamp}")
-    config = RunConfig(
-        campus=args.campus,
-        pool=args.pool,
-        robots=args.robots,
-        episodes=args.episodes,
-        seed=args.seed,
-        discovery=args.discovery,
-        profile=args.profile,
-        transport=args.transport,
-        task=args.task,
-        max_cycles=args.max_cycles,
-        explore=args.explore,
-        learner=args.learner,
-        checkpoint_every=args.checkpoint_every,
-        trials=args.trials,
-        out=out,
-        operators_at=args.operators_at,
-        run_id=args.run_id,
-    )
-    result = run(config, progress=not args.quiet)
+    config = _run_config(args)
+    existing = "resume" if args.resume else "overwrite" if args.overwrite else "refuse"
+    try:
+        with stop_on_signals() as stop:
+            result = run(config, progress=not args.quiet, stop=stop, existing=existing)
+    except RunInterrupted as err:
+        done = _episodes_done(config.out)
+        sys.stderr.write(
+            f"multicas: {err} after {done} of {config.episodes} episodes; their outputs are in {config.out} "
+            "(continue with --resume)\n"
+        )
+        return 128 + err.signum
+    except TransportError as err:
+        done = _episodes_done(config.out)
+        sys.stderr.write(f"multicas: error: {err} (after {done} episodes, whose outputs are in {config.out})\n")
+        return EXIT_FAILURE
     robots = robot_summary(result.metrics, result.discoveries)
     print(format_tables(robots, result.operators, baseline_summary(result.baselines)))
     print(f"\nwrote {result.out} in {result.wall_s:.1f} s")
     return 0
+
+
+def _episodes_done(out: str) -> int:
+    import json
+
+    try:
+        return int(json.loads((Path(out) / "config.json").read_text(encoding="utf-8"))["episodes_done"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return 0
 
 
 def _study(args: argparse.Namespace, rest: Sequence[str]) -> int:

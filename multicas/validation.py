@@ -15,7 +15,7 @@ count and log it and never store it.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import TYPE_CHECKING
 
@@ -115,10 +115,12 @@ class RecordRules:
     Attributes:
         source: the campus file, for messages.
         features: obstacle action -> complete feature -> its values.
+        global_features: global feature -> its values (what a query about another action may name).
     """
 
     source: str
     features: Mapping[str, Mapping[str, frozenset[str]]]
+    global_features: Mapping[str, frozenset[str]] = field(default_factory=dict)
 
     @classmethod
     def for_campus(cls, campus: Campus) -> RecordRules:
@@ -127,7 +129,24 @@ class RecordRules:
             action: MappingProxyType({f: frozenset(campus.feature_values(kind, f)) for f in campus.kind_features(kind)})
             for kind, action in OBSTACLE_ACTION.items()
         }
-        return cls(source=campus.source, features=MappingProxyType(per_action))
+        globals_ = {f: frozenset(v) for f, v in campus.global_features.items()}
+        return cls(source=campus.source, features=MappingProxyType(per_action), global_features=globals_)
+
+    def query_problem(self, action: str, features: Mapping[str, object]) -> str | None:
+        """Why a feedback query about ``action`` in a situation with ``features`` does not fit the campus.
+
+        An obstacle action must carry its kind's complete features (as a record does); another action
+        (a move, a wait) may carry global features only.
+        """
+        if action in self.features:
+            return self.problem(action, 1, "approve", features)
+        for name, value in features.items():
+            values = self.global_features.get(name)
+            if values is None:
+                return f"{action!r} queries may name global features only, not {str(name)[:40]!r}"
+            if value not in values:
+                return f"feature {name!r} has a value {str(value)[:40]!r} that {self.source} does not know"
+        return None
 
     def problem(self, action: str, level: int, signal: str, features: Mapping[str, object]) -> str | None:
         """Why a record with these fields does not fit the campus, or None if it does."""

@@ -237,6 +237,27 @@ class PoolAuthority:
             self._busy[chosen.id] = (episode, step + chosen.response_steps)
         return chosen
 
+    # --- state between episodes -----------------------------------------------------------------
+    def snapshot(self) -> dict[str, object]:
+        """The state that outlives an episode (rotation and counters), for a run's resume point."""
+        with self._lock:
+            return {"next": self._next, "stats": {op_id: asdict(s) for op_id, s in self._stats.items()}}
+
+    def restore(self, state: dict[str, object]) -> None:
+        """Put back a :meth:`snapshot` (nobody is busy or waiting, as at the start of an episode).
+
+        Raises:
+            ConfigError: the snapshot is of another pool.
+        """
+        stats, rotation = state.get("stats"), state.get("next")
+        if not isinstance(stats, dict) or set(stats) != set(self._stats) or not isinstance(rotation, int):
+            raise ConfigError(f"{self.pool.source}: the saved assignment state is of another pool")
+        with self._lock:
+            self._next = rotation
+            self._stats = {op_id: OperatorStats(**stats[op_id]) for op_id in self._stats}
+            self._busy.clear()
+            self._waiting.clear()
+
     # --- reporting -----------------------------------------------------------------------------
     def stats(self) -> dict[str, dict[str, int]]:
         """Per-operator counters (see :class:`OperatorStats`), in pool order."""

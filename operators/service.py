@@ -5,7 +5,10 @@ returns one reply only) and a liveliness token ``multicas/{run}/operators/{op}/a
 after the queryable, so a client that sees the token can query). A query carries a
 :class:`~multicas.messages.FeedbackQuery` as JSON; the reply is a
 :class:`~multicas.messages.FeedbackAnswer` (status ok, the signal, the operator id) or
-``reply_err`` with a one-line reason. Bad payloads never stop the service. Every query is finalised
+``reply_err`` with a one-line reason. Queries are checked against the campus (an action of the
+campus's domain; an obstacle action with its kind's complete features and known values) before they
+are answered. Bad payloads never stop the service; a status queryable
+(``multicas/{run}/status/operators/{zid}``) reports the counters. Every query is finalised
 (``with query:``) as soon as it is answered, so the client's ``get`` returns at once instead of
 waiting for its timeout.
 
@@ -29,12 +32,14 @@ from collections.abc import Iterable, Sequence
 
 import zenoh
 
-from multicas.campus import load_campus
+from multicas.campus import Campus, load_campus
 from multicas.errors import ConfigError, TransportError
 from multicas.messages import FeedbackQuery
 from multicas.transport import keys
 from multicas.transport.config import add_zenoh_arguments, config_from_args, open_session
-from multicas.transport.process import run_service, service_parser, wait_stopped
+from multicas.transport.process import MAX_SEED, bounded_int, run_service, service_parser, wait_stopped
+from multicas.transport.status import HealthEndpoint
+from multicas.validation import RecordRules
 from operators.authority import answer_query, pool_ids
 from operators.pool import OperatorPool, SimulatedOperator, load_pool
 
@@ -56,22 +61,33 @@ class OperatorService:
     """
 
     def __init__(
-        self, session: zenoh.Session, pool: OperatorPool, *, run: str, seed: int, operators: Iterable[str] | None = None
+        self,
+        session: zenoh.Session,
+        pool: OperatorPool,
+        *,
+        run: str,
+        seed: int,
+        operators: Iterable[str] | None = None,
+        campus: Campus | None = None,
     ) -> None:
-        if not isinstance(seed, int) or seed < 0:
+        if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
             raise ConfigError(f"OperatorService: seed must be an integer >= 0, got {seed!r}")
         self.run = keys.validate_id(run, "run")
         self.pool = pool
         self.seed = seed
+        self.rules = None if campus is None else RecordRules.for_campus(campus)
         self.good = 0
         self.bad = 0
+        self.failures = 0
         self._by_operator: dict[str, list[int]] = {}
         self._lock = threading.Lock()
         self._session = session
         self._served: dict[str, tuple[zenoh.Queryable[None], zenoh.LivelinessToken]] = {}
+        self._health: HealthEndpoint | None = None
         try:
             for op_id in pool_ids(pool, operators):
                 self._declare(pool.get(op_id))
+            self._health = HealthEndpoint(session, run, "operators", str(session.zid()), self._status)
         except (TransportError, ConfigError):
             self.close()
             raise
@@ -95,6 +111,9 @@ class OperatorService:
                 request = FeedbackQuery.from_json(payload.to_bytes())
                 if request.run != self.run:
                     raise TransportError(f"feedback_query: run {request.run!r} is not {self.run!r}")
+                problem = None if self.rules is None else self.rules.query_problem(request.action, request.features)
+                if problem is not None:
+                    raise TransportError(f"feedback_query: {problem}")
                 answer = answer_query(operator, request, self.seed)
             except TransportError as err:
                 self._count(operator.id, good=False)
@@ -103,6 +122,8 @@ class OperatorService:
                 return
             except Exception as err:  # the service boundary: never let one query kill the callback
                 self._count(operator.id, good=False)
+                with self._lock:
+                    self.failures += 1
                 log.exception("operator %s failed on a query", operator.id)
                 self._reply(query, operator, f"internal error: {type(err).__name__}".encode(), error=True)
                 return
@@ -133,6 +154,11 @@ class OperatorService:
         """The operators currently served, in pool order."""
         return [op for op in self.pool.ids if op in self._served]
 
+    def _status(self) -> tuple[bool, str | None, dict[str, int], dict[str, dict[str, object]]]:
+        with self._lock:
+            counters = {"good": self.good, "bad": self.bad, "failures": self.failures, "serving": len(self._served)}
+        return True, None, counters, {}
+
     def stats(self) -> dict[str, dict[str, int]]:
         """Per operator: good and bad requests so far."""
         with self._lock:
@@ -159,6 +185,9 @@ class OperatorService:
         """Stop serving every operator (idempotent; the session stays open)."""
         for operator_id in list(self._served):
             self.remove(operator_id)
+        if self._health is not None:
+            self._health.close()
+            self._health = None
 
     def __enter__(self) -> OperatorService:
         return self
@@ -182,7 +211,7 @@ def main(argv: Sequence[str] | None = None, *, stop: threading.Event | None = No
     parser.add_argument("--pool", required=True, help="pool file, or a built-in pool (paper, default)")
     parser.add_argument("--campus", default="reference", help="campus the pool's rules refer to")
     parser.add_argument("--run", required=True, help="run id")
-    parser.add_argument("--seed", type=int, default=0, help="root seed of the operators' answers")
+    parser.add_argument("--seed", type=bounded_int(0, MAX_SEED), default=0, help="root seed of the operators' answers")
     parser.add_argument(
         "--operator",
         action="append",
@@ -196,10 +225,13 @@ def main(argv: Sequence[str] | None = None, *, stop: threading.Event | None = No
     def serve(args: argparse.Namespace, event: threading.Event) -> None:
         keys.validate_id(args.run, "run")
         config = config_from_args(args)
-        pool = load_pool(args.pool, load_campus(args.campus))
+        campus = load_campus(args.campus)
+        pool = load_pool(args.pool, campus)
         with (
             open_session(config) as session,
-            OperatorService(session, pool, run=args.run, seed=args.seed, operators=args.operators) as service,
+            OperatorService(
+                session, pool, run=args.run, seed=args.seed, operators=args.operators, campus=campus
+            ) as service,
         ):
             log.info("ready: operators %s serving run %s", ",".join(service.serving), args.run)
             wait_stopped(event)

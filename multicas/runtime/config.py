@@ -8,6 +8,8 @@ from multicas.campus import Campus
 from multicas.errors import ConfigError
 from multicas.exploration import EXPLORE_MODES
 from multicas.profiles import PROFILES
+from multicas.transport.config import parse_endpoint
+from multicas.validation import validate_id
 
 DISCOVERY_MODES: tuple[str, ...] = ("off", "shared", "per-robot")
 #: Other accepted spellings of a discovery mode: ``on`` is the shared service.
@@ -17,6 +19,16 @@ TRANSPORTS: tuple[str, ...] = ("memory", "zenoh")
 #: is shown next to: ``level0`` hands every obstacle to the human, ``initial`` keeps the initial kappa and
 #: the uniform prior, ``oracle`` plans with the operators' true feedback on the complete model (chi).
 LEARNERS: tuple[str, ...] = ("cas", "level0", "initial", "oracle")
+#: The ranges of the integer settings (inclusive): beyond them a run would not fit in memory or time,
+#: or its counters would leave the range every message and the store accept.
+LIMITS: dict[str, tuple[int, int]] = {
+    "robots": (1, 64),
+    "episodes": (1, 100_000),
+    "seed": (0, 2**63 - 1),
+    "max_cycles": (1, 100_000),
+    "trials": (1, 100),
+    "checkpoint_every": (0, 100_000),
+}
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -66,17 +78,17 @@ class RunConfig:
     learner: str = "cas"
 
     def __post_init__(self) -> None:
+        for name, (low, high) in LIMITS.items():
+            value, flag = getattr(self, name), "--" + name.replace("_", "-")
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise ConfigError(f"{flag} must be an integer, got {value!r}")
+            if not low <= value <= high:
+                bound = f">= {low}" if value < low else f"<= {high}"
+                raise ConfigError(f"{flag} must be {bound}, got {value}")
+        for name in ("campus", "pool", "discovery", "profile", "transport", "task", "out", "operators_at", "run_id"):
+            if not isinstance(getattr(self, name), str):
+                raise ConfigError(f"--{name.replace('_', '-')} must be a string, got {getattr(self, name)!r}")
         object.__setattr__(self, "discovery", DISCOVERY_ALIASES.get(self.discovery, self.discovery))
-        if self.robots < 1:
-            raise ConfigError(f"--robots must be >= 1, got {self.robots}")
-        if self.episodes < 1:
-            raise ConfigError(f"--episodes must be >= 1, got {self.episodes}")
-        if self.trials < 1:
-            raise ConfigError(f"--trials must be >= 1, got {self.trials}")
-        if self.checkpoint_every < 0:
-            raise ConfigError(f"--checkpoint-every must be >= 0, got {self.checkpoint_every}")
-        if self.max_cycles < 1:
-            raise ConfigError(f"--max-cycles must be >= 1, got {self.max_cycles}")
         choices = (
             ("discovery", DISCOVERY_MODES),
             ("profile", PROFILES),
@@ -91,6 +103,10 @@ class RunConfig:
             raise ConfigError(f"--learner {self.learner} never learns: it needs --discovery off")
         if self.operators_at and self.transport != "zenoh":
             raise ConfigError("--operators-at needs --transport zenoh")
+        if self.operators_at:
+            parse_endpoint(self.operators_at, listen=False)
+        if self.run_id:
+            validate_id(self.run_id, "run")
         if self.task and (self.task.count(":") != 1 or not all(self.task.split(":"))):
             raise ConfigError(f"--task must look like START:GOAL (two office letters), got {self.task!r}")
 

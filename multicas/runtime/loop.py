@@ -1,15 +1,23 @@
 """The episode loop of a run: the env steps the robots, the agents act and learn, discovery runs after
-every episode, and the truth-side evaluator scores each robot's plan at the start of every episode."""
+every episode, and the truth-side evaluator scores each robot's plan at the start of every episode.
+
+A run with an output folder keeps what it finished: every episode's rows are appended to the CSV files
+and its records are in ``feedback.sqlite`` once the episode's discovery step is done; a resume point
+follows (:mod:`multicas.runtime.resume`); however the run ends (done, SIGINT/SIGTERM, an operator
+outage, an error), ``config.json`` records how and ``summary.md`` and the plots cover the finished episodes.
+"""
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
-from envs import parallel_env
+from envs import CampusDeliveryEnv, parallel_env
 from multicas.agent import AgentSettings, CASAgent, EpisodeStats, format_features
 from multicas.campus import Campus, load_campus
 from multicas.errors import ConfigError
@@ -17,10 +25,30 @@ from multicas.exploration import ExploreSettings
 from multicas.profiles import make_profile_factory
 from multicas.runtime.config import RunConfig
 from multicas.runtime.evaluation import BASELINES, Evaluator, PlanScores
-from multicas.runtime.outputs import MetricsRow, RunResult, write_outputs
+from multicas.runtime.folder import RESUME_FILE, RunFiles, check_resumable, prepare_out, stored_config, write_config
+from multicas.runtime.guard import OutageGuard, check_pool_for_run
+from multicas.runtime.outputs import (
+    BASELINE_COLUMNS,
+    DISCOVERY_COLUMNS,
+    METRIC_COLUMNS,
+    MetricsRow,
+    RunResult,
+    config_body,
+    write_summary,
+)
 from multicas.runtime.progress import Progress
-from multicas.runtime.wiring import Wiring
+from multicas.runtime.resume import ResumePoint, ResumeWriter, load_point
+from multicas.runtime.signals import StopRequest
+from multicas.runtime.wiring import Engines, Wiring
+from multicas.store import FeedbackStore
+from multicas.types import AnswerStatus
 from operators.pool import load_pool
+
+log = logging.getLogger(__name__)
+
+#: The CSV files a run appends to after every episode.
+TABLES = {"metrics.csv": METRIC_COLUMNS, "discoveries.csv": DISCOVERY_COLUMNS, "baselines.csv": BASELINE_COLUMNS}
+_NO_ANSWER = (AnswerStatus.TIMEOUT, AnswerStatus.ERROR)
 
 
 @dataclass(frozen=True, slots=True)
@@ -47,6 +75,8 @@ class EpisodeTotals:
     wait_steps: int = 0
     steps: int = 0
     reached_goal: int = 0
+    timeouts: int = 0
+    outage_steps: int = 0
 
     def add(self, stats: EpisodeStats) -> None:
         """Add one execution's statistics."""
@@ -79,6 +109,8 @@ def metrics_row(
         "reached_goal": totals.reached_goal / trials,
         "start": start.start,
         "goal": start.goal,
+        "timeouts": totals.timeouts,
+        "outage_steps": totals.outage_steps,
     }
 
 
@@ -101,124 +133,246 @@ def _office_letter(campus: Campus, cell: Sequence[int]) -> str:
     raise ConfigError(f"{campus.source}: cell {tuple(cell)} is not an office")
 
 
-def run(config: RunConfig, *, progress: bool = True, name: str = "") -> RunResult:
-    """Run ``config`` end to end and (if ``config.out``) write its output folder.
+@dataclass(slots=True)
+class _State:
+    """Everything a run carries from one episode to the next (what a resume point holds)."""
+
+    env: CampusDeliveryEnv
+    agents: dict[str, CASAgent]
+    visited: dict[str, set[int]]
+    engines: Engines = (None, {})
+    published: int = 0
+    authority: dict[str, object] | None = None
+    first: bool = True
+
+
+def _resume(config: RunConfig, out: Path | None, existing: str, live: dict[str, object]) -> tuple[int, _State | None]:
+    """Prepare the output folder; for a resumed run, load its point and drop what came after it.
+
+    Returns:
+        (the last finished episode or -1, the state after it or None).
+    """
+    if out is None or not prepare_out(out, existing):
+        return -1, None
+    stored = stored_config(out)
+    check_resumable(config, stored, 0, out / "config.json")
+    point = load_point(out / RESUME_FILE, live)
+    if not isinstance(point.state, _State):
+        raise ConfigError(f"{out / RESUME_FILE}: not the resume point of a run")
+    check_resumable(config, stored, point.episode + 1, out / "config.json")
+    with FeedbackStore(out / "feedback.sqlite") as store:
+        dropped = store.rollback_from((point.episode + 1) * config.trials)
+    log.info("resuming %s after episode %d (%d records of later episodes dropped)", out, point.episode, dropped)
+    return point.episode, point.state
+
+
+def run(
+    config: RunConfig,
+    *,
+    progress: bool = True,
+    name: str = "",
+    stop: StopRequest | None = None,
+    existing: str = "refuse",
+) -> RunResult:
+    """Run ``config`` end to end, writing its output folder (if ``config.out``) as episodes finish.
 
     Seeds: the root seed is split (``SeedSequence.spawn``) into the env's stream, one stream kept for
     compatibility of the split, the discovery engines' stream and one stream per robot. The operators'
     answers are keyed on (seed, operator, robot, episode, step) with the run's own seed, so that
     operators served by another process (``multicas operators --seed S``) answer exactly alike.
 
+    Args:
+        config: the run.
+        progress: draw a progress bar on stderr.
+        name: the run id in every key (default ``config.run_id`` or ``<campus>-s<seed>``).
+        stop: checked between env steps; once set, the run stops with RunInterrupted.
+        existing: what to do with a non-empty output folder: "refuse", "resume" (continue the run in
+            it, with the same settings; ``episodes`` may grow) or "overwrite".
+
     Raises:
-        ConfigError: for bad input (campus, pool, flags), before anything is written.
+        ConfigError: for bad input (campus, pool, flags, output folder), before anything is written.
+        RunInterrupted: ``stop`` was set. OperatorOutage: operators went away for good.
+        TransportError: records or steps failed. In every case the finished episodes are written.
     """
     started = time.perf_counter()
     campus = load_campus(config.campus)
     pool = load_pool(config.pool, campus)
+    check_pool_for_run(pool, config.robots)
     tasks = config.fixed_tasks(campus)
     settings = AgentSettings(explore=ExploreSettings(mode=config.explore))
     run_name = name or config.run_id or f"{campus.name}-s{config.seed}"
     root = np.random.SeedSequence(config.seed)
     env_seq, _unused, discovery_seq, *agent_seqs = root.spawn(3 + config.robots)
     env_seed = int(env_seq.generate_state(1)[0] & 0x7FFFFFFF)
-
-    wiring = Wiring(config, campus, pool, run_name, config.seed, discovery_seq)
+    out = Path(config.out) if config.out else None
+    guard = OutageGuard(pool)
+    live: dict[str, object] = {"campus": campus, "authority": guard}
+    done, saved = _resume(config, out, existing, live)
+    wiring = Wiring(
+        config,
+        campus,
+        pool,
+        run_name,
+        config.seed,
+        discovery_seq,
+        resumed=None if saved is None else saved.engines,
+        published=0 if saved is None else saved.published,
+    )
+    result = RunResult(config=config, episodes_done=done + 1)
+    files: RunFiles | None = None
     try:
-        env = parallel_env(
-            campus=campus,
-            n_robots=config.robots,
-            max_cycles=config.max_cycles,
-            tasks=tasks,
-            authority=wiring.authority,
-            run=run_name,
-            costs=settings.costs,
-        )
-        names = list(env.possible_agents)
-        agents = {
-            agent_name: CASAgent(
-                agent_name,
-                i,
-                campus,
-                settings=settings,
+        guard.attach(wiring.authority)
+        if saved is None:
+            env = parallel_env(
+                campus=campus,
+                n_robots=config.robots,
+                max_cycles=config.max_cycles,
+                tasks=tasks,
+                authority=guard,
                 run=run_name,
-                rng=np.random.default_rng(agent_seqs[i]),
-                profile_factory=make_profile_factory(
-                    config.profile, int(agent_seqs[i].generate_state(1)[0] >> 1), search=True
-                ),
+                costs=settings.costs,
             )
-            for i, agent_name in enumerate(names)
-        }
-        evaluator = Evaluator(campus, pool, settings.costs)
-        for agent in agents.values():
-            evaluator.make_baseline(agent, config.learner)
-        visited: dict[str, set[int]] = {a: set() for a in names}
-        result = RunResult(config=config)
-        bar = Progress(config.episodes, enabled=progress)
-        first = True
-        for episode in range(config.episodes):
-            episode_tasks: list[tuple[str, str]] | None = None
-            totals = {a: EpisodeTotals() for a in names}
-            begin: dict[str, EpisodeStart] = {}
-            for trial in range(config.trials):
-                number = episode * config.trials + trial
-                options: dict[str, object] = {"episode": number}
-                if episode_tasks is not None:
-                    options["tasks"] = episode_tasks
-                _, infos = env.reset(seed=env_seed if first else None, options=options)
-                first = False
-                if episode_tasks is None:
-                    episode_tasks = [
-                        (_office_letter(campus, infos[a]["start"]), _office_letter(campus, infos[a]["goal"]))
-                        for a in names
-                    ]
-                poses = {a: infos[a]["pose"] for a in names}
-                for i, a in enumerate(names):
-                    agent = agents[a]
-                    goal = infos[a]["goal"]
-                    agent.begin_episode(number, poses[a], goal, infos[a]["globals"])
-                    here = evaluator.complete_state(poses[a], infos[a]["globals"])
-                    visited[a].add(here)
-                    if trial == 0:
-                        checkpoint = config.checkpoint_every > 0 and (
-                            episode % config.checkpoint_every == 0 or episode == config.episodes - 1
-                        )
-                        begin[a] = EpisodeStart(
-                            scores=evaluator.score(agent, goal, here, visited[a]),
-                            expected_cost=agent.stats.expected_cost,
-                            features=format_features(agent.active),
-                            start=episode_tasks[i][0],
-                            goal=episode_tasks[i][1],
-                            task_regret=evaluator.task_regret(agent) if checkpoint else float("nan"),
-                        )
-                        for baseline in BASELINES:
-                            scored = evaluator.score_baseline(baseline, agent.index, goal, here, visited[a])
-                            result.baselines.append(baseline_row(episode, a, baseline, scored))
-                while env.agents:
-                    actions = {a: agents[a].act(poses[a]) for a in env.agents}
-                    _, rewards, _, _, step_infos = env.step(actions)
-                    for a in actions:
-                        info = step_infos[a]
-                        record = agents[a].observe(info, float(rewards[a]))
-                        poses[a] = info["pose"]
-                        visited[a].add(evaluator.complete_state(poses[a], info["globals"]))
-                        if record is not None:
-                            wiring.publish(record)
-                for a in names:
-                    totals[a].add(agents[a].stats)
-            for a in names:
-                agents[a].end_episode()
-            result.discoveries.extend(wiring.discover(episode, agents))
-            for a in names:
-                result.metrics.append(
-                    metrics_row(episode, a, begin[a], totals[a], config.trials, agents[a].signals_total)
+            names = list(env.possible_agents)
+            agents = {
+                agent_name: CASAgent(
+                    agent_name,
+                    i,
+                    campus,
+                    settings=settings,
+                    run=run_name,
+                    rng=np.random.default_rng(agent_seqs[i]),
+                    profile_factory=make_profile_factory(
+                        config.profile, int(agent_seqs[i].generate_state(1)[0] >> 1), search=True
+                    ),
                 )
-            mean_regret = float(np.mean([begin[a].scores.regret for a in names]))
-            mean_lo = float(np.mean([begin[a].scores.obstacle for a in names]))
+                for i, agent_name in enumerate(names)
+            }
+            state = _State(env, agents, {a: set() for a in names})
+            evaluator = Evaluator(campus, pool, settings.costs)
+            for agent in state.agents.values():
+                evaluator.make_baseline(agent, config.learner)
+        else:
+            state = saved
+            if state.authority is not None:
+                wiring.authority.restore(state.authority)
+            evaluator = Evaluator(campus, pool, settings.costs)
+        tables = {
+            "metrics.csv": result.metrics,
+            "discoveries.csv": result.discoveries,
+            "baselines.csv": result.baselines,
+        }
+        if out is not None:
+            files = RunFiles(out, TABLES, keep_through=None if saved is None else done)
+            for table, rows in tables.items():
+                rows.extend(files.kept[table])
+            result.status = "running"
+            write_config(out, config_body(result, campus, pool))
+        writer = None if out is None else ResumeWriter(out / RESUME_FILE, live, config.episodes - 1)
+        bar = Progress(config.episodes, enabled=progress)
+        for episode in range(result.episodes_done, config.episodes):
+            if stop is not None:
+                stop.check()
+            produced = _episode(config, episode, state, evaluator, wiring, guard, env_seed, campus, stop)
+            for (table, rows), new in zip(tables.items(), produced, strict=True):
+                rows.extend(new)
+                if files is not None:
+                    files.append(table, new)
+            result.episodes_done = episode + 1
+            if writer is not None and writer.due(episode):
+                state.engines, state.published = wiring.engines, wiring.published
+                state.authority = wiring.authority.snapshot()
+                writer.write(ResumePoint(episode, state))
+            metrics = produced[0]
+            mean_regret = float(np.mean([m["policy_regret"] for m in metrics]))
+            mean_lo = float(np.mean([m["level_optimality_obstacle"] for m in metrics]))
             bar.update(episode + 1, f"regret {mean_regret:.3f} LO obstacle {mean_lo:.3f}")
+        result.status = "complete"
+        return result
+    except BaseException as err:
+        result.status = f"{type(err).__name__}: {err}"
+        raise
+    finally:
         result.operators = wiring.authority.stats()
         result.wall_s = time.perf_counter() - started
-        if config.out:
-            result.out = write_outputs(result, campus, pool, wiring.save_records)
-        return result
-    finally:
         wiring.close()
+        if out is not None and files is not None:
+            result.out = out
+            try:
+                write_summary(result, campus, pool, out)
+            except Exception:  # the summary must not hide how the run ended
+                log.exception("writing the summary of %s failed", out)
+
+
+def _episode(
+    config: RunConfig,
+    episode: int,
+    state: _State,
+    evaluator: Evaluator,
+    wiring: Wiring,
+    guard: OutageGuard,
+    env_seed: int,
+    campus: Campus,
+    stop: StopRequest | None,
+) -> tuple[list[MetricsRow], list[MetricsRow], list[MetricsRow]]:
+    """Run one episode (its trials); returns its metrics, discoveries and baselines rows."""
+    env, agents, visited = state.env, state.agents, state.visited
+    names = list(agents)
+    episode_tasks: list[tuple[str, str]] | None = None
+    totals = {a: EpisodeTotals() for a in names}
+    begin: dict[str, EpisodeStart] = {}
+    baselines: list[MetricsRow] = []
+    for trial in range(config.trials):
+        number = episode * config.trials + trial
+        options: dict[str, object] = {"episode": number}
+        if episode_tasks is not None:
+            options["tasks"] = episode_tasks
+        _, infos = env.reset(seed=env_seed if state.first else None, options=options)
+        state.first = False
+        if episode_tasks is None:
+            episode_tasks = [
+                (_office_letter(campus, infos[a]["start"]), _office_letter(campus, infos[a]["goal"])) for a in names
+            ]
+        poses = {a: infos[a]["pose"] for a in names}
+        for i, a in enumerate(names):
+            agent = agents[a]
+            goal = infos[a]["goal"]
+            agent.begin_episode(number, poses[a], goal, infos[a]["globals"])
+            here = evaluator.complete_state(poses[a], infos[a]["globals"])
+            visited[a].add(here)
+            if trial == 0:
+                checkpoint = config.checkpoint_every > 0 and (
+                    episode % config.checkpoint_every == 0 or episode == config.episodes - 1
+                )
+                begin[a] = EpisodeStart(
+                    scores=evaluator.score(agent, goal, here, visited[a]),
+                    expected_cost=agent.stats.expected_cost,
+                    features=format_features(agent.active),
+                    start=episode_tasks[i][0],
+                    goal=episode_tasks[i][1],
+                    task_regret=evaluator.task_regret(agent) if checkpoint else float("nan"),
+                )
+                for baseline in BASELINES:
+                    scored = evaluator.score_baseline(baseline, agent.index, goal, here, visited[a])
+                    baselines.append(baseline_row(episode, a, baseline, scored))
+        while env.agents:
+            if stop is not None:
+                stop.check()
+            actions = {a: agents[a].act(poses[a]) for a in env.agents}
+            _, rewards, _, _, step_infos = env.step(actions)
+            outage = guard.outage()
+            for a in actions:
+                info = step_infos[a]
+                record = agents[a].observe(info, float(rewards[a]))
+                poses[a] = info["pose"]
+                visited[a].add(evaluator.complete_state(poses[a], info["globals"]))
+                totals[a].timeouts += info["status"] in _NO_ANSWER
+                totals[a].outage_steps += outage
+                if record is not None:
+                    wiring.publish(record)
+        for a in names:
+            totals[a].add(agents[a].stats)
+    for a in names:
+        agents[a].end_episode()
+    discoveries = wiring.discover(episode, agents)
+    metrics = [metrics_row(episode, a, begin[a], totals[a], config.trials, agents[a].signals_total) for a in names]
+    return metrics, discoveries, baselines

@@ -1,17 +1,16 @@
-"""What a run produces: its metrics and discovery rows, and the output folder written from them."""
+"""What a run produces: its metrics and discovery rows, and the files written from them when it ends."""
 
 from __future__ import annotations
 
-import json
-from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from multicas import __version__
 from multicas.campus import Campus
 from multicas.discovery import DiscoveryResult
-from multicas.report import baseline_summary, format_tables, plot_run, robot_summary, write_csv
+from multicas.report import baseline_summary, format_tables, plot_run, robot_summary
 from multicas.runtime.config import RunConfig
+from multicas.runtime.folder import write_config
 from operators.pool import OperatorPool
 
 #: The columns of ``metrics.csv``, one row per episode and robot. The first ones are the honest measures of
@@ -19,7 +18,9 @@ from operators.pool import OperatorPool
 #: episode with costs under the truth, relative to the optimum), ``level_optimality_obstacle`` (the level it
 #: would use for the obstacle action at every door and crosswalk state that can occur, against chi) and
 #: ``policy_regret_tasks`` (the mean regret over every start and goal, at checkpoints only); the paper's
-#: level-optimality (all obstacle states, visited ones) follows for comparison.
+#: level-optimality (all obstacle states, visited ones) follows for comparison. The last two count faults:
+#: ``timeouts`` (the robot's feedback requests that got no answer in time or failed; they count as no
+#: approval) and ``outage_steps`` (its steps while an operator of the pool was gone).
 METRIC_COLUMNS = (
     "episode",
     "robot",
@@ -38,6 +39,8 @@ METRIC_COLUMNS = (
     "reached_goal",
     "start",
     "goal",
+    "timeouts",
+    "outage_steps",
 )
 #: The columns of ``baselines.csv``: the never-learning baselines scored on every robot's task.
 BASELINE_COLUMNS = (
@@ -76,6 +79,9 @@ class RunResult:
     operators: dict[str, dict[str, int]] = field(default_factory=dict)
     wall_s: float = 0.0
     out: Path | None = None
+    #: "complete", or why the run stopped early (its outputs hold every episode it finished).
+    status: str = "complete"
+    episodes_done: int = 0
 
 
 def discovery_row(episode: int, scope: str, result: DiscoveryResult) -> MetricsRow:
@@ -94,11 +100,9 @@ def discovery_row(episode: int, scope: str, result: DiscoveryResult) -> MetricsR
     }
 
 
-def write_outputs(result: RunResult, campus: Campus, pool: OperatorPool, save_records: Callable[[Path], None]) -> Path:
-    """Write config.json, metrics.csv, discoveries.csv, feedback.sqlite (``save_records``), summary.md, plots."""
-    out = Path(result.config.out)
-    out.mkdir(parents=True, exist_ok=True)
-    config = {
+def config_body(result: RunResult, campus: Campus, pool: OperatorPool) -> dict[str, object]:
+    """What ``config.json`` holds: the RunConfig, where the campus came from, the pool and the run's status."""
+    return {
         **asdict(result.config),
         "version": __version__,
         "campus_source": campus.source,
@@ -106,21 +110,33 @@ def write_outputs(result: RunResult, campus: Campus, pool: OperatorPool, save_re
         "operators": list(pool.ids),
         "assignment": pool.assignment,
         "wall_s": round(result.wall_s, 3),
+        "status": result.status,
+        "episodes_done": result.episodes_done,
     }
-    (out / "config.json").write_text(json.dumps(config, indent=2) + "\n", encoding="utf-8")
-    write_csv(out / "metrics.csv", METRIC_COLUMNS, result.metrics)
-    write_csv(out / "discoveries.csv", DISCOVERY_COLUMNS, result.discoveries)
-    write_csv(out / "baselines.csv", BASELINE_COLUMNS, result.baselines)
-    save_records(out / "feedback.sqlite")
-    plot_run(out / "metrics.csv", out / "discoveries.csv", out, out / "baselines.csv")
-    robots = robot_summary(result.metrics, result.discoveries)
+
+
+def write_summary(result: RunResult, campus: Campus, pool: OperatorPool, out: Path) -> None:
+    """Write ``config.json``, ``summary.md`` and the plots (from the CSV files) for the episodes finished."""
+    write_config(out, config_body(result, campus, pool))
+    if result.metrics:
+        plot_run(out / "metrics.csv", out / "discoveries.csv", out, out / "baselines.csv")
+    robots = robot_summary(result.metrics, result.discoveries) if result.metrics else []
     table = format_tables(robots, result.operators, baseline_summary(result.baselines))
     run = result.config
+    timeouts = sum(int(str(m.get("timeouts", 0))) for m in result.metrics)
+    outage = sum(int(str(m.get("outage_steps", 0))) for m in result.metrics)
+    status = result.status
+    if status != "complete":
+        status = f"stopped after {result.episodes_done} episodes: {status}"
     summary = [
-        f"# multicas run: {campus.name}, {run.robots} robot(s), {run.episodes} episodes",
+        f"# multicas run: {campus.name}, {run.robots} robot(s), {result.episodes_done} of {run.episodes} episodes",
         "",
         f"seed {run.seed}, pool `{run.pool}` ({', '.join(pool.ids)}, {pool.assignment}), discovery "
         f"{run.discovery}, profile {run.profile}, transport {run.transport}, {result.wall_s:.1f} s",
+        "",
+        f"status: {status}",
+        f"feedback requests without an answer (timeouts, errors): {timeouts}; robot-steps during an operator "
+        f"outage: {outage}",
         "",
         "```",
         table,
@@ -135,4 +151,3 @@ def write_outputs(result: RunResult, campus: Campus, pool: OperatorPool, save_re
         "expected| / expected over them. Plots: regret.png, level_optimality.png, signals.png.",
     ]
     (out / "summary.md").write_text("\n".join(summary) + "\n", encoding="utf-8")
-    return out

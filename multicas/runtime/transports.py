@@ -12,24 +12,31 @@ the *discovery* session runs the discovery service (it stores every record in ``
 idempotent by record id, and runs the step when the robots ask for it), and the *robots* session carries
 the feedback queries, one record publisher per robot and the discovery client. With ``operators_at`` the
 operators are served by another process (``multicas operators``) instead.
+
+Records are durable once an episode is over: the step first waits until the store acknowledged every
+record published so far (over Zenoh: the publishers' outboxes are empty, resending what went missing;
+in memory: the episode's records are written to ``feedback.sqlite``), and fails with a one-line
+reason naming what is missing otherwise. Records are checked against the campus before they are stored.
 """
 
 from __future__ import annotations
 
 import contextlib
 import logging
-from collections.abc import Callable, Sequence
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
 
 import zenoh
 
+from multicas.campus import Campus
 from multicas.discovery.client import DiscoveryClient
 from multicas.discovery.core import OnStep
 from multicas.discovery.messages import FeatureUpdate
 from multicas.discovery.service import DiscoveryService
-from multicas.errors import TransportError
+from multicas.errors import ServiceFailure, TransportError
 from multicas.feedback import FeedbackRecord
 from multicas.runtime.config import RunConfig
 from multicas.store import MEMORY, FeedbackStore
@@ -43,6 +50,7 @@ from multicas.transport.config import (
 )
 from multicas.transport.operator_client import OperatorBackend, ZenohBackend
 from multicas.transport.records import RecordPublisher
+from multicas.validation import RecordRules
 from operators.authority import InProcessBackend
 from operators.pool import OperatorPool
 from operators.service import OperatorService
@@ -63,18 +71,27 @@ class TransportSetup:
 
     Attributes:
         config: the run's configuration.
+        campus: the run's campus (records are checked against it).
         pool: the operator pool.
         run_name: the run id in every key.
         answer_seed: the seed of the operators' answers.
         on_step: the shared discovery engine's step, or None (the run has no shared discovery; the step
             then only keeps the store in step with the run).
+        resumed: the engine already holds the records in the store (a resumed run).
     """
 
     config: RunConfig
+    campus: Campus
     pool: OperatorPool
     run_name: str
     answer_seed: int
     on_step: OnStep | None
+    resumed: bool = False
+
+    @property
+    def store_path(self) -> str:
+        """``feedback.sqlite`` in the output folder, or an in-memory store when the run writes no files."""
+        return str(Path(self.config.out) / "feedback.sqlite") if self.config.out else MEMORY
 
 
 class RunTransport(Protocol):
@@ -90,10 +107,6 @@ class RunTransport(Protocol):
         """Run the discovery step after ``episode`` once the ``published`` records so far are stored."""
         ...
 
-    def save_records(self, records: Sequence[FeedbackRecord], path: Path) -> None:
-        """Make ``path`` a durable SQLite copy of ``records`` (every record of the run)."""
-        ...
-
     def close(self) -> None:
         """Release sessions and stores (idempotent)."""
         ...
@@ -105,24 +118,25 @@ class MemoryTransport:
     def __init__(self, setup: TransportSetup) -> None:
         self.backend: OperatorBackend = InProcessBackend(setup.pool, setup.answer_seed)
         self._on_step = setup.on_step
+        self._rules = RecordRules.for_campus(setup.campus)
         self._pending: list[FeedbackRecord] = []
+        self.store = FeedbackStore(setup.store_path) if setup.config.out else None
 
     def publish(self, record: FeedbackRecord) -> None:
-        """Keep the record for the next step."""
-        self._pending.append(record)
+        """Keep the record for the next step (checked against the campus, as the Zenoh service does)."""
+        self._pending.append(self._rules.check(record))
 
     def step(self, episode: int, published: int) -> FeatureUpdate | None:
-        """Run ``on_step`` on the records published since the last step."""
+        """Store the records published since the last step, then run ``on_step`` on them."""
         records, self._pending = self._pending, []
+        if self.store is not None:
+            self.store.add_many(records)
         return None if self._on_step is None else self._on_step(episode, records)
 
-    def save_records(self, records: Sequence[FeedbackRecord], path: Path) -> None:
-        """Write every record to a SQLite store at ``path``."""
-        with FeedbackStore(path) as store:
-            store.add_many(records)
-
     def close(self) -> None:
-        """Nothing to release."""
+        """Close the store."""
+        if self.store is not None:
+            self.store.close()
 
 
 class ZenohTransport:
@@ -149,14 +163,18 @@ class ZenohTransport:
             if not backend.wait_alive(ids, timeout_s=START_TIMEOUT_S):
                 where = config.operators_at or "in process"
                 raise TransportError(f"operators {ids} of run {run!r} did not come alive over Zenoh ({where})")
-            if config.out:
-                Path(config.out).mkdir(parents=True, exist_ok=True)
-            self.store = FeedbackStore(Path(config.out) / "feedback.sqlite" if config.out else MEMORY)
+            self.store = FeedbackStore(setup.store_path)
             self._stack.callback(self.store.close)
-            service = DiscoveryService(
-                discovery_session, self.store, run=run, on_step=setup.on_step, wait_timeout_s=STEP_TIMEOUT_S
+            self.service = DiscoveryService(
+                discovery_session,
+                self.store,
+                run=run,
+                on_step=setup.on_step,
+                rules=RecordRules.for_campus(setup.campus),
+                wait_timeout_s=STEP_TIMEOUT_S,
+                skip_stored=setup.resumed,
             )
-            self._stack.callback(service.close)
+            self._stack.callback(self.service.close)
             self._client = DiscoveryClient(robot_session, run)
             self._stack.callback(self._client.close)
             if not self._client.wait_service(timeout_s=START_TIMEOUT_S):
@@ -190,15 +208,25 @@ class ZenohTransport:
         self._publishers[record.robot].publish(record)
 
     def step(self, episode: int, published: int) -> FeatureUpdate | None:
-        """Ask the service for the step; it waits until it has stored every published record first."""
-        return self._client.step(episode, expected_records=published, timeout_s=STEP_TIMEOUT_S)
+        """Wait until the store acknowledged every record (resending what went missing), then ask for the step.
 
-    def save_records(self, records: Sequence[FeedbackRecord], path: Path) -> None:
-        """The service stores every record durably already; write a copy only to another file."""
-        if self.store.path != MEMORY and Path(self.store.path).resolve() == path.resolve():
-            return
-        with FeedbackStore(path) as store:
-            store.add_many(records)
+        Raises:
+            ServiceFailure: the discovery service gave up. TransportError: records stayed unacknowledged
+                or were rejected (the message names them), or the step failed.
+        """
+        if self.service.fatal is not None:
+            raise ServiceFailure(f"the discovery service gave up: {self.service.fatal}")
+        deadline = time.monotonic() + STEP_TIMEOUT_S
+        for publisher in self._publishers.values():
+            if not publisher.flush(max(deadline - time.monotonic(), 0.0)):
+                missing = "; ".join(m for m in (p.missing() for p in self._publishers.values()) if m)
+                raise TransportError(
+                    f"the store did not acknowledge every record within {STEP_TIMEOUT_S:g} s: {missing}"
+                )
+        rejected = [f"{p.robot}: {p.rejected} ({p.reject_reason})" for p in self._publishers.values() if p.rejected]
+        if rejected:
+            raise TransportError(f"the discovery service rejected records: {'; '.join(rejected)}")
+        return self._client.step(episode, expected_records=published, timeout_s=max(deadline - time.monotonic(), 1.0))
 
     def close(self) -> None:
         """Close sessions, the service and the store, newest first."""

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Mapping
-from pathlib import Path
 
 import numpy as np
 
@@ -20,6 +19,9 @@ from operators.authority import PoolAuthority
 from operators.pool import OperatorPool
 
 log = logging.getLogger(__name__)
+
+#: The discovery engines of a run: the shared one (or None) and one per robot (or none).
+Engines = tuple[DiscoveryEngine | None, dict[str, DiscoveryEngine]]
 
 
 class Wiring:
@@ -38,15 +40,20 @@ class Wiring:
         run_name: str,
         answer_seed: int,
         discovery_seq: np.random.SeedSequence,
+        *,
+        resumed: Engines | None = None,
+        published: int = 0,
     ) -> None:
         self.pool = pool
-        #: Every feedback record of the run, in publication order (written to feedback.sqlite).
-        self.records: list[FeedbackRecord] = []
+        #: How many feedback records the run has published (all of them are in the store after a step).
+        self.published = published
         self._pending: list[FeedbackRecord] = []
         factory = make_profile_factory(config.profile, int(discovery_seq.generate_state(1)[0] >> 1))
         self.shared: DiscoveryEngine | None = None
         self.per_robot: dict[str, DiscoveryEngine] = {}
-        if config.discovery == "shared":
+        if resumed is not None:
+            self.shared, self.per_robot = resumed
+        elif config.discovery == "shared":
             self.shared = DiscoveryEngine(campus, factory, np.random.default_rng(discovery_seq))
         elif config.discovery == "per-robot":
             for i, child in enumerate(discovery_seq.spawn(config.robots)):
@@ -54,24 +61,31 @@ class Wiring:
                 self.per_robot[name] = DiscoveryEngine(campus, factory, np.random.default_rng(child), scope=name)
         setup = TransportSetup(
             config=config,
+            campus=campus,
             pool=pool,
             run_name=run_name,
             answer_seed=answer_seed,
             on_step=None if self.shared is None else self.shared.on_step,
+            resumed=resumed is not None,
         )
         self.transport = TRANSPORT_FACTORIES[config.transport](setup)
         self.authority = PoolAuthority(pool, seed=answer_seed, backend=self.transport.backend)
 
+    @property
+    def engines(self) -> Engines:
+        """The discovery engines (shared, per robot): part of a run's resume point."""
+        return self.shared, self.per_robot
+
     def publish(self, record: FeedbackRecord) -> None:
         """Hand one feedback record to discovery (and the durable store)."""
         self.transport.publish(record)
-        self.records.append(record)
+        self.published += 1
         self._pending.append(record)
 
     def discover(self, episode: int, agents: Mapping[str, CASAgent]) -> list[MetricsRow]:
         """Run discovery after an episode and apply any feature update; returns discoveries.csv rows."""
         rows: list[MetricsRow] = []
-        update = self.transport.step(episode, len(self.records))
+        update = self.transport.step(episode, self.published)
         if update is not None and self.shared is not None:
             for agent in agents.values():
                 agent.set_active_features(update.active, update.version)
@@ -83,10 +97,6 @@ class Wiring:
                 agents[name].set_active_features(update.active, update.version)
                 rows.append(discovery_row(episode, name, engine.accepted[-1][1]))
         return rows
-
-    def save_records(self, path: Path) -> None:
-        """Make ``path`` a durable SQLite copy of every feedback record of the run."""
-        self.transport.save_records(self.records, path)
 
     def close(self) -> None:
         """Close the transport; a failure to close is logged, never raised over the run's own outcome."""

@@ -54,11 +54,14 @@ def test_the_golden_runs_discover_something() -> None:
 
 
 if __name__ == "__main__":
+    import shutil
+    import tempfile
+
     for case in sys.argv[1:] or sorted(CASES):
         target = GOLDEN / case
         target.mkdir(parents=True, exist_ok=True)
-        _run_into(case, target)
-        for extra in target.iterdir():
-            if extra.name not in FILES:
-                extra.unlink()
+        with tempfile.TemporaryDirectory() as folder:  # a run writes only into a folder of its own
+            _run_into(case, Path(folder) / "run")
+            for file in FILES:
+                shutil.copyfile(Path(folder) / "run" / file, target / file)
         print(f"wrote {target}")

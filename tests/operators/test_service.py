@@ -26,7 +26,14 @@ from operators.service import OperatorService, main
 pytestmark = pytest.mark.zenoh
 
 _runs = itertools.count()
-FEATURES = {"region": "b1", "mechanism": "push", "size": "small", "state": "closed", "time_of_day": "morning"}
+FEATURES = {
+    "region": "b1",
+    "mechanism": "push",
+    "size": "small",
+    "color": "red",
+    "state": "closed",
+    "time_of_day": "morning",
+}
 
 
 @pytest.fixture(scope="module")

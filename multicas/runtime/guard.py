@@ -1,0 +1,160 @@
+"""What a run does when operators go away or stop answering: carry on where the policy allows, else stop.
+
+:class:`OutageGuard` is the authority the env asks during a run; it forwards every query to the pool's
+:class:`~operators.authority.PoolAuthority` and watches the operators' liveliness (through the pool's
+backend):
+
+* an operator that goes away is logged once (and once more when it comes back);
+* under ``round_robin`` and ``least_busy`` the pool assigns the remaining operators, so the run carries
+  on, and the steps taken while an operator was gone are counted (``outage_steps`` in ``metrics.csv``);
+* when a query has nobody to go to (every operator is gone, or under ``fixed`` assignment the robot's own
+  operator, since its answers are part of what the run measures), the guard waits up to ``grace_s``
+  for the operator to come back, and otherwise stops the run with :class:`~multicas.errors.OperatorOutage`;
+  an operator back within the grace period answers exactly as if it had never left;
+* ``max_silent`` feedback requests in a row that get no answer (timeouts, errors: an operator that is
+  alive but hung) also stop the run, since every one of them silently counts as no approval.
+
+A run therefore never ends with exit 0 after its episodes silently failed.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+
+from multicas.errors import ConfigError, OperatorOutage
+from multicas.messages import FeedbackAnswer, FeedbackQuery
+from multicas.transport.config import wait_until
+from operators.authority import PoolAuthority
+from operators.pool import OperatorPool
+
+log = logging.getLogger(__name__)
+
+#: How long a query with nobody to answer it waits for its operator to come back.
+OUTAGE_GRACE_S = 10.0
+#: Feedback requests in a row without an answer that stop a run.
+MAX_SILENT = 25
+
+
+def check_pool_for_run(pool: OperatorPool, robots: int) -> None:
+    """The pool's ``robots`` lists must name robots of the run, each at most once, and only under fixed assignment.
+
+    Raises:
+        ConfigError: naming the pool file, the operator and the robot.
+    """
+    seen: dict[int, str] = {}
+    for op in pool.operators:
+        where = f"{pool.source}: operator {op.id}.robots"
+        if op.robots and pool.assignment != "fixed":
+            raise ConfigError(f'{where}: only allowed with [pool] assignment = "fixed" (it is {pool.assignment!r})')
+        for robot in op.robots:
+            if isinstance(robot, bool) or not isinstance(robot, int):
+                raise ConfigError(f"{where}: {robot!r} is not a robot number")
+            if not 0 <= robot < robots:
+                raise ConfigError(f"{where}: robot {robot} does not exist (the run has robots 0..{robots - 1})")
+            if robot in seen:
+                raise ConfigError(f"{where}: robot {robot} is served by {seen[robot]} already")
+            seen[robot] = op.id
+
+
+class OutageGuard:
+    """The run's authority: the pool, with operator outages made visible (see the module docstring).
+
+    Args:
+        pool: the operator pool.
+        grace_s: how long a query with nobody to answer it waits for an operator to come back.
+        max_silent: unanswered requests in a row that stop the run.
+        clock: a monotonic clock (tests).
+    """
+
+    def __init__(
+        self,
+        pool: OperatorPool,
+        *,
+        grace_s: float = OUTAGE_GRACE_S,
+        max_silent: int = MAX_SILENT,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.pool = pool
+        self.grace_s = grace_s
+        self.max_silent = max_silent
+        self.silent = 0
+        self._authority: PoolAuthority | None = None
+        self._gone: set[str] = set()
+        self._clock = clock
+
+    def attach(self, authority: PoolAuthority) -> None:
+        """Forward to ``authority`` from now on (the run builds it after the guard)."""
+        self._authority = authority
+
+    @property
+    def authority(self) -> PoolAuthority:
+        """The pool authority the guard forwards to."""
+        if self._authority is None:
+            raise ConfigError("OutageGuard: no authority attached")
+        return self._authority
+
+    def alive(self) -> set[str]:
+        """The pool's operators that are alive now (changes are logged)."""
+        alive = set(self.authority.assignable())
+        gone = set(self.pool.ids) - alive
+        for op in sorted(gone - self._gone):
+            log.warning("operator %s went away; %s", op, self._consequence())
+        for op in sorted(self._gone - gone):
+            log.warning("operator %s is back", op)
+        self._gone = gone
+        return alive
+
+    def _consequence(self) -> str:
+        if self.pool.assignment == "fixed":
+            return f"its robots wait up to {self.grace_s:g} s for it, then the run stops"
+        return "the remaining operators take its requests"
+
+    def outage(self) -> bool:
+        """Whether an operator of the pool is gone right now."""
+        return bool(set(self.pool.ids) - self.alive())
+
+    def _needed(self, query: FeedbackQuery) -> set[str]:
+        """Who must be alive for ``query`` to have somebody to go to (empty set: anybody will do)."""
+        if self.pool.assignment == "fixed":
+            return {self.pool.fixed_operator(query.robot_index).id}
+        return set()
+
+    def request(self, query: FeedbackQuery) -> FeedbackAnswer:
+        """Forward ``query`` once somebody can answer it (see the module docstring).
+
+        Raises:
+            OperatorOutage: nobody came back within ``grace_s``, or ``max_silent`` requests in a row
+                were not answered.
+        """
+        needed = self._needed(query)
+
+        def answerable() -> bool:
+            alive = self.alive()
+            return needed <= alive if needed else bool(alive)
+
+        if not answerable():
+            started = self._clock()
+            if not wait_until(answerable, self.grace_s):
+                who = f"operator {', '.join(sorted(needed))} (fixed assignment)" if needed else "every operator"
+                raise OperatorOutage(
+                    f"{who} of pool {self.pool.source} went away at episode {query.episode} step {query.step} "
+                    f"and did not come back within {self.grace_s:g} s"
+                )
+            log.warning("operators back after %.1f s", self._clock() - started)
+        answer = self.authority.request(query)
+        if answer.status.refuses:
+            self.silent += 1
+            if self.silent >= self.max_silent:
+                raise OperatorOutage(
+                    f"{self.silent} feedback requests in a row got no answer (last, episode {query.episode} step "
+                    f"{query.step}: {answer.reason or answer.status.value})"
+                )
+        elif answer.status.value == "ok":
+            self.silent = 0
+        return answer
+
+    def reset(self) -> None:
+        """A new episode (forwarded to the pool)."""
+        self.authority.reset()

@@ -1,0 +1,134 @@
+"""Resume points: the whole learning state of a run after a finished episode, so that it can continue.
+
+A run's results depend on the env (its random streams, traffic, tasks), every agent (its feedback log,
+profiles, kappa, plans, random stream), the discovery engines (their logs, active features, random
+streams), the operator pool's assignment state (rotation, counters) and the evaluator's record of the
+states each robot visited. A :class:`ResumePoint` pickles all of it after an episode
+(``resume.pkl``, written to a temporary file and renamed, so a crash leaves the previous point). The
+objects a run rebuilds from its configuration (the campus, the authority the env asks) are stored by
+name and put back when the point is loaded. Loading a point and running the remaining episodes gives
+exactly the outputs of a run that was never interrupted; ``tests/multicas/test_resume.py`` checks it
+byte for byte.
+
+Points are written when it is cheap: after the first episode, after the last, and after any episode
+once the time since the previous point is at least :data:`COST_FACTOR` times what writing the previous
+one took (so they cost at most about 1/COST_FACTOR of the run). Resuming redoes the episodes after the
+last point (at most a few); their rows and records are dropped first and come out identical.
+
+A point is only read back by the multicas version that wrote it (pickles are code-version specific);
+it is trusted data, as it lives in the user's own output folder.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import pickle
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any
+
+from multicas import __version__
+from multicas.errors import ConfigError
+
+FORMAT = 1
+#: A point is written once the time since the last is at least this many times what the last one took.
+COST_FACTOR = 20.0
+
+
+def _mapping_proxy(data: dict[Any, Any]) -> MappingProxyType[Any, Any]:
+    return MappingProxyType(data)
+
+
+class _Pickler(pickle.Pickler):
+    def __init__(self, file: io.BytesIO, live: Mapping[str, object]) -> None:
+        super().__init__(file, protocol=pickle.HIGHEST_PROTOCOL)
+        self._live = {id(obj): name for name, obj in live.items()}
+
+    def persistent_id(self, obj: object) -> str | None:
+        return self._live.get(id(obj))
+
+    def reducer_override(self, obj: object) -> Any:
+        if type(obj) is MappingProxyType:
+            return _mapping_proxy, (dict(obj),)
+        return NotImplemented
+
+
+class _Unpickler(pickle.Unpickler):
+    def __init__(self, file: io.BytesIO, live: Mapping[str, object]) -> None:
+        super().__init__(file)
+        self._live = live
+
+    def persistent_load(self, pid: object) -> object:
+        if not isinstance(pid, str) or pid not in self._live:
+            raise pickle.UnpicklingError(f"unknown live object {pid!r}")
+        return self._live[pid]
+
+
+@dataclass(slots=True)
+class ResumePoint:
+    """The state of a run after ``episode`` (see the module docstring)."""
+
+    episode: int
+    state: object
+
+
+class ResumeWriter:
+    """Writes resume points to ``path`` when they are cheap enough (see the module docstring).
+
+    Args:
+        path: the point's file.
+        live: name -> object to store by name (rebuilt by the run, not pickled).
+        last_episode: the run's last episode (always gets a point).
+    """
+
+    def __init__(self, path: Path, live: Mapping[str, object], last_episode: int) -> None:
+        self.path = path
+        self.live = dict(live)
+        self.last_episode = last_episode
+        self.written = 0
+        self.seconds = 0.0
+        self._last_cost = 0.0
+        self._last_at: float | None = None
+
+    def due(self, episode: int) -> bool:
+        """Whether a point should follow ``episode``."""
+        if self._last_at is None or episode == self.last_episode:
+            return True
+        return time.monotonic() - self._last_at >= COST_FACTOR * self._last_cost
+
+    def write(self, point: ResumePoint) -> None:
+        """Pickle and write ``point`` atomically."""
+        started = time.monotonic()
+        buffer = io.BytesIO()
+        _Pickler(buffer, self.live).dump({"format": FORMAT, "version": __version__, "point": point})
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        with tmp.open("wb") as fh:
+            fh.write(buffer.getbuffer())
+            fh.flush()
+        os.replace(tmp, self.path)
+        done = time.monotonic()
+        self._last_cost, self._last_at = done - started, done
+        self.written += 1
+        self.seconds += done - started
+
+
+def load_point(path: Path, live: Mapping[str, object]) -> ResumePoint:
+    """Read the resume point at ``path``, putting ``live`` objects back in place of their names.
+
+    Raises:
+        ConfigError: the file cannot be read or was written by another multicas version or format.
+    """
+    try:
+        data = _Unpickler(io.BytesIO(path.read_bytes()), live).load()
+    except (OSError, EOFError, AttributeError, ImportError, IndexError, TypeError, pickle.UnpicklingError) as err:
+        raise ConfigError(f"{path}: cannot read the resume point: {type(err).__name__}: {err}") from err
+    if not isinstance(data, dict) or data.get("format") != FORMAT or not isinstance(data.get("point"), ResumePoint):
+        raise ConfigError(f"{path}: not a multicas resume point")
+    if data.get("version") != __version__:
+        raise ConfigError(f"{path}: written by multicas {data.get('version')}, this is {__version__}; cannot resume")
+    point: ResumePoint = data["point"]
+    return point
