@@ -41,6 +41,19 @@ from typing import Any
 
 import numpy as np
 
+from multicas.campus_limits import (
+    MAX_CELL_CONTEXTS,
+    MAX_DOOR_HOLD_STEPS,
+    MAX_FEATURES_PER_KIND,
+    MAX_FILE_BYTES,
+    MAX_GRID_CELLS,
+    MAX_GRID_SIDE,
+    MAX_NAME_LENGTH,
+    MAX_VALUES,
+    OFFICE_LETTERS,
+    check_reachable,
+    has_bool,
+)
 from multicas.errors import ConfigError
 
 #: Obstacle kinds, their grid token and the reserved name of their dynamic feature.
@@ -127,12 +140,32 @@ def _fail(source: str, where: str, reason: str) -> ConfigError:
     return ConfigError(f"{source}: {where}: {reason}")
 
 
-def _string_list(source: str, where: str, value: object) -> tuple[str, ...]:
+def _string_list(source: str, where: str, value: object, *, allow_empty: bool = True) -> tuple[str, ...]:
     if not isinstance(value, list) or not all(isinstance(v, str) and v for v in value):
         raise _fail(source, where, "expected a list of non-empty strings")
+    if not value and not allow_empty:
+        raise _fail(source, where, "expected at least one value")
+    if len(value) > MAX_VALUES:
+        raise _fail(source, where, f"more than {MAX_VALUES} values")
+    bad = [v for v in value if len(v) > MAX_NAME_LENGTH or not v.isprintable() or v != v.strip()]
+    if bad:
+        raise _fail(
+            source,
+            where,
+            f"value {bad[0][:MAX_NAME_LENGTH]!r} is not a printable name of at most {MAX_NAME_LENGTH} characters",
+        )
     if len(set(value)) != len(value):
         raise _fail(source, where, "values repeat")
     return tuple(value)
+
+
+def _check_name(source: str, where: str, name: str) -> None:
+    if not name or len(name) > MAX_NAME_LENGTH or not name.isprintable() or name != name.strip():
+        raise _fail(
+            source,
+            where,
+            f"feature name {name[:MAX_NAME_LENGTH]!r} is not a printable name of at most {MAX_NAME_LENGTH} characters",
+        )
 
 
 def _check_keys(source: str, where: str, table: Mapping[str, object], allowed: set[str]) -> None:
@@ -152,16 +185,20 @@ def _parse_grid(source: str, text: object) -> tuple[tuple[tuple[str, ...], ...],
         if not tokens:
             continue
         for token in tokens:
-            if token not in (FREE, BLOCKED, *TOKEN_KIND) and not (len(token) == 1 and token.islower()):
+            if token not in (FREE, BLOCKED, *TOKEN_KIND) and token not in OFFICE_LETTERS:
                 raise _fail(
-                    source, f"grid line {line_no}", f"unknown token {token!r} (use . X C D or an office letter)"
+                    source, f"grid line {line_no}", f"unknown token {token!r} (use . X C D or an office letter a-z)"
                 )
+        if len(tokens) > MAX_GRID_SIDE or len(rows) >= MAX_GRID_SIDE:
+            raise _fail(source, f"grid line {line_no}", f"the grid is larger than {MAX_GRID_SIDE} cells on a side")
         if rows and len(tokens) != len(rows[0]):
             raise _fail(source, f"grid line {line_no}", f"ragged grid: {len(tokens)} cells, expected {len(rows[0])}")
         rows.append(tokens)
         line_numbers.append(line_no)
     if not rows:
         raise _fail(source, "grid", "the grid is empty")
+    if len(rows) * len(rows[0]) > MAX_GRID_CELLS:
+        raise _fail(source, "grid", f"{len(rows)} x {len(rows[0])} cells is more than {MAX_GRID_CELLS}")
     return tuple(rows), tuple(line_numbers)
 
 
@@ -191,8 +228,13 @@ def parse_campus(data: Mapping[str, Any], source: str) -> Campus:
         table = raw_features.get(kind, {})
         if not isinstance(table, dict):
             raise _fail(source, f"features.{kind}", "expected a table")
+        if len(table) > MAX_FEATURES_PER_KIND:
+            raise _fail(source, f"features.{kind}", f"more than {MAX_FEATURES_PER_KIND} features")
+        for feat in table:
+            _check_name(source, f"features.{kind}", feat)
         features[kind] = {
-            feat: _string_list(source, f"features.{kind}.{feat}", values) for feat, values in table.items()
+            feat: _string_list(source, f"features.{kind}.{feat}", values, allow_empty=False)
+            for feat, values in table.items()
         }
     for kind, dyn in DYNAMIC_FEATURE.items():
         if dyn not in features[kind]:
@@ -228,8 +270,8 @@ def parse_campus(data: Mapping[str, Any], source: str) -> Campus:
         if not isinstance(entry, dict) or "at" not in entry:
             raise _fail(source, where, "needs at = [row, col]")
         at = entry["at"]
-        if not (isinstance(at, list) and len(at) == 2 and all(isinstance(v, int) for v in at)):
-            raise _fail(source, f"{where}.at", "expected [row, col]")
+        if not (isinstance(at, list) and len(at) == 2 and all(type(v) is int for v in at)):
+            raise _fail(source, f"{where}.at", "expected [row, col] (two integers)")
         row, col = at
         where = f"obstacle at [{row}, {col}]"
         if not (0 <= row < len(grid) and 0 <= col < len(grid[0])):
@@ -270,6 +312,15 @@ def parse_campus(data: Mapping[str, Any], source: str) -> Campus:
                 offices[token] = (r, c)
     if len(offices) < 2:
         raise _fail(source, "grid", "needs at least two offices (lower-case letters) for start and goal")
+    check_reachable(source, grid, grid_lines, offices)
+    contexts = int(np.prod([len(v) for v in features[GLOBAL].values()])) if features[GLOBAL] else 1
+    if len(grid) * len(grid[0]) * contexts > MAX_CELL_CONTEXTS:
+        raise _fail(
+            source,
+            "features.global",
+            f"{len(grid) * len(grid[0])} cells x {contexts} combinations of global values is more than "
+            f"{MAX_CELL_CONTEXTS}",
+        )
 
     dynamics = data.get("dynamics", {})
     if not isinstance(dynamics, dict):
@@ -287,8 +338,8 @@ def parse_campus(data: Mapping[str, Any], source: str) -> Campus:
         source, "dynamics.traffic_entry", dynamics.get("traffic_entry", default_entry), (n_traffic,)
     )
     hold = dynamics.get("door_hold_steps", 3)
-    if not isinstance(hold, int) or isinstance(hold, bool) or hold < 0:
-        raise _fail(source, "dynamics.door_hold_steps", "expected an integer >= 0")
+    if not isinstance(hold, int) or isinstance(hold, bool) or not 0 <= hold <= MAX_DOOR_HOLD_STEPS:
+        raise _fail(source, "dynamics.door_hold_steps", f"expected an integer in 0..{MAX_DOOR_HOLD_STEPS}")
 
     for key in ("description", "attribution"):
         if not isinstance(data.get(key, ""), str):
@@ -310,13 +361,15 @@ def parse_campus(data: Mapping[str, Any], source: str) -> Campus:
 
 
 def _probability_array(source: str, where: str, value: object, shape: tuple[int, ...]) -> np.ndarray:
+    if has_bool(value):
+        raise _fail(source, where, "expected numbers, not true/false")
     try:
         array = np.asarray(value, dtype=float)
     except (TypeError, ValueError) as err:
         raise _fail(source, where, "expected numbers") from err
     if array.shape != shape:
         raise _fail(source, where, f"expected shape {shape}, got {array.shape}")
-    if (array < 0).any() or not np.allclose(array.sum(axis=-1), 1.0, atol=1e-9):
+    if not np.isfinite(array).all() or (array < 0).any() or not np.allclose(array.sum(axis=-1), 1.0, atol=1e-9):
         raise _fail(source, where, "each row must be probabilities summing to 1")
     array.setflags(write=False)
     return array
@@ -342,6 +395,8 @@ def read_toml(
             plural = what + ("es" if what.endswith("s") else "s")
             raise ConfigError(f"{source}: no such {what} file (built-in {plural}: {', '.join(builtins)})")
         try:
+            if path.stat().st_size > MAX_FILE_BYTES:
+                raise ConfigError(f"{source}: larger than {MAX_FILE_BYTES} bytes")
             text = path.read_text(encoding="utf-8")
         except (OSError, UnicodeDecodeError) as err:
             raise ConfigError(f"{source}: cannot read: {err}") from err
@@ -349,6 +404,8 @@ def read_toml(
         return tomllib.loads(text), source
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"{source}: {err}") from err
+    except RecursionError as err:  # arrays nested thousands deep
+        raise ConfigError(f"{source}: nested too deeply") from err
 
 
 def load_campus(name_or_path: str | Path) -> Campus:

@@ -37,27 +37,6 @@ OUTAGE_GRACE_S = 10.0
 MAX_SILENT = 25
 
 
-def check_pool_for_run(pool: OperatorPool, robots: int) -> None:
-    """The pool's ``robots`` lists must name robots of the run, each at most once, and only under fixed assignment.
-
-    Raises:
-        ConfigError: naming the pool file, the operator and the robot.
-    """
-    seen: dict[int, str] = {}
-    for op in pool.operators:
-        where = f"{pool.source}: operator {op.id}.robots"
-        if op.robots and pool.assignment != "fixed":
-            raise ConfigError(f'{where}: only allowed with [pool] assignment = "fixed" (it is {pool.assignment!r})')
-        for robot in op.robots:
-            if isinstance(robot, bool) or not isinstance(robot, int):
-                raise ConfigError(f"{where}: {robot!r} is not a robot number")
-            if not 0 <= robot < robots:
-                raise ConfigError(f"{where}: robot {robot} does not exist (the run has robots 0..{robots - 1})")
-            if robot in seen:
-                raise ConfigError(f"{where}: robot {robot} is served by {seen[robot]} already")
-            seen[robot] = op.id
-
-
 class OutageGuard:
     """The run's authority: the pool, with operator outages made visible (see the module docstring).
 

@@ -26,7 +26,8 @@ from multicas.profiles import make_profile_factory
 from multicas.runtime.config import RunConfig
 from multicas.runtime.evaluation import BASELINES, Evaluator, PlanScores
 from multicas.runtime.folder import RESUME_FILE, RunFiles, check_resumable, prepare_out, stored_config, write_config
-from multicas.runtime.guard import OutageGuard, check_pool_for_run
+from multicas.runtime.guard import OutageGuard
+from multicas.runtime.inputs import check_campus_for_run, check_pool_for_run
 from multicas.runtime.outputs import (
     BASELINE_COLUMNS,
     DISCOVERY_COLUMNS,
@@ -198,6 +199,7 @@ def run(
     campus = load_campus(config.campus)
     pool = load_pool(config.pool, campus)
     check_pool_for_run(pool, config.robots)
+    check_campus_for_run(campus)
     tasks = config.fixed_tasks(campus)
     settings = AgentSettings(explore=ExploreSettings(mode=config.explore))
     run_name = name or config.run_id or f"{campus.name}-s{config.seed}"

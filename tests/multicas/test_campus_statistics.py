@@ -17,8 +17,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import multicas.campus as campus_module
 from multicas.campus import Campus, Obstacle, load_campus
 from multicas.domain import build_domain
+from multicas.errors import ConfigError
 from multicas.ssp import SSP
 from multicas.types import CROSS
 from operators.pool import load_pool
@@ -230,8 +232,10 @@ def test_the_paper_rule_has_both_outcomes(own: Campus) -> None:
     assert approved == (3 + 2 + 1 + 3 if own.name == "large" else 3 + 2 + 1)
 
 
-def test_the_reachability_check_is_not_vacuous(tmp_path: Path) -> None:
-    """A campus with an office behind a door that opens onto a wall is caught."""
+def test_the_reachability_check_is_not_vacuous(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A campus with an office behind a door that opens onto a wall is caught: the loader refuses it (one
+    line naming the grid line and the office), and the domain-level check finds the same pairs when the
+    loader's check is switched off."""
     text = '''
 grid = """
 a . . X
@@ -254,6 +258,9 @@ region = "b1"
 '''
     path = tmp_path / "sealed.toml"
     path.write_text(text, encoding="utf-8")
+    with pytest.raises(ConfigError, match=r"sealed.toml: grid line 4: office 'b' at \[3, 1\] cannot be reached"):
+        load_campus(path)
+    monkeypatch.setattr(campus_module, "check_reachable", lambda *args: None)
     assert sorted(unreachable_office_pairs(load_campus(path))) == [("a", "b"), ("b", "a")]
 
 
