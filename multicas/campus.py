@@ -208,6 +208,8 @@ def parse_campus(data: Mapping[str, Any], source: str) -> Campus:
     Raises:
         ConfigError: naming the file, the key or grid line, and the reason.
     """
+    if not isinstance(data, Mapping):
+        raise _fail(source, "top level", "expected a table")
     _check_keys(
         source,
         "top level",

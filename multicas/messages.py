@@ -202,7 +202,7 @@ class FeedbackAnswer:
         signal = data.get("signal")
         operator = data.get("operator")
         reason = data.get("reason", "")
-        if signal is not None and signal not in _VALID_SIGNALS:
+        if signal is not None and (not isinstance(signal, str) or signal not in _VALID_SIGNALS):
             raise TransportError(f"{cls.KIND}: field 'signal' must be a signal ({', '.join(_VALID_SIGNALS)}) or null")
         if operator is not None:
             operator = message_id(data, cls.KIND, "operator")

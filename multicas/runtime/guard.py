@@ -78,17 +78,19 @@ class OutageGuard:
         """The pool's operators that are alive now (changes are logged)."""
         alive = set(self.authority.assignable())
         gone = set(self.pool.ids) - alive
-        for op in sorted(gone - self._gone):
-            log.warning("operator %s went away; %s", op, self._consequence())
-        for op in sorted(self._gone - gone):
-            log.warning("operator %s is back", op)
+        if gone - self._gone:
+            left = [op for op in self.pool.ids if op in alive]
+            if not left:  # the run stops after the grace period, with its own one-line error
+                level, then = logging.INFO, f"nobody is left: waiting up to {self.grace_s:g} s"
+            elif self.pool.assignment == "fixed":
+                level, then = logging.WARNING, f"their robots wait up to {self.grace_s:g} s, then the run stops"
+            else:
+                level, then = logging.WARNING, f"{', '.join(left)} take their requests"
+            log.log(level, "operator(s) %s went away; %s", ", ".join(sorted(gone - self._gone)), then)
+        if self._gone - gone:
+            log.warning("operator(s) %s are back", ", ".join(sorted(self._gone - gone)))
         self._gone = gone
         return alive
-
-    def _consequence(self) -> str:
-        if self.pool.assignment == "fixed":
-            return f"its robots wait up to {self.grace_s:g} s for it, then the run stops"
-        return "the remaining operators take its requests"
 
     def outage(self) -> bool:
         """Whether an operator of the pool is gone right now."""

@@ -35,6 +35,8 @@ from multicas import __version__
 from multicas.errors import ConfigError
 
 FORMAT = 1
+#: The first line of a resume point; anything else is refused before unpickling.
+MAGIC = b"multicas resume point\n"
 #: A point is written once the time since the last is at least this many times what the last one took.
 COST_FACTOR = 20.0
 
@@ -107,6 +109,7 @@ class ResumeWriter:
         _Pickler(buffer, self.live).dump({"format": FORMAT, "version": __version__, "point": point})
         tmp = self.path.with_name(self.path.name + ".tmp")
         with tmp.open("wb") as fh:
+            fh.write(MAGIC)
             fh.write(buffer.getbuffer())
             fh.flush()
         os.replace(tmp, self.path)
@@ -123,8 +126,14 @@ def load_point(path: Path, live: Mapping[str, object]) -> ResumePoint:
         ConfigError: the file cannot be read or was written by another multicas version or format.
     """
     try:
-        data = _Unpickler(io.BytesIO(path.read_bytes()), live).load()
-    except (OSError, EOFError, AttributeError, ImportError, IndexError, TypeError, pickle.UnpicklingError) as err:
+        blob = path.read_bytes()
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot read the resume point: {err}") from err
+    if not blob.startswith(MAGIC):
+        raise ConfigError(f"{path}: not a multicas resume point")
+    try:
+        data = _Unpickler(io.BytesIO(blob[len(MAGIC) :]), live).load()
+    except Exception as err:  # unpickling a damaged file can raise almost anything
         raise ConfigError(f"{path}: cannot read the resume point: {type(err).__name__}: {err}") from err
     if not isinstance(data, dict) or data.get("format") != FORMAT or not isinstance(data.get("point"), ResumePoint):
         raise ConfigError(f"{path}: not a multicas resume point")

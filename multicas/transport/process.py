@@ -210,8 +210,14 @@ class ServiceProcess:
             code = self._proc.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
             raise TransportError(f"service {' '.join(self.args)} still runs after {timeout_s} s") from None
-        self._reader.join(timeout=1.0)
+        self._finish()
         return int(code)
+
+    def _finish(self) -> None:
+        """After the child exited: let the reader take its last lines, then close the pipe."""
+        self._reader.join(timeout=1.0)
+        if self._proc.stderr is not None and not self._reader.is_alive():
+            self._proc.stderr.close()
 
     def stop(self, timeout_s: float = 10.0) -> int:
         """SIGTERM, wait (SIGKILL after ``timeout_s``); returns the exit code."""
@@ -222,9 +228,7 @@ class ServiceProcess:
             except subprocess.TimeoutExpired:
                 self._proc.kill()
                 self._proc.wait(timeout=timeout_s)
-        self._reader.join(timeout=1.0)
-        if self._proc.stderr is not None and not self._reader.is_alive():
-            self._proc.stderr.close()
+        self._finish()
         return int(self._proc.returncode)
 
     def __enter__(self) -> ServiceProcess:
