@@ -32,7 +32,7 @@ Errors are :class:`~multicas.errors.ConfigError` with the message ``file: key or
 from __future__ import annotations
 
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -65,6 +65,10 @@ class Obstacle:
     kind: str
     at: tuple[int, int]
     features: Mapping[str, str]
+
+    def __reduce__(self) -> tuple[Callable[..., Obstacle], tuple[object, ...]]:
+        """Pickle support: a read-only ``features`` mapping unpickles read-only again."""
+        return (Obstacle, (self.kind, self.at, _pickle_form(self.features)))
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -121,6 +125,66 @@ class Campus:
     def global_features(self) -> Mapping[str, tuple[str, ...]]:
         """The global features and their values (empty mapping when there are none)."""
         return self.features.get(GLOBAL, MappingProxyType({}))
+
+    def __reduce__(self) -> tuple[Callable[[dict[str, Any]], Campus], tuple[dict[str, Any]]]:
+        """Pickle support: the copy is as immutable as the original.
+
+        Its read-only mappings (``MappingProxyType``, which cannot be pickled itself) and read-only
+        arrays unpickle read-only again.
+        """
+        values: dict[str, object] = {
+            "name": self.name,
+            "source": self.source,
+            "grid": self.grid,
+            "features": self.features,
+            "active": self.active,
+            "obstacles": self.obstacles,
+            "offices": self.offices,
+            "traffic_matrix": self.traffic_matrix,
+            "traffic_entry": self.traffic_entry,
+            "door_hold_steps": self.door_hold_steps,
+            "description": self.description,
+            "attribution": self.attribution,
+            "extra": self.extra,
+        }
+        return (_unpickle_campus, ({key: _pickle_form(value) for key, value in values.items()},))
+
+
+def _unpickle_campus(values: dict[str, Any]) -> Campus:
+    return Campus(**values)
+
+
+class _ReadOnly:
+    """Stands in for a read-only mapping or array in a pickle and unpickles as a read-only one again.
+
+    ``pickle`` rejects a ``MappingProxyType``, and numpy unpickles every array writeable.
+    """
+
+    __slots__ = ("value",)
+
+    def __init__(self, value: MappingProxyType[Any, Any] | np.ndarray) -> None:
+        self.value = value
+
+    def __reduce__(self) -> tuple[Callable[..., object], tuple[object]]:
+        if isinstance(self.value, np.ndarray):
+            return (_read_only_array, (self.value,))
+        return (_read_only_mapping, ({key: _pickle_form(v) for key, v in self.value.items()},))
+
+
+def _pickle_form(value: object) -> object:
+    """``value``, or a :class:`_ReadOnly` stand-in if it is a read-only mapping or array."""
+    if isinstance(value, MappingProxyType) or (isinstance(value, np.ndarray) and not value.flags.writeable):
+        return _ReadOnly(value)
+    return value
+
+
+def _read_only_mapping(items: dict[Any, Any]) -> MappingProxyType[Any, Any]:
+    return MappingProxyType(items)
+
+
+def _read_only_array(array: np.ndarray) -> np.ndarray:
+    array.setflags(write=False)
+    return array
 
 
 def _fail(source: str, where: str, reason: str) -> ConfigError:

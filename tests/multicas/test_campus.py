@@ -6,13 +6,17 @@ form ``file: key or line: reason``, naming the place of the problem.
 
 from __future__ import annotations
 
+import copy
+import dataclasses
+import pickle
 import re
 from pathlib import Path
+from types import MappingProxyType
 
 import numpy as np
 import pytest
 
-from multicas.campus import BUILTIN_CAMPUSES, DEFAULT_TRAFFIC_MATRIX, load_campus
+from multicas.campus import BUILTIN_CAMPUSES, DEFAULT_TRAFFIC_MATRIX, Campus, load_campus
 from multicas.domain import build_domain
 from multicas.errors import ConfigError
 from multicas.planning import solve
@@ -130,6 +134,56 @@ def test_builtin_names_load() -> None:
         campus = load_campus(name)
         assert campus.source == f"{name}.toml"
         assert campus.name == name
+
+
+def _plain(campus: Campus) -> dict[str, object]:
+    """Every field of ``campus`` as plain, comparable data (nested mappings as dicts, arrays as lists)."""
+    return {
+        "name": campus.name,
+        "source": campus.source,
+        "grid": campus.grid,
+        "features": {kind: dict(table) for kind, table in campus.features.items()},
+        "active": dict(campus.active),
+        "obstacles": {at: (o.kind, o.at, dict(o.features)) for at, o in campus.obstacles.items()},
+        "offices": dict(campus.offices),
+        "traffic_matrix": campus.traffic_matrix.tolist(),
+        "traffic_entry": campus.traffic_entry.tolist(),
+        "door_hold_steps": campus.door_hold_steps,
+        "description": campus.description,
+        "attribution": campus.attribution,
+        "extra": dict(campus.extra),
+    }
+
+
+@pytest.mark.parametrize("how", ["pickle", "deepcopy"])
+def test_a_copied_campus_equals_the_original_and_stays_read_only(tmp_path: Path, how: str) -> None:
+    road = load_campus(
+        write(tmp_path, ROAD_CAMPUS.replace("[[obstacle]]", "[dynamics]\ndoor_hold_steps = 5\n[[obstacle]]", 1))
+    )
+    for original in (road, load_campus("reference")):
+        twin = pickle.loads(pickle.dumps(original)) if how == "pickle" else copy.deepcopy(original)
+        assert twin is not original
+        assert _plain(twin) == _plain(original)
+        # Exactly as immutable as the original: read-only mappings all the way down, read-only arrays.
+        assert isinstance(twin.features, MappingProxyType)
+        assert all(isinstance(table, MappingProxyType) for table in twin.features.values())
+        for mapping in (twin.active, twin.obstacles, twin.offices, next(iter(twin.obstacles.values())).features):
+            assert isinstance(mapping, MappingProxyType)
+            with pytest.raises(TypeError):
+                mapping["new"] = "value"
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            twin.name = "renamed"
+        assert twin.traffic_matrix.flags.writeable == original.traffic_matrix.flags.writeable
+        assert not twin.traffic_entry.flags.writeable
+        assert not original.traffic_entry.flags.writeable
+        # It behaves like the original: the same robot model, state for state and transition for transition.
+        first, second = build_domain(original), build_domain(twin)
+        assert first.states == second.states
+        assert (first.transitions != second.transitions).nnz == 0
+        assert (first.human_transitions != second.human_transitions).nnz == 0
+        assert twin.kind_features("door") == original.kind_features("door")
+        assert twin.global_features == original.global_features
+        assert twin.door_hold_steps == (5 if original is road else original.door_hold_steps)
 
 
 # --- loader errors: each names the file, the key or grid line, and the reason ---------------------
