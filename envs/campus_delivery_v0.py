@@ -115,8 +115,10 @@ from typing import Any
 from pettingzoo import AECEnv
 from pettingzoo.utils import parallel_to_aec
 
+from envs.campus_delivery.actions import N_ENV_ACTIONS, decode_action, encode_action
 from envs.campus_delivery.authority import ApproveAll
-from envs.campus_delivery.env import ENV_NAME, N_ENV_ACTIONS, CampusDeliveryEnv, decode_action, encode_action
+from envs.campus_delivery.config import ENV_NAME
+from envs.campus_delivery.env import CampusDeliveryEnv
 from envs.campus_delivery.render import save_episode
 
 #: The registry id (``pettingzoo.make("parallel", ENV_ID)``).

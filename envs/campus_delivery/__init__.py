@@ -2,17 +2,13 @@
 
 from __future__ import annotations
 
+from envs.campus_delivery.actions import N_ENV_ACTIONS, decode_action, encode_action
 from envs.campus_delivery.authority import ApproveAll
-from envs.campus_delivery.env import (
-    ENV_NAME,
-    N_ENV_ACTIONS,
-    CampusDeliveryEnv,
-    EnvConfig,
-    decode_action,
-    encode_action,
-)
+from envs.campus_delivery.config import ENV_NAME, EnvConfig
+from envs.campus_delivery.env import CampusDeliveryEnv
+from envs.campus_delivery.layout import Layout, build_layout
 from envs.campus_delivery.render import Renderer, save_episode
-from envs.campus_delivery.world import Layout, World, WorldSnapshot, build_layout
+from envs.campus_delivery.world import World, WorldSnapshot
 
 __all__ = [
     "ENV_NAME",

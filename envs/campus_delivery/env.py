@@ -10,7 +10,6 @@ import logging
 import operator as _operator
 import sys
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -18,151 +17,25 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
+from envs.campus_delivery.actions import N_ENV_ACTIONS
 from envs.campus_delivery.authority import ApproveAll
+from envs.campus_delivery.config import ENV_NAME, RENDER_MODES, EnvConfig, check_tasks, load_campus_argument
+from envs.campus_delivery.layout import CROSSWALK, DOOR, DOOR_STATES, Layout, build_layout, complete_feature_columns
 from envs.campus_delivery.render import Renderer
-from envs.campus_delivery.world import (
-    CROSSWALK,
-    DOOR,
-    DOOR_STATES,
-    Layout,
-    Pose,
-    World,
-    build_layout,
-    complete_feature_columns,
-)
+from envs.campus_delivery.world import World
 from multicas.autonomy import CostModel
-from multicas.campus import Campus, load_campus
+from multicas.campus import Campus
 from multicas.errors import ConfigError, MulticasError
 from multicas.messages import Authority, FeedbackQuery
-from multicas.types import ACTION_INDEX, ACTIONS, N_ACTIONS, N_LEVELS, Signal
+from multicas.types import ACTIONS, N_LEVELS, Pose, Signal
 
 logger = logging.getLogger(__name__)
 
-ENV_NAME = "campus_delivery_v0"
-#: Size of the action space: every (domain action, level) pair.
-N_ENV_ACTIONS = N_ACTIONS * N_LEVELS
 #: Offset of the feature columns in the observation vector (row, col, heading+1, goal_row, goal_col).
 FEATURE_OFFSET = 5
-RENDER_MODES = ("human", "ansi", "rgb_array")
 
 _APPROVE, _DISAPPROVE = Signal.APPROVE.value, Signal.DISAPPROVE.value
 _NONE, _OVERRIDE = Signal.NONE.value, Signal.OVERRIDE.value
-
-
-def encode_action(action: str | int, level: int) -> int:
-    """The env action for domain ``action`` (name or index in ACTIONS) at ``level`` (0..3).
-
-    Raises:
-        ConfigError: for an unknown action or level.
-    """
-    if isinstance(action, str):
-        if action not in ACTION_INDEX:
-            raise ConfigError(f"unknown action {action!r} (known: {', '.join(ACTIONS)})")
-        index = ACTION_INDEX[action]
-    else:
-        index = _operator.index(action)
-        if not 0 <= index < N_ACTIONS:
-            raise ConfigError(f"action index must lie in 0..{N_ACTIONS - 1}, got {index}")
-    level = _operator.index(level)
-    if not 0 <= level < N_LEVELS:
-        raise ConfigError(f"level must lie in 0..{N_LEVELS - 1}, got {level}")
-    return index * N_LEVELS + level
-
-
-def decode_action(value: int) -> tuple[int, int]:
-    """(domain action index, level) of an env action.
-
-    Raises:
-        ConfigError: if ``value`` is not an integer in 0..27.
-    """
-    try:
-        v = _operator.index(value)
-    except TypeError as err:
-        raise ConfigError(f"an action must be an integer, got {value!r}") from err
-    if not 0 <= v < N_ENV_ACTIONS:
-        raise ConfigError(f"an action must lie in 0..{N_ENV_ACTIONS - 1}, got {v}")
-    return divmod(v, N_LEVELS)
-
-
-def _load(campus: str | Path | Campus) -> Campus:
-    if isinstance(campus, Campus):
-        return campus
-    if not isinstance(campus, str | Path):
-        raise ConfigError(f"campus must be a name, a path or a Campus, got {type(campus).__name__}")
-    return load_campus(campus)
-
-
-@dataclass(frozen=True, slots=True, kw_only=True)
-class EnvConfig:
-    """The validated arguments of :class:`CampusDeliveryEnv` (see the env card for their meaning)."""
-
-    campus: Campus
-    n_robots: int = 4
-    max_cycles: int = 500
-    tasks: tuple[tuple[str, str], ...] | None = None
-    render_mode: str | None = None
-    door_hold_steps: int = 3
-    costs: CostModel = field(default_factory=CostModel)
-    run: str = ""
-    cell_px: int = 16
-
-    def __post_init__(self) -> None:
-        name = self.campus.name
-        for key in ("n_robots", "max_cycles", "door_hold_steps", "cell_px"):
-            value = getattr(self, key)
-            if not isinstance(value, int | np.integer) or isinstance(value, bool):
-                raise ConfigError(f"{ENV_NAME}: {key} must be an integer, got {value!r}")
-        if self.n_robots < 1:
-            raise ConfigError(f"{ENV_NAME}: n_robots must be >= 1, got {self.n_robots}")
-        n_offices = len(self.campus.offices)
-        if self.n_robots > n_offices:
-            raise ConfigError(
-                f"{ENV_NAME}: {self.n_robots} robots but campus {name!r} has only {n_offices} offices "
-                "(each robot needs its own start office)"
-            )
-        if self.max_cycles < 1:
-            raise ConfigError(f"{ENV_NAME}: max_cycles must be >= 1, got {self.max_cycles}")
-        if self.door_hold_steps < 0:
-            raise ConfigError(f"{ENV_NAME}: door_hold_steps must be >= 0, got {self.door_hold_steps}")
-        if self.cell_px < 6:
-            raise ConfigError(f"{ENV_NAME}: cell_px must be >= 6, got {self.cell_px}")
-        if self.render_mode is not None and self.render_mode not in RENDER_MODES:
-            raise ConfigError(
-                f"{ENV_NAME}: unknown render_mode {self.render_mode!r} (allowed: {', '.join(RENDER_MODES)})"
-            )
-        if not isinstance(self.costs, CostModel):
-            raise ConfigError(f"{ENV_NAME}: costs must be a multicas.autonomy.CostModel")
-        if not isinstance(self.run, str):
-            raise ConfigError(f"{ENV_NAME}: run must be a string, got {self.run!r}")
-        if self.tasks is not None:
-            check_tasks(self.campus, self.n_robots, self.tasks)
-
-
-def check_tasks(campus: Campus, n_robots: int, tasks: object) -> tuple[tuple[str, str], ...]:
-    """Validate fixed tasks: one (start office, goal office) pair of letters per robot.
-
-    Raises:
-        ConfigError: wrong number of tasks, unknown office letters, or a start equal to its goal.
-    """
-    if isinstance(tasks, str | bytes) or not isinstance(tasks, Sequence):
-        raise ConfigError(f"{ENV_NAME}: tasks must be a list of (start, goal) office letters, got {tasks!r}")
-    if len(tasks) != n_robots:
-        raise ConfigError(f"{ENV_NAME}: {len(tasks)} tasks given for {n_robots} robots (need one per robot)")
-    out: list[tuple[str, str]] = []
-    known = ", ".join(campus.offices)
-    for i, task in enumerate(tasks):
-        if isinstance(task, str) or not isinstance(task, Sequence) or len(task) != 2:
-            raise ConfigError(f"{ENV_NAME}: task {i} must be a (start, goal) pair, got {task!r}")
-        start, goal = task
-        for letter in (start, goal):
-            if letter not in campus.offices:
-                raise ConfigError(
-                    f"{ENV_NAME}: task {i}: unknown office {letter!r} on campus {campus.name!r} (offices: {known})"
-                )
-        if start == goal:
-            raise ConfigError(f"{ENV_NAME}: task {i}: start and goal are both office {start!r}")
-        out.append((str(start), str(goal)))
-    return tuple(out)
 
 
 class CampusDeliveryEnv(ParallelEnv[str, dict[str, np.ndarray], int]):
@@ -202,7 +75,7 @@ class CampusDeliveryEnv(ParallelEnv[str, dict[str, np.ndarray], int]):
         run: str = "",
         cell_px: int = 16,
     ) -> None:
-        loaded = _load(campus)
+        loaded = load_campus_argument(campus)
         self.config = EnvConfig(
             campus=loaded,
             n_robots=n_robots,
@@ -553,12 +426,4 @@ class CampusDeliveryEnv(ParallelEnv[str, dict[str, np.ndarray], int]):
         return f"{ENV_NAME}(campus={self.campus.name!r}, n_robots={self.world.n_robots})"
 
 
-__all__ = [
-    "ENV_NAME",
-    "N_ENV_ACTIONS",
-    "CampusDeliveryEnv",
-    "EnvConfig",
-    "check_tasks",
-    "decode_action",
-    "encode_action",
-]
+__all__ = ["FEATURE_OFFSET", "CampusDeliveryEnv"]

@@ -20,7 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from envs.campus_delivery.world import CROSSWALK, DOOR, PLAIN, WALL, Layout, WorldSnapshot
+from envs.campus_delivery.layout import CROSSWALK, DOOR, PLAIN, WALL, Layout
+from envs.campus_delivery.world import WorldSnapshot
 from multicas.errors import ConfigError
 from multicas.types import HEADINGS
 
