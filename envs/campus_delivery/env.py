@@ -21,21 +21,19 @@ from envs.campus_delivery.actions import N_ENV_ACTIONS
 from envs.campus_delivery.authority import ApproveAll
 from envs.campus_delivery.config import ENV_NAME, RENDER_MODES, EnvConfig, check_tasks, load_campus_argument
 from envs.campus_delivery.layout import CROSSWALK, DOOR, DOOR_STATES, Layout, build_layout, complete_feature_columns
+from envs.campus_delivery.outcome import outcome_table, resolve_outcome
 from envs.campus_delivery.render import Renderer
 from envs.campus_delivery.world import World
 from multicas.autonomy import CostModel
 from multicas.campus import Campus
 from multicas.errors import ConfigError, MulticasError
 from multicas.messages import Authority, FeedbackQuery
-from multicas.types import ACTIONS, N_LEVELS, Pose, Signal
+from multicas.types import ACTIONS, N_LEVELS, Pose
 
 logger = logging.getLogger(__name__)
 
 #: Offset of the feature columns in the observation vector (row, col, heading+1, goal_row, goal_col).
 FEATURE_OFFSET = 5
-
-_APPROVE, _DISAPPROVE = Signal.APPROVE.value, Signal.DISAPPROVE.value
-_NONE, _OVERRIDE = Signal.NONE.value, Signal.OVERRIDE.value
 
 
 class CampusDeliveryEnv(ParallelEnv[str, dict[str, np.ndarray], int]):
@@ -106,10 +104,7 @@ class CampusDeliveryEnv(ParallelEnv[str, dict[str, np.ndarray], int]):
         self._steps = 0
         self._done = [False] * n_robots
         self._renderer: Renderer | None = None
-        costs_model = self.config.costs
-        self._human_cost = tuple(float(x) for x in costs_model.human_cost)
-        self._autonomy_cost = tuple(float(x) for x in costs_model.autonomy_cost)
-        self._override_cost = float(costs_model.override_cost)
+        self._outcomes = outcome_table(self.config.costs)
         self._build_tables()
         self._action_spaces = {a: spaces.Discrete(N_ENV_ACTIONS) for a in self.possible_agents}
         self._observation_spaces = {
@@ -295,20 +290,14 @@ class CampusDeliveryEnv(ParallelEnv[str, dict[str, np.ndarray], int]):
         episode = self._episode
         run = self.config.run
         authority = self.authority
-        human_cost = self._human_cost
-        autonomy_cost = self._autonomy_cost
+        outcomes = self._outcomes
+        level3 = outcomes[(3, None, None)]
         globals_ = world.globals
         rewards: dict[str, float] = {}
         infos: dict[str, dict[str, Any]] = {}
         for name, i, a, level in decoded:
             features = world.situation_features(world.situation(i))
-            signal: str | None = None
             operator: str | None = None
-            status: str | None = None
-            waited = False
-            happens = True
-            autonomy = autonomy_cost[level]
-            human = human_cost[level]
             if level < 3:
                 answer = authority.request(
                     FeedbackQuery(
@@ -322,44 +311,36 @@ class CampusDeliveryEnv(ParallelEnv[str, dict[str, np.ndarray], int]):
                         features=dict(features),
                     )
                 )
-                status = answer.status
                 operator = answer.operator
-                if status == "ok":
-                    given = answer.signal
-                    if level == 1:
-                        if given == _DISAPPROVE:
-                            happens = False
-                        elif given != _APPROVE:
-                            status, happens = self._bad_signal(name, level, given)
-                    elif level == 2:
-                        if given == _OVERRIDE:
-                            human += self._override_cost
-                        elif given != _NONE:
-                            status, happens = self._bad_signal(name, level, given)
-                    if status == "ok" and level > 0:
-                        signal = given
-                elif status == "busy":
-                    happens = False
-                    waited = True
-                    autonomy = 0.0
-                    human = 0.0
-                else:  # timeout / error: no approval
-                    happens = False
-            if happens:
+                outcome = outcomes.get((level, answer.status, answer.signal))
+                if outcome is None:  # a signal outside Signal: resolved, not cached
+                    outcome = resolve_outcome(level, answer.status, answer.signal, self.config.costs)
+                if outcome.status is not answer.status:
+                    logger.warning(
+                        "%s: authority gave signal %r at level %d for %s; treated as an error",
+                        ENV_NAME,
+                        answer.signal,
+                        level,
+                        name,
+                    )
+            else:
+                outcome = level3
+            if outcome.happens:
                 world.act(i, a)
+            autonomy, human = outcome.autonomy_cost, outcome.human_cost
             cost = {"domain": 1.0, "autonomy": autonomy, "human": human}
             rewards[name] = -(1.0 + autonomy + human)
             infos[name] = {
-                "signal": signal,
+                "signal": outcome.signal,
                 "operator": operator,
-                "status": status,
+                "status": outcome.status,
                 "action": ACTIONS[a],
                 "level": level,
                 "cost": cost,
                 "features": dict(features),
                 "pose": None,
                 "globals": dict(globals_),
-                "waited": waited,
+                "waited": outcome.waited,
                 "step": step_no,
                 "at_goal": False,
             }
@@ -390,13 +371,6 @@ class CampusDeliveryEnv(ParallelEnv[str, dict[str, np.ndarray], int]):
                 live.append(name)
         self.agents = live
         return observations, rewards, terminations, truncations, infos
-
-    def _bad_signal(self, name: str, level: int, signal: str | None) -> tuple[str, bool]:
-        """An authority answered "ok" with a signal that level cannot have: count it as an error."""
-        logger.warning(
-            "%s: authority gave signal %r at level %d for %s; treated as an error", ENV_NAME, signal, level, name
-        )
-        return "error", False
 
     # -- rendering ---------------------------------------------------------------------------------
 

@@ -388,13 +388,17 @@ def test_busy_authority_makes_the_robot_wait(door_line: Campus) -> None:
     assert rewards["robot_0"] == -1.0
 
 
-def test_signal_impossible_at_the_level_is_an_error(door_line: Campus, caplog: pytest.LogCaptureFixture) -> None:
-    env = _at_door(door_line, answering("ok", "override"))
-    _, _, _, _, infos = env.step({"robot_0": act("open", 1)})
+@pytest.mark.parametrize(("signal", "level"), [("override", 1), ("approve", 2), ("maybe", 1), (None, 2)])
+def test_signal_impossible_at_the_level_is_an_error(
+    door_line: Campus, caplog: pytest.LogCaptureFixture, signal: str | None, level: int
+) -> None:
+    env = _at_door(door_line, answering("ok", signal))
+    _, rewards, _, _, infos = env.step({"robot_0": act("open", level)})
     assert infos["robot_0"]["status"] == "error"
     assert infos["robot_0"]["signal"] is None
     assert env.world.door_state(0, 2) == "closed"
-    assert "treated as an error" in caplog.text
+    assert rewards["robot_0"] == -(1.0 + {1: 2.0, 2: 1.0}[level])  # no approval, at the level's full cost
+    assert f"authority gave signal {signal!r} at level {level} for robot_0; treated as an error" in caplog.text
 
 
 def test_autonomy_and_override_costs_from_the_cost_model(door_line: Campus) -> None:
