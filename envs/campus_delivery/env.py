@@ -21,22 +21,26 @@ from envs.campus_delivery.actions import N_ENV_ACTIONS
 from envs.campus_delivery.authority import ApproveAll
 from envs.campus_delivery.config import ENV_NAME, RENDER_MODES, EnvConfig, check_tasks, load_campus_argument
 from envs.campus_delivery.layout import CROSSWALK, DOOR, DOOR_STATES, Layout, build_layout, complete_feature_columns
-from envs.campus_delivery.outcome import outcome_table, resolve_outcome
+from envs.campus_delivery.outcome import Outcome, outcome_table, resolve_outcome
 from envs.campus_delivery.render import Renderer
 from envs.campus_delivery.world import World
 from multicas.autonomy import CostModel
 from multicas.campus import Campus
 from multicas.errors import ConfigError, MulticasError
 from multicas.messages import Authority, FeedbackQuery
-from multicas.types import ACTIONS, N_LEVELS, Pose
+from multicas.types import ACTIONS, N_LEVELS, Pose, ResetInfo, StepInfo
 
 logger = logging.getLogger(__name__)
 
+#: The domain cost of one action of a robot not yet at its goal.
+DOMAIN_COST = 1.0
+#: One robot's observation: ``observation`` (the vector) and ``action_mask``.
+Observation = dict[str, np.ndarray]
 #: Offset of the feature columns in the observation vector (row, col, heading+1, goal_row, goal_col).
 FEATURE_OFFSET = 5
 
 
-class CampusDeliveryEnv(ParallelEnv[str, dict[str, np.ndarray], int]):
+class CampusDeliveryEnv(ParallelEnv[str, Observation, int]):
     """Delivery robots on one shared campus, acting at levels of autonomy (env card: campus_delivery_v0).
 
     Args:
@@ -190,7 +194,7 @@ class CampusDeliveryEnv(ParallelEnv[str, dict[str, np.ndarray], int]):
 
     def reset(
         self, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, dict[str, Any]]]:
+    ) -> tuple[dict[str, Observation], dict[str, ResetInfo]]:
         """Start an episode; reseeds only when ``seed`` is given.
 
         Options: ``episode`` (int, the episode number to use from now on) and ``tasks`` (fixed tasks
@@ -235,8 +239,8 @@ class CampusDeliveryEnv(ParallelEnv[str, dict[str, np.ndarray], int]):
         self._steps = 0
         self._done = [False] * world.n_robots
         self.agents = self.possible_agents[:]
-        observations: dict[str, dict[str, np.ndarray]] = {}
-        infos: dict[str, dict[str, Any]] = {}
+        observations: dict[str, Observation] = {}
+        infos: dict[str, ResetInfo] = {}
         for i, name in enumerate(self.agents):
             s = world.situation(i)
             observations[name] = {"observation": table[s] + self._goal_vec[i], "action_mask": self._masks[s]}
@@ -275,9 +279,7 @@ class CampusDeliveryEnv(ParallelEnv[str, dict[str, np.ndarray], int]):
 
     def step(
         self, actions: Mapping[str, Any]
-    ) -> tuple[
-        dict[str, dict[str, np.ndarray]], dict[str, float], dict[str, bool], dict[str, bool], dict[str, dict[str, Any]]
-    ]:
+    ) -> tuple[dict[str, Observation], dict[str, float], dict[str, bool], dict[str, bool], dict[str, StepInfo]]:
         """Every live robot takes its (action, level); see the env card for the semantics."""
         if self._rng is None:
             raise MulticasError(f"{ENV_NAME}: call reset() before step()")
@@ -285,19 +287,17 @@ class CampusDeliveryEnv(ParallelEnv[str, dict[str, np.ndarray], int]):
             return {}, {}, {}, {}, {}
         decoded = self._decode(actions)
         world = self.world
-        rng = self._rng
         step_no = self._steps
         episode = self._episode
         run = self.config.run
         authority = self.authority
         outcomes = self._outcomes
         level3 = outcomes[(3, None, None)]
-        globals_ = world.globals
         rewards: dict[str, float] = {}
-        infos: dict[str, dict[str, Any]] = {}
+        # Per robot, in order: what it sensed before acting, who answered, and how its action turned out.
+        acted: list[tuple[dict[str, str], str | None, Outcome]] = []
         for name, i, a, level in decoded:
             features = world.situation_features(world.situation(i))
-            operator: str | None = None
             if level < 3:
                 answer = authority.request(
                     FeedbackQuery(
@@ -324,27 +324,12 @@ class CampusDeliveryEnv(ParallelEnv[str, dict[str, np.ndarray], int]):
                         name,
                     )
             else:
-                outcome = level3
+                operator, outcome = None, level3
             if outcome.happens:
                 world.act(i, a)
-            autonomy, human = outcome.autonomy_cost, outcome.human_cost
-            cost = {"domain": 1.0, "autonomy": autonomy, "human": human}
-            rewards[name] = -(1.0 + autonomy + human)
-            infos[name] = {
-                "signal": outcome.signal,
-                "operator": operator,
-                "status": outcome.status,
-                "action": ACTIONS[a],
-                "level": level,
-                "cost": cost,
-                "features": dict(features),
-                "pose": None,
-                "globals": dict(globals_),
-                "waited": outcome.waited,
-                "step": step_no,
-                "at_goal": False,
-            }
-        world.end_step(rng)
+            rewards[name] = -(DOMAIN_COST + outcome.autonomy_cost + outcome.human_cost)
+            acted.append((features, operator, outcome))
+        world.end_step(self._rng)
         self._steps = step_no + 1
         truncate = self._steps >= self.max_cycles
         table = self._obs_table
@@ -352,17 +337,31 @@ class CampusDeliveryEnv(ParallelEnv[str, dict[str, np.ndarray], int]):
         poses = self._poses
         goal_vec = self._goal_vec
         cells, goals = world.cell, world.goal
-        observations: dict[str, dict[str, np.ndarray]] = {}
+        globals_ = world.globals
+        observations: dict[str, Observation] = {}
         terminations: dict[str, bool] = {}
         truncations: dict[str, bool] = {}
+        infos: dict[str, StepInfo] = {}
         live: list[str] = []
-        for name, i, _, _ in decoded:
+        for (name, i, a, level), (features, operator, outcome) in zip(decoded, acted, strict=True):
             s = world.situation(i)
             at_goal = cells[i] == goals[i]
             observations[name] = {"observation": table[s] + goal_vec[i], "action_mask": masks[s]}
-            info = infos[name]
-            info["pose"] = poses[s]
-            info["at_goal"] = at_goal
+            # A literal, which mypy checks against StepInfo: calling StepInfo(...) is a slower dict() call.
+            infos[name] = {
+                "signal": outcome.signal,
+                "operator": operator,
+                "status": outcome.status,
+                "action": ACTIONS[a],
+                "level": level,
+                "cost": {"domain": DOMAIN_COST, "autonomy": outcome.autonomy_cost, "human": outcome.human_cost},
+                "features": dict(features),
+                "pose": poses[s],
+                "globals": dict(globals_),
+                "waited": outcome.waited,
+                "step": step_no,
+                "at_goal": at_goal,
+            }
             terminations[name] = at_goal
             truncations[name] = truncate and not at_goal
             if at_goal:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import json
 from collections.abc import Callable
 from pathlib import Path
 
@@ -17,10 +18,11 @@ from multicas.campus import Campus, load_campus
 from multicas.domain import build_domain
 from multicas.errors import ConfigError, MulticasError
 from multicas.messages import FeedbackAnswer, FeedbackQuery
-from multicas.types import ACTION_INDEX, ACTIONS
+from multicas.types import ACTION_INDEX, ACTIONS, AnswerStatus, CostParts, ResetInfo, StepInfo
 
 NORTH, EAST, SOUTH, WEST = 0, 1, 2, 3
 OPEN, CROSS, WAIT = ACTION_INDEX["open"], ACTION_INDEX["cross"], ACTION_INDEX["wait"]
+OK, BUSY, TIMEOUT, ERROR = AnswerStatus.OK, AnswerStatus.BUSY, AnswerStatus.TIMEOUT, AnswerStatus.ERROR
 INFO_KEYS = {
     "signal",
     "operator",
@@ -53,7 +55,7 @@ class ScriptedAuthority:
         self.resets += 1
 
 
-def answering(status: str, signal: str | None = None, operator: str | None = "op_a") -> ScriptedAuthority:
+def answering(status: AnswerStatus, signal: str | None = None, operator: str | None = "op_a") -> ScriptedAuthority:
     """An authority that always gives the same answer."""
     answer = FeedbackAnswer(status=status, signal=signal, operator=operator)
     return ScriptedAuthority(lambda _query: answer)
@@ -287,7 +289,7 @@ def test_traffic_moves_every_step_and_is_shared(crosswalk_line: Campus) -> None:
     current = env.world.traffic_at(0, 2)
     assert infos["robot_0"]["pose"] == (0, 2, EAST, current)
     assert obs["robot_0"]["observation"][-2] == values.index(current) + 1  # the traffic column
-    authority = answering("ok", "approve")
+    authority = answering(OK, "approve")
     env.authority = authority
     _, _, _, _, infos = env.step({"robot_0": act("cross", 1), "robot_1": act("east", 1)})
     # Both queries in one step see the same process value; robot_0 crossed, so robot_1 got in.
@@ -336,20 +338,26 @@ def _at_door(door_line: Campus, authority: object, **kw: object) -> CampusDelive
 
 CASES = [
     # level, status, signal, happens, human cost, info signal
-    (0, "ok", None, True, 10.0, None),
-    (1, "ok", "approve", True, 2.0, "approve"),
-    (1, "ok", "disapprove", False, 2.0, "disapprove"),
-    (2, "ok", "none", True, 1.0, "none"),
-    (2, "ok", "override", True, 1.0 + 10.0, "override"),
-    (1, "timeout", None, False, 2.0, None),
-    (2, "error", None, False, 1.0, None),
-    (0, "timeout", None, False, 10.0, None),
+    (0, OK, None, True, 10.0, None),
+    (1, OK, "approve", True, 2.0, "approve"),
+    (1, OK, "disapprove", False, 2.0, "disapprove"),
+    (2, OK, "none", True, 1.0, "none"),
+    (2, OK, "override", True, 1.0 + 10.0, "override"),
+    (1, TIMEOUT, None, False, 2.0, None),
+    (2, ERROR, None, False, 1.0, None),
+    (0, TIMEOUT, None, False, 10.0, None),
 ]
 
 
 @pytest.mark.parametrize(("level", "status", "signal", "happens", "human", "info_signal"), CASES)
 def test_level_semantics(
-    door_line: Campus, level: int, status: str, signal: str | None, happens: bool, human: float, info_signal: str | None
+    door_line: Campus,
+    level: int,
+    status: AnswerStatus,
+    signal: str | None,
+    happens: bool,
+    human: float,
+    info_signal: str | None,
 ) -> None:
     authority = answering(status, signal)
     env = _at_door(door_line, authority)
@@ -360,7 +368,7 @@ def test_level_semantics(
     assert env.world.door_state(0, 2) == ("open" if happens else "closed")
     assert info["signal"] == info_signal
     assert info["operator"] == "op_a"
-    assert info["status"] == status
+    assert info["status"] is status
     assert info["cost"] == {"domain": 1.0, "autonomy": 0.0, "human": human}
     assert rewards["robot_0"] == -(1.0 + human)
     assert info["waited"] is False
@@ -368,7 +376,7 @@ def test_level_semantics(
 
 
 def test_level3_involves_no_one(door_line: Campus) -> None:
-    authority = answering("ok", "approve")
+    authority = answering(OK, "approve")
     env = _at_door(door_line, authority)
     _, rewards, _, _, infos = env.step({"robot_0": act("open", 3)})
     assert authority.queries == []
@@ -379,11 +387,11 @@ def test_level3_involves_no_one(door_line: Campus) -> None:
 
 
 def test_busy_authority_makes_the_robot_wait(door_line: Campus) -> None:
-    env = _at_door(door_line, answering("busy", operator=None))
+    env = _at_door(door_line, answering(BUSY, operator=None))
     _, rewards, _, _, infos = env.step({"robot_0": act("open", 1)})
     assert env.world.door_state(0, 2) == "closed"
     assert infos["robot_0"]["waited"] is True
-    assert infos["robot_0"]["status"] == "busy"
+    assert infos["robot_0"]["status"] is BUSY
     assert infos["robot_0"]["cost"] == {"domain": 1.0, "autonomy": 0.0, "human": 0.0}
     assert rewards["robot_0"] == -1.0
 
@@ -392,9 +400,9 @@ def test_busy_authority_makes_the_robot_wait(door_line: Campus) -> None:
 def test_signal_impossible_at_the_level_is_an_error(
     door_line: Campus, caplog: pytest.LogCaptureFixture, signal: str | None, level: int
 ) -> None:
-    env = _at_door(door_line, answering("ok", signal))
+    env = _at_door(door_line, answering(OK, signal))
     _, rewards, _, _, infos = env.step({"robot_0": act("open", level)})
-    assert infos["robot_0"]["status"] == "error"
+    assert infos["robot_0"]["status"] is ERROR
     assert infos["robot_0"]["signal"] is None
     assert env.world.door_state(0, 2) == "closed"
     assert rewards["robot_0"] == -(1.0 + {1: 2.0, 2: 1.0}[level])  # no approval, at the level's full cost
@@ -403,7 +411,7 @@ def test_signal_impossible_at_the_level_is_an_error(
 
 def test_autonomy_and_override_costs_from_the_cost_model(door_line: Campus) -> None:
     costs = CostModel(human_cost=(5.0, 3.0, 2.0, 0.0), override_cost=4.0, autonomy_cost=(0.5, 0.25, 0.125, 1.0))
-    env = _at_door(door_line, answering("ok", "override"), costs=costs)
+    env = _at_door(door_line, answering(OK, "override"), costs=costs)
     _, rewards, _, _, infos = env.step({"robot_0": act("open", 2)})
     assert infos["robot_0"]["cost"] == {"domain": 1.0, "autonomy": 0.125, "human": 6.0}
     assert rewards["robot_0"] == -7.125
@@ -412,7 +420,7 @@ def test_autonomy_and_override_costs_from_the_cost_model(door_line: Campus) -> N
 
 
 def test_query_carries_the_complete_situation(door_line: Campus) -> None:
-    authority = answering("ok", None)
+    authority = answering(OK, None)
     env = parallel_env(campus=door_line, n_robots=1, tasks=[("a", "b")], authority=authority, run="run_7")
     env.reset(seed=0, options={"episode": 12})
     env.step({"robot_0": act("east", 0)})
@@ -438,7 +446,7 @@ def test_query_carries_the_complete_situation(door_line: Campus) -> None:
 
 def test_authority_called_exactly_when_a_human_is_needed(tiny8_campus: Campus) -> None:
     authority = ScriptedAuthority(
-        lambda q: FeedbackAnswer(status="ok", signal={0: None, 1: "approve", 2: "none"}[q.level], operator="op")
+        lambda q: FeedbackAnswer(status=OK, signal={0: None, 1: "approve", 2: "none"}[q.level], operator="op")
     )
     env = parallel_env(campus=tiny8_campus, n_robots=4, authority=authority, max_cycles=60)
     rng = np.random.default_rng(0)
@@ -464,8 +472,38 @@ def test_default_authority_approves_everything() -> None:
     env.reset(seed=0)
     _, _, _, _, infos = env.step({"robot_0": act("wait", 1), "robot_1": act("wait", 2)})
     assert (infos["robot_0"]["signal"], infos["robot_0"]["operator"]) == ("approve", "auto")
-    assert (infos["robot_1"]["signal"], infos["robot_1"]["status"]) == ("none", "ok")
+    assert infos["robot_1"]["signal"] == "none"
+    assert infos["robot_1"]["status"] is OK
     assert env.authority.calls == 2
+    # The status is an AnswerStatus member, and a StrEnum: it still reads and serialises as the string.
+    assert infos["robot_1"]["status"] == "ok"
+    assert json.dumps({"status": infos["robot_1"]["status"]}) == '{"status": "ok"}'
+
+
+def test_infos_are_the_typed_dicts(tiny8_campus: Campus) -> None:
+    """Every reset and step info has exactly the keys of ResetInfo / StepInfo, filled with real values."""
+    assert StepInfo.__required_keys__ == INFO_KEYS
+    statuses = itertools.cycle([OK, OK, BUSY, TIMEOUT, ERROR])
+    authority = ScriptedAuthority(
+        lambda q: FeedbackAnswer(status=next(statuses), signal={0: None, 1: "approve", 2: "override"}[q.level])
+    )
+    env = parallel_env(campus=tiny8_campus, n_robots=4, max_cycles=40, authority=authority)
+    rng = np.random.default_rng(2)
+    obs, infos = env.reset(seed=2)
+    seen_statuses: set[AnswerStatus | None] = set()
+    for info in infos.values():
+        assert set(info) == ResetInfo.__required_keys__
+        assert [type(x) for x in info["pose"]] == [int, int, int, str]
+    while env.agents:
+        obs, _, _, _, infos = env.step(random_legal(rng, obs, env.agents))
+        for info in infos.values():
+            assert set(info) == StepInfo.__required_keys__
+            assert [type(x) for x in info["pose"]] == [int, int, int, str]
+            assert set(info["cost"]) == CostParts.__required_keys__
+            assert all(isinstance(v, float) for v in info["cost"].values())
+            assert info["status"] is None or isinstance(info["status"], AnswerStatus)
+            seen_statuses.add(info["status"])
+    assert seen_statuses == {None, OK, BUSY, TIMEOUT, ERROR}
 
 
 # -- episodes: termination, truncation, tasks, seeding ------------------------------------------------------
@@ -553,7 +591,7 @@ def test_determinism_over_500_steps(tiny8_campus: Campus) -> None:
     def make() -> CampusDeliveryEnv:
         authority = ScriptedAuthority(
             lambda q: FeedbackAnswer(
-                status="ok",
+                status=OK,
                 signal={0: None, 1: "disapprove" if q.step % 3 else "approve", 2: "none"}[q.level],
                 operator="op",
             )
