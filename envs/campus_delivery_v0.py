@@ -97,9 +97,11 @@ authority=None, costs=None, door_hold_steps=None, run="", cell_px=16)``
 
 Bad arguments raise :class:`multicas.errors.ConfigError` with a one-line reason.
 
-Seeding follows Gymnasium: ``reset(seed=n)`` reseeds, ``reset()`` continues the stream. Draws at reset:
-random tasks (start permutation, then goals), global features, initial traffic; one uniform number per
-crosswalk per step. ``reset(options={"episode": n})`` sets the episode counter (otherwise it counts up
+Seeding follows Gymnasium: ``reset(seed=n)`` reseeds ``env.np_random`` with
+``gymnasium.utils.seeding.np_random(n)`` (the stream of ``numpy.random.default_rng(n)``; then
+``env.np_random_seed == n``), ``reset()`` continues the stream, and a first ``reset()`` without a seed
+seeds from entropy. Draws at reset: random tasks (start permutation, then goals), global features,
+initial traffic; one uniform number per crosswalk per step. ``reset(options={"episode": n})`` sets the episode counter (otherwise it counts up
 from 0 at every reset).
 
 :func:`save_episode` writes ``rgb_array`` frames to a PNG strip or a GIF.

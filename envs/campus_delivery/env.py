@@ -11,10 +11,11 @@ import operator as _operator
 import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, SupportsIndex
 
 import numpy as np
 from gymnasium import spaces
+from gymnasium.utils import seeding
 from pettingzoo import ParallelEnv
 
 from envs.campus_delivery.actions import N_ENV_ACTIONS
@@ -38,6 +39,17 @@ DOMAIN_COST = 1.0
 Observation = dict[str, np.ndarray]
 #: Offset of the feature columns in the observation vector (row, col, heading+1, goal_row, goal_col).
 FEATURE_OFFSET = 5
+
+
+def _seed_value(seed: SupportsIndex) -> int:
+    """``seed`` as the int Gymnasium's seeding takes (numpy integers included)."""
+    try:
+        value = _operator.index(seed)
+    except TypeError:
+        raise ConfigError(f"{ENV_NAME}: seed must be an integer >= 0 or None, got {seed!r}") from None
+    if value < 0:
+        raise ConfigError(f"{ENV_NAME}: seed must be an integer >= 0 or None, got {seed!r}")
+    return value
 
 
 class CampusDeliveryEnv(ParallelEnv[str, Observation, int]):
@@ -103,7 +115,8 @@ class CampusDeliveryEnv(ParallelEnv[str, Observation, int]):
         self.possible_agents = [f"robot_{i}" for i in range(n_robots)]
         self.agents: list[str] = []
         self._index = {name: i for i, name in enumerate(self.possible_agents)}
-        self._rng: np.random.Generator | None = None
+        self._np_random: np.random.Generator | None = None
+        self._np_random_seed: int | None = None
         self._episode = -1
         self._steps = 0
         self._done = [False] * n_robots
@@ -192,17 +205,39 @@ class CampusDeliveryEnv(ParallelEnv[str, Observation, int]):
         """Env steps taken in the current episode."""
         return self._steps
 
+    @property
+    def np_random(self) -> np.random.Generator:
+        """The env's random generator, as in Gymnasium: seeded from entropy on first use if never seeded."""
+        if self._np_random is None:
+            self._np_random, self._np_random_seed = seeding.np_random()
+        return self._np_random
+
+    @np_random.setter
+    def np_random(self, value: np.random.Generator) -> None:
+        self._np_random = value
+        self._np_random_seed = -1
+
+    @property
+    def np_random_seed(self) -> int:
+        """The seed of :attr:`np_random` (-1 if it was assigned directly), as in Gymnasium."""
+        if self._np_random_seed is None:
+            self._np_random, self._np_random_seed = seeding.np_random()
+        return self._np_random_seed
+
     def reset(
         self, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[dict[str, Observation], dict[str, ResetInfo]]:
-        """Start an episode; reseeds only when ``seed`` is given.
+        """Start an episode; reseeds only when ``seed`` is given (else the random stream continues).
 
         Options: ``episode`` (int, the episode number to use from now on) and ``tasks`` (fixed tasks
         for this episode only). Other keys are ignored.
+
+        Raises:
+            ConfigError: a seed that is not an integer >= 0, or a bad option.
         """
-        if seed is not None or self._rng is None:
-            self._rng = np.random.default_rng(seed)
-        rng = self._rng
+        if seed is not None:
+            self.np_random, self._np_random_seed = seeding.np_random(_seed_value(seed))
+        rng = self.np_random
         options = options or {}
         if "episode" in options:
             episode = options["episode"]
@@ -281,7 +316,7 @@ class CampusDeliveryEnv(ParallelEnv[str, Observation, int]):
         self, actions: Mapping[str, Any]
     ) -> tuple[dict[str, Observation], dict[str, float], dict[str, bool], dict[str, bool], dict[str, StepInfo]]:
         """Every live robot takes its (action, level); see the env card for the semantics."""
-        if self._rng is None:
+        if self._episode < 0:
             raise MulticasError(f"{ENV_NAME}: call reset() before step()")
         if not self.agents:
             return {}, {}, {}, {}, {}
@@ -329,7 +364,7 @@ class CampusDeliveryEnv(ParallelEnv[str, Observation, int]):
                 world.act(i, a)
             rewards[name] = -(DOMAIN_COST + outcome.autonomy_cost + outcome.human_cost)
             acted.append((features, operator, outcome))
-        world.end_step(self._rng)
+        world.end_step(self.np_random)
         self._steps = step_no + 1
         truncate = self._steps >= self.max_cycles
         table = self._obs_table
@@ -378,7 +413,7 @@ class CampusDeliveryEnv(ParallelEnv[str, Observation, int]):
         if self.render_mode is None:
             logger.warning("%s: render() called without a render_mode; nothing to do", ENV_NAME)
             return None
-        if self._rng is None:
+        if self._episode < 0:
             raise MulticasError(f"{ENV_NAME}: call reset() before render()")
         if self._renderer is None:
             self._renderer = Renderer(self.layout, self.config.cell_px)
