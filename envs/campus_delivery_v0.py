@@ -84,7 +84,8 @@ authority=None, costs=None, door_hold_steps=None, run="", cell_px=16)``
 
 - ``campus``: built-in name (``small``, ``large``, ``reference``), a campus TOML path, or a Campus.
 - ``n_robots``: 1 .. the number of offices.
-- ``max_cycles``: steps before truncation.
+- ``max_cycles``: steps before truncation. ``env.max_cycles`` is its one copy; setting it (PettingZoo's
+  ``parallel_api_test`` does) checks the value and applies from the next step.
 - ``tasks``: None = random (each robot a distinct start office and a goal office other than its
   start, drawn at reset), or one ``(start_letter, goal_letter)`` per robot;
   ``reset(options={"tasks": [...]})`` overrides them for one episode.
@@ -101,8 +102,8 @@ Seeding follows Gymnasium: ``reset(seed=n)`` reseeds ``env.np_random`` with
 ``gymnasium.utils.seeding.np_random(n)`` (the stream of ``numpy.random.default_rng(n)``; then
 ``env.np_random_seed == n``), ``reset()`` continues the stream, and a first ``reset()`` without a seed
 seeds from entropy. Draws at reset: random tasks (start permutation, then goals), global features,
-initial traffic; one uniform number per crosswalk per step. ``reset(options={"episode": n})`` sets the episode counter (otherwise it counts up
-from 0 at every reset).
+initial traffic; one uniform number per crosswalk per step. ``reset(options={"episode": n})`` sets the
+episode counter (otherwise it counts up from 0 at every reset).
 
 :func:`save_episode` writes ``rgb_array`` frames to a PNG strip or a GIF.
 

@@ -29,13 +29,35 @@ def load_campus_argument(campus: str | Path | Campus) -> Campus:
     return load_campus(campus)
 
 
+def _integer(key: str, value: object) -> int:
+    """``value`` as an int; ConfigError unless it is an integer (numpy's included, bool not)."""
+    if not isinstance(value, int | np.integer) or isinstance(value, bool):
+        raise ConfigError(f"{ENV_NAME}: {key} must be an integer, got {value!r}")
+    return int(value)
+
+
+def check_max_cycles(value: object) -> int:
+    """``max_cycles`` (env steps before truncation) as an int, checked to be an integer >= 1.
+
+    Raises:
+        ConfigError: for anything else.
+    """
+    cycles = _integer("max_cycles", value)
+    if cycles < 1:
+        raise ConfigError(f"{ENV_NAME}: max_cycles must be >= 1, got {cycles}")
+    return cycles
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class EnvConfig:
-    """The validated arguments of :class:`CampusDeliveryEnv` (see the env card for their meaning)."""
+    """The validated arguments of :class:`CampusDeliveryEnv` (see the env card for their meaning).
+
+    ``max_cycles`` is not among them: the env's ``max_cycles`` attribute is its only copy, because
+    PettingZoo's ``parallel_api_test`` sets that attribute.
+    """
 
     campus: Campus
     n_robots: int = 4
-    max_cycles: int = 500
     tasks: tuple[tuple[str, str], ...] | None = None
     render_mode: str | None = None
     door_hold_steps: int = 3
@@ -45,10 +67,12 @@ class EnvConfig:
 
     def __post_init__(self) -> None:
         name = self.campus.name
-        for key in ("n_robots", "max_cycles", "door_hold_steps", "cell_px"):
-            value = getattr(self, key)
-            if not isinstance(value, int | np.integer) or isinstance(value, bool):
-                raise ConfigError(f"{ENV_NAME}: {key} must be an integer, got {value!r}")
+        for key, value in (
+            ("n_robots", self.n_robots),
+            ("door_hold_steps", self.door_hold_steps),
+            ("cell_px", self.cell_px),
+        ):
+            _integer(key, value)
         if self.n_robots < 1:
             raise ConfigError(f"{ENV_NAME}: n_robots must be >= 1, got {self.n_robots}")
         n_offices = len(self.campus.offices)
@@ -57,8 +81,6 @@ class EnvConfig:
                 f"{ENV_NAME}: {self.n_robots} robots but campus {name!r} has only {n_offices} offices "
                 "(each robot needs its own start office)"
             )
-        if self.max_cycles < 1:
-            raise ConfigError(f"{ENV_NAME}: max_cycles must be >= 1, got {self.max_cycles}")
         if self.door_hold_steps < 0:
             raise ConfigError(f"{ENV_NAME}: door_hold_steps must be >= 0, got {self.door_hold_steps}")
         if self.cell_px < 6:
@@ -102,4 +124,4 @@ def check_tasks(campus: Campus, n_robots: int, tasks: object) -> tuple[tuple[str
     return tuple(out)
 
 
-__all__ = ["ENV_NAME", "RENDER_MODES", "EnvConfig", "check_tasks", "load_campus_argument"]
+__all__ = ["ENV_NAME", "RENDER_MODES", "EnvConfig", "check_max_cycles", "check_tasks", "load_campus_argument"]

@@ -20,7 +20,14 @@ from pettingzoo import ParallelEnv
 
 from envs.campus_delivery.actions import N_ENV_ACTIONS
 from envs.campus_delivery.authority import ApproveAll
-from envs.campus_delivery.config import ENV_NAME, RENDER_MODES, EnvConfig, check_tasks, load_campus_argument
+from envs.campus_delivery.config import (
+    ENV_NAME,
+    RENDER_MODES,
+    EnvConfig,
+    check_max_cycles,
+    check_tasks,
+    load_campus_argument,
+)
 from envs.campus_delivery.layout import CROSSWALK, DOOR, DOOR_STATES, Layout, build_layout, complete_feature_columns
 from envs.campus_delivery.outcome import Outcome, outcome_table, resolve_outcome
 from envs.campus_delivery.render import Renderer
@@ -93,7 +100,6 @@ class CampusDeliveryEnv(ParallelEnv[str, Observation, int]):
         self.config = EnvConfig(
             campus=loaded,
             n_robots=n_robots,
-            max_cycles=max_cycles,
             tasks=None if tasks is None else check_tasks(loaded, n_robots, tasks),
             render_mode=render_mode,
             door_hold_steps=loaded.door_hold_steps if door_hold_steps is None else door_hold_steps,
@@ -108,8 +114,7 @@ class CampusDeliveryEnv(ParallelEnv[str, Observation, int]):
         self.authority: Authority = authority
         self.campus = loaded
         self.render_mode = render_mode
-        #: Truncation limit; PettingZoo's parallel_api_test overwrites it.
-        self.max_cycles = int(max_cycles)
+        self.max_cycles = max_cycles
         self.layout: Layout = build_layout(loaded)
         self.world = World(self.layout, int(n_robots), int(self.config.door_hold_steps))
         self.possible_agents = [f"robot_{i}" for i in range(n_robots)]
@@ -194,6 +199,21 @@ class CampusDeliveryEnv(ParallelEnv[str, Observation, int]):
         return self._action_spaces[agent]
 
     # -- episode -----------------------------------------------------------------------------------
+
+    @property
+    def max_cycles(self) -> int:
+        """Env steps before every robot still out is truncated; the one copy of this limit.
+
+        PettingZoo's ``parallel_api_test`` sets it; setting it checks the value.
+
+        Raises:
+            ConfigError: on setting anything but an integer >= 1.
+        """
+        return self._max_cycles
+
+    @max_cycles.setter
+    def max_cycles(self, value: int) -> None:
+        self._max_cycles = check_max_cycles(value)
 
     @property
     def episode(self) -> int:
@@ -366,7 +386,7 @@ class CampusDeliveryEnv(ParallelEnv[str, Observation, int]):
             acted.append((features, operator, outcome))
         world.end_step(self.np_random)
         self._steps = step_no + 1
-        truncate = self._steps >= self.max_cycles
+        truncate = self._steps >= self._max_cycles
         table = self._obs_table
         masks = self._masks
         poses = self._poses

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 from collections.abc import Callable
@@ -13,6 +14,7 @@ from gymnasium.utils import seeding
 from gymnasium.utils.env_checker import data_equivalence
 
 from envs import ApproveAll, CampusDeliveryEnv, campus_delivery_v0, decode_action, encode_action, parallel_env
+from envs.campus_delivery.config import EnvConfig
 from envs.campus_delivery.env import FEATURE_OFFSET
 from multicas.autonomy import CostModel
 from multicas.campus import Campus, load_campus
@@ -537,6 +539,25 @@ def test_truncation_at_max_cycles(tiny8_campus: Campus) -> None:
         assert not any(terms.values())
     assert env.agents == []
     assert env.step({}) == ({}, {}, {}, {}, {})
+
+
+def test_max_cycles_has_one_source(tiny8_campus: Campus) -> None:
+    env = parallel_env(campus=tiny8_campus, n_robots=2, max_cycles=50)
+    assert env.max_cycles == 50
+    assert "max_cycles" not in {f.name for f in dataclasses.fields(EnvConfig)}
+    env.max_cycles = 3  # what PettingZoo's parallel_api_test does
+    env.reset(seed=0)
+    for t in range(3):
+        _, _, _, truncs, _ = env.step({a: act("wait") for a in env.agents})
+        assert all(truncs.values()) == (t == 2)
+    assert env.agents == []
+    for bad in (0, -1, 2.5, True, "9", None):
+        with pytest.raises(ConfigError, match="max_cycles must be"):
+            env.max_cycles = bad
+    assert env.max_cycles == 3
+    env.max_cycles = np.int64(7)
+    assert env.max_cycles == 7
+    assert type(env.max_cycles) is int
 
 
 def test_random_tasks_and_reset_infos(tiny8_campus: Campus) -> None:
