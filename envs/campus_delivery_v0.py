@@ -89,7 +89,8 @@ authority=None, costs=None, door_hold_steps=None, run="", cell_px=16)``
 - ``tasks``: None = random (each robot a distinct start office and a goal office other than its
   start, drawn at reset), or one ``(start_letter, goal_letter)`` per robot;
   ``reset(options={"tasks": [...]})`` overrides them for one episode.
-- ``render_mode``: None, ``human`` (prints the text frame), ``ansi`` (str), ``rgb_array`` (uint8 image).
+- ``render_mode``: None, ``human`` (prints the text frame at every ``reset()`` and ``step()``, and on
+  ``render()``), ``ansi`` (``render()`` returns it as a str), ``rgb_array`` (a uint8 image).
 - ``authority``: a :class:`multicas.messages.Authority`; default :class:`ApproveAll` (instant, always yes).
 - ``costs``: a :class:`multicas.autonomy.CostModel`.
 - ``door_hold_steps``: override of the campus's door hold time.

@@ -67,7 +67,7 @@ class CampusDeliveryEnv(ParallelEnv[str, Observation, int]):
         n_robots: number of robots (1 .. number of offices).
         max_cycles: env steps before every robot still out is truncated.
         tasks: None for random tasks, or one (start office, goal office) pair of letters per robot.
-        render_mode: None, "human" (prints the text frame), "ansi" or "rgb_array".
+        render_mode: None, "human" (prints the text frame at every reset and step), "ansi" or "rgb_array".
         authority: who answers feedback queries (:class:`multicas.messages.Authority`); default
             :class:`~envs.campus_delivery.authority.ApproveAll`.
         costs: the cost model (:class:`multicas.autonomy.CostModel`).
@@ -306,6 +306,8 @@ class CampusDeliveryEnv(ParallelEnv[str, Observation, int]):
                 "goal": self.layout.row_col(world.goal[i]),
                 "episode": self._episode,
             }
+        if self.render_mode == "human":
+            self.render()
         return observations, infos
 
     def _decode(self, actions: Mapping[str, Any]) -> list[tuple[str, int, int, int]]:
@@ -424,12 +426,17 @@ class CampusDeliveryEnv(ParallelEnv[str, Observation, int]):
             elif not truncate:
                 live.append(name)
         self.agents = live
+        if self.render_mode == "human":
+            self.render()
         return observations, rewards, terminations, truncations, infos
 
     # -- rendering ---------------------------------------------------------------------------------
 
     def render(self) -> str | np.ndarray | None:
-        """Render per ``render_mode``: "ansi" -> str, "rgb_array" -> (H, W, 3) uint8, "human" -> print."""
+        """Render per ``render_mode``: "ansi" -> str, "rgb_array" -> (H, W, 3) uint8, "human" -> print.
+
+        In "human" mode reset() and step() call it themselves, as in Gymnasium.
+        """
         if self.render_mode is None:
             logger.warning("%s: render() called without a render_mode; nothing to do", ENV_NAME)
             return None

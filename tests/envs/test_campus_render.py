@@ -59,11 +59,29 @@ def test_rgb_frame(tiny8_campus: Campus) -> None:
     assert not np.array_equal(img, env.render())
 
 
-def test_human_mode_prints(tiny8_campus: Campus, capsys: pytest.CaptureFixture[str]) -> None:
-    env = parallel_env(campus=tiny8_campus, n_robots=1, render_mode="human")
+def test_human_mode_prints_at_reset_step_and_render(tiny8_campus: Campus, capsys: pytest.CaptureFixture[str]) -> None:
+    env = parallel_env(campus=tiny8_campus, n_robots=1, tasks=[("a", "h")], render_mode="human")
+    text = parallel_env(campus=tiny8_campus, n_robots=1, tasks=[("a", "h")], render_mode="ansi")
     env.reset(seed=0)
+    text.reset(seed=0)
+    assert capsys.readouterr().out == text.render() + "\n"  # reset() printed the frame
+    env.step({"robot_0": encode_action("east", 3)})
+    text.step({"robot_0": encode_action("east", 3)})
+    frame = text.render()
+    assert "step 1" in frame
+    assert capsys.readouterr().out == frame + "\n"  # so did step()
     assert env.render() is None
-    assert "robot_0" in capsys.readouterr().out
+    assert capsys.readouterr().out == frame + "\n"  # and render() still does
+    env.step({"robot_0": encode_action("wait", 1)})
+    assert "step 2" in capsys.readouterr().out
+
+
+def test_other_modes_print_nothing(tiny8_campus: Campus, capsys: pytest.CaptureFixture[str]) -> None:
+    for mode in ("ansi", "rgb_array", None):
+        env = parallel_env(campus=tiny8_campus, n_robots=2, render_mode=mode)
+        env.reset(seed=0)
+        env.step({a: encode_action("wait", 3) for a in env.agents})
+        assert capsys.readouterr().out == ""
 
 
 def test_render_without_mode_does_nothing(tiny8_campus: Campus, caplog: pytest.LogCaptureFixture) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import re
 import types
 from collections import deque
 from pathlib import Path
@@ -95,7 +96,10 @@ def test_max_cycles(campus: str | Path, n_robots: int) -> None:
 @pytest.mark.parametrize("n_robots", ROBOTS)
 def test_render(campus: str | Path, n_robots: int, capsys: pytest.CaptureFixture[str]) -> None:
     pzt.render_test(functools.partial(campus_delivery_v0.env, campus=campus, n_robots=n_robots, cell_px=8))
-    assert "robot_0" in capsys.readouterr().out  # human mode printed the text frames
+    out = capsys.readouterr().out
+    assert "robot_0" in out  # human mode printed the text frames
+    # render_test calls render() 5 times in human mode; reset() and at least one step() printed as well.
+    assert len(re.findall(r"^step \d+", out, flags=re.MULTILINE)) >= 5 + 1 + 1
 
 
 def test_registry() -> None:
