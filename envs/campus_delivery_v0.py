@@ -106,6 +106,11 @@ seeds from entropy. Draws at reset: random tasks (start permutation, then goals)
 initial traffic; one uniform number per crosswalk per step. ``reset(options={"episode": n})`` sets the
 episode counter (otherwise it counts up from 0 at every reset).
 
+``pickle`` and ``copy.deepcopy`` copy the env as it is, mid-episode too: the copy has the episode state,
+the random stream and the authority's state, and steps exactly like the original. The authority is
+copied with the env: :class:`ApproveAll` can be, an authority holding a lock or a live Zenoh session (as
+the operator pools do) cannot, and pickling the env then raises ``TypeError``.
+
 :func:`save_episode` writes ``rgb_array`` frames to a PNG strip or a GIF.
 
 ## Version History

@@ -457,6 +457,14 @@ class CampusDeliveryEnv(ParallelEnv[str, Observation, int]):
     def close(self) -> None:
         """Nothing to release (no window, no connection)."""
 
+    # Pickling copies the env as it is, episode state, random stream and authority included (EzPickle
+    # would rebuild it from the constructor arguments and lose the episode).
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        """Restore a pickled env; the shared action masks are read-only again (numpy unpickles them writeable)."""
+        self.__dict__.update(state)
+        for mask in self._masks:
+            mask.setflags(write=False)
+
     def __repr__(self) -> str:
         return f"{ENV_NAME}(campus={self.campus.name!r}, n_robots={self.world.n_robots})"
 

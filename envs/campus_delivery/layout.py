@@ -10,6 +10,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass
 from types import MappingProxyType
+from typing import Any
 
 import numpy as np
 
@@ -61,6 +62,13 @@ class Layout:
     situation_base: tuple[int, ...]
     situations: tuple[tuple[int, int, int], ...]
     offices: Mapping[str, int]
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Pickle support: ``offices`` travels as a dict, since pickle rejects a MappingProxyType."""
+        return {**self.__dict__, "offices": dict(self.offices)}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state, offices=MappingProxyType(state["offices"]))
 
     @property
     def width(self) -> int:

@@ -1,13 +1,18 @@
-"""Reproducibility of campus_delivery_v0: Gymnasium seeding and determinism."""
+"""Reproducibility of campus_delivery_v0: Gymnasium seeding, determinism, and pickled copies that step alike."""
 
 from __future__ import annotations
+
+import copy
+import pickle
+import threading
+from collections.abc import Callable
 
 import numpy as np
 import pytest
 from gymnasium.utils import seeding
 from gymnasium.utils.env_checker import data_equivalence
 
-from envs import CampusDeliveryEnv, campus_delivery_v0, parallel_env
+from envs import ApproveAll, CampusDeliveryEnv, campus_delivery_v0, parallel_env
 from multicas.campus import Campus
 from multicas.errors import ConfigError
 from multicas.messages import FeedbackAnswer, FeedbackQuery
@@ -35,6 +40,14 @@ class QueryKeyedAuthority:
 
     def reset(self) -> None:
         self.resets += 1
+
+
+class LockedAuthority(ApproveAll):
+    """An authority holding a lock, as the operator pools do (like a live Zenoh session, it cannot be pickled)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._lock = threading.Lock()
 
 
 def random_legal(rng: np.random.Generator, obs: dict[str, dict[str, np.ndarray]], agents: list[str]) -> dict:
@@ -133,3 +146,104 @@ def test_np_random_as_in_gymnasium(tiny8_campus: Campus) -> None:
 def test_bad_seeds(tiny8_campus: Campus, seed: object) -> None:
     with pytest.raises(ConfigError, match="seed must be an integer >= 0"):
         parallel_env(campus=tiny8_campus, n_robots=1).reset(seed=seed)
+
+
+# -- pickling ------------------------------------------------------------------------------------------------
+
+
+def _drive(env: CampusDeliveryEnv, actions_rng: np.random.Generator, obs: dict, steps: int) -> list:
+    """``steps`` steps of random legal actions; a finished episode is followed by a reset without seed."""
+    trace: list = []
+    for _ in range(steps):
+        if not env.agents:
+            obs, infos = env.reset()
+            trace.append((obs, infos))
+        out = env.step(random_legal(actions_rng, obs, env.agents))
+        obs = out[0]
+        trace.append(out)
+    return trace
+
+
+COPIES: dict[str, Callable[[CampusDeliveryEnv], CampusDeliveryEnv]] = {
+    "pickle": lambda env: pickle.loads(pickle.dumps(env)),
+    "deepcopy": copy.deepcopy,
+}
+
+
+@pytest.mark.parametrize("how", list(COPIES))
+@pytest.mark.parametrize("authority", [ApproveAll, QueryKeyedAuthority])
+@pytest.mark.parametrize("steps_before", [0, 17, 60])
+def test_a_copy_steps_like_the_original(
+    tiny8_campus: Campus, how: str, authority: Callable[[], object], steps_before: int
+) -> None:
+    """Copied right after reset, mid-episode or in a later episode, the copy and the original then agree exactly."""
+    env = parallel_env(campus=tiny8_campus, n_robots=4, max_cycles=45, authority=authority(), render_mode="rgb_array")
+    obs, _ = env.reset(seed=5)
+    history = _drive(env, np.random.default_rng(0), obs, steps_before)
+    if history:
+        obs = history[-1][0]
+    twin = COPIES[how](env)
+    assert twin is not env
+    assert twin.authority is not env.authority
+    assert (twin.steps, twin.episode, twin.agents) == (env.steps, env.episode, env.agents)
+    assert twin.np_random_seed == env.np_random_seed == 5
+    assert twin.np_random.bit_generator.state == env.np_random.bit_generator.state
+    assert np.array_equal(twin.render(), env.render())
+    # The copy keeps the env's invariants: stable spaces and an immutable campus (and read-only masks, below).
+    for agent in twin.possible_agents:
+        assert twin.observation_space(agent) is twin.observation_space(agent)
+        assert twin.action_space(agent) is twin.action_space(agent)
+    with pytest.raises(TypeError):
+        twin.campus.offices["z"] = (0, 0)
+    # Then the same actions give the same observations, rewards, terminations, truncations and infos,
+    # across the end of the episode and the next one (reset without a seed continues the copied stream).
+    ours = _drive(env, np.random.default_rng(1), obs, 120)
+    theirs = _drive(twin, np.random.default_rng(1), obs, 120)
+    assert len(ours) == len(theirs) > 120
+    for a, b in zip(ours, theirs, strict=True):
+        assert data_equivalence(a, b, exact=True)
+    assert twin.authority.calls == env.authority.calls > 0
+    masks = [o["action_mask"] for out in theirs for o in out[0].values()]
+    assert masks
+    assert not any(mask.flags.writeable for mask in masks)
+
+
+def test_a_fresh_env_pickles_too(tiny8_campus: Campus) -> None:
+    env = parallel_env(campus=tiny8_campus, n_robots=3)
+    twin = pickle.loads(pickle.dumps(env))
+    assert data_equivalence(env.reset(seed=9), twin.reset(seed=9), exact=True)
+
+
+def test_the_aec_env_pickles_mid_cycle(tiny8_campus: Campus) -> None:
+    env = campus_delivery_v0.env(campus=tiny8_campus, n_robots=3, max_cycles=30, authority=QueryKeyedAuthority())
+    env.reset(seed=4)
+    rng = np.random.default_rng(2)
+
+    def turn(aec, u: float) -> tuple:
+        """What the selected agent sees, then its action (a random legal one, None when it is done)."""
+        seen = aec.last()
+        obs, _, terminated, truncated, _ = seen
+        legal = np.flatnonzero(obs["action_mask"])
+        aec.step(None if terminated or truncated else int(legal[int(u * len(legal))]))
+        return (aec.agent_selection, *seen) if aec.agents else seen
+
+    for u in rng.random(7):  # 7 turns of 3 robots: in the middle of a cycle
+        turn(env, u)
+    twin = pickle.loads(pickle.dumps(env))
+    assert twin.agent_selection == env.agent_selection
+    turns = 0
+    while env.agents:
+        u = rng.random()
+        assert data_equivalence(turn(env, u), turn(twin, u), exact=True)
+        turns += 1
+    assert twin.agents == []
+    assert turns > 30
+    assert env.unwrapped.steps == twin.unwrapped.steps > 10
+
+
+def test_an_authority_that_holds_a_lock_does_not_pickle(tiny8_campus: Campus) -> None:
+    """As the env card says: such authorities (and live Zenoh sessions) are not picklable, so neither is the env."""
+    env = parallel_env(campus=tiny8_campus, n_robots=1, authority=LockedAuthority())
+    env.reset(seed=0)
+    with pytest.raises(TypeError, match=r"cannot pickle '_thread\.lock'"):
+        pickle.dumps(env)
