@@ -20,6 +20,7 @@ from envs.campus_delivery_v0 import (
     encode_action,
     env,
     parallel_env,
+    raw_env,
     save_episode,
 )
 
@@ -43,5 +44,6 @@ __all__ = [
     "encode_action",
     "env",
     "parallel_env",
+    "raw_env",
     "save_episode",
 ]

@@ -9,7 +9,7 @@ semantics of Eq. (1) of Basich et al., "Improving Competence for Reliable Autono
 |---|---|
 | Import | ``from envs import campus_delivery_v0``; registered as ``multicas/campus_delivery-v0`` |
 | Actions | Discrete(28) |
-| Parallel API | yes (``parallel_env``); AEC through ``parallel_to_aec`` (``env``) |
+| Parallel API | yes (``parallel_env``); AEC through ``parallel_to_aec`` (``env``, ``raw_env``) |
 | Agents | ``robot_0`` .. ``robot_{n-1}`` |
 | Observation | Dict(observation: MultiDiscrete, action_mask: Box(0, 1, (28,), int8)) |
 | Render modes | human, ansi, rgb_array |
@@ -139,9 +139,23 @@ def parallel_env(**kwargs: Any) -> CampusDeliveryEnv:
     return CampusDeliveryEnv(**kwargs)
 
 
+def raw_env(**kwargs: Any) -> AECEnv:
+    """The AEC env: ``parallel_to_aec(parallel_env(**kwargs))``, PettingZoo's form for a parallel env.
+
+    ``parallel_to_aec`` returns it inside PettingZoo's ``OrderEnforcingWrapper`` already.
+    """
+    return parallel_to_aec(parallel_env(**kwargs))
+
+
 def env(**kwargs: Any) -> AECEnv:
-    """The AEC env: ``parallel_to_aec(parallel_env(**kwargs))``."""
-    return parallel_to_aec(CampusDeliveryEnv(**kwargs))
+    """The AEC env: :func:`raw_env`, with no wrapper added.
+
+    PettingZoo's usual wrappers add nothing here: ``raw_env`` is already inside ``OrderEnforcingWrapper``;
+    the env checks every action itself and raises ``ConfigError``, where ``AssertOutOfBoundsWrapper``
+    would use ``assert`` (dropped under ``python -O``) and slowed the AEC loop of ``benchmarks/env.py``
+    by about 20%; and ``ansi`` is a render mode of the env, so ``CaptureStdoutWrapper`` is not needed.
+    """
+    return raw_env(**kwargs)
 
 
 __all__ = [
@@ -154,5 +168,6 @@ __all__ = [
     "encode_action",
     "env",
     "parallel_env",
+    "raw_env",
     "save_episode",
 ]

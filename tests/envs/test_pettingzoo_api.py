@@ -11,6 +11,9 @@ from pathlib import Path
 import pettingzoo
 import pettingzoo.test as pzt
 import pytest
+from pettingzoo.utils import aec_to_parallel
+from pettingzoo.utils.conversions import parallel_to_aec_wrapper
+from pettingzoo.utils.wrappers import BaseWrapper, OrderEnforcingWrapper
 
 import envs
 from envs import campus_delivery_v0
@@ -109,3 +112,21 @@ def test_registry() -> None:
     assert isinstance(aec, pettingzoo.AECEnv)
     assert isinstance(aec.unwrapped, envs.CampusDeliveryEnv)
     assert par.possible_agents == ["robot_0", "robot_1"]
+
+
+def test_raw_env_is_parallel_to_aec_once(tiny8_path: Path) -> None:
+    raw = campus_delivery_v0.raw_env(campus=tiny8_path, n_robots=3, max_cycles=60)
+    assert isinstance(raw, OrderEnforcingWrapper)
+    assert isinstance(raw.env, parallel_to_aec_wrapper)
+    assert isinstance(raw.env.env, envs.CampusDeliveryEnv)
+    assert aec_to_parallel(raw) is raw.unwrapped  # PettingZoo unwraps it instead of converting back
+    assert envs.raw_env is campus_delivery_v0.raw_env
+    pzt.api_test(raw, num_cycles=100)
+    # env() adds no second OrderEnforcingWrapper (nor any other wrapper) on top.
+    layers = []
+    current = campus_delivery_v0.env(campus=tiny8_path, n_robots=3)
+    while isinstance(current, BaseWrapper | parallel_to_aec_wrapper):
+        layers.append(type(current))
+        current = current.env
+    assert layers == [OrderEnforcingWrapper, parallel_to_aec_wrapper]
+    assert isinstance(current, envs.CampusDeliveryEnv)
