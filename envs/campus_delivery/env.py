@@ -28,7 +28,8 @@ from envs.campus_delivery.config import (
     check_tasks,
     load_campus_argument,
 )
-from envs.campus_delivery.layout import CROSSWALK, DOOR, DOOR_STATES, Layout, build_layout, complete_feature_columns
+from envs.campus_delivery.layout import Layout, build_layout
+from envs.campus_delivery.observations import build_observation_tables
 from envs.campus_delivery.outcome import Outcome, outcome_table, resolve_outcome
 from envs.campus_delivery.render import Renderer
 from envs.campus_delivery.world import World
@@ -36,7 +37,7 @@ from multicas.autonomy import CostModel
 from multicas.campus import Campus
 from multicas.errors import ConfigError, MulticasError
 from multicas.messages import Authority, FeedbackQuery
-from multicas.types import ACTIONS, N_LEVELS, Pose, ResetInfo, StepInfo
+from multicas.types import ACTIONS, N_LEVELS, ResetInfo, StepInfo
 
 logger = logging.getLogger(__name__)
 
@@ -44,8 +45,6 @@ logger = logging.getLogger(__name__)
 DOMAIN_COST = 1.0
 #: One robot's observation: ``observation`` (the vector) and ``action_mask``.
 Observation = dict[str, np.ndarray]
-#: Offset of the feature columns in the observation vector (row, col, heading+1, goal_row, goal_col).
-FEATURE_OFFSET = 5
 
 
 def _seed_value(seed: SupportsIndex) -> int:
@@ -127,7 +126,17 @@ class CampusDeliveryEnv(ParallelEnv[str, Observation, int]):
         self._done = [False] * n_robots
         self._renderer: Renderer | None = None
         self._outcomes = outcome_table(self.config.costs)
-        self._build_tables()
+        tables = build_observation_tables(self.layout)
+        #: The observation's feature columns, (kind, feature) in order.
+        self.feature_columns: tuple[tuple[str, str], ...] = tables.columns
+        self._nvec = tables.nvec
+        self._obs_base = tables.base
+        self._obs_table = tables.base.copy()
+        self._masks = tables.masks
+        self._poses = tables.poses
+        self._global_columns = tables.global_columns
+        self._global_codes = tables.global_codes
+        self._goal_vec = [np.zeros(len(self._nvec), dtype=np.int64) for _ in range(n_robots)]
         self._action_spaces = {a: spaces.Discrete(N_ENV_ACTIONS) for a in self.possible_agents}
         self._observation_spaces = {
             a: spaces.Dict(
@@ -138,55 +147,6 @@ class CampusDeliveryEnv(ParallelEnv[str, Observation, int]):
             )
             for a in self.possible_agents
         }
-
-    # -- tables ------------------------------------------------------------------------------------
-
-    def _build_tables(self) -> None:
-        """Per situation: the observation vector (without goal and globals), the mask and the pose."""
-        layout = self.layout
-        campus = self.campus
-        columns = complete_feature_columns(campus)
-        self.feature_columns: tuple[tuple[str, str], ...] = columns
-        value_codes = [{v: j + 1 for j, v in enumerate(campus.features[k][f])} for k, f in columns]
-        self._nvec = np.array(
-            [campus.height, campus.width, 5, campus.height, campus.width]
-            + [len(campus.features[k][f]) + 1 for k, f in columns],
-            dtype=np.int64,
-        )
-        self._global_columns = [FEATURE_OFFSET + j for j, (k, _) in enumerate(columns) if k == "global"]
-        n_sit = layout.n_situations
-        base = np.zeros((n_sit, len(self._nvec)), dtype=np.int64)
-        masks: list[np.ndarray] = []
-        poses: list[Pose] = []
-        mask_cache: dict[tuple[bool, ...], np.ndarray] = {}
-        for s in range(n_sit):
-            cell, heading, value = layout.situations[s]
-            row, col = layout.row_col(cell)
-            base[s, 0], base[s, 1], base[s, 2] = row, col, heading + 1
-            kind = layout.kind[cell]
-            if kind in (DOOR, CROSSWALK):
-                name = "door" if kind == DOOR else "crosswalk"
-                fixed = campus.obstacles[(row, col)].features
-                for j, (k, f) in enumerate(columns):
-                    if k != name:
-                        continue
-                    dynamic = DOOR_STATES[value] if kind == DOOR else layout.traffic_values[value]
-                    v = fixed.get(f, dynamic)  # the dynamic feature is the one without a fixed value
-                    base[s, FEATURE_OFFSET + j] = value_codes[j][v]
-            ok = layout.meaningful_actions(s)
-            mask = mask_cache.get(ok)
-            if mask is None:
-                mask = np.repeat(np.array(ok, dtype=np.int8), N_LEVELS)
-                mask.setflags(write=False)
-                mask_cache[ok] = mask
-            masks.append(mask)
-            poses.append(layout.situation_pose(s))
-        self._obs_base = base
-        self._obs_table = base.copy()
-        self._masks = masks
-        self._poses = poses
-        self._global_codes = [value_codes[j - FEATURE_OFFSET] for j in self._global_columns]
-        self._goal_vec = [np.zeros(len(self._nvec), dtype=np.int64) for _ in range(self.world.n_robots)]
 
     # -- spaces ------------------------------------------------------------------------------------
 
@@ -469,4 +429,4 @@ class CampusDeliveryEnv(ParallelEnv[str, Observation, int]):
         return f"{ENV_NAME}(campus={self.campus.name!r}, n_robots={self.world.n_robots})"
 
 
-__all__ = ["FEATURE_OFFSET", "CampusDeliveryEnv"]
+__all__ = ["CampusDeliveryEnv"]

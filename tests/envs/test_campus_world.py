@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from envs import ApproveAll, decode_action, encode_action, parallel_env
-from envs.campus_delivery.env import FEATURE_OFFSET
+from envs.campus_delivery.observations import FEATURE_OFFSET
 from multicas.campus import Campus, load_campus
 from multicas.domain import build_domain
 from multicas.errors import ConfigError
