@@ -46,14 +46,16 @@ and ``features``: the complete feature values of the robot's situation before it
 crosswalk's features with the current state / traffic, plus every global feature; only the globals on
 plain cells). The answer (:class:`multicas.messages.FeedbackAnswer`) is applied as follows:
 
-- status ``ok``, level 0: the human performs the action (it happens; no signal);
+- status ``ok``, level 0: the human performs the action (it happens; a signal is ignored);
 - status ``ok``, level 1: ``approve``: the action happens; ``disapprove``: the robot stays;
 - status ``ok``, level 2: ``none``: the action happens; ``override``: the human takes over and the
   action happens anyway (tau, the most likely outcome, is the world's outcome here);
 - status ``busy`` (every operator is busy): the robot does not act this step, ``waited=True``;
 - status ``timeout`` or ``error``: no approval, the robot stays.
 
-An "ok" answer with a signal the level cannot have (e.g. override at level 1) counts as "error".
+An "ok" answer at level 1 or 2 with a signal the level cannot have (e.g. override at level 1, or
+none) counts as "error" and is logged as a warning. The rule, with its costs, is the pure function
+:func:`envs.campus_delivery.outcome.resolve_outcome`.
 
 ## Observations
 ``observation`` = ``[row, col, heading + 1 (0 = none), goal_row, goal_col, f_1, ..., f_k]`` where the
@@ -71,12 +73,15 @@ autonomy cost ``costs.autonomy_cost[level]`` (mu); human cost ``costs.human_cost
 default 10 / 2 / 1 / 0) plus ``costs.override_cost`` on an override at level 2. A busy answer costs
 the domain cost only; a timeout or error costs domain + mu + rho of the level.
 
-``info`` per robot after a step: ``signal`` (str or None; None at levels 0 and 3), ``operator``,
-``status`` (None when no human was involved), ``action`` (name), ``level``, ``cost`` (dict domain /
-autonomy / human), ``features`` (the complete features where the action was taken, before moving),
-``pose`` (row, col, heading, dyn) after the step (heading -1 and dyn "" on plain cells, dyn = the door
-state or the traffic value), ``globals``, ``waited``, ``step``, ``at_goal``. After ``reset``:
-``pose``, ``globals``, ``start`` (row, col), ``goal`` (row, col), ``episode``.
+``info`` per robot after a step, a :class:`multicas.types.StepInfo`: ``signal`` (str or None; None at
+levels 0 and 3 and without a valid answer), ``operator``, ``status`` (a
+:class:`multicas.types.AnswerStatus`, a StrEnum that reads and serialises as ``"ok"`` / ``"busy"`` /
+``"timeout"`` / ``"error"``; None when no human was involved), ``action`` (name), ``level``, ``cost``
+(domain / autonomy / human), ``features`` (the complete features where the action was taken, before
+moving), ``pose`` (row, col, heading, dyn) after the step (heading -1 and dyn "" on plain cells, dyn =
+the door state or the traffic value), ``globals``, ``waited``, ``step``, ``at_goal``. After ``reset``,
+a :class:`multicas.types.ResetInfo`: ``pose``, ``globals``, ``start`` (row, col), ``goal`` (row, col),
+``episode``.
 
 ## Arguments
 ``parallel_env(campus="large", n_robots=4, max_cycles=500, tasks=None, render_mode=None,
