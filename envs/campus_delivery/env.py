@@ -37,10 +37,11 @@ from multicas.autonomy import CostModel
 from multicas.campus import Campus
 from multicas.errors import ConfigError, MulticasError
 from multicas.messages import Authority, FeedbackQuery
-from multicas.types import ACTIONS, N_LEVELS, ResetInfo, StepInfo
+from multicas.types import ACTIONS, N_LEVELS, AnswerStatus, ResetInfo, StepInfo
 
 logger = logging.getLogger(__name__)
 
+_OK = AnswerStatus.OK
 #: The domain cost of one action of a robot not yet at its goal.
 DOMAIN_COST = 1.0
 #: One robot's observation: ``observation`` (the vector) and ``action_mask``.
@@ -126,6 +127,12 @@ class CampusDeliveryEnv(ParallelEnv[str, Observation, int]):
         self._done = [False] * n_robots
         self._renderer: Renderer | None = None
         self._outcomes = outcome_table(self.config.costs)
+        # The common case is looked up without hashing the status (an Enum hashes in Python): per level,
+        # the "ok" answers whose signal the level can have, by signal.
+        valid_ok = [(key, o) for key, o in self._outcomes.items() if key[1] is _OK and o.status is _OK]
+        self._ok_outcomes = tuple(
+            {signal: o for (lv, _, signal), o in valid_ok if lv == level} for level in range(N_LEVELS - 1)
+        )
         tables = build_observation_tables(self.layout)
         #: The observation's feature columns, (kind, feature) in order.
         self.feature_columns: tuple[tuple[str, str], ...] = tables.columns
@@ -308,11 +315,12 @@ class CampusDeliveryEnv(ParallelEnv[str, Observation, int]):
         episode = self._episode
         run = self.config.run
         authority = self.authority
-        outcomes = self._outcomes
-        level3 = outcomes[(3, None, None)]
+        ok_outcomes = self._ok_outcomes
+        level3 = self._outcomes[(3, None, None)]
+        domain = DOMAIN_COST
         rewards: dict[str, float] = {}
         # Per robot, in order: what it sensed before acting, who answered, and how its action turned out.
-        acted: list[tuple[dict[str, str], str | None, Outcome]] = []
+        acted: list[tuple[str, int, int, int, dict[str, str], str | None, Outcome]] = []
         for name, i, a, level in decoded:
             features = world.situation_features(world.situation(i))
             if level < 3:
@@ -329,23 +337,16 @@ class CampusDeliveryEnv(ParallelEnv[str, Observation, int]):
                     )
                 )
                 operator = answer.operator
-                outcome = outcomes.get((level, answer.status, answer.signal))
-                if outcome is None:  # a signal outside Signal: resolved, not cached
-                    outcome = resolve_outcome(level, answer.status, answer.signal, self.config.costs)
-                if outcome.status is not answer.status:
-                    logger.warning(
-                        "%s: authority gave signal %r at level %d for %s; treated as an error",
-                        ENV_NAME,
-                        answer.signal,
-                        level,
-                        name,
-                    )
+                status = answer.status
+                outcome = ok_outcomes[level].get(answer.signal) if status is _OK else None
+                if outcome is None:
+                    outcome = self._resolve(name, level, status, answer.signal)
             else:
                 operator, outcome = None, level3
             if outcome.happens:
                 world.act(i, a)
-            rewards[name] = -(DOMAIN_COST + outcome.autonomy_cost + outcome.human_cost)
-            acted.append((features, operator, outcome))
+            rewards[name] = -(domain + outcome.autonomy_cost + outcome.human_cost)
+            acted.append((name, i, a, level, features, operator, outcome))
         world.end_step(self.np_random)
         self._steps = step_no + 1
         truncate = self._steps >= self._max_cycles
@@ -360,7 +361,7 @@ class CampusDeliveryEnv(ParallelEnv[str, Observation, int]):
         truncations: dict[str, bool] = {}
         infos: dict[str, StepInfo] = {}
         live: list[str] = []
-        for (name, i, a, level), (features, operator, outcome) in zip(decoded, acted, strict=True):
+        for name, i, a, level, features, operator, outcome in acted:
             s = world.situation(i)
             at_goal = cells[i] == goals[i]
             observations[name] = {"observation": table[s] + goal_vec[i], "action_mask": masks[s]}
@@ -371,7 +372,7 @@ class CampusDeliveryEnv(ParallelEnv[str, Observation, int]):
                 "status": outcome.status,
                 "action": ACTIONS[a],
                 "level": level,
-                "cost": {"domain": DOMAIN_COST, "autonomy": outcome.autonomy_cost, "human": outcome.human_cost},
+                "cost": {"domain": domain, "autonomy": outcome.autonomy_cost, "human": outcome.human_cost},
                 "features": dict(features),
                 "pose": poses[s],
                 "globals": dict(globals_),
@@ -389,6 +390,17 @@ class CampusDeliveryEnv(ParallelEnv[str, Observation, int]):
         if self.render_mode == "human":
             self.render()
         return observations, rewards, terminations, truncations, infos
+
+    def _resolve(self, name: str, level: int, status: AnswerStatus, signal: str | None) -> Outcome:
+        """The outcome of an answer other than "ok" with a signal the level can have; warns if it is an error."""
+        outcome = self._outcomes.get((level, status, signal))
+        if outcome is None:  # a signal outside Signal
+            outcome = resolve_outcome(level, status, signal, self.config.costs)
+        if outcome.status is not status:
+            logger.warning(
+                "%s: authority gave signal %r at level %d for %s; treated as an error", ENV_NAME, signal, level, name
+            )
+        return outcome
 
     # -- rendering ---------------------------------------------------------------------------------
 
