@@ -127,6 +127,7 @@ class CampusDeliveryEnv(ParallelEnv[str, Observation, int]):
         self._done = [False] * n_robots
         self._renderer: Renderer | None = None
         self._outcomes = outcome_table(self.config.costs)
+        self._level3_outcome = self._outcomes[(3, None, None)]
         # The common case is looked up without hashing the status (an Enum hashes in Python): per level,
         # the "ok" answers whose signal the level can have, by signal.
         valid_ok = [(key, o) for key, o in self._outcomes.items() if key[1] is _OK and o.status is _OK]
@@ -305,7 +306,8 @@ class CampusDeliveryEnv(ParallelEnv[str, Observation, int]):
         self, actions: Mapping[str, Any]
     ) -> tuple[dict[str, Observation], dict[str, float], dict[str, bool], dict[str, bool], dict[str, StepInfo]]:
         """Every live robot takes its (action, level); see the env card for the semantics."""
-        if self._episode < 0:
+        rng = self._np_random
+        if rng is None or self._episode < 0:
             raise MulticasError(f"{ENV_NAME}: call reset() before step()")
         if not self.agents:
             return {}, {}, {}, {}, {}
@@ -316,7 +318,7 @@ class CampusDeliveryEnv(ParallelEnv[str, Observation, int]):
         run = self.config.run
         authority = self.authority
         ok_outcomes = self._ok_outcomes
-        level3 = self._outcomes[(3, None, None)]
+        level3 = self._level3_outcome
         domain = DOMAIN_COST
         rewards: dict[str, float] = {}
         # Per robot, in order: what it sensed before acting, who answered, and how its action turned out.
@@ -347,7 +349,7 @@ class CampusDeliveryEnv(ParallelEnv[str, Observation, int]):
                 world.act(i, a)
             rewards[name] = -(domain + outcome.autonomy_cost + outcome.human_cost)
             acted.append((name, i, a, level, features, operator, outcome))
-        world.end_step(self.np_random)
+        world.end_step(rng)
         self._steps = step_no + 1
         truncate = self._steps >= self._max_cycles
         table = self._obs_table
