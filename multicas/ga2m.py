@@ -76,6 +76,10 @@ class GA2MSettings:
             gave P = 0.999 after 2-5 answers and 0.001 for a context never seen, where the counts posterior
             says 0.95 and 0.5); shrinking toward the counts posterior keeps it calibrated on little data and
             lets it take over where it has the data. 0 turns shrinkage off.
+        refit_growth: a refit on the same rows plus fewer than this share of new ones (same features) keeps
+            the EBM and refreshes only the counts it is shrunk toward, so a profile refitted after every
+            episode fits its EBM about log(n) / log(1 + refit_growth) times instead of n times; 0 refits
+            every time.
         search: run a one-off hyperparameter search once the data reach ``search_min_rows`` rows.
         search_min_rows: the data size that triggers the search.
         search_grid: EBM argument -> values to try (keys from :data:`TUNABLE`).
@@ -93,6 +97,7 @@ class GA2MSettings:
     eps: float = 1e-3
     prior_strength: float = 2.0
     shrinkage: float = 10.0
+    refit_growth: float = 0.25
     search: bool = False
     search_min_rows: int = 200
     search_grid: Mapping[str, tuple[Any, ...]] = field(default_factory=lambda: _DEFAULT_GRID)
@@ -118,8 +123,9 @@ class GA2MSettings:
             raise ConfigError(f"GA2MSettings.eps: must lie in [0, 0.5), got {self.eps!r}")
         if self.prior_strength <= 0:
             raise ConfigError("GA2MSettings.prior_strength: must be > 0")
-        if not self.shrinkage >= 0:
-            raise ConfigError(f"GA2MSettings.shrinkage: must be >= 0, got {self.shrinkage!r}")
+        for name in ("shrinkage", "refit_growth"):
+            if not getattr(self, name) >= 0:
+                raise ConfigError(f"GA2MSettings.{name}: must be >= 0, got {getattr(self, name)!r}")
         if not isinstance(self.search_folds, int) or self.search_folds < 2:
             raise ConfigError("GA2MSettings.search_folds: expected an integer >= 2")
         unknown = sorted(set(self.search_grid) - TUNABLE)
@@ -145,12 +151,23 @@ class GA2MSettings:
 
 @dataclass(eq=False)
 class _Fitted:
-    """One fitted model (an EBM, or None for the counts fallback), the counts it shrinks toward, a cache."""
+    """One fitted model (an EBM, or None for the counts fallback), the counts it shrinks toward, a cache.
+
+    ``rows`` and ``digest`` identify the rows the EBM was fitted on (the counts may be newer).
+    """
 
     model: Any | None
     counts: CountsProfile
+    rows: int = 0
+    digest: str = ""
+    features: tuple[str, ...] = ()
     pred_keys: np.ndarray = field(default_factory=lambda: np.empty(0, dtype=np.int64))
     pred_vals: np.ndarray = field(default_factory=lambda: np.empty(0))
+
+
+def _digest(codes: np.ndarray, level: np.ndarray, yes: np.ndarray) -> str:
+    """A digest of the rows a model is fitted on."""
+    return hashlib.blake2b(codes.tobytes() + level.tobytes() + yes.tobytes(), digest_size=16).hexdigest()
 
 
 def _ebm_class() -> Any:
@@ -244,16 +261,30 @@ class GA2MProfile:
         if usable and self.settings.search and self.params is None and n_rows >= self.settings.search_min_rows:
             self._search(codes, level, yes)
         params = self.effective_params
-        digest = hashlib.blake2b(codes.tobytes() + level.tobytes() + yes.tobytes(), digest_size=16).hexdigest()
+        counts = CountsProfile(prior_strength=self.settings.prior_strength).fit(table, features)
+        current = self._current
+        if usable and current is not None and current.model is not None and self._grown(current, codes, level, yes):
+            # The data only grew a little since the EBM was fitted: keep it, shrink it toward fresh counts.
+            self._current = _Fitted(
+                model=current.model,
+                counts=counts,
+                rows=current.rows,
+                digest=current.digest,
+                features=current.features,
+                pred_keys=current.pred_keys,
+                pred_vals=current.pred_vals,
+            )
+            return self
+        digest = _digest(codes, level, yes)
         key = (features, n_rows, digest, tuple(sorted((k, repr(v)) for k, v in params.items())), usable)
         cached = self._cache.get(key)
         if cached is not None:
             self._cache.move_to_end(key)
             self._current = cached
             return self
-        counts = CountsProfile(prior_strength=self.settings.prior_strength).fit(table, features)
         if usable:
-            fitted = _Fitted(model=self._fit_ebm(codes, level, yes, params), counts=counts)
+            model = self._fit_ebm(codes, level, yes, params)
+            fitted = _Fitted(model=model, counts=counts, rows=n_rows, digest=digest, features=features)
         else:
             fitted = _Fitted(model=None, counts=counts)
             logger.debug("GA2MProfile(%s): %d rows, %d yes: counts fallback", table.action, n_rows, n_yes)
@@ -262,6 +293,14 @@ class GA2MProfile:
             self._cache.popitem(last=False)
         self._current = fitted
         return self
+
+    def _grown(self, current: _Fitted, codes: np.ndarray, level: np.ndarray, yes: np.ndarray) -> bool:
+        """Whether the rows extend those ``current``'s EBM was fitted on by less than ``refit_growth``."""
+        n_rows, old = len(yes), current.rows
+        growth = self.settings.refit_growth
+        if growth <= 0 or current.features != self.features or not old <= n_rows < old * (1.0 + growth):
+            return False
+        return _digest(codes[:old], level[:old], yes[:old]) == current.digest
 
     def _design(self, codes: np.ndarray, level: np.ndarray) -> np.ndarray:
         return np.column_stack([codes.astype(np.int64), level.astype(np.int64)])

@@ -17,11 +17,18 @@ import numpy as np
 from multicas.campus import Campus
 from multicas.discovery.algorithm import apply, discover
 from multicas.discovery.messages import FeatureUpdate
+from multicas.discovery.scoring import active_features
 from multicas.discovery.types import DiscoveryResult, DiscoverySettings, ProfileFactory
 from multicas.domain import build_domain, normalise_features
-from multicas.feedback import FeedbackLog, FeedbackRecord
+from multicas.feedback import KIND_OF_ACTION, FeedbackLog, FeedbackProfile, FeedbackRecord
 
 log = logging.getLogger(__name__)
+
+#: A state of an action whose candidates were all rejected is sampled again once the action has this share
+#: more answers: a pass on nearly the same data would mostly repeat the same test (and repeating a
+#: significance test on the same evidence inflates its false acceptances), at the cost of a GA2M fit per
+#: candidate.
+REVISIT_GROWTH = 0.1
 
 #: Algorithm 1's settings in a run: k = 3 candidates per pass, as in the journal version of the paper (with
 #: k = 1 the single best-scored feature often cannot pass alpha alone when the human's rule needs two of
@@ -59,13 +66,37 @@ class DiscoveryEngine:
         self.version = 0
         #: Every accepted pass: (episode, result), in order.
         self.accepted: list[tuple[int, DiscoveryResult]] = []
+        #: The current profile per action (lambda-hat on every row, active features), refitted as data come.
+        self.profiles: dict[str, FeedbackProfile] = {}
+        #: Per action: its number of answers when a pass on one of its states last rejected every candidate.
+        self._rejected_at: dict[str, int] = {}
 
     def on_step(self, episode: int, records: Sequence[FeedbackRecord]) -> FeatureUpdate | None:
         """Take in the records (idempotent), run one discovery pass, return an update if one was accepted."""
         # A canonical order (not arrival order), so that the seeded split is the same in memory and over Zenoh.
         self.log.extend(sorted(records, key=lambda r: (r.episode, r.step, len(r.robot), r.robot)))
-        result = discover(self.log, self.domain, self.profile_factory, self.rng, self.settings)
+        tables = {action: self.log.table(action) for action in KIND_OF_ACTION}
+        for action, table in tables.items():
+            if len(table) >= self.settings.m:
+                profile = self.profiles.setdefault(action, self.profile_factory())
+                profile.fit(table, active_features(self.domain, KIND_OF_ACTION[action]))
+        fresh = [
+            action
+            for action, table in tables.items()
+            if len(table) >= self._rejected_at.get(action, 0) * (1.0 + REVISIT_GROWTH)
+        ]
+        result = discover(
+            tables,
+            self.domain,
+            self.profile_factory,
+            self.rng,
+            self.settings,
+            profiles=self.profiles,
+            sample_actions=fresh,
+        )
         if not result.accepted:
+            if result.action is not None and result.evaluated:
+                self._rejected_at[result.action] = len(tables[result.action])
             log.debug("discovery (%s) episode %d: nothing added: %s", self.scope, episode, result.reason)
             return None
         self.active = normalise_features(self.campus, apply(self.active, result, self.campus))

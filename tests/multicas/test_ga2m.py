@@ -231,3 +231,28 @@ def test_a_context_seen_a_few_times_is_not_certain_and_an_unseen_one_is_a_coin()
 def test_shrinkage_must_be_non_negative() -> None:
     with pytest.raises(ConfigError, match="shrinkage"):
         GA2MSettings(shrinkage=-1.0)
+
+
+def test_a_little_more_data_refreshes_the_counts_and_keeps_the_ebm() -> None:
+    rng = np.random.default_rng(9)
+    codes, level, yes = pair_data(700, rng)
+    profile = GA2MProfile(seed=2)  # refit_growth 0.25: the EBM is refitted from 625 rows on
+    profile.fit(make_table(codes[:500], level[:500], yes[:500]), COLUMNS)
+    # 50 more rows, all "no" in one context: the EBM stays, the counts it is shrunk toward move.
+    extra = np.tile(codes[:1], (50, 1))
+    grown = make_table(
+        np.vstack([codes[:500], extra]),
+        np.concatenate([level[:500], np.ones(50)]),
+        np.concatenate([yes[:500], np.zeros(50, dtype=bool)]),
+    )
+    before = profile.predict_yes(codes[:1], np.ones(1))[0]
+    profile.fit(grown, COLUMNS)
+    assert profile.fit_count == 1
+    after = profile.predict_yes(codes[:1], np.ones(1))[0]
+    assert abs(after - before) > 1e-3  # the counts moved the prediction without an EBM refit
+    profile.fit(make_table(codes, level, yes), COLUMNS)  # not an extension of the last rows: refit
+    assert profile.fit_count == 2
+    unchanged = GA2MProfile(settings=GA2MSettings(refit_growth=0.0), seed=2)
+    unchanged.fit(make_table(codes[:500], level[:500], yes[:500]), COLUMNS)
+    unchanged.fit(grown, COLUMNS)
+    assert unchanged.fit_count == 2  # refit_growth 0 refits on every change
