@@ -35,10 +35,15 @@ def nanmean(values: np.ndarray, axis: int | None = None) -> np.ndarray:
 
 
 def _f(value: object) -> float:
-    try:
-        return float(value)  # type: ignore[arg-type]
-    except (TypeError, ValueError):
-        return math.nan
+    """A metrics value (a number, or a CSV cell) as a float; NaN for anything else."""
+    if isinstance(value, int | float | np.number):
+        return float(value)
+    if isinstance(value, str):
+        try:
+            return float(value)
+        except ValueError:
+            return math.nan
+    return math.nan
 
 
 def _tail_mean(rows: Sequence[Mapping[str, object]], key: str, tail: int) -> float:

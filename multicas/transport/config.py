@@ -205,22 +205,18 @@ def close_quietly(session: zenoh.Session) -> None:
 
 
 @contextlib.contextmanager
-def open_session(config: TransportConfig | zenoh.Config | None = None, **kwargs: object) -> Iterator[zenoh.Session]:
+def open_session(config: TransportConfig | zenoh.Config | None = None) -> Iterator[zenoh.Session]:
     """Open a Zenoh session and always close it.
 
     Args:
-        config: a TransportConfig or a zenoh.Config built by :func:`zenoh_config`; if None, a
-            TransportConfig is built from ``kwargs`` (mode, listen, connect, lease_s, ...).
+        config: a TransportConfig or a zenoh.Config built by :func:`zenoh_config`; None is a peer that
+            neither listens nor connects (``TransportConfig()``).
 
     Raises:
         ConfigError: invalid settings. TransportError: Zenoh refused to open (e.g. a client whose
             router is not reachable).
     """
-    if config is None:
-        config = TransportConfig(**kwargs)  # type: ignore[arg-type]
-    elif kwargs:
-        raise ConfigError("open_session: pass either a config or keyword settings, not both")
-    session = open_raw(config)
+    session = open_raw(TransportConfig() if config is None else config)
     try:
         yield session
     finally:

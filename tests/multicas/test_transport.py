@@ -163,7 +163,7 @@ def test_peer_cluster_is_fully_meshed_without_a_router() -> None:
 
 @pytest.mark.zenoh
 def test_open_session_closes_and_wraps_errors() -> None:
-    with open_session(mode="peer") as session:
+    with open_session(TransportConfig(mode="peer")) as session:
         assert not session.is_closed()
     assert session.is_closed()
     port = free_port()  # nobody listens there: a client fails fast
@@ -172,8 +172,8 @@ def test_open_session_closes_and_wraps_errors() -> None:
         open_session(TransportConfig(mode="client", connect=(loopback_endpoint(port),), connect_timeout_s=0.2)),
     ):
         pass
-    with pytest.raises(ConfigError, match="either a config"):
-        open_session(TransportConfig(), mode="peer").__enter__()
+    with open_session() as default:  # a peer that neither listens nor connects
+        assert not default.is_closed()
 
 
 @pytest.mark.zenoh
