@@ -21,6 +21,7 @@ EXIT_USAGE = 2
 
 def _add_run_arguments(p: argparse.ArgumentParser) -> None:
     from multicas.exploration import EXPLORE_MODES
+    from multicas.operator_models import OPERATOR_MODELS
     from multicas.profiles import PROFILES
     from multicas.runtime import DISCOVERY_ALIASES, DISCOVERY_MODES, LEARNERS, TRANSPORTS, RunConfig
 
@@ -39,6 +40,13 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
         help="feature discovery: shared service (alias on), per robot, or off (default %(default)s)",
     )
     p.add_argument("--profile", choices=PROFILES, default=d.profile, help="feedback profile (default %(default)s)")
+    p.add_argument(
+        "--operator-model",
+        choices=OPERATOR_MODELS,
+        default=d.operator_model,
+        help="who answered: pooled (ignored), per-operator (partially pooled) or mixture (latent operator types), "
+        "in the profiles and in discovery (default %(default)s)",
+    )
     p.add_argument(
         "--transport",
         choices=TRANSPORTS,
@@ -99,6 +107,7 @@ def _run(args: argparse.Namespace) -> int:
         max_cycles=args.max_cycles,
         explore=args.explore,
         learner=args.learner,
+        operator_model=args.operator_model,
         checkpoint_every=args.checkpoint_every,
         trials=args.trials,
         out=out,

@@ -35,7 +35,7 @@ whole action data set), the split is seeded, the current profile never sees vali
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -167,6 +167,7 @@ def discover(
     settings: DiscoverySettings | None = None,
     *,
     profiles: Mapping[str, FeedbackProfile] | None = None,
+    actions: Collection[str] | None = None,
 ) -> DiscoveryResult:
     """One pass of Algorithm 1 (see the module docstring); never raises for empty or tiny data.
 
@@ -179,6 +180,7 @@ def discover(
         profiles: the current profiles per action, fitted on all rows with the active features, used to
             find indiscriminate states; an action without one (with >= m rows) gets one fitted here
             with ``profile_factory``.
+        actions: sample the indiscriminate state among these actions only (default: every action).
     """
     settings = DiscoverySettings() if settings is None else settings
     tables = _tables(log)
@@ -191,6 +193,8 @@ def discover(
         if len(table) >= settings.m or action in given
     }
     found = indiscriminate_states(domain, profiles, tables, settings)
+    if actions is not None:
+        found = [f for f in found if f[1] in actions]
     if not found:
         return DiscoveryResult(accepted=False, reason=f"no indiscriminate state with >= {settings.m} feedback rows")
     state, action = found[int(rng.integers(len(found)))]

@@ -5,21 +5,32 @@ for every robot) or a robot id (per-robot discovery on that robot's own records)
 feature set it has accepted so far and answers every step with a versioned
 :class:`~multicas.discovery.messages.FeatureUpdate` when a discriminator is accepted. The same engine runs
 behind the Zenoh service, behind the in-memory transport and in the ``multicas discovery`` process.
+
+With ``operator_model`` ``per-operator`` or ``mixture`` every pass works within a group of operators
+(:mod:`multicas.discovery.groups`), so disagreement between operators adds no feature; with ``pooled``
+(the paper's Algorithm 1) every record counts alike. Either way an accepted feature names whose answers it
+explains (:attr:`~multicas.discovery.types.DiscoveryResult.explains`).
 """
 
 from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
+from dataclasses import replace
 
 import numpy as np
 
 from multicas.campus import Campus
 from multicas.discovery.algorithm import apply, discover
+from multicas.discovery.checks import _tables
+from multicas.discovery.groups import grouped_discover
 from multicas.discovery.messages import FeatureUpdate
 from multicas.discovery.types import DiscoveryResult, DiscoverySettings, ProfileFactory
 from multicas.domain import build_domain, normalise_features
+from multicas.errors import ConfigError
 from multicas.feedback import FeedbackLog, FeedbackRecord
+from multicas.mixture import TypeChoice
+from multicas.operator_models import OPERATOR_MODELS
 
 log = logging.getLogger(__name__)
 
@@ -38,6 +49,7 @@ class DiscoveryEngine:
         rng: the engine's randomness (state sample and split of every pass).
         scope: ``"shared"`` or the robot id the engine serves.
         settings: Algorithm 1's parameters.
+        operator_model: ``pooled``, ``per-operator`` or ``mixture`` (see the module docstring).
     """
 
     def __init__(
@@ -47,7 +59,12 @@ class DiscoveryEngine:
         rng: np.random.Generator,
         scope: str = "shared",
         settings: DiscoverySettings = RUN_SETTINGS,
+        operator_model: str = "pooled",
     ) -> None:
+        if operator_model not in OPERATOR_MODELS:
+            raise ConfigError(f"unknown operator model {operator_model!r} (allowed: {', '.join(OPERATOR_MODELS)})")
+        self.operator_model = operator_model
+        self._types = TypeChoice()
         self.campus = campus
         self.log = FeedbackLog(campus)
         self.profile_factory = profile_factory
@@ -64,7 +81,7 @@ class DiscoveryEngine:
         """Take in the records (idempotent), run one discovery pass, return an update if one was accepted."""
         # A canonical order (not arrival order), so that the seeded split is the same in memory and over Zenoh.
         self.log.extend(sorted(records, key=lambda r: (r.episode, r.step, len(r.robot), r.robot)))
-        result = discover(self.log, self.domain, self.profile_factory, self.rng, self.settings)
+        result = self._pass()
         if not result.accepted:
             log.debug("discovery (%s) episode %d: nothing added: %s", self.scope, episode, result.reason)
             return None
@@ -76,3 +93,16 @@ class DiscoveryEngine:
         return FeatureUpdate(
             version=self.version, active=self.active, scope=self.scope, episode=episode, added=tuple(result.features)
         )
+
+    def _pass(self) -> DiscoveryResult:
+        """One pass of Algorithm 1 over the log (within groups of operators unless pooled)."""
+        tables = _tables(self.log)
+        if self.operator_model != "pooled":
+            return grouped_discover(
+                tables, self.domain, self.profile_factory, self.rng, self.settings, self.operator_model, self._types
+            )
+        result = discover(tables, self.domain, self.profile_factory, self.rng, self.settings)
+        if not result.accepted or result.action is None:
+            return result
+        everyone = sorted({str(o) for o in tables[result.action].operator})
+        return replace(result, explains=(f"all={'+'.join(everyone)}",))

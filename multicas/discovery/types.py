@@ -132,6 +132,8 @@ class DiscoveryResult:
         evaluated: (candidate, validation accuracy) of the top-k candidates (after the parsimony rule), in
             the order of step 5, best first.
         broken: the previously discriminate states that ``best`` would make indiscriminate.
+        explains: whose answers an accepted discriminator explains: the operators or operator types
+            (:mod:`multicas.discovery.groups`), or every operator of the action when discovery pools them.
     """
 
     accepted: bool
@@ -154,3 +156,4 @@ class DiscoveryResult:
     candidates: tuple[tuple[Candidate, float], ...] = ()
     evaluated: tuple[tuple[Candidate, float], ...] = ()
     broken: tuple[StateKey, ...] = ()
+    explains: tuple[str, ...] = ()

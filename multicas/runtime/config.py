@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from multicas.campus import Campus
 from multicas.errors import ConfigError
 from multicas.exploration import EXPLORE_MODES
+from multicas.operator_models import OPERATOR_MODELS
 from multicas.profiles import PROFILES
 
 DISCOVERY_MODES: tuple[str, ...] = ("off", "shared", "per-robot")
@@ -45,6 +46,8 @@ class RunConfig:
             over every task (``policy_regret_tasks``); 0 = never (it costs one plan per office and robot).
         explore: how robots keep asking where answers are scarce (:data:`multicas.exploration.EXPLORE_MODES`;
             ``off`` is the paper's behaviour).
+        operator_model: who answered, in the profiles and in discovery (:mod:`multicas.operator_models`):
+            ``pooled`` (ignored), ``per-operator`` or ``mixture`` (latent operator types).
     """
 
     campus: str = "large"
@@ -64,6 +67,7 @@ class RunConfig:
     explore: str = "optimistic"
     checkpoint_every: int = 0
     learner: str = "cas"
+    operator_model: str = "pooled"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "discovery", DISCOVERY_ALIASES.get(self.discovery, self.discovery))
@@ -83,10 +87,12 @@ class RunConfig:
             ("transport", TRANSPORTS),
             ("explore", EXPLORE_MODES),
             ("learner", LEARNERS),
+            ("operator_model", OPERATOR_MODELS),
         )
         for name, allowed in choices:
             if getattr(self, name) not in allowed:
-                raise ConfigError(f"--{name} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}")
+                flag = name.replace("_", "-")
+                raise ConfigError(f"--{flag} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}")
         if self.learner != "cas" and self.discovery != "off":
             raise ConfigError(f"--learner {self.learner} never learns: it needs --discovery off")
         if self.operators_at and self.transport != "zenoh":

@@ -143,7 +143,10 @@ def run(config: RunConfig, *, progress: bool = True, name: str = "") -> RunResul
                 run=run_name,
                 rng=np.random.default_rng(agent_seqs[i]),
                 profile_factory=make_profile_factory(
-                    config.profile, int(agent_seqs[i].generate_state(1)[0] >> 1), search=True
+                    config.profile,
+                    int(agent_seqs[i].generate_state(1)[0] >> 1),
+                    search=True,
+                    operator_model=config.operator_model,
                 ),
             )
             for i, agent_name in enumerate(names)

@@ -60,6 +60,7 @@ DISCOVERY_COLUMNS = (
     "accuracy_new",
     "p_value",
     "validation_rows",
+    "explains",
 )
 
 MetricsRow = dict[str, object]
@@ -91,6 +92,7 @@ def discovery_row(episode: int, scope: str, result: DiscoveryResult) -> MetricsR
         "accuracy_new": round(float(result.accuracy_new), 6),
         "p_value": round(float(result.p_value), 6),
         "validation_rows": result.validation_rows,
+        "explains": ";".join(result.explains),
     }
 
 

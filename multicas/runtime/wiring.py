@@ -47,11 +47,15 @@ class Wiring:
         self.shared: DiscoveryEngine | None = None
         self.per_robot: dict[str, DiscoveryEngine] = {}
         if config.discovery == "shared":
-            self.shared = DiscoveryEngine(campus, factory, np.random.default_rng(discovery_seq))
+            self.shared = DiscoveryEngine(
+                campus, factory, np.random.default_rng(discovery_seq), operator_model=config.operator_model
+            )
         elif config.discovery == "per-robot":
             for i, child in enumerate(discovery_seq.spawn(config.robots)):
                 name = f"robot_{i}"
-                self.per_robot[name] = DiscoveryEngine(campus, factory, np.random.default_rng(child), scope=name)
+                self.per_robot[name] = DiscoveryEngine(
+                    campus, factory, np.random.default_rng(child), scope=name, operator_model=config.operator_model
+                )
         setup = TransportSetup(
             config=config,
             pool=pool,
