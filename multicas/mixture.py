@@ -13,7 +13,8 @@ has ``n[o, c]`` answers in cell ``c``, ``y[o, c]`` of them yes (approve at level
   data. :func:`select_types` chooses ``K`` by held-out log-likelihood: the records are split into folds
   (seeded), each ``K`` is fitted on all folds but one and scored on the answers of the left-out fold (an
   operator's membership comes from its training answers), and the smallest ``K`` within ``margin`` nats of
-  the best total is kept (parsimony: identical operators collapse to one type).
+  the best total is kept (parsimony: identical operators collapse to one type). The folds are stratified
+  by operator, so every operator has training answers in every fold.
 * **Per-operator shrinkage** (:func:`shrinkage_strength`): ``P_o(c) = (y[o, c] + s * p[c]) / (n[o, c] + s)``
   with the pooled estimate ``p[c]`` as prior mean; the strength ``s`` is chosen by empirical Bayes, the
   beta-binomial marginal likelihood of every operator's counts. Operators who agree make ``s`` large (every
@@ -218,6 +219,17 @@ def heldout_loglik(n: np.ndarray, y: np.ndarray, p: np.ndarray) -> float:
     return float((y * np.log(q) + (n - y) * np.log1p(-q)).sum())
 
 
+def _folds(operator: np.ndarray, folds: int, rng: np.random.Generator) -> np.ndarray:
+    """A fold per record, stratified by operator: each operator's records, in a random order, dealt out in turn."""
+    order = np.lexsort((rng.permutation(len(operator)), operator))
+    sorted_ops = operator[order]
+    starts = np.flatnonzero(np.r_[True, sorted_ops[1:] != sorted_ops[:-1]])
+    within = np.arange(len(order)) - np.repeat(starts, np.diff(np.r_[starts, len(order)]))
+    out = np.empty(len(order), dtype=np.int64)
+    out[order] = within % folds
+    return out
+
+
 def select_types(
     operator: np.ndarray,
     cell: np.ndarray,
@@ -242,7 +254,7 @@ def select_types(
     mean = pooled_rate(n, y) if prior_mean is None else np.asarray(prior_mean, dtype=float)
     if k_max == 1 or len(yes) < 2 * settings.folds:
         return fit_mixture(n, y, 1, mean, settings, rng)
-    fold = rng.integers(settings.folds, size=len(yes))
+    fold = _folds(np.asarray(operator, dtype=np.int64), settings.folds, rng)
     scores = np.zeros(k_max)
     for f in range(settings.folds):
         test = fold == f
