@@ -12,6 +12,7 @@ import numpy as np
 from envs import parallel_env
 from multicas.agent import AgentSettings, CASAgent, EpisodeStats, format_features
 from multicas.campus import Campus, load_campus
+from multicas.consistency import operator_consistency
 from multicas.errors import ConfigError
 from multicas.exploration import ExploreSettings
 from multicas.profiles import make_profile_factory
@@ -219,6 +220,9 @@ def run(config: RunConfig, *, progress: bool = True, name: str = "") -> RunResul
             mean_lo = float(np.mean([begin[a].scores.obstacle for a in names]))
             bar.update(episode + 1, f"regret {mean_regret:.3f} LO obstacle {mean_lo:.3f}")
         result.operators = wiring.authority.stats()
+        result.consistency, result.pool_alpha = operator_consistency(
+            campus, wiring.records, config.operator_model == "mixture"
+        )
         result.wall_s = time.perf_counter() - started
         if config.out:
             result.out = write_outputs(result, campus, pool, wiring.save_records)

@@ -9,6 +9,7 @@ from pathlib import Path
 
 from multicas import __version__
 from multicas.campus import Campus
+from multicas.consistency import CONSISTENCY_COLUMNS, format_consistency
 from multicas.discovery import DiscoveryResult
 from multicas.report import baseline_summary, format_tables, plot_run, robot_summary, write_csv
 from multicas.runtime.config import RunConfig
@@ -75,6 +76,9 @@ class RunResult:
     discoveries: list[MetricsRow] = field(default_factory=list)
     baselines: list[MetricsRow] = field(default_factory=list)
     operators: dict[str, dict[str, int]] = field(default_factory=dict)
+    #: ``operators.csv``: each operator's consistency estimated from the records, and the pool's alpha.
+    consistency: list[MetricsRow] = field(default_factory=list)
+    pool_alpha: float = float("nan")
     wall_s: float = 0.0
     out: Path | None = None
 
@@ -113,6 +117,7 @@ def write_outputs(result: RunResult, campus: Campus, pool: OperatorPool, save_re
     write_csv(out / "metrics.csv", METRIC_COLUMNS, result.metrics)
     write_csv(out / "discoveries.csv", DISCOVERY_COLUMNS, result.discoveries)
     write_csv(out / "baselines.csv", BASELINE_COLUMNS, result.baselines)
+    write_csv(out / "operators.csv", CONSISTENCY_COLUMNS, result.consistency)
     save_records(out / "feedback.sqlite")
     plot_run(out / "metrics.csv", out / "discoveries.csv", out, out / "baselines.csv")
     robots = robot_summary(result.metrics, result.discoveries)
@@ -135,6 +140,16 @@ def write_outputs(result: RunResult, campus: Campus, pool: OperatorPool, save_re
         "the plan picks, and moves and waits are always competent, so a robot that never learns scores well on it",
         "(see the baselines). 'end' = the mean of each robot's last 10 episodes; cost err = mean |incurred -",
         "expected| / expected over them. Plots: regret.png, level_optimality.png, signals.png.",
+        "",
+        f"## Operators (estimated from the records; operator model {run.operator_model})",
+        "",
+        "```",
+        format_consistency(result.consistency, result.pool_alpha),
+        "```",
+        "",
+        "noise est. = share of an operator's answers contradicting its own majority in a context (action, every",
+        "sensed feature, level); agreement = Krippendorff's alpha over pairs of answers by this and another operator",
+        "in the same context; type = the most likely latent type (mixture model only). operators.csv has them all.",
     ]
     (out / "summary.md").write_text("\n".join(summary) + "\n", encoding="utf-8")
     return out
