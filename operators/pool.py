@@ -13,6 +13,18 @@ A pool file is TOML with one ``[[operator]]`` table per operator::
     door = [{ mechanism = ["push"], size = ["small"] }]
     crosswalk = [{ traffic = ["empty"] }]
 
+A **population** of operators who share rules is one table with ``count``::
+
+    [[operator]]
+    id = "crowd"                    # the operators are crowd_1 .. crowd_8
+    count = 8
+    noise = [0.02, 0.10]            # a range: noise evenly spaced from the first to the last operator
+    [operator.approve]
+    door = [{ mechanism = ["push"] }]
+
+``noise`` may be a number (every member alike) or ``[low, high]`` (only with ``count``); ``robots`` is not
+allowed with ``count`` (list the operator on its own instead).
+
 A clause is a table of feature -> accepted values, matched when every named feature has one of its
 values. Clauses may name any feature of the kind or any global feature. A kind without rules is always
 approved; so is every action that is not an obstacle action. Unknown features or values are load
@@ -148,6 +160,7 @@ def parse_pool(data: Mapping[str, Any], campus: Campus, source: str) -> Operator
     entries = data.get("operator")
     if not isinstance(entries, list) or not entries:
         raise _fail(source, "operator", "needs at least one [[operator]] table")
+    entries = expand_populations(entries, source)
     operators: list[SimulatedOperator] = []
     seen: set[str] = set()
     for i, entry in enumerate(entries):
@@ -215,6 +228,44 @@ def parse_pool(data: Mapping[str, Any], campus: Campus, source: str) -> Operator
             )
         )
     return OperatorPool(operators=tuple(operators), assignment=assignment, source=source)
+
+
+def expand_populations(entries: Sequence[Any], source: str) -> list[Any]:
+    """The ``[[operator]]`` tables with every ``count = N`` population written out as N operators.
+
+    Raises:
+        ConfigError: a bad ``count``, a bad noise range, or ``robots`` in a population.
+    """
+    out: list[Any] = []
+    for i, entry in enumerate(entries):
+        if not isinstance(entry, dict) or ("count" not in entry and not isinstance(entry.get("noise"), list)):
+            out.append(entry)
+            continue
+        where = f"operator[{i}]"
+        count = entry.get("count")
+        if "count" not in entry:
+            raise _fail(source, f"{where}.noise", "a noise range [low, high] needs count")
+        if not isinstance(count, int) or isinstance(count, bool) or not 1 <= count <= 1000:
+            raise _fail(source, f"{where}.count", "expected an integer from 1 to 1000")
+        if "robots" in entry:
+            raise _fail(source, f"{where}.robots", "not allowed with count (list that operator on its own)")
+        noise = entry.get("noise", 0.05)
+        if isinstance(noise, list):
+            ok = len(noise) == 2 and all(isinstance(v, int | float) and not isinstance(v, bool) for v in noise)
+            if not ok or not 0 <= noise[0] <= noise[1] <= 1:
+                raise _fail(source, f"{where}.noise", "expected [low, high] with 0 <= low <= high <= 1")
+            levels = np.linspace(float(noise[0]), float(noise[1]), count)
+        else:
+            levels = np.full(count, noise)
+        base = entry.get("id")
+        if not isinstance(base, str) or not base.replace("_", "").isalnum() or not base.islower():
+            raise _fail(source, f"{where}.id", "expected a lower-case id of letters, digits and _")
+        for j in range(count):
+            member = {k: v for k, v in entry.items() if k != "count"}
+            member["id"] = f"{base}_{j + 1}"
+            member["noise"] = float(levels[j]) if isinstance(noise, list) else noise
+            out.append(member)
+    return out
 
 
 def load_pool(name_or_path: str | Path, campus: Campus) -> OperatorPool:

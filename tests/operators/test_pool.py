@@ -310,3 +310,60 @@ def test_default_pool() -> None:
     daytime = pool.get("op_daytime")
     assert not daytime.approves("cross", {"traffic": "empty", "visibility": "high", "time_of_day": "midday"})
     assert daytime.approves("cross", {"traffic": "empty", "visibility": "low", "time_of_day": "morning"})
+
+
+# --- populations (count = N) ----------------------------------------------------------------------
+
+POPULATION = """
+[[operator]]
+id = "crowd"
+count = 4
+noise = [0.02, 0.08]
+response_steps = 2
+[operator.approve]
+door = [{ mechanism = ["push"] }]
+
+[[operator]]
+id = "loner"
+noise = 0.1
+"""
+
+
+def test_a_population_is_written_out_as_its_members(tmp_path: Path, large: Campus) -> None:
+    pool = load_pool(write(tmp_path, POPULATION), large)
+    assert pool.ids == ("crowd_1", "crowd_2", "crowd_3", "crowd_4", "loner")
+    assert [op.noise for op in pool.operators[:4]] == pytest.approx([0.02, 0.04, 0.06, 0.08])
+    assert {op.response_steps for op in pool.operators[:4]} == {2}
+    assert all(op.rules["door"][0]["mechanism"] == frozenset({"push"}) for op in pool.operators[:4])
+    assert pool.operators[4].noise == 0.1
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "expected"),
+    [
+        ("count = 4", "count = 0", "operator[0].count: expected an integer from 1 to 1000"),
+        ("count = 4", 'count = "four"', "operator[0].count: expected an integer from 1 to 1000"),
+        (
+            "noise = [0.02, 0.08]",
+            "noise = [0.08, 0.02]",
+            "operator[0].noise: expected [low, high] with 0 <= low <= high <= 1",
+        ),
+        (
+            "noise = [0.02, 0.08]",
+            "noise = [0.02]",
+            "operator[0].noise: expected [low, high] with 0 <= low <= high <= 1",
+        ),
+        (
+            "count = 4",
+            "robots = [0]\ncount = 4",
+            "operator[0].robots: not allowed with count (list that operator on its own)",
+        ),
+        ("noise = 0.1", "noise = [0.1, 0.2]", "operator[1].noise: a noise range [low, high] needs count"),
+        ('id = "crowd"', 'id = "Crowd"', "operator[0].id: expected a lower-case id of letters, digits and _"),
+    ],
+)
+def test_bad_populations_are_one_line_errors(tmp_path: Path, large: Campus, old: str, new: str, expected: str) -> None:
+    path = write(tmp_path, POPULATION.replace(old, new, 1))
+    with pytest.raises(ConfigError) as info:
+        load_pool(path, large)
+    assert str(info.value) == f"{path}: {expected}"
