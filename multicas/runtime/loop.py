@@ -220,6 +220,7 @@ def run(config: RunConfig, *, progress: bool = True, name: str = "") -> RunResul
             mean_lo = float(np.mean([begin[a].scores.obstacle for a in names]))
             bar.update(episode + 1, f"regret {mean_regret:.3f} LO obstacle {mean_lo:.3f}")
         result.operators = wiring.authority.stats()
+        result.records = list(wiring.records)
         result.consistency, result.pool_alpha = operator_consistency(
             campus, wiring.records, config.operator_model == "mixture"
         )

@@ -11,6 +11,7 @@ from multicas import __version__
 from multicas.campus import Campus
 from multicas.consistency import CONSISTENCY_COLUMNS, format_consistency
 from multicas.discovery import DiscoveryResult
+from multicas.feedback import FeedbackRecord
 from multicas.report import baseline_summary, format_tables, plot_run, robot_summary, write_csv
 from multicas.runtime.config import RunConfig
 from operators.pool import OperatorPool
@@ -79,6 +80,8 @@ class RunResult:
     #: ``operators.csv``: each operator's consistency estimated from the records, and the pool's alpha.
     consistency: list[MetricsRow] = field(default_factory=list)
     pool_alpha: float = float("nan")
+    #: Every feedback record of the run, in publication order.
+    records: list[FeedbackRecord] = field(default_factory=list)
     wall_s: float = 0.0
     out: Path | None = None
 
