@@ -34,6 +34,8 @@ from multicas.mixture import Mixture, MixtureSettings, TypeChoice, cell_counts, 
 
 #: The operator models a run can use (``--operator-model``).
 OPERATOR_MODELS: tuple[str, ...] = ("pooled", "per-operator", "mixture")
+#: The operator model of a run unless told otherwise (``multicas run``, ``multicas discovery``).
+DEFAULT_OPERATOR_MODEL = "pooled"
 
 
 def context_cells(codes: np.ndarray, levels: np.ndarray, cardinality: Sequence[int]) -> np.ndarray:

@@ -15,6 +15,7 @@ from multicas.campus import BUILTIN_CAMPUSES, load_campus
 from multicas.discovery.core import OnStep
 from multicas.discovery.engine import DiscoveryEngine
 from multicas.discovery.service import DiscoveryService
+from multicas.operator_models import DEFAULT_OPERATOR_MODEL, OPERATOR_MODELS
 from multicas.profiles import PROFILES, make_profile_factory
 from multicas.store import FeedbackStore
 from multicas.transport import keys
@@ -31,12 +32,12 @@ DESCRIPTION = (
 )
 
 
-def engine_for(campus: str, profile: str, seed: int) -> DiscoveryEngine:
+def engine_for(campus: str, profile: str, seed: int, operator_model: str = "pooled") -> DiscoveryEngine:
     """The shared engine a run with root seed ``seed`` would start (the same streams, split the same way)."""
     loaded = load_campus(campus)
     _, _, discovery_seq, *_ = np.random.SeedSequence(seed).spawn(3)
     factory = make_profile_factory(profile, int(discovery_seq.generate_state(1)[0] >> 1))
-    return DiscoveryEngine(loaded, factory, np.random.default_rng(discovery_seq))
+    return DiscoveryEngine(loaded, factory, np.random.default_rng(discovery_seq), operator_model=operator_model)
 
 
 def main(
@@ -60,6 +61,12 @@ def main(
     )
     parser.add_argument("--seed", type=int, default=0, help="the run's root seed (default %(default)s)")
     parser.add_argument(
+        "--operator-model",
+        choices=OPERATOR_MODELS,
+        default=DEFAULT_OPERATOR_MODEL,
+        help="the run's operator model: discovery within groups of operators unless pooled (default %(default)s)",
+    )
+    parser.add_argument(
         "--wait-timeout",
         type=float,
         default=10.0,
@@ -70,7 +77,11 @@ def main(
     def serve(args: argparse.Namespace, event: threading.Event) -> None:
         keys.validate_id(args.run, "run")
         config = config_from_args(args)
-        algorithm = on_step if on_step is not None else engine_for(args.campus, args.profile, args.seed).on_step
+        algorithm = (
+            on_step
+            if on_step is not None
+            else engine_for(args.campus, args.profile, args.seed, args.operator_model).on_step
+        )
         with (
             FeedbackStore(args.store) as store,
             open_session(config) as session,

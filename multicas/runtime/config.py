@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from multicas.campus import Campus
 from multicas.errors import ConfigError
 from multicas.exploration import EXPLORE_MODES
-from multicas.operator_models import OPERATOR_MODELS
+from multicas.operator_models import DEFAULT_OPERATOR_MODEL, OPERATOR_MODELS
 from multicas.profiles import PROFILES
 
 DISCOVERY_MODES: tuple[str, ...] = ("off", "shared", "per-robot")
@@ -67,7 +67,7 @@ class RunConfig:
     explore: str = "optimistic"
     checkpoint_every: int = 0
     learner: str = "cas"
-    operator_model: str = "pooled"
+    operator_model: str = DEFAULT_OPERATOR_MODEL
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "discovery", DISCOVERY_ALIASES.get(self.discovery, self.discovery))
