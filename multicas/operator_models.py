@@ -9,8 +9,8 @@ Every record names the operator who answered it. Three models use that name diff
   counts) and the strength ``s`` is chosen by empirical Bayes (:func:`multicas.mixture.shrinkage_strength`).
   An operator with few answers borrows strength from the pool: its prediction stays near the pooled one;
 * ``mixture``: ``K`` latent operator types learned by EM over operator ids (:mod:`multicas.mixture`; soft
-  membership per operator, one P(yes) per type and cell, shrunk toward the pooled profile), ``K`` chosen by
-  held-out log-likelihood. Operators who answer alike share a type and pool their data; with one type the
+  membership per operator, one P(yes) per type and cell, shrunk toward the pooled profile with an
+  empirical-Bayes strength as above), ``K`` chosen by held-out log-likelihood. Operators who answer alike share a type and pool their data; with one type the
   model *is* the pooled profile.
 
 For planning, :meth:`OperatorProfile.predict_yes` gives the **expected** lambda under the assignment
@@ -112,7 +112,7 @@ class OperatorProfile:
     shares: np.ndarray = field(default_factory=lambda: np.zeros(0))
     #: The fitted mixture (``mixture`` only).
     types: Mixture | None = None
-    #: The empirical-Bayes strength (``per-operator`` only).
+    #: The empirical-Bayes strength of the shrinkage toward the pooled profile (NaN for one type).
     strength: float = float("nan")
     _cardinality: tuple[int, ...] = ()
     _keys: np.ndarray | None = None
@@ -152,7 +152,11 @@ class OperatorProfile:
             self._theta = np.broadcast_to(pooled, cells.n.shape).copy()
             return self
         fitted = fit_mixture(cells.n, cells.y, chosen.k, pooled, self.mixture)
-        self.types = Mixture(fitted.membership, fitted.theta, fitted.weights, fitted.loglik, chosen.heldout)
+        # The types' cells shrink toward the pooled profile as strongly as the data say (empirical Bayes).
+        n_type, y_type = fitted.membership.T @ cells.n, fitted.membership.T @ cells.y
+        self.strength = shrinkage_strength(n_type, y_type, pooled)
+        theta = (y_type + self.strength * pooled) / (n_type + self.strength)
+        self.types = Mixture(fitted.membership, theta, fitted.weights, fitted.loglik, chosen.heldout)
         self._theta = self.types.operator_theta()
         return self
 

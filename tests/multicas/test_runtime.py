@@ -113,3 +113,36 @@ def test_feeding_the_truth_random_numbers_changes_no_learning_output(monkeypatch
     for a, b in zip(honest.metrics, fooled.metrics, strict=True):
         assert {k: a[k] for k in LEARNING_OUTPUTS} == {k: b[k] for k in LEARNING_OUTPUTS}
     assert [m["policy_regret"] for m in honest.metrics] != [m["policy_regret"] for m in fooled.metrics]
+
+
+@pytest.mark.parametrize("model", ["per-operator", "mixture"])
+def test_a_run_with_an_operator_model_writes_the_operators_consistency(tmp_path, model):
+    out = tmp_path / model
+    config = RunConfig(
+        campus="small",
+        pool="default",
+        robots=2,
+        episodes=12,
+        seed=1,
+        profile="counts",
+        transport="memory",
+        operator_model=model,
+        out=str(out),
+    )
+    result = run(config, progress=False)
+    with (out / "operators.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert [r["operator"] for r in rows] == ["op_cautious", "op_daytime", "op_paper"]
+    assert all(int(r["answered"]) > 0 for r in rows)
+    assert all((r["type"] != "") == (model == "mixture") for r in rows)
+    assert sum(int(r["answered"]) for r in rows) == len(result.records)
+    assert "Krippendorff" in (out / "summary.md").read_text()
+    with (out / "discoveries.csv").open() as fh:
+        found = list(csv.DictReader(fh))
+    assert all(d["explains"] for d in found)
+    assert json.loads((out / "config.json").read_text())["operator_model"] == model
+
+
+def test_an_unknown_operator_model_is_a_config_error():
+    with pytest.raises(ConfigError, match="--operator-model must be one of"):
+        RunConfig(operator_model="crowd")
