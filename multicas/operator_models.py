@@ -10,8 +10,8 @@ Every record names the operator who answered it. Three models use that name diff
   An operator with few answers borrows strength from the pool: its prediction stays near the pooled one;
 * ``mixture``: ``K`` latent operator types learned by EM over operator ids (:mod:`multicas.mixture`; soft
   membership per operator, one P(yes) per type and cell, shrunk toward the pooled profile with an
-  empirical-Bayes strength as above), ``K`` chosen by held-out log-likelihood. Operators who answer alike share a type and pool their data; with one type the
-  model *is* the pooled profile.
+  empirical-Bayes strength as above), ``K`` chosen by held-out log-likelihood. Operators who answer alike
+  share a type and pool their data; with one type the model *is* the pooled profile.
 
 For planning, :meth:`OperatorProfile.predict_yes` gives the **expected** lambda under the assignment
 distribution, ``sum_o w_o P_o(c)``, with ``w_o`` the share of the fitted records that operator ``o``

@@ -264,8 +264,8 @@ def run_study(args: Args) -> Path:
 def _merge_heldout(raw: list[dict[str, object]]) -> list[dict[str, object]]:
     """Put each model's held-out scores (measured on the pooled run's records) on that model's own row."""
     key = [*CONDITION, "trial"]
-    scores = {
-        (*(r[k] for k in key), str(r["operator_model"]).split(":")[1]): r
+    scores: dict[tuple[object, ...], dict[str, object]] = {
+        tuple([*(r[k] for k in key), str(r["operator_model"]).split(":")[1]]): r
         for r in raw
         if str(r["operator_model"]).startswith("heldout:")
     }
@@ -273,7 +273,7 @@ def _merge_heldout(raw: list[dict[str, object]]) -> list[dict[str, object]]:
     for r in raw:
         if str(r["operator_model"]).startswith("heldout:"):
             continue
-        extra = scores.get((*(r[k] for k in key), str(r["operator_model"])), {})
+        extra = scores.get(tuple([*(r[k] for k in key), str(r["operator_model"])]), {})
         out.append({**r, **{k: extra[k] for k in ("heldout_logloss", "heldout_accuracy", "purity") if k in extra}})
     return out
 
