@@ -269,12 +269,14 @@ def _merge_heldout(raw: list[dict[str, object]]) -> list[dict[str, object]]:
         for r in raw
         if str(r["operator_model"]).startswith("heldout:")
     }
-    out = []
+    out: list[dict[str, object]] = []
     for r in raw:
         if str(r["operator_model"]).startswith("heldout:"):
             continue
         extra = scores.get(tuple([*(r[k] for k in key), str(r["operator_model"])]), {})
-        out.append({**r, **{k: extra[k] for k in ("heldout_logloss", "heldout_accuracy", "purity") if k in extra}})
+        merged: dict[str, object] = dict(r)
+        merged.update({k: extra[k] for k in ("heldout_logloss", "heldout_accuracy", "purity") if k in extra})
+        out.append(merged)
     return out
 
 
