@@ -35,7 +35,7 @@ from multicas.mixture import Mixture, MixtureSettings, TypeChoice, cell_counts, 
 #: The operator models a run can use (``--operator-model``).
 OPERATOR_MODELS: tuple[str, ...] = ("pooled", "per-operator", "mixture")
 #: The operator model of a run unless told otherwise (``multicas run``, ``multicas discovery``).
-DEFAULT_OPERATOR_MODEL = "pooled"
+DEFAULT_OPERATOR_MODEL = "mixture"
 
 
 def context_cells(codes: np.ndarray, levels: np.ndarray, cardinality: Sequence[int]) -> np.ndarray:
