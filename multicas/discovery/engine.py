@@ -8,8 +8,8 @@ behind the Zenoh service, behind the in-memory transport and in the ``multicas d
 
 With ``operator_model`` ``per-operator`` or ``mixture`` every pass works within a group of operators
 (:mod:`multicas.discovery.groups`), so disagreement between operators adds no feature; with ``pooled``
-(the paper's Algorithm 1) every record counts alike. Either way an accepted feature names whose answers it
-explains (:attr:`~multicas.discovery.types.DiscoveryResult.explains`).
+(the paper's Algorithm 1), or while a single operator has answered, every record counts alike. Either way
+an accepted feature names whose answers it explains (:attr:`~multicas.discovery.types.DiscoveryResult.explains`).
 """
 
 from __future__ import annotations
@@ -97,7 +97,8 @@ class DiscoveryEngine:
     def _pass(self) -> DiscoveryResult:
         """One pass of Algorithm 1 over the log (within groups of operators unless pooled)."""
         tables = _tables(self.log)
-        if self.operator_model != "pooled":
+        answered = {str(o) for table in tables.values() for o in table.operator}
+        if self.operator_model != "pooled" and len(answered) > 1:
             return grouped_discover(
                 tables, self.domain, self.profile_factory, self.rng, self.settings, self.operator_model, self._types
             )
