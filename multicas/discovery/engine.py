@@ -5,22 +5,32 @@ for every robot) or a robot id (per-robot discovery on that robot's own records)
 feature set it has accepted so far and answers every step with a versioned
 :class:`~multicas.discovery.messages.FeatureUpdate` when a discriminator is accepted. The same engine runs
 behind the Zenoh service, behind the in-memory transport and in the ``multicas discovery`` process.
+
+With ``operator_model`` ``per-operator`` or ``mixture`` every pass works within a group of operators
+(:mod:`multicas.discovery.groups`), so disagreement between operators adds no feature; with ``pooled``
+(the paper's Algorithm 1), or while a single operator has answered, every record counts alike. Either way
+an accepted feature names whose answers it explains (:attr:`~multicas.discovery.types.DiscoveryResult.explains`).
 """
 
 from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
+from dataclasses import replace
 
 import numpy as np
 
 from multicas.campus import Campus
 from multicas.discovery.algorithm import apply, discover
+from multicas.discovery.groups import grouped_discover
 from multicas.discovery.messages import FeatureUpdate
 from multicas.discovery.scoring import active_features
 from multicas.discovery.types import DiscoveryResult, DiscoverySettings, ProfileFactory
 from multicas.domain import build_domain, normalise_features
+from multicas.errors import ConfigError
 from multicas.feedback import KIND_OF_ACTION, FeedbackLog, FeedbackProfile, FeedbackRecord
+from multicas.mixture import TypeChoice
+from multicas.operator_models import OPERATOR_MODELS
 
 log = logging.getLogger(__name__)
 
@@ -45,6 +55,7 @@ class DiscoveryEngine:
         rng: the engine's randomness (state sample and split of every pass).
         scope: ``"shared"`` or the robot id the engine serves.
         settings: Algorithm 1's parameters.
+        operator_model: ``pooled``, ``per-operator`` or ``mixture`` (see the module docstring).
     """
 
     def __init__(
@@ -54,7 +65,12 @@ class DiscoveryEngine:
         rng: np.random.Generator,
         scope: str = "shared",
         settings: DiscoverySettings = RUN_SETTINGS,
+        operator_model: str = "pooled",
     ) -> None:
+        if operator_model not in OPERATOR_MODELS:
+            raise ConfigError(f"unknown operator model {operator_model!r} (allowed: {', '.join(OPERATOR_MODELS)})")
+        self.operator_model = operator_model
+        self._types = TypeChoice()
         self.campus = campus
         self.log = FeedbackLog(campus)
         self.profile_factory = profile_factory
@@ -75,7 +91,27 @@ class DiscoveryEngine:
         """Take in the records (idempotent), run one discovery pass, return an update if one was accepted."""
         # A canonical order (not arrival order), so that the seeded split is the same in memory and over Zenoh.
         self.log.extend(sorted(records, key=lambda r: (r.episode, r.step, len(r.robot), r.robot)))
+        result = self._pass()
+        if not result.accepted:
+            log.debug("discovery (%s) episode %d: nothing added: %s", self.scope, episode, result.reason)
+            return None
+        self.active = normalise_features(self.campus, apply(self.active, result, self.campus))
+        self.domain = build_domain(self.campus, self.active)
+        self.version += 1
+        self.accepted.append((episode, result))
+        log.info("discovery (%s) episode %d: added %s (gain %.3f)", self.scope, episode, result.features, result.gain)
+        return FeatureUpdate(
+            version=self.version, active=self.active, scope=self.scope, episode=episode, added=tuple(result.features)
+        )
+
+    def _pass(self) -> DiscoveryResult:
+        """One pass of Algorithm 1 over the log (within groups of operators unless pooled)."""
         tables = {action: self.log.table(action) for action in KIND_OF_ACTION}
+        answered = {str(o) for table in tables.values() for o in table.operator}
+        if self.operator_model != "pooled" and len(answered) > 1:
+            return grouped_discover(
+                tables, self.domain, self.profile_factory, self.rng, self.settings, self.operator_model, self._types
+            )
         for action, table in tables.items():
             if len(table) >= self.settings.m:
                 profile = self.profiles.setdefault(action, self.profile_factory())
@@ -97,13 +133,8 @@ class DiscoveryEngine:
         if not result.accepted:
             if result.action is not None and result.evaluated:
                 self._rejected_at[result.action] = len(tables[result.action])
-            log.debug("discovery (%s) episode %d: nothing added: %s", self.scope, episode, result.reason)
-            return None
-        self.active = normalise_features(self.campus, apply(self.active, result, self.campus))
-        self.domain = build_domain(self.campus, self.active)
-        self.version += 1
-        self.accepted.append((episode, result))
-        log.info("discovery (%s) episode %d: added %s (gain %.3f)", self.scope, episode, result.features, result.gain)
-        return FeatureUpdate(
-            version=self.version, active=self.active, scope=self.scope, episode=episode, added=tuple(result.features)
-        )
+            return result
+        if result.action is None:
+            return result
+        everyone = sorted({str(o) for o in tables[result.action].operator})
+        return replace(result, explains=(f"all={'+'.join(everyone)}",))

@@ -12,6 +12,7 @@ import numpy as np
 from envs import parallel_env
 from multicas.agent import AgentSettings, CASAgent, EpisodeStats, format_features
 from multicas.campus import Campus, load_campus
+from multicas.consistency import operator_consistency
 from multicas.errors import ConfigError
 from multicas.exploration import ExploreSettings
 from multicas.profiles import make_profile_factory
@@ -143,7 +144,10 @@ def run(config: RunConfig, *, progress: bool = True, name: str = "") -> RunResul
                 run=run_name,
                 rng=np.random.default_rng(agent_seqs[i]),
                 profile_factory=make_profile_factory(
-                    config.profile, int(agent_seqs[i].generate_state(1)[0] >> 1), search=True
+                    config.profile,
+                    int(agent_seqs[i].generate_state(1)[0] >> 1),
+                    search=True,
+                    operator_model=config.operator_model,
                 ),
             )
             for i, agent_name in enumerate(names)
@@ -216,6 +220,10 @@ def run(config: RunConfig, *, progress: bool = True, name: str = "") -> RunResul
             mean_lo = float(np.mean([begin[a].scores.obstacle for a in names]))
             bar.update(episode + 1, f"regret {mean_regret:.3f} LO obstacle {mean_lo:.3f}")
         result.operators = wiring.authority.stats()
+        result.records = list(wiring.records)
+        result.consistency, result.pool_alpha = operator_consistency(
+            campus, wiring.records, config.operator_model == "mixture"
+        )
         result.wall_s = time.perf_counter() - started
         if config.out:
             result.out = write_outputs(result, campus, pool, wiring.save_records)
