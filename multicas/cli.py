@@ -31,6 +31,7 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
     """The run's flags. Only the flags given land in the namespace (the others are SUPPRESSed), so that
     ``--resume`` can take the rest from the run's ``config.json``."""
     from multicas.exploration import EXPLORE_MODES
+    from multicas.operator_models import OPERATOR_MODELS
     from multicas.profiles import PROFILES
     from multicas.runtime import DISCOVERY_ALIASES, DISCOVERY_MODES, LEARNERS, TRANSPORTS, RunConfig
     from multicas.runtime.config import LIMITS
@@ -57,6 +58,12 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
         choices=(*DISCOVERY_MODES, *DISCOVERY_ALIASES),
     )
     add("--profile", "feedback profile", choices=PROFILES)
+    add(
+        "--operator-model",
+        "who answered: pooled (ignored), per-operator (partially pooled) or mixture (latent operator types), "
+        "in the profiles and in discovery",
+        choices=OPERATOR_MODELS,
+    )
     add("--transport", "zenoh = real sessions on 127.0.0.1; memory = in process", choices=TRANSPORTS)
     add(
         "--explore",

@@ -10,162 +10,56 @@ import logging
 import operator as _operator
 import sys
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, SupportsIndex
 
 import numpy as np
 from gymnasium import spaces
+from gymnasium.utils import seeding
 from pettingzoo import ParallelEnv
 
+from envs.campus_delivery.actions import N_ENV_ACTIONS
 from envs.campus_delivery.authority import ApproveAll
-from envs.campus_delivery.render import Renderer
-from envs.campus_delivery.world import (
-    CROSSWALK,
-    DOOR,
-    DOOR_STATES,
-    Layout,
-    Pose,
-    World,
-    build_layout,
-    complete_feature_columns,
+from envs.campus_delivery.config import (
+    ENV_NAME,
+    RENDER_MODES,
+    EnvConfig,
+    check_max_cycles,
+    check_tasks,
+    load_campus_argument,
 )
+from envs.campus_delivery.layout import Layout, build_layout
+from envs.campus_delivery.observations import build_observation_tables
+from envs.campus_delivery.outcome import Outcome, outcome_table, resolve_outcome
+from envs.campus_delivery.render import Renderer
+from envs.campus_delivery.world import World
 from multicas.autonomy import CostModel
-from multicas.campus import Campus, load_campus
+from multicas.campus import Campus
 from multicas.errors import ConfigError, MulticasError
 from multicas.messages import Authority, FeedbackQuery
-from multicas.types import ACTION_INDEX, ACTIONS, N_ACTIONS, N_LEVELS, AnswerStatus, Signal
+from multicas.types import ACTIONS, N_LEVELS, AnswerStatus, ResetInfo, StepInfo
 
 logger = logging.getLogger(__name__)
 
-ENV_NAME = "campus_delivery_v0"
-#: Size of the action space: every (domain action, level) pair.
-N_ENV_ACTIONS = N_ACTIONS * N_LEVELS
-#: Offset of the feature columns in the observation vector (row, col, heading+1, goal_row, goal_col).
-FEATURE_OFFSET = 5
-RENDER_MODES = ("human", "ansi", "rgb_array")
-
-_APPROVE, _DISAPPROVE = Signal.APPROVE.value, Signal.DISAPPROVE.value
-_NONE, _OVERRIDE = Signal.NONE.value, Signal.OVERRIDE.value
+_OK = AnswerStatus.OK
+#: The domain cost of one action of a robot not yet at its goal.
+DOMAIN_COST = 1.0
+#: One robot's observation: ``observation`` (the vector) and ``action_mask``.
+Observation = dict[str, np.ndarray]
 
 
-def encode_action(action: str | int, level: int) -> int:
-    """The env action for domain ``action`` (name or index in ACTIONS) at ``level`` (0..3).
-
-    Raises:
-        ConfigError: for an unknown action or level.
-    """
-    if isinstance(action, str):
-        if action not in ACTION_INDEX:
-            raise ConfigError(f"unknown action {action!r} (known: {', '.join(ACTIONS)})")
-        index = ACTION_INDEX[action]
-    else:
-        index = _operator.index(action)
-        if not 0 <= index < N_ACTIONS:
-            raise ConfigError(f"action index must lie in 0..{N_ACTIONS - 1}, got {index}")
-    level = _operator.index(level)
-    if not 0 <= level < N_LEVELS:
-        raise ConfigError(f"level must lie in 0..{N_LEVELS - 1}, got {level}")
-    return index * N_LEVELS + level
-
-
-def decode_action(value: int) -> tuple[int, int]:
-    """(domain action index, level) of an env action.
-
-    Raises:
-        ConfigError: if ``value`` is not an integer in 0..27.
-    """
+def _seed_value(seed: SupportsIndex) -> int:
+    """``seed`` as the int Gymnasium's seeding takes (numpy integers included)."""
     try:
-        v = _operator.index(value)
-    except TypeError as err:
-        raise ConfigError(f"an action must be an integer, got {value!r}") from err
-    if not 0 <= v < N_ENV_ACTIONS:
-        raise ConfigError(f"an action must lie in 0..{N_ENV_ACTIONS - 1}, got {v}")
-    return divmod(v, N_LEVELS)
+        value = _operator.index(seed)
+    except TypeError:
+        raise ConfigError(f"{ENV_NAME}: seed must be an integer >= 0 or None, got {seed!r}") from None
+    if value < 0:
+        raise ConfigError(f"{ENV_NAME}: seed must be an integer >= 0 or None, got {seed!r}")
+    return value
 
 
-def _load(campus: str | Path | Campus) -> Campus:
-    if isinstance(campus, Campus):
-        return campus
-    if not isinstance(campus, str | Path):
-        raise ConfigError(f"campus must be a name, a path or a Campus, got {type(campus).__name__}")
-    return load_campus(campus)
-
-
-@dataclass(frozen=True, slots=True, kw_only=True)
-class EnvConfig:
-    """The validated arguments of :class:`CampusDeliveryEnv` (see the env card for their meaning)."""
-
-    campus: Campus
-    n_robots: int = 4
-    max_cycles: int = 500
-    tasks: tuple[tuple[str, str], ...] | None = None
-    render_mode: str | None = None
-    door_hold_steps: int = 3
-    costs: CostModel = field(default_factory=CostModel)
-    run: str = ""
-    cell_px: int = 16
-
-    def __post_init__(self) -> None:
-        name = self.campus.name
-        for key in ("n_robots", "max_cycles", "door_hold_steps", "cell_px"):
-            value = getattr(self, key)
-            if not isinstance(value, int | np.integer) or isinstance(value, bool):
-                raise ConfigError(f"{ENV_NAME}: {key} must be an integer, got {value!r}")
-        if self.n_robots < 1:
-            raise ConfigError(f"{ENV_NAME}: n_robots must be >= 1, got {self.n_robots}")
-        n_offices = len(self.campus.offices)
-        if self.n_robots > n_offices:
-            raise ConfigError(
-                f"{ENV_NAME}: {self.n_robots} robots but campus {name!r} has only {n_offices} offices "
-                "(each robot needs its own start office)"
-            )
-        if self.max_cycles < 1:
-            raise ConfigError(f"{ENV_NAME}: max_cycles must be >= 1, got {self.max_cycles}")
-        if self.door_hold_steps < 0:
-            raise ConfigError(f"{ENV_NAME}: door_hold_steps must be >= 0, got {self.door_hold_steps}")
-        if self.cell_px < 6:
-            raise ConfigError(f"{ENV_NAME}: cell_px must be >= 6, got {self.cell_px}")
-        if self.render_mode is not None and self.render_mode not in RENDER_MODES:
-            raise ConfigError(
-                f"{ENV_NAME}: unknown render_mode {self.render_mode!r} (allowed: {', '.join(RENDER_MODES)})"
-            )
-        if not isinstance(self.costs, CostModel):
-            raise ConfigError(f"{ENV_NAME}: costs must be a multicas.autonomy.CostModel")
-        if not isinstance(self.run, str):
-            raise ConfigError(f"{ENV_NAME}: run must be a string, got {self.run!r}")
-        if self.tasks is not None:
-            check_tasks(self.campus, self.n_robots, self.tasks)
-
-
-def check_tasks(campus: Campus, n_robots: int, tasks: object) -> tuple[tuple[str, str], ...]:
-    """Validate fixed tasks: one (start office, goal office) pair of letters per robot.
-
-    Raises:
-        ConfigError: wrong number of tasks, unknown office letters, or a start equal to its goal.
-    """
-    if isinstance(tasks, str | bytes) or not isinstance(tasks, Sequence):
-        raise ConfigError(f"{ENV_NAME}: tasks must be a list of (start, goal) office letters, got {tasks!r}")
-    if len(tasks) != n_robots:
-        raise ConfigError(f"{ENV_NAME}: {len(tasks)} tasks given for {n_robots} robots (need one per robot)")
-    out: list[tuple[str, str]] = []
-    known = ", ".join(campus.offices)
-    for i, task in enumerate(tasks):
-        if isinstance(task, str) or not isinstance(task, Sequence) or len(task) != 2:
-            raise ConfigError(f"{ENV_NAME}: task {i} must be a (start, goal) pair, got {task!r}")
-        start, goal = task
-        for letter in (start, goal):
-            if letter not in campus.offices:
-                raise ConfigError(
-                    f"{ENV_NAME}: task {i}: unknown office {letter!r} on campus {campus.name!r} (offices: {known})"
-                )
-        if start == goal:
-            raise ConfigError(f"{ENV_NAME}: task {i}: start and goal are both office {start!r}")
-        out.append((str(start), str(goal)))
-    return tuple(out)
-
-
-class CampusDeliveryEnv(ParallelEnv[str, dict[str, np.ndarray], int]):
+class CampusDeliveryEnv(ParallelEnv[str, Observation, int]):
     """Delivery robots on one shared campus, acting at levels of autonomy (env card: campus_delivery_v0).
 
     Args:
@@ -173,7 +67,7 @@ class CampusDeliveryEnv(ParallelEnv[str, dict[str, np.ndarray], int]):
         n_robots: number of robots (1 .. number of offices).
         max_cycles: env steps before every robot still out is truncated.
         tasks: None for random tasks, or one (start office, goal office) pair of letters per robot.
-        render_mode: None, "human" (prints the text frame), "ansi" or "rgb_array".
+        render_mode: None, "human" (prints the text frame at every reset and step), "ansi" or "rgb_array".
         authority: who answers feedback queries (:class:`multicas.messages.Authority`); default
             :class:`~envs.campus_delivery.authority.ApproveAll`.
         costs: the cost model (:class:`multicas.autonomy.CostModel`).
@@ -202,11 +96,10 @@ class CampusDeliveryEnv(ParallelEnv[str, dict[str, np.ndarray], int]):
         run: str = "",
         cell_px: int = 16,
     ) -> None:
-        loaded = _load(campus)
+        loaded = load_campus_argument(campus)
         self.config = EnvConfig(
             campus=loaded,
             n_robots=n_robots,
-            max_cycles=max_cycles,
             tasks=None if tasks is None else check_tasks(loaded, n_robots, tasks),
             render_mode=render_mode,
             door_hold_steps=loaded.door_hold_steps if door_hold_steps is None else door_hold_steps,
@@ -221,23 +114,37 @@ class CampusDeliveryEnv(ParallelEnv[str, dict[str, np.ndarray], int]):
         self.authority: Authority = authority
         self.campus = loaded
         self.render_mode = render_mode
-        #: Truncation limit; PettingZoo's parallel_api_test overwrites it.
-        self.max_cycles = int(max_cycles)
+        self.max_cycles = max_cycles
         self.layout: Layout = build_layout(loaded)
         self.world = World(self.layout, int(n_robots), int(self.config.door_hold_steps))
         self.possible_agents = [f"robot_{i}" for i in range(n_robots)]
         self.agents: list[str] = []
         self._index = {name: i for i, name in enumerate(self.possible_agents)}
-        self._rng: np.random.Generator | None = None
+        self._np_random: np.random.Generator | None = None
+        self._np_random_seed: int | None = None
         self._episode = -1
         self._steps = 0
         self._done = [False] * n_robots
         self._renderer: Renderer | None = None
-        costs_model = self.config.costs
-        self._human_cost = tuple(float(x) for x in costs_model.human_cost)
-        self._autonomy_cost = tuple(float(x) for x in costs_model.autonomy_cost)
-        self._override_cost = float(costs_model.override_cost)
-        self._build_tables()
+        self._outcomes = outcome_table(self.config.costs)
+        self._level3_outcome = self._outcomes[(3, None, None)]
+        # The common case is looked up without hashing the status (an Enum hashes in Python): per level,
+        # the "ok" answers whose signal the level can have, by signal.
+        valid_ok = [(key, o) for key, o in self._outcomes.items() if key[1] is _OK and o.status is _OK]
+        self._ok_outcomes = tuple(
+            {signal: o for (lv, _, signal), o in valid_ok if lv == level} for level in range(N_LEVELS - 1)
+        )
+        tables = build_observation_tables(self.layout)
+        #: The observation's feature columns, (kind, feature) in order.
+        self.feature_columns: tuple[tuple[str, str], ...] = tables.columns
+        self._nvec = tables.nvec
+        self._obs_base = tables.base
+        self._obs_table = tables.base.copy()
+        self._masks = tables.masks
+        self._poses = tables.poses
+        self._global_columns = tables.global_columns
+        self._global_codes = tables.global_codes
+        self._goal_vec = [np.zeros(len(self._nvec), dtype=np.int64) for _ in range(n_robots)]
         self._action_spaces = {a: spaces.Discrete(N_ENV_ACTIONS) for a in self.possible_agents}
         self._observation_spaces = {
             a: spaces.Dict(
@@ -248,55 +155,6 @@ class CampusDeliveryEnv(ParallelEnv[str, dict[str, np.ndarray], int]):
             )
             for a in self.possible_agents
         }
-
-    # -- tables ------------------------------------------------------------------------------------
-
-    def _build_tables(self) -> None:
-        """Per situation: the observation vector (without goal and globals), the mask and the pose."""
-        layout = self.layout
-        campus = self.campus
-        columns = complete_feature_columns(campus)
-        self.feature_columns: tuple[tuple[str, str], ...] = columns
-        value_codes = [{v: j + 1 for j, v in enumerate(campus.features[k][f])} for k, f in columns]
-        self._nvec = np.array(
-            [campus.height, campus.width, 5, campus.height, campus.width]
-            + [len(campus.features[k][f]) + 1 for k, f in columns],
-            dtype=np.int64,
-        )
-        self._global_columns = [FEATURE_OFFSET + j for j, (k, _) in enumerate(columns) if k == "global"]
-        n_sit = layout.n_situations
-        base = np.zeros((n_sit, len(self._nvec)), dtype=np.int64)
-        masks: list[np.ndarray] = []
-        poses: list[Pose] = []
-        mask_cache: dict[tuple[bool, ...], np.ndarray] = {}
-        for s in range(n_sit):
-            cell, heading, value = layout.situations[s]
-            row, col = layout.row_col(cell)
-            base[s, 0], base[s, 1], base[s, 2] = row, col, heading + 1
-            kind = layout.kind[cell]
-            if kind in (DOOR, CROSSWALK):
-                name = "door" if kind == DOOR else "crosswalk"
-                fixed = campus.obstacles[(row, col)].features
-                for j, (k, f) in enumerate(columns):
-                    if k != name:
-                        continue
-                    dynamic = DOOR_STATES[value] if kind == DOOR else layout.traffic_values[value]
-                    v = fixed.get(f, dynamic)  # the dynamic feature is the one without a fixed value
-                    base[s, FEATURE_OFFSET + j] = value_codes[j][v]
-            ok = layout.meaningful_actions(s)
-            mask = mask_cache.get(ok)
-            if mask is None:
-                mask = np.repeat(np.array(ok, dtype=np.int8), N_LEVELS)
-                mask.setflags(write=False)
-                mask_cache[ok] = mask
-            masks.append(mask)
-            poses.append(layout.situation_pose(s))
-        self._obs_base = base
-        self._obs_table = base.copy()
-        self._masks = masks
-        self._poses = poses
-        self._global_codes = [value_codes[j - FEATURE_OFFSET] for j in self._global_columns]
-        self._goal_vec = [np.zeros(len(self._nvec), dtype=np.int64) for _ in range(self.world.n_robots)]
 
     # -- spaces ------------------------------------------------------------------------------------
 
@@ -311,6 +169,21 @@ class CampusDeliveryEnv(ParallelEnv[str, dict[str, np.ndarray], int]):
     # -- episode -----------------------------------------------------------------------------------
 
     @property
+    def max_cycles(self) -> int:
+        """Env steps before every robot still out is truncated; the one copy of this limit.
+
+        PettingZoo's ``parallel_api_test`` sets it; setting it checks the value.
+
+        Raises:
+            ConfigError: on setting anything but an integer >= 1.
+        """
+        return self._max_cycles
+
+    @max_cycles.setter
+    def max_cycles(self, value: int) -> None:
+        self._max_cycles = check_max_cycles(value)
+
+    @property
     def episode(self) -> int:
         """The current episode number (-1 before the first reset)."""
         return self._episode
@@ -320,17 +193,39 @@ class CampusDeliveryEnv(ParallelEnv[str, dict[str, np.ndarray], int]):
         """Env steps taken in the current episode."""
         return self._steps
 
+    @property
+    def np_random(self) -> np.random.Generator:
+        """The env's random generator, as in Gymnasium: seeded from entropy on first use if never seeded."""
+        if self._np_random is None:
+            self._np_random, self._np_random_seed = seeding.np_random()
+        return self._np_random
+
+    @np_random.setter
+    def np_random(self, value: np.random.Generator) -> None:
+        self._np_random = value
+        self._np_random_seed = -1
+
+    @property
+    def np_random_seed(self) -> int:
+        """The seed of :attr:`np_random` (-1 if it was assigned directly), as in Gymnasium."""
+        if self._np_random_seed is None:
+            self._np_random, self._np_random_seed = seeding.np_random()
+        return self._np_random_seed
+
     def reset(
         self, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, dict[str, Any]]]:
-        """Start an episode; reseeds only when ``seed`` is given.
+    ) -> tuple[dict[str, Observation], dict[str, ResetInfo]]:
+        """Start an episode; reseeds only when ``seed`` is given (else the random stream continues).
 
         Options: ``episode`` (int, the episode number to use from now on) and ``tasks`` (fixed tasks
         for this episode only). Other keys are ignored.
+
+        Raises:
+            ConfigError: a seed that is not an integer >= 0, or a bad option.
         """
-        if seed is not None or self._rng is None:
-            self._rng = np.random.default_rng(seed)
-        rng = self._rng
+        if seed is not None:
+            self.np_random, self._np_random_seed = seeding.np_random(_seed_value(seed))
+        rng = self.np_random
         options = options or {}
         if "episode" in options:
             episode = options["episode"]
@@ -367,8 +262,8 @@ class CampusDeliveryEnv(ParallelEnv[str, dict[str, np.ndarray], int]):
         self._steps = 0
         self._done = [False] * world.n_robots
         self.agents = self.possible_agents[:]
-        observations: dict[str, dict[str, np.ndarray]] = {}
-        infos: dict[str, dict[str, Any]] = {}
+        observations: dict[str, Observation] = {}
+        infos: dict[str, ResetInfo] = {}
         for i, name in enumerate(self.agents):
             s = world.situation(i)
             observations[name] = {"observation": table[s] + self._goal_vec[i], "action_mask": self._masks[s]}
@@ -379,6 +274,8 @@ class CampusDeliveryEnv(ParallelEnv[str, dict[str, np.ndarray], int]):
                 "goal": self.layout.row_col(world.goal[i]),
                 "episode": self._episode,
             }
+        if self.render_mode == "human":
+            self.render()
         return observations, infos
 
     def _decode(self, actions: Mapping[str, Any]) -> list[tuple[str, int, int, int]]:
@@ -407,35 +304,27 @@ class CampusDeliveryEnv(ParallelEnv[str, dict[str, np.ndarray], int]):
 
     def step(
         self, actions: Mapping[str, Any]
-    ) -> tuple[
-        dict[str, dict[str, np.ndarray]], dict[str, float], dict[str, bool], dict[str, bool], dict[str, dict[str, Any]]
-    ]:
+    ) -> tuple[dict[str, Observation], dict[str, float], dict[str, bool], dict[str, bool], dict[str, StepInfo]]:
         """Every live robot takes its (action, level); see the env card for the semantics."""
-        if self._rng is None:
+        rng = self._np_random
+        if rng is None or self._episode < 0:
             raise MulticasError(f"{ENV_NAME}: call reset() before step()")
         if not self.agents:
             return {}, {}, {}, {}, {}
         decoded = self._decode(actions)
         world = self.world
-        rng = self._rng
         step_no = self._steps
         episode = self._episode
         run = self.config.run
         authority = self.authority
-        human_cost = self._human_cost
-        autonomy_cost = self._autonomy_cost
-        globals_ = world.globals
+        ok_outcomes = self._ok_outcomes
+        level3 = self._level3_outcome
+        domain = DOMAIN_COST
         rewards: dict[str, float] = {}
-        infos: dict[str, dict[str, Any]] = {}
+        # Per robot, in order: what it sensed before acting, who answered, and how its action turned out.
+        acted: list[tuple[str, int, int, int, dict[str, str], str | None, Outcome]] = []
         for name, i, a, level in decoded:
             features = world.situation_features(world.situation(i))
-            signal: str | None = None
-            operator: str | None = None
-            status: str | None = None
-            waited = False
-            happens = True
-            autonomy = autonomy_cost[level]
-            human = human_cost[level]
             if level < 3:
                 answer = authority.request(
                     FeedbackQuery(
@@ -449,66 +338,50 @@ class CampusDeliveryEnv(ParallelEnv[str, dict[str, np.ndarray], int]):
                         features=dict(features),
                     )
                 )
-                status = answer.status
                 operator = answer.operator
-                if status == "ok":
-                    given = answer.signal
-                    if level == 1:
-                        if given == _DISAPPROVE:
-                            happens = False
-                        elif given != _APPROVE:
-                            status, happens = self._bad_signal(name, level, given)
-                    elif level == 2:
-                        if given == _OVERRIDE:
-                            human += self._override_cost
-                        elif given != _NONE:
-                            status, happens = self._bad_signal(name, level, given)
-                    if status == "ok" and level > 0:
-                        signal = given
-                elif status == "busy":
-                    happens = False
-                    waited = True
-                    autonomy = 0.0
-                    human = 0.0
-                else:  # timeout / error: no approval
-                    happens = False
-            if happens:
+                status = answer.status
+                outcome = ok_outcomes[level].get(answer.signal) if status is _OK else None
+                if outcome is None:
+                    outcome = self._resolve(name, level, status, answer.signal)
+            else:
+                operator, outcome = None, level3
+            if outcome.happens:
                 world.act(i, a)
-            cost = {"domain": 1.0, "autonomy": autonomy, "human": human}
-            rewards[name] = -(1.0 + autonomy + human)
-            infos[name] = {
-                "signal": signal,
-                "operator": operator,
-                "status": status,
-                "action": ACTIONS[a],
-                "level": level,
-                "cost": cost,
-                "features": dict(features),
-                "pose": None,
-                "globals": dict(globals_),
-                "waited": waited,
-                "step": step_no,
-                "at_goal": False,
-            }
+            rewards[name] = -(domain + outcome.autonomy_cost + outcome.human_cost)
+            acted.append((name, i, a, level, features, operator, outcome))
         world.end_step(rng)
         self._steps = step_no + 1
-        truncate = self._steps >= self.max_cycles
+        truncate = self._steps >= self._max_cycles
         table = self._obs_table
         masks = self._masks
         poses = self._poses
         goal_vec = self._goal_vec
         cells, goals = world.cell, world.goal
-        observations: dict[str, dict[str, np.ndarray]] = {}
+        globals_ = world.globals
+        observations: dict[str, Observation] = {}
         terminations: dict[str, bool] = {}
         truncations: dict[str, bool] = {}
+        infos: dict[str, StepInfo] = {}
         live: list[str] = []
-        for name, i, _, _ in decoded:
+        for name, i, a, level, features, operator, outcome in acted:
             s = world.situation(i)
             at_goal = cells[i] == goals[i]
             observations[name] = {"observation": table[s] + goal_vec[i], "action_mask": masks[s]}
-            info = infos[name]
-            info["pose"] = poses[s]
-            info["at_goal"] = at_goal
+            # A literal, which mypy checks against StepInfo: calling StepInfo(...) is a slower dict() call.
+            infos[name] = {
+                "signal": outcome.signal,
+                "operator": operator,
+                "status": outcome.status,
+                "action": ACTIONS[a],
+                "level": level,
+                "cost": {"domain": domain, "autonomy": outcome.autonomy_cost, "human": outcome.human_cost},
+                "features": dict(features),
+                "pose": poses[s],
+                "globals": dict(globals_),
+                "waited": outcome.waited,
+                "step": step_no,
+                "at_goal": at_goal,
+            }
             terminations[name] = at_goal
             truncations[name] = truncate and not at_goal
             if at_goal:
@@ -516,23 +389,32 @@ class CampusDeliveryEnv(ParallelEnv[str, dict[str, np.ndarray], int]):
             elif not truncate:
                 live.append(name)
         self.agents = live
+        if self.render_mode == "human":
+            self.render()
         return observations, rewards, terminations, truncations, infos
 
-    def _bad_signal(self, name: str, level: int, signal: str | None) -> tuple[AnswerStatus, bool]:
-        """An authority answered "ok" with a signal that level cannot have: count it as an error."""
-        logger.warning(
-            "%s: authority gave signal %r at level %d for %s; treated as an error", ENV_NAME, signal, level, name
-        )
-        return AnswerStatus.ERROR, False
+    def _resolve(self, name: str, level: int, status: AnswerStatus, signal: str | None) -> Outcome:
+        """The outcome of an answer other than "ok" with a signal the level can have; warns if it is an error."""
+        outcome = self._outcomes.get((level, status, signal))
+        if outcome is None:  # a signal outside Signal
+            outcome = resolve_outcome(level, status, signal, self.config.costs)
+        if outcome.status is not status:
+            logger.warning(
+                "%s: authority gave signal %r at level %d for %s; treated as an error", ENV_NAME, signal, level, name
+            )
+        return outcome
 
     # -- rendering ---------------------------------------------------------------------------------
 
     def render(self) -> str | np.ndarray | None:
-        """Render per ``render_mode``: "ansi" -> str, "rgb_array" -> (H, W, 3) uint8, "human" -> print."""
+        """Render per ``render_mode``: "ansi" -> str, "rgb_array" -> (H, W, 3) uint8, "human" -> print.
+
+        In "human" mode reset() and step() call it themselves, as in Gymnasium.
+        """
         if self.render_mode is None:
             logger.warning("%s: render() called without a render_mode; nothing to do", ENV_NAME)
             return None
-        if self._rng is None:
+        if self._episode < 0:
             raise MulticasError(f"{ENV_NAME}: call reset() before render()")
         if self._renderer is None:
             self._renderer = Renderer(self.layout, self.config.cell_px)
@@ -549,16 +431,16 @@ class CampusDeliveryEnv(ParallelEnv[str, dict[str, np.ndarray], int]):
     def close(self) -> None:
         """Nothing to release (no window, no connection)."""
 
+    # Pickling copies the env as it is, episode state, random stream and authority included (EzPickle
+    # would rebuild it from the constructor arguments and lose the episode).
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        """Restore a pickled env; the shared action masks are read-only again (numpy unpickles them writeable)."""
+        self.__dict__.update(state)
+        for mask in self._masks:
+            mask.setflags(write=False)
+
     def __repr__(self) -> str:
         return f"{ENV_NAME}(campus={self.campus.name!r}, n_robots={self.world.n_robots})"
 
 
-__all__ = [
-    "ENV_NAME",
-    "N_ENV_ACTIONS",
-    "CampusDeliveryEnv",
-    "EnvConfig",
-    "check_tasks",
-    "decode_action",
-    "encode_action",
-]
+__all__ = ["CampusDeliveryEnv"]

@@ -16,6 +16,7 @@ from multicas.discovery.core import OnStep
 from multicas.discovery.engine import DiscoveryEngine
 from multicas.discovery.service import DiscoveryService
 from multicas.errors import ServiceFailure
+from multicas.operator_models import DEFAULT_OPERATOR_MODEL, OPERATOR_MODELS
 from multicas.profiles import PROFILES, make_profile_factory
 from multicas.store import FeedbackStore
 from multicas.transport import keys
@@ -43,12 +44,12 @@ def _seconds(text: str) -> float:
     return value
 
 
-def engine_for(campus: str, profile: str, seed: int) -> DiscoveryEngine:
+def engine_for(campus: str, profile: str, seed: int, operator_model: str = "pooled") -> DiscoveryEngine:
     """The shared engine a run with root seed ``seed`` would start (the same streams, split the same way)."""
     loaded = load_campus(campus)
     _, _, discovery_seq, *_ = np.random.SeedSequence(seed).spawn(3)
     factory = make_profile_factory(profile, int(discovery_seq.generate_state(1)[0] >> 1))
-    return DiscoveryEngine(loaded, factory, np.random.default_rng(discovery_seq))
+    return DiscoveryEngine(loaded, factory, np.random.default_rng(discovery_seq), operator_model=operator_model)
 
 
 def main(
@@ -75,6 +76,12 @@ def main(
         "--seed", type=bounded_int(0, MAX_SEED), default=0, help="the run's root seed (default %(default)s)"
     )
     parser.add_argument(
+        "--operator-model",
+        choices=OPERATOR_MODELS,
+        default=DEFAULT_OPERATOR_MODEL,
+        help="the run's operator model: discovery within groups of operators unless pooled (default %(default)s)",
+    )
+    parser.add_argument(
         "--wait-timeout",
         type=_seconds,
         default=10.0,
@@ -93,7 +100,7 @@ def main(
         campus = load_campus(args.campus)
         algorithm = on_step
         if algorithm is None and not args.store_only:
-            algorithm = engine_for(args.campus, args.profile, args.seed).on_step
+            algorithm = engine_for(args.campus, args.profile, args.seed, args.operator_model).on_step
         failures: list[str] = []
 
         def give_up(reason: str) -> None:

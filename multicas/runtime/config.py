@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from multicas.campus import Campus
 from multicas.errors import ConfigError
 from multicas.exploration import EXPLORE_MODES
+from multicas.operator_models import DEFAULT_OPERATOR_MODEL, OPERATOR_MODELS
 from multicas.profiles import PROFILES
 from multicas.transport.config import parse_endpoint
 from multicas.validation import validate_id
@@ -57,6 +58,8 @@ class RunConfig:
             over every task (``policy_regret_tasks``); 0 = never (it costs one plan per office and robot).
         explore: how robots keep asking where answers are scarce (:data:`multicas.exploration.EXPLORE_MODES`;
             ``off`` is the paper's behaviour).
+        operator_model: who answered, in the profiles and in discovery (:mod:`multicas.operator_models`):
+            ``pooled`` (ignored), ``per-operator`` or ``mixture`` (latent operator types).
     """
 
     campus: str = "large"
@@ -76,6 +79,7 @@ class RunConfig:
     explore: str = "optimistic"
     checkpoint_every: int = 0
     learner: str = "cas"
+    operator_model: str = DEFAULT_OPERATOR_MODEL
 
     def __post_init__(self) -> None:
         for name, (low, high) in LIMITS.items():
@@ -95,10 +99,12 @@ class RunConfig:
             ("transport", TRANSPORTS),
             ("explore", EXPLORE_MODES),
             ("learner", LEARNERS),
+            ("operator_model", OPERATOR_MODELS),
         )
         for name, allowed in choices:
             if getattr(self, name) not in allowed:
-                raise ConfigError(f"--{name} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}")
+                flag = name.replace("_", "-")
+                raise ConfigError(f"--{flag} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}")
         if self.learner != "cas" and self.discovery != "off":
             raise ConfigError(f"--learner {self.learner} never learns: it needs --discovery off")
         if self.operators_at and self.transport != "zenoh":

@@ -20,8 +20,10 @@ import numpy as np
 from envs import CampusDeliveryEnv, parallel_env
 from multicas.agent import AgentSettings, CASAgent, EpisodeStats, format_features
 from multicas.campus import Campus, load_campus
+from multicas.consistency import operator_consistency
 from multicas.errors import ConfigError
 from multicas.exploration import ExploreSettings
+from multicas.feedback import FeedbackRecord
 from multicas.profiles import make_profile_factory
 from multicas.runtime.config import RunConfig
 from multicas.runtime.evaluation import BASELINES, Evaluator, PlanScores
@@ -244,7 +246,10 @@ def run(
                     run=run_name,
                     rng=np.random.default_rng(agent_seqs[i]),
                     profile_factory=make_profile_factory(
-                        config.profile, int(agent_seqs[i].generate_state(1)[0] >> 1), search=True
+                        config.profile,
+                        int(agent_seqs[i].generate_state(1)[0] >> 1),
+                        search=True,
+                        operator_model=config.operator_model,
                     ),
                 )
                 for i, agent_name in enumerate(names)
@@ -297,12 +302,24 @@ def run(
         result.operators = wiring.authority.stats()
         result.wall_s = time.perf_counter() - started
         wiring.close()
+        result.records = _run_records(out, wiring.records, resumed=saved is not None)
+        result.consistency, result.pool_alpha = operator_consistency(
+            campus, result.records, config.operator_model == "mixture"
+        )
         if out is not None and files is not None:
             result.out = out
             try:
                 write_summary(result, campus, pool, out)
             except Exception:  # the summary must not hide how the run ended
                 log.exception("writing the summary of %s failed", out)
+
+
+def _run_records(out: Path | None, published: list[FeedbackRecord], *, resumed: bool) -> list[FeedbackRecord]:
+    """Every record of the run: those published by this process, or for a resumed run the store's."""
+    if not resumed or out is None:
+        return list(published)
+    with FeedbackStore(out / "feedback.sqlite") as store:
+        return store.records()
 
 
 def _episode(

@@ -7,8 +7,10 @@ from pathlib import Path
 
 from multicas import __version__
 from multicas.campus import Campus
+from multicas.consistency import CONSISTENCY_COLUMNS, format_consistency
 from multicas.discovery import DiscoveryResult
-from multicas.report import baseline_summary, format_tables, plot_run, robot_summary
+from multicas.feedback import FeedbackRecord
+from multicas.report import baseline_summary, format_tables, plot_run, robot_summary, write_csv
 from multicas.runtime.config import RunConfig
 from multicas.runtime.folder import write_config
 from operators.pool import OperatorPool
@@ -63,6 +65,7 @@ DISCOVERY_COLUMNS = (
     "accuracy_new",
     "p_value",
     "validation_rows",
+    "explains",
 )
 
 MetricsRow = dict[str, object]
@@ -77,6 +80,11 @@ class RunResult:
     discoveries: list[MetricsRow] = field(default_factory=list)
     baselines: list[MetricsRow] = field(default_factory=list)
     operators: dict[str, dict[str, int]] = field(default_factory=dict)
+    #: ``operators.csv``: each operator's consistency estimated from the records, and the pool's alpha.
+    consistency: list[MetricsRow] = field(default_factory=list)
+    pool_alpha: float = float("nan")
+    #: Every feedback record of the run, in publication order.
+    records: list[FeedbackRecord] = field(default_factory=list)
     wall_s: float = 0.0
     out: Path | None = None
     #: "complete", or why the run stopped early (its outputs hold every episode it finished).
@@ -97,6 +105,7 @@ def discovery_row(episode: int, scope: str, result: DiscoveryResult) -> MetricsR
         "accuracy_new": round(float(result.accuracy_new), 6),
         "p_value": round(float(result.p_value), 6),
         "validation_rows": result.validation_rows,
+        "explains": ";".join(result.explains),
     }
 
 
@@ -116,8 +125,9 @@ def config_body(result: RunResult, campus: Campus, pool: OperatorPool) -> dict[s
 
 
 def write_summary(result: RunResult, campus: Campus, pool: OperatorPool, out: Path) -> None:
-    """Write ``config.json``, ``summary.md`` and the plots (from the CSV files) for the episodes finished."""
+    """Write ``config.json``, ``operators.csv``, ``summary.md`` and the plots for the episodes finished."""
     write_config(out, config_body(result, campus, pool))
+    write_csv(out / "operators.csv", CONSISTENCY_COLUMNS, result.consistency)
     if result.metrics:
         plot_run(out / "metrics.csv", out / "discoveries.csv", out, out / "baselines.csv")
     robots = robot_summary(result.metrics, result.discoveries) if result.metrics else []
@@ -149,5 +159,15 @@ def write_summary(result: RunResult, campus: Campus, pool: OperatorPool, out: Pa
         "the plan picks, and moves and waits are always competent, so a robot that never learns scores well on it",
         "(see the baselines). 'end' = the mean of each robot's last 10 episodes; cost err = mean |incurred -",
         "expected| / expected over them. Plots: regret.png, level_optimality.png, signals.png.",
+        "",
+        f"## Operators (estimated from the records; operator model {run.operator_model})",
+        "",
+        "```",
+        format_consistency(result.consistency, result.pool_alpha),
+        "```",
+        "",
+        "noise est. = share of an operator's answers contradicting its own majority in a context (action, every",
+        "sensed feature, level); agreement = Krippendorff's alpha over pairs of answers by this and another operator",
+        "in the same context; type = the most likely latent type (mixture model only). operators.csv has them all.",
     ]
     (out / "summary.md").write_text("\n".join(summary) + "\n", encoding="utf-8")

@@ -48,17 +48,23 @@ class Wiring:
         #: How many feedback records the run has published (all of them are in the store after a step).
         self.published = published
         self._pending: list[FeedbackRecord] = []
+        #: Every record this process published, in order.
+        self.records: list[FeedbackRecord] = []
         factory = make_profile_factory(config.profile, int(discovery_seq.generate_state(1)[0] >> 1))
         self.shared: DiscoveryEngine | None = None
         self.per_robot: dict[str, DiscoveryEngine] = {}
         if resumed is not None:
             self.shared, self.per_robot = resumed
         elif config.discovery == "shared":
-            self.shared = DiscoveryEngine(campus, factory, np.random.default_rng(discovery_seq))
+            self.shared = DiscoveryEngine(
+                campus, factory, np.random.default_rng(discovery_seq), operator_model=config.operator_model
+            )
         elif config.discovery == "per-robot":
             for i, child in enumerate(discovery_seq.spawn(config.robots)):
                 name = f"robot_{i}"
-                self.per_robot[name] = DiscoveryEngine(campus, factory, np.random.default_rng(child), scope=name)
+                self.per_robot[name] = DiscoveryEngine(
+                    campus, factory, np.random.default_rng(child), scope=name, operator_model=config.operator_model
+                )
         setup = TransportSetup(
             config=config,
             campus=campus,
@@ -81,6 +87,7 @@ class Wiring:
         self.transport.publish(record)
         self.published += 1
         self._pending.append(record)
+        self.records.append(record)
 
     def discover(self, episode: int, agents: Mapping[str, CASAgent]) -> list[MetricsRow]:
         """Run discovery after an episode and apply any feature update; returns discoveries.csv rows."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import re
 import types
 from collections import deque
 from pathlib import Path
@@ -10,6 +11,9 @@ from pathlib import Path
 import pettingzoo
 import pettingzoo.test as pzt
 import pytest
+from pettingzoo.utils import aec_to_parallel
+from pettingzoo.utils.conversions import parallel_to_aec_wrapper
+from pettingzoo.utils.wrappers import BaseWrapper, OrderEnforcingWrapper
 
 import envs
 from envs import campus_delivery_v0
@@ -95,7 +99,10 @@ def test_max_cycles(campus: str | Path, n_robots: int) -> None:
 @pytest.mark.parametrize("n_robots", ROBOTS)
 def test_render(campus: str | Path, n_robots: int, capsys: pytest.CaptureFixture[str]) -> None:
     pzt.render_test(functools.partial(campus_delivery_v0.env, campus=campus, n_robots=n_robots, cell_px=8))
-    assert "robot_0" in capsys.readouterr().out  # human mode printed the text frames
+    out = capsys.readouterr().out
+    assert "robot_0" in out  # human mode printed the text frames
+    # render_test calls render() 5 times in human mode; reset() and at least one step() printed as well.
+    assert len(re.findall(r"^step \d+", out, flags=re.MULTILINE)) >= 5 + 1 + 1
 
 
 def test_registry() -> None:
@@ -105,3 +112,21 @@ def test_registry() -> None:
     assert isinstance(aec, pettingzoo.AECEnv)
     assert isinstance(aec.unwrapped, envs.CampusDeliveryEnv)
     assert par.possible_agents == ["robot_0", "robot_1"]
+
+
+def test_raw_env_is_parallel_to_aec_once(tiny8_path: Path) -> None:
+    raw = campus_delivery_v0.raw_env(campus=tiny8_path, n_robots=3, max_cycles=60)
+    assert isinstance(raw, OrderEnforcingWrapper)
+    assert isinstance(raw.env, parallel_to_aec_wrapper)
+    assert isinstance(raw.env.env, envs.CampusDeliveryEnv)
+    assert aec_to_parallel(raw) is raw.unwrapped  # PettingZoo unwraps it instead of converting back
+    assert envs.raw_env is campus_delivery_v0.raw_env
+    pzt.api_test(raw, num_cycles=100)
+    # env() adds no second OrderEnforcingWrapper (nor any other wrapper) on top.
+    layers = []
+    current = campus_delivery_v0.env(campus=tiny8_path, n_robots=3)
+    while isinstance(current, BaseWrapper | parallel_to_aec_wrapper):
+        layers.append(type(current))
+        current = current.env
+    assert layers == [OrderEnforcingWrapper, parallel_to_aec_wrapper]
+    assert isinstance(current, envs.CampusDeliveryEnv)
