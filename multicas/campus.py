@@ -48,11 +48,13 @@ from multicas.campus_limits import (
     MAX_FILE_BYTES,
     MAX_GRID_CELLS,
     MAX_GRID_SIDE,
-    MAX_NAME_LENGTH,
-    MAX_VALUES,
     OFFICE_LETTERS,
+    check_keys,
+    check_name,
     check_reachable,
-    has_bool,
+    fail,
+    probability_array,
+    string_list,
 )
 from multicas.errors import ConfigError
 
@@ -200,48 +202,10 @@ def _read_only_array(array: np.ndarray) -> np.ndarray:
     return array
 
 
-def _fail(source: str, where: str, reason: str) -> ConfigError:
-    return ConfigError(f"{source}: {where}: {reason}")
-
-
-def _string_list(source: str, where: str, value: object, *, allow_empty: bool = True) -> tuple[str, ...]:
-    if not isinstance(value, list) or not all(isinstance(v, str) and v for v in value):
-        raise _fail(source, where, "expected a list of non-empty strings")
-    if not value and not allow_empty:
-        raise _fail(source, where, "expected at least one value")
-    if len(value) > MAX_VALUES:
-        raise _fail(source, where, f"more than {MAX_VALUES} values")
-    bad = [v for v in value if len(v) > MAX_NAME_LENGTH or not v.isprintable() or v != v.strip()]
-    if bad:
-        raise _fail(
-            source,
-            where,
-            f"value {bad[0][:MAX_NAME_LENGTH]!r} is not a printable name of at most {MAX_NAME_LENGTH} characters",
-        )
-    if len(set(value)) != len(value):
-        raise _fail(source, where, "values repeat")
-    return tuple(value)
-
-
-def _check_name(source: str, where: str, name: str) -> None:
-    if not name or len(name) > MAX_NAME_LENGTH or not name.isprintable() or name != name.strip():
-        raise _fail(
-            source,
-            where,
-            f"feature name {name[:MAX_NAME_LENGTH]!r} is not a printable name of at most {MAX_NAME_LENGTH} characters",
-        )
-
-
-def _check_keys(source: str, where: str, table: Mapping[str, object], allowed: set[str]) -> None:
-    unknown = sorted(set(table) - allowed)
-    if unknown:
-        raise _fail(source, where, f"unknown key {unknown[0]!r} (allowed: {', '.join(sorted(allowed))})")
-
-
 def _parse_grid(source: str, text: object) -> tuple[tuple[tuple[str, ...], ...], tuple[int, ...]]:
     """The grid rows and, for each row, its line number in the grid text (blank lines are skipped)."""
     if not isinstance(text, str):
-        raise _fail(source, "grid", "expected a multi-line string")
+        raise fail(source, "grid", "expected a multi-line string")
     rows: list[tuple[str, ...]] = []
     line_numbers: list[int] = []
     for line_no, line in enumerate(text.splitlines(), start=1):
@@ -250,19 +214,19 @@ def _parse_grid(source: str, text: object) -> tuple[tuple[tuple[str, ...], ...],
             continue
         for token in tokens:
             if token not in (FREE, BLOCKED, *TOKEN_KIND) and token not in OFFICE_LETTERS:
-                raise _fail(
+                raise fail(
                     source, f"grid line {line_no}", f"unknown token {token!r} (use . X C D or an office letter a-z)"
                 )
         if len(tokens) > MAX_GRID_SIDE or len(rows) >= MAX_GRID_SIDE:
-            raise _fail(source, f"grid line {line_no}", f"the grid is larger than {MAX_GRID_SIDE} cells on a side")
+            raise fail(source, f"grid line {line_no}", f"the grid is larger than {MAX_GRID_SIDE} cells on a side")
         if rows and len(tokens) != len(rows[0]):
-            raise _fail(source, f"grid line {line_no}", f"ragged grid: {len(tokens)} cells, expected {len(rows[0])}")
+            raise fail(source, f"grid line {line_no}", f"ragged grid: {len(tokens)} cells, expected {len(rows[0])}")
         rows.append(tokens)
         line_numbers.append(line_no)
     if not rows:
-        raise _fail(source, "grid", "the grid is empty")
+        raise fail(source, "grid", "the grid is empty")
     if len(rows) * len(rows[0]) > MAX_GRID_CELLS:
-        raise _fail(source, "grid", f"{len(rows)} x {len(rows[0])} cells is more than {MAX_GRID_CELLS}")
+        raise fail(source, "grid", f"{len(rows)} x {len(rows[0])} cells is more than {MAX_GRID_CELLS}")
     return tuple(rows), tuple(line_numbers)
 
 
@@ -273,8 +237,8 @@ def parse_campus(data: Mapping[str, Any], source: str) -> Campus:
         ConfigError: naming the file, the key or grid line, and the reason.
     """
     if not isinstance(data, Mapping):
-        raise _fail(source, "top level", "expected a table")
-    _check_keys(
+        raise fail(source, "top level", "expected a table")
+    check_keys(
         source,
         "top level",
         data,
@@ -283,70 +247,70 @@ def parse_campus(data: Mapping[str, Any], source: str) -> Campus:
     grid, grid_lines = _parse_grid(source, data.get("grid"))
     name = data.get("name", Path(source).stem)
     if not isinstance(name, str):
-        raise _fail(source, "name", "expected a string")
+        raise fail(source, "name", "expected a string")
 
     raw_features = data.get("features")
     if not isinstance(raw_features, dict):
-        raise _fail(source, "features", "missing table [features.door] / [features.crosswalk]")
-    _check_keys(source, "features", raw_features, {*KINDS, GLOBAL})
+        raise fail(source, "features", "missing table [features.door] / [features.crosswalk]")
+    check_keys(source, "features", raw_features, {*KINDS, GLOBAL})
     features: dict[str, dict[str, tuple[str, ...]]] = {}
     for kind in (*KINDS, GLOBAL):
         table = raw_features.get(kind, {})
         if not isinstance(table, dict):
-            raise _fail(source, f"features.{kind}", "expected a table")
+            raise fail(source, f"features.{kind}", "expected a table")
         if len(table) > MAX_FEATURES_PER_KIND:
-            raise _fail(source, f"features.{kind}", f"more than {MAX_FEATURES_PER_KIND} features")
+            raise fail(source, f"features.{kind}", f"more than {MAX_FEATURES_PER_KIND} features")
         for feat in table:
-            _check_name(source, f"features.{kind}", feat)
+            check_name(source, f"features.{kind}", feat)
         features[kind] = {
-            feat: _string_list(source, f"features.{kind}.{feat}", values, allow_empty=False)
+            feat: string_list(source, f"features.{kind}.{feat}", values, allow_empty=False)
             for feat, values in table.items()
         }
     for kind, dyn in DYNAMIC_FEATURE.items():
         if dyn not in features[kind]:
-            raise _fail(source, f"features.{kind}", f"the dynamic feature {dyn!r} must be declared")
+            raise fail(source, f"features.{kind}", f"the dynamic feature {dyn!r} must be declared")
     if set(features["door"]["state"]) != {DOOR_CLOSED, DOOR_OPEN}:
-        raise _fail(source, "features.door.state", 'must be exactly ["closed", "open"]')
+        raise fail(source, "features.door.state", 'must be exactly ["closed", "open"]')
     for kind in KINDS:
         clash = sorted(set(features[kind]) & set(features[GLOBAL]))
         if clash:
-            raise _fail(source, f"features.global.{clash[0]}", f"also declared for {kind}s")
+            raise fail(source, f"features.global.{clash[0]}", f"also declared for {kind}s")
 
     raw_active = data.get("active")
     if not isinstance(raw_active, dict):
-        raise _fail(source, "active", "missing table [active]")
-    _check_keys(source, "active", raw_active, {*KINDS, GLOBAL})
+        raise fail(source, "active", "missing table [active]")
+    check_keys(source, "active", raw_active, {*KINDS, GLOBAL})
     active: dict[str, tuple[str, ...]] = {}
     for kind in (*KINDS, GLOBAL):
-        names = _string_list(source, f"active.{kind}", raw_active.get(kind, []))
+        names = string_list(source, f"active.{kind}", raw_active.get(kind, []))
         for feat in names:
             if feat not in features[kind]:
-                raise _fail(source, f"active.{kind}", f"unknown feature {feat!r}")
+                raise fail(source, f"active.{kind}", f"unknown feature {feat!r}")
         active[kind] = names
     for kind, dyn in DYNAMIC_FEATURE.items():
         if dyn not in active[kind]:
-            raise _fail(source, f"active.{kind}", f"the dynamic feature {dyn!r} must be active")
+            raise fail(source, f"active.{kind}", f"the dynamic feature {dyn!r} must be active")
 
     obstacles: dict[tuple[int, int], Obstacle] = {}
     raw_obstacles = data.get("obstacle", [])
     if not isinstance(raw_obstacles, list):
-        raise _fail(source, "obstacle", "expected an array of tables [[obstacle]]")
+        raise fail(source, "obstacle", "expected an array of tables [[obstacle]]")
     for i, entry in enumerate(raw_obstacles):
         where = f"obstacle[{i}]"
         if not isinstance(entry, dict) or "at" not in entry:
-            raise _fail(source, where, "needs at = [row, col]")
+            raise fail(source, where, "needs at = [row, col]")
         at = entry["at"]
         if not (isinstance(at, list) and len(at) == 2 and all(type(v) is int for v in at)):
-            raise _fail(source, f"{where}.at", "expected [row, col] (two integers)")
+            raise fail(source, f"{where}.at", "expected [row, col] (two integers)")
         row, col = at
         where = f"obstacle at [{row}, {col}]"
         if not (0 <= row < len(grid) and 0 <= col < len(grid[0])):
-            raise _fail(source, where, "outside the grid")
+            raise fail(source, where, "outside the grid")
         token = grid[row][col]
         if token not in TOKEN_KIND:
-            raise _fail(source, where, f"cell is {token!r}, not a C or D cell")
+            raise fail(source, where, f"cell is {token!r}, not a C or D cell")
         if (row, col) in obstacles:
-            raise _fail(source, where, "given twice")
+            raise fail(source, where, "given twice")
         kind = TOKEN_KIND[token]
         fixed = {f: v for f, v in features[kind].items() if f != DYNAMIC_FEATURE[kind]}
         values: dict[str, str] = {}
@@ -354,18 +318,18 @@ def parse_campus(data: Mapping[str, Any], source: str) -> Campus:
             if feat == "at":
                 continue
             if feat not in fixed:
-                raise _fail(source, f"{where}.{feat}", f"unknown {kind} feature {feat!r}")
+                raise fail(source, f"{where}.{feat}", f"unknown {kind} feature {feat!r}")
             if value not in fixed[feat]:
-                raise _fail(source, f"{where}.{feat}", f"unknown value {value!r} (allowed: {list(fixed[feat])})")
+                raise fail(source, f"{where}.{feat}", f"unknown value {value!r} (allowed: {list(fixed[feat])})")
             values[feat] = value
         missing = sorted(set(fixed) - set(values))
         if missing:
-            raise _fail(source, where, f"missing value for {missing[0]!r}")
+            raise fail(source, where, f"missing value for {missing[0]!r}")
         obstacles[(row, col)] = Obstacle(kind=kind, at=(row, col), features=MappingProxyType(values))
     for r, line in enumerate(grid):
         for c, token in enumerate(line):
             if token in TOKEN_KIND and (r, c) not in obstacles:
-                raise _fail(
+                raise fail(
                     source, f"grid line {grid_lines[r]}", f"{token} cell at [{r}, {c}] has no [[obstacle]] entry"
                 )
 
@@ -374,14 +338,14 @@ def parse_campus(data: Mapping[str, Any], source: str) -> Campus:
         for c, token in enumerate(line):
             if len(token) == 1 and token.islower():
                 if token in offices:
-                    raise _fail(source, f"grid line {grid_lines[r]}", f"office {token!r} appears twice")
+                    raise fail(source, f"grid line {grid_lines[r]}", f"office {token!r} appears twice")
                 offices[token] = (r, c)
     if len(offices) < 2:
-        raise _fail(source, "grid", "needs at least two offices (lower-case letters) for start and goal")
+        raise fail(source, "grid", "needs at least two offices (lower-case letters) for start and goal")
     check_reachable(source, grid, grid_lines, offices)
     contexts = int(np.prod([len(v) for v in features[GLOBAL].values()])) if features[GLOBAL] else 1
     if len(grid) * len(grid[0]) * contexts > MAX_CELL_CONTEXTS:
-        raise _fail(
+        raise fail(
             source,
             "features.global",
             f"{len(grid) * len(grid[0])} cells x {contexts} combinations of global values is more than "
@@ -390,26 +354,26 @@ def parse_campus(data: Mapping[str, Any], source: str) -> Campus:
 
     dynamics = data.get("dynamics", {})
     if not isinstance(dynamics, dict):
-        raise _fail(source, "dynamics", "expected a table")
-    _check_keys(source, "dynamics", dynamics, {"traffic_matrix", "traffic_entry", "door_hold_steps"})
+        raise fail(source, "dynamics", "expected a table")
+    check_keys(source, "dynamics", dynamics, {"traffic_matrix", "traffic_entry", "door_hold_steps"})
     n_traffic = len(features["crosswalk"]["traffic"])
     if "traffic_matrix" in dynamics:
-        matrix = _probability_array(source, "dynamics.traffic_matrix", dynamics["traffic_matrix"], (n_traffic,) * 2)
+        matrix = probability_array(source, "dynamics.traffic_matrix", dynamics["traffic_matrix"], (n_traffic,) * 2)
     elif n_traffic == 3:
         matrix = np.array(DEFAULT_TRAFFIC_MATRIX)
     else:
-        raise _fail(source, "dynamics.traffic_matrix", f"needed for {n_traffic} traffic values")
+        raise fail(source, "dynamics.traffic_matrix", f"needed for {n_traffic} traffic values")
     default_entry = [1.0 / n_traffic] * n_traffic
-    entry_dist = _probability_array(
+    entry_dist = probability_array(
         source, "dynamics.traffic_entry", dynamics.get("traffic_entry", default_entry), (n_traffic,)
     )
     hold = dynamics.get("door_hold_steps", 3)
     if not isinstance(hold, int) or isinstance(hold, bool) or not 0 <= hold <= MAX_DOOR_HOLD_STEPS:
-        raise _fail(source, "dynamics.door_hold_steps", f"expected an integer in 0..{MAX_DOOR_HOLD_STEPS}")
+        raise fail(source, "dynamics.door_hold_steps", f"expected an integer in 0..{MAX_DOOR_HOLD_STEPS}")
 
     for key in ("description", "attribution"):
         if not isinstance(data.get(key, ""), str):
-            raise _fail(source, key, "expected a string")
+            raise fail(source, key, "expected a string")
     return Campus(
         name=name,
         source=source,
@@ -424,21 +388,6 @@ def parse_campus(data: Mapping[str, Any], source: str) -> Campus:
         description=data.get("description", ""),
         attribution=data.get("attribution", ""),
     )
-
-
-def _probability_array(source: str, where: str, value: object, shape: tuple[int, ...]) -> np.ndarray:
-    if has_bool(value):
-        raise _fail(source, where, "expected numbers, not true/false")
-    try:
-        array = np.asarray(value, dtype=float)
-    except (TypeError, ValueError) as err:
-        raise _fail(source, where, "expected numbers") from err
-    if array.shape != shape:
-        raise _fail(source, where, f"expected shape {shape}, got {array.shape}")
-    if not np.isfinite(array).all() or (array < 0).any() or not np.allclose(array.sum(axis=-1), 1.0, atol=1e-9):
-        raise _fail(source, where, "each row must be probabilities summing to 1")
-    array.setflags(write=False)
-    return array
 
 
 def read_toml(

@@ -1,4 +1,4 @@
-"""Limits and whole-grid checks of campus files (the loader in :mod:`multicas.campus` applies them).
+"""Limits, value checks and whole-grid checks of campus files (the loader in :mod:`multicas.campus` applies them).
 
 The limits keep the models a run builds within memory and time: the complete model has about
 ``4 x cells x combinations of global values`` states, and a 600 x 600 grid took 76 s and 3.2 GB
@@ -8,6 +8,8 @@ before the first episode.
 from __future__ import annotations
 
 from collections.abc import Mapping
+
+import numpy as np
 
 from multicas.errors import ConfigError
 
@@ -50,3 +52,61 @@ def has_bool(value: object) -> bool:
     if isinstance(value, bool):
         return True
     return isinstance(value, list) and any(has_bool(v) for v in value)
+
+
+def fail(source: str, where: str, reason: str) -> ConfigError:
+    """The one-line error of a campus file: the file, where in it, what is wrong."""
+    return ConfigError(f"{source}: {where}: {reason}")
+
+
+def string_list(source: str, where: str, value: object, *, allow_empty: bool = True) -> tuple[str, ...]:
+    """A list of distinct printable names (feature values), within the limits."""
+    if not isinstance(value, list) or not all(isinstance(v, str) and v for v in value):
+        raise fail(source, where, "expected a list of non-empty strings")
+    if not value and not allow_empty:
+        raise fail(source, where, "expected at least one value")
+    if len(value) > MAX_VALUES:
+        raise fail(source, where, f"more than {MAX_VALUES} values")
+    bad = [v for v in value if len(v) > MAX_NAME_LENGTH or not v.isprintable() or v != v.strip()]
+    if bad:
+        raise fail(
+            source,
+            where,
+            f"value {bad[0][:MAX_NAME_LENGTH]!r} is not a printable name of at most {MAX_NAME_LENGTH} characters",
+        )
+    if len(set(value)) != len(value):
+        raise fail(source, where, "values repeat")
+    return tuple(value)
+
+
+def check_name(source: str, where: str, name: str) -> None:
+    """A feature name: printable, at most MAX_NAME_LENGTH characters."""
+    if not name or len(name) > MAX_NAME_LENGTH or not name.isprintable() or name != name.strip():
+        raise fail(
+            source,
+            where,
+            f"feature name {name[:MAX_NAME_LENGTH]!r} is not a printable name of at most {MAX_NAME_LENGTH} characters",
+        )
+
+
+def check_keys(source: str, where: str, table: Mapping[str, object], allowed: set[str]) -> None:
+    """No key outside ``allowed`` (a typo is an error, not ignored)."""
+    unknown = sorted(set(table) - allowed)
+    if unknown:
+        raise fail(source, where, f"unknown key {unknown[0]!r} (allowed: {', '.join(sorted(allowed))})")
+
+
+def probability_array(source: str, where: str, value: object, shape: tuple[int, ...]) -> np.ndarray:
+    """A read-only array of the given shape whose last axis holds probabilities summing to 1."""
+    if has_bool(value):
+        raise fail(source, where, "expected numbers, not true/false")
+    try:
+        array = np.asarray(value, dtype=float)
+    except (TypeError, ValueError) as err:
+        raise fail(source, where, "expected numbers") from err
+    if array.shape != shape:
+        raise fail(source, where, f"expected shape {shape}, got {array.shape}")
+    if not np.isfinite(array).all() or (array < 0).any() or not np.allclose(array.sum(axis=-1), 1.0, atol=1e-9):
+        raise fail(source, where, "each row must be probabilities summing to 1")
+    array.setflags(write=False)
+    return array
