@@ -9,13 +9,18 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text(encoding="utf-8")
-COMMANDS = (["run"], ["operators"], ["router"], ["discovery"], ["study", "reproduce-seed"])
+COMMANDS = (
+    ["-m", "multicas.cli", "run"],
+    ["-m", "multicas.cli", "operators"],
+    ["-m", "multicas.cli", "router"],
+    ["-m", "multicas.cli", "discovery"],
+    *(["-m", "multicas.cli", "study", name] for name in ("reproduce-seed", "operator-consistency")),
+    *([str(ROOT / "benchmarks" / name)] for name in ("fuzz_services.py", "soak.py")),
+)
 
 
 def _help(command: list[str]) -> str:
-    proc = subprocess.run(
-        [sys.executable, "-m", "multicas.cli", *command, "--help"], capture_output=True, text=True, timeout=60
-    )
+    proc = subprocess.run([sys.executable, *command, "--help"], capture_output=True, text=True, timeout=60, cwd=ROOT)
     return proc.stdout + proc.stderr
 
 
