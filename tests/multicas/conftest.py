@@ -1,13 +1,17 @@
-"""Fixtures of the multicas tests: a one-row campus with one obstacle between two offices."""
+"""Fixtures of the multicas tests: a one-row campus with one obstacle between two offices; a Zenoh peer pair and
+fresh run ids for the service tests."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import itertools
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
+import zenoh
 
 from multicas.campus import Campus, load_campus
+from multicas.transport import peer_pair
 
 #: A one-row campus "a <token> b": office, one obstacle, office.
 LINE_CAMPUS = """
@@ -38,3 +42,19 @@ def line_campus(tmp_path: Path) -> Callable[[str], Campus]:
         return load_campus(path)
 
     return make
+
+
+_runs = itertools.count()
+
+
+@pytest.fixture(scope="module")
+def pair() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
+    """Two connected Zenoh peers on loopback, one pair per test module."""
+    with peer_pair() as sessions:
+        yield sessions
+
+
+@pytest.fixture
+def run() -> str:
+    """A run id no other test of the session uses."""
+    return f"disc{next(_runs)}"

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
+from service_helpers import record
 
 from multicas.errors import TransportError
 from multicas.feedback import FeedbackRecord
@@ -118,3 +120,61 @@ def test_message_field_checks_types() -> None:
     with pytest.raises(TransportError, match="wrong type bool"):
         message_field({"x": True}, "k", "x", int)
     assert message_field({"x": True}, "k", "x", (bool, int)) is True
+
+
+def test_the_fast_record_encoder_is_byte_identical_to_the_generic_message_encoding() -> None:
+    for i in range(50):
+        r = record(i, robot=f"robot_{i % 4}")
+        assert encode_record(r) == encode_message(RECORD_KIND, r.to_dict())
+
+
+def test_fast_record_row_is_never_looser_than_the_full_decoder() -> None:
+    rng = np.random.default_rng(1)
+    base = json.loads(encode_record(record(7)))
+    replacements: list[object] = [
+        None,
+        True,
+        False,
+        0,
+        1,
+        2,
+        3,
+        -1,
+        1.5,
+        "",
+        "x",
+        "approve",
+        "none",
+        [],
+        {},
+        {"a": 1},
+        {"a": "b"},
+        "robot_0",
+        "robot_1",
+    ]
+    payloads = [encode_record(record(i)) for i in range(5)]
+    for _ in range(600):
+        data = dict(base)
+        name = str(rng.choice([*base, "extra"]))
+        choice = replacements[int(rng.integers(len(replacements)))]
+        if rng.random() < 0.15:
+            data.pop(name, None)
+        else:
+            data[name] = choice
+        payloads.append(json.dumps(data).encode())
+    payloads += [b"\xff", b"null", b"[]", b"{}", '{"schema": 1}'.encode("utf-16")]
+    accepted = 0
+    for payload in payloads:
+        fast = decode_record_row(payload, "robot_0")
+        try:
+            full = decode_record(payload)
+        except TransportError:
+            assert fast is None, payload
+            continue
+        if fast is not None:
+            accepted += 1
+            assert fast == full.to_row()
+            assert full.robot == "robot_0"
+    assert accepted > 20
+    assert decode_record_row(payloads[0], "robot_9") is None  # another robot's stream
+    assert decode_record_row(payloads[0], None) is None

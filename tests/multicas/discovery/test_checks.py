@@ -1,21 +1,38 @@
-"""Tests of the significance test and of the posterior-guarded "no new indiscriminate states" check."""
+"""Tests of multicas.discovery.checks: the seeded split, indiscriminate states, the significance test and the
+posterior-guarded "no new indiscriminate states" check."""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pytest
+from discovery_helpers import (
+    BETA_OFF_B_CELLS,
+    _toml_list,
+    campus_toml,
+    records_over_states,
+    region_trap_campus,
+    rule_operator,
+    states_at,
+    table_of,
+    write_campus,
+)
 
 from multicas.campus import Campus, load_campus
-from multicas.discovery import DiscoverySettings, active_features, newly_indiscriminate
+from multicas.discovery import (
+    DiscoverySettings,
+    active_features,
+    context_counts,
+    indiscriminate_states,
+    newly_indiscriminate,
+    split,
+)
 from multicas.discovery.checks import credibly_ambiguous, level_counts, sign_test
 from multicas.domain import build_domain
-from multicas.errors import ConfigError
 from multicas.feedback import CountsProfile, FeedbackLog, FeedbackRecord
-from multicas.types import ACTION_INDEX, signal_for
+from multicas.types import ACTION_INDEX, N_ACTIONS, signal_for
 
 CAMPUS = """
 name = "guard"
@@ -163,18 +180,91 @@ def test_an_already_ambiguous_small_context_is_not_newly_broken(tmp_path: Path) 
     assert guard_check(campus, R1 + r2).size == 0
 
 
-@pytest.mark.parametrize(
-    "kwargs",
-    [{"significance": 0.5}, {"significance": 0.0}, {"min_validation_rows": 0}, {"ambiguity_prior": 0.0}],
-)
-def test_new_settings_are_validated(kwargs: dict[str, Any]) -> None:
-    with pytest.raises(ConfigError):
-        DiscoverySettings(**kwargs)
+def test_split_is_seeded_disjoint_and_complete() -> None:
+    train, val = split(100, np.random.default_rng(3), 0.75)
+    assert len(train) == 75
+    assert len(val) == 25
+    assert not set(train) & set(val)
+    assert sorted({*train, *val}) == list(range(100))
+    again, _ = split(100, np.random.default_rng(3), 0.75)
+    np.testing.assert_array_equal(train, again)
+    assert [len(p) for p in split(2, np.random.default_rng(0))] == [1, 1]
+    assert [len(p) for p in split(0, np.random.default_rng(0))] == [0, 0]
 
 
-def test_the_test_level_and_the_context_minimum_follow_delta() -> None:
-    assert DiscoverySettings().level == 0.1
-    assert DiscoverySettings().context_rows == 4  # 2^-4 = 0.0625 <= 0.1 < 2^-3
-    assert DiscoverySettings(significance=0.05).context_rows == 5
-    assert DiscoverySettings(delta=0.2).context_rows == 3
-    assert DiscoverySettings(min_validation_rows=12).context_rows == 12
+def test_context_counts_and_indiscriminate_states_thresholds(tmp_path: Path) -> None:
+    campus = write_campus(
+        tmp_path,
+        campus_toml(
+            door_features={"region": ["b1", "b2"], "size": ["s", "l"], "state": ["closed", "open"]},
+            doors=[{"region": "b1", "size": "s"}, {"region": "b2", "size": "l"}],
+        ),
+    )
+    domain = build_domain(campus)
+    cols = campus.kind_features("door")
+    # region b1 (code 0) closed: 40 rows, region b2 (code 1) closed: 20 rows.
+    rows = [(0, 0, 0)] * 40 + [(1, 1, 0)] * 20
+    table = table_of(cols, (2, 2, 2), rows, [1] * 60, [True] * 60)
+    np.testing.assert_array_equal(
+        context_counts(table, ("region", "state"), np.array([[0, 0], [1, 0], [0, 1]])), [40, 20, 0]
+    )
+    a = ACTION_INDEX["open"]
+    feedback = np.ones((domain.n_states, N_ACTIONS, 2))
+    doors = np.flatnonzero(domain.obstacle_action == a)
+    feedback[doors, a, 0] = 0.9  # exactly 1 - delta at level 1: indiscriminate
+    feedback[doors, a, 1] = 0.95
+    found = indiscriminate_states(domain, feedback, {"open": table}, DiscoverySettings(m=30))
+    b1 = {int(s) for s in doors if domain.features(int(s))["region"] == "b1"}
+    assert {s for s, _ in found} == b1  # b2 has only 20 < m rows
+    assert all(action == "open" for _, action in found)
+    feedback[doors, a, 0] = 0.91
+    assert indiscriminate_states(domain, feedback, {"open": table}, DiscoverySettings(m=30)) == []
+    assert len(indiscriminate_states(domain, feedback, {"open": table}, DiscoverySettings(m=10, delta=0.08))) == 8
+
+
+def test_newly_indiscriminate_flags_exactly_the_broken_states(tmp_path: Path) -> None:
+    campus, operator, weights = region_trap_campus(tmp_path)
+    log = FeedbackLog(campus)
+    log.extend(records_over_states(campus, operator, 3000, np.random.default_rng(6), weights=weights))
+    domain = build_domain(campus)
+    table = log.table("open")
+    settings = DiscoverySettings()
+    active = active_features(domain, "door")
+    current = CountsProfile().fit(table, active)
+    with_beta = CountsProfile().fit(table, ("region", "beta", "state"))
+    with_alpha = CountsProfile().fit(table, ("region", "alpha", "state"))
+    broken = newly_indiscriminate(domain, table, current, with_beta, settings)
+    np.testing.assert_array_equal(broken, states_at(domain, BETA_OFF_B_CELLS))
+    assert newly_indiscriminate(domain, table, current, with_alpha, settings).size == 0
+    # With m above every context's count the definition alone cannot flag anything, but the posterior guard
+    # still does: the beta-off contexts of B0 and B1 are credibly 50/50 on their rows.
+    few = newly_indiscriminate(domain, table, current, with_beta, DiscoverySettings(m=10_000))
+    np.testing.assert_array_equal(few, states_at(domain, BETA_OFF_B_CELLS))
+    assert newly_indiscriminate(domain, table, current, with_alpha, DiscoverySettings(m=10_000)).size == 0
+
+
+def test_newly_indiscriminate_refines_by_every_value_of_a_global_feature(tmp_path: Path) -> None:
+    weather = ["clear", "sunny", "mild", "cloudy", "windy", "dry", "grey", "warm", "cool", "storm"]
+    campus = write_campus(
+        tmp_path,
+        campus_toml(
+            door_features={"region": ["b1"], "paint": ["red", "blue"], "state": ["closed", "open"]},
+            doors=[{"region": "b1", "paint": p} for p in ("red", "blue", "red", "blue")],
+            global_features={"weather": weather},
+        ),
+    )
+    # Approve unless it storms at a blue door: 95% yes overall, 50% yes in storms.
+    operator = rule_operator(
+        tmp_path,
+        campus,
+        approve_door=f'[{{ weather = {_toml_list(weather[:-1])} }}, {{ paint = ["red"] }}]',
+        noise=0.0,
+    )
+    log = FeedbackLog(campus)
+    log.extend(records_over_states(campus, operator, 3000, np.random.default_rng(7)))
+    domain = build_domain(campus)
+    table = log.table("open")
+    current = CountsProfile().fit(table, active_features(domain, "door"))
+    with_weather = CountsProfile().fit(table, ("region", "state", "weather"))
+    broken = newly_indiscriminate(domain, table, current, with_weather, DiscoverySettings())
+    np.testing.assert_array_equal(broken, np.flatnonzero(domain.obstacle_action >= 0))

@@ -1,169 +1,26 @@
-"""Tests of the discovery service over real Zenoh (loopback, scouting off) and of the memory twin."""
+"""Tests of multicas.discovery.service: the discovery service over real Zenoh (loopback, scouting off)."""
 
 from __future__ import annotations
 
-import itertools
 import json
 import threading
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 import zenoh
+from service_helpers import Algorithm, record
 
-from multicas.discovery.cli import main
 from multicas.discovery.client import DiscoveryClient, FeatureSubscriber
-from multicas.discovery.messages import DiscoveryStepRequest, FeatureUpdate, decode_step_reply, no_update_json
+from multicas.discovery.messages import FeatureUpdate
 from multicas.discovery.service import DiscoveryService
 from multicas.errors import FeedbackTimeout, TransportError
 from multicas.feedback import FeedbackRecord
-from multicas.messages import RECORD_KIND, decode_record, decode_record_row, encode_message, encode_record
+from multicas.messages import encode_record
 from multicas.store import FeedbackStore
-from multicas.transport import RecordPublisher, free_port, keys, loopback_endpoint, open_session, peer_pair
-from multicas.transport.config import TransportConfig, wait_until
-from multicas.transport.memory import (
-    MemoryDiscoveryClient,
-    MemoryDiscoveryService,
-    MemoryFeatureSubscriber,
-    MemoryHub,
-    MemoryRecordPublisher,
-)
-from multicas.transport.process import ServiceProcess
-
-_runs = itertools.count()
-#: Complete feature values that fit every built-in campus (the CLI checks records against its campus).
-DOOR = {
-    "region": "b1",
-    "size": "small",
-    "color": "red",
-    "mechanism": "push",
-    "state": "closed",
-    "time_of_day": "morning",
-}
-CROSSWALK = {"region": "r1", "visibility": "high", "street": "one_way", "traffic": "light", "time_of_day": "morning"}
-
-
-def record(i: int, robot: str = "robot_0", run: str = "run") -> FeedbackRecord:
-    return FeedbackRecord(
-        record_id=FeedbackRecord.new_id(run, robot, i // 50, i),
-        robot=robot,
-        operator=f"op_{i % 3}",
-        episode=i // 50,
-        step=i % 50,
-        action="open" if i % 2 else "cross",
-        level=1 + i % 2,
-        signal=("approve", "none")[i % 2] if i % 5 else ("disapprove", "override")[i % 2],
-        features=DOOR | {"size": ("small", "large")[i // 2 % 2]} if i % 2 else CROSSWALK,
-        run=run,
-    )
-
-
-class Algorithm:
-    """A stand-in for Algorithm 1: accepts one feature after every episode with a disapproval."""
-
-    def __init__(self) -> None:
-        self.calls: list[tuple[int, int]] = []
-        self.version = 0
-
-    def __call__(self, episode: int, records: list[FeedbackRecord]) -> FeatureUpdate | None:
-        self.calls.append((episode, len(records)))
-        if episode % 2:
-            return None
-        self.version += 1
-        return FeatureUpdate(
-            version=self.version, active={"door": ("region", "size")}, episode=episode, added=("size",)
-        )
-
-
-@pytest.fixture(scope="module")
-def pair() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
-    with peer_pair() as sessions:
-        yield sessions
-
-
-@pytest.fixture
-def run() -> str:
-    return f"disc{next(_runs)}"
-
-
-# --- pure helpers ---------------------------------------------------------------------------------
-def test_step_request_and_replies_round_trip() -> None:
-    request = DiscoveryStepRequest(episode=3, expected_records=120)
-    assert json.loads(request.to_json()) == {
-        "schema": 1,
-        "type": "discovery_step",
-        "episode": 3,
-        "expected_records": 120,
-    }
-    assert DiscoveryStepRequest.from_json(request.to_json()) == request
-    assert decode_step_reply(no_update_json(3)) is None
-    update = FeatureUpdate(version=2, active={"door": ("region",)}, episode=3)
-    assert decode_step_reply(update.to_json()) == update
-    for bad in (b"", b"\xff\xfe", b"[]", b'{"schema": 1, "type": "what"}', b'{"schema": 2, "type": "no_update"}'):
-        with pytest.raises(TransportError):
-            decode_step_reply(bad)
-    with pytest.raises(TransportError, match=">= 0"):
-        DiscoveryStepRequest.from_json(b'{"schema": 1, "type": "discovery_step", "episode": -1, "expected_records": 0}')
-
-
-def test_the_fast_record_encoder_is_byte_identical_to_the_generic_message_encoding() -> None:
-    for i in range(50):
-        r = record(i, robot=f"robot_{i % 4}")
-        assert encode_record(r) == encode_message(RECORD_KIND, r.to_dict())
-
-
-def test_fast_record_row_is_never_looser_than_the_full_decoder() -> None:
-    rng = np.random.default_rng(1)
-    base = json.loads(encode_record(record(7)))
-    replacements: list[object] = [
-        None,
-        True,
-        False,
-        0,
-        1,
-        2,
-        3,
-        -1,
-        1.5,
-        "",
-        "x",
-        "approve",
-        "none",
-        [],
-        {},
-        {"a": 1},
-        {"a": "b"},
-        "robot_0",
-        "robot_1",
-    ]
-    payloads = [encode_record(record(i)) for i in range(5)]
-    for _ in range(600):
-        data = dict(base)
-        name = str(rng.choice([*base, "extra"]))
-        choice = replacements[int(rng.integers(len(replacements)))]
-        if rng.random() < 0.15:
-            data.pop(name, None)
-        else:
-            data[name] = choice
-        payloads.append(json.dumps(data).encode())
-    payloads += [b"\xff", b"null", b"[]", b"{}", '{"schema": 1}'.encode("utf-16")]
-    accepted = 0
-    for payload in payloads:
-        fast = decode_record_row(payload, "robot_0")
-        try:
-            full = decode_record(payload)
-        except TransportError:
-            assert fast is None, payload
-            continue
-        if fast is not None:
-            accepted += 1
-            assert fast == full.to_row()
-            assert full.robot == "robot_0"
-    assert accepted > 20
-    assert decode_record_row(payloads[0], "robot_9") is None  # another robot's stream
-    assert decode_record_row(payloads[0], None) is None
+from multicas.transport import RecordPublisher, keys
+from multicas.transport.config import wait_until
 
 
 # --- over Zenoh -------------------------------------------------------------------------------------
@@ -355,125 +212,3 @@ def test_records_published_before_the_first_step_are_waited_for(pair, run) -> No
         assert discovery.step(0, expected_records=300, timeout_s=10.0) is None
         sender.join()
         assert store.count() == 300
-
-
-# --- the memory twin ------------------------------------------------------------------------------
-@pytest.mark.zenoh
-def test_memory_transport_behaves_like_zenoh(pair, run) -> None:
-    server, client = pair
-    records = [record(i, robot=f"robot_{i % 2}", run=run) for i in range(120)]
-    results = []
-    hub = MemoryHub()
-    with FeedbackStore(":memory:") as store:
-        algorithm = Algorithm()
-        with MemoryDiscoveryService(hub, store, run=run, on_step=algorithm) as service:
-            subscriber = MemoryFeatureSubscriber(hub, run)
-            publishers = {k: MemoryRecordPublisher(hub, run, k) for k in ("robot_0", "robot_1")}
-            client_m = MemoryDiscoveryClient(hub, run)
-            updates = []
-            for episode in range(3):
-                for r in records[episode * 40 : (episode + 1) * 40]:
-                    publishers[r.robot].publish(r)
-                updates.append(client_m.step(episode, expected_records=(episode + 1) * 40))
-            with pytest.raises(FeedbackTimeout):
-                client_m.step(9, expected_records=10_000)
-            late = MemoryFeatureSubscriber(hub, run)
-            results.append(
-                (updates, store.records(), algorithm.calls, subscriber.latest, late.latest, service.stats()["stored"])
-            )
-    run_z = f"{run}z"
-    records_z = [record(i, robot=f"robot_{i % 2}", run=run) for i in range(120)]
-    with FeedbackStore(":memory:") as store:
-        algorithm = Algorithm()
-        with (
-            DiscoveryService(server, store, run=run_z, on_step=algorithm) as service,
-            FeatureSubscriber(client, run_z) as subscriber,
-            DiscoveryClient(client, run_z) as client_z,
-        ):
-            publishers_z = {k: RecordPublisher(client, run_z, k) for k in ("robot_0", "robot_1")}
-            updates = []
-            for episode in range(3):
-                for r in records_z[episode * 40 : (episode + 1) * 40]:
-                    publishers_z[r.robot].publish(r)
-                updates.append(client_z.step(episode, expected_records=(episode + 1) * 40))
-            with FeatureSubscriber(client, run_z) as late:
-                late.wait_version(2, 5.0)
-                subscriber.wait_version(2, 5.0)
-                results.append(
-                    (
-                        updates,
-                        store.records(),
-                        algorithm.calls,
-                        subscriber.latest,
-                        late.latest,
-                        service.stats()["stored"],
-                    )
-                )
-            for p in publishers_z.values():
-                p.close()
-    assert results[0] == results[1]
-    assert results[0][0][0] is not None
-    with pytest.raises(TransportError, match="no discovery service"):
-        MemoryRecordPublisher(hub, run, "robot_0").publish(records[0])
-
-
-# --- the entry point ------------------------------------------------------------------------------
-def test_main_rejects_bad_input(tmp_path: Path, capsys) -> None:
-    bad = tmp_path / "bad.sqlite"
-    bad.write_text("hello")
-    assert main(["--store", str(bad), "--run", "r", "--listen", "tcp/127.0.0.1:0"]) == 2
-    assert "not a SQLite database" in capsys.readouterr().err
-    assert main(["--store", str(tmp_path / "f.sqlite"), "--run", "r", "--connect", "tcp/192.168.1.1:7447"]) == 2
-    assert "outside 127.0.0.0/8" in capsys.readouterr().err
-    assert bad.read_text() == "hello"
-
-
-@pytest.mark.zenoh
-def test_main_serves_in_a_thread_until_stopped(tmp_path: Path) -> None:
-    port = free_port()
-    stop = threading.Event()
-    codes: list[int] = []
-    thread = threading.Thread(
-        target=lambda: codes.append(
-            main(["--store", str(tmp_path / "f.sqlite"), "--run", "m", "--listen", loopback_endpoint(port)], stop=stop)
-        )
-    )
-    thread.start()
-    try:
-        with (
-            open_session(TransportConfig(connect=(loopback_endpoint(port),))) as session,
-            DiscoveryClient(session, "m") as discovery,
-            RecordPublisher(session, "m", "robot_0") as publisher,
-        ):
-            assert discovery.wait_service(10.0)
-            publisher.publish(record(1, run="m"))
-            assert discovery.step(0, expected_records=1) is None
-    finally:
-        stop.set()
-        thread.join(10.0)
-    assert codes == [0]
-    with FeedbackStore(tmp_path / "f.sqlite") as store:
-        assert store.count() == 1
-
-
-@pytest.mark.zenoh
-def test_main_as_a_process(tmp_path: Path) -> None:
-    port = free_port()
-    with ServiceProcess(
-        [
-            "-m",
-            "multicas.discovery.cli",
-            "--store",
-            str(tmp_path / "f.sqlite"),
-            "--run",
-            "p",
-            "--listen",
-            loopback_endpoint(port),
-        ]
-    ) as proc:
-        with (
-            open_session(TransportConfig(connect=(loopback_endpoint(port),))) as session,
-            DiscoveryClient(session, "p") as discovery,
-        ):
-            assert discovery.step(0, expected_records=0, timeout_s=10.0) is None
-        assert proc.stop() == 0

@@ -66,3 +66,9 @@ def test_fewer_values_and_the_other_contexts_come_before_the_draw() -> None:
     )
     assert by_context[0][0] == ("size",)
     assert n_values((2, 3, 4), ("a", "b", "c"), ("a", "c")) == 8
+
+
+def test_ranking_prefers_fewer_values_on_ties() -> None:
+    # A pair has more values than either of its features (the product of their cardinalities).
+    ranked = rank_candidates([("a", "b"), ("b",), ("a",)], np.array([0.5, 0.5, 0.2]), values=[6, 2, 3])
+    assert [d for d, _ in ranked] == [("b",), ("a", "b"), ("a",)]

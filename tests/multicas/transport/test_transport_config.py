@@ -1,4 +1,4 @@
-"""Tests of multicas.transport: key expressions, the loopback-only configuration, sessions and the router."""
+"""Tests of multicas.transport.config: the loopback-only configuration, sessions, free ports and waiting."""
 
 from __future__ import annotations
 
@@ -10,12 +10,9 @@ import pytest
 import zenoh
 
 from multicas.errors import ConfigError, TransportError
-from multicas.messages import FeedbackQuery
 from multicas.transport import (
     TransportConfig,
-    ZenohBackend,
     free_port,
-    keys,
     loopback_endpoint,
     open_session,
     peer_cluster,
@@ -23,43 +20,6 @@ from multicas.transport import (
     zenoh_config,
 )
 from multicas.transport.config import parse_endpoint
-from multicas.transport.process import ServiceProcess
-from multicas.transport.router import router_main
-
-
-# --- keys -----------------------------------------------------------------------------------------
-def test_keys_follow_the_architecture() -> None:
-    assert keys.operator_feedback("r1", "op_a") == "multicas/r1/operators/op_a/feedback"
-    assert keys.operator_alive("r1", "op_a") == "multicas/r1/operators/op_a/alive"
-    assert keys.operators_alive_all("r1") == "multicas/r1/operators/*/alive"
-    assert keys.operators_feedback_all("r1") == "multicas/r1/operators/*/feedback"
-    assert keys.feedback_records("r1", "robot_0") == "multicas/r1/feedback/robot_0"
-    assert keys.feedback_records_all("r1") == "multicas/r1/feedback/*"
-    assert keys.discovery_features("r1") == "multicas/r1/discovery/features"
-    assert keys.discovery_step("r1") == "multicas/r1/discovery/step"
-    for key in (keys.operator_feedback("r-1.x", "op_a"), keys.operators_alive_all("r"), keys.feedback_records_all("r")):
-        assert str(zenoh.KeyExpr(key)) == key  # canonical key expressions
-    assert zenoh.KeyExpr(keys.operators_alive_all("r")).includes(keys.operator_alive("r", "op_b"))
-    assert not zenoh.KeyExpr(keys.operators_alive_all("r")).includes(keys.operator_alive("r2", "op_b"))
-
-
-def test_keys_parse_back() -> None:
-    assert keys.operator_from_alive("r", keys.operator_alive("r", "op_x")) == "op_x"
-    assert keys.operator_from_alive("r", keys.operator_alive("other", "op_x")) is None
-    assert keys.operator_from_alive("r", "multicas/r/operators/a/b/alive") is None
-    assert keys.robot_from_records("r", keys.feedback_records("r", "robot_3")) == "robot_3"
-    assert keys.robot_from_records("r", "multicas/r/feedback/a/b") is None
-    assert keys.robot_from_records("r", "multicas/q/feedback/a") is None
-
-
-@pytest.mark.parametrize(
-    "bad", ["", "a/b", "a*", "**", "a?b", "a#b", "a$b", "a b", "tab\t", "@admin", "é\n", 7, None, "x" * 200]
-)
-def test_invalid_ids_are_rejected(bad: object) -> None:
-    with pytest.raises(ConfigError, match="id"):
-        keys.operator_feedback("run", bad)  # type: ignore[arg-type]
-    with pytest.raises(ConfigError, match="run id"):
-        keys.discovery_step(bad)  # type: ignore[arg-type]
 
 
 # --- configuration ----------------------------------------------------------------------------------
@@ -174,58 +134,3 @@ def test_open_session_closes_and_wraps_errors() -> None:
         pass
     with open_session() as default:  # a peer that neither listens nor connects
         assert not default.is_closed()
-
-
-@pytest.mark.zenoh
-def test_router_process_routes_between_clients() -> None:
-    port = free_port()
-    endpoint = loopback_endpoint(port)
-    with ServiceProcess(["-m", "multicas.transport.router", "--listen", endpoint]) as router:
-        config = TransportConfig(mode="client", connect=(endpoint,))
-        with open_session(config) as server, open_session(config) as client:
-            assert len(client.info.routers_zid()) == 1
-            token = server.liveliness().declare_token(keys.operator_alive("rt", "op_a"))
-
-            def answer(query: zenoh.Query) -> None:
-                with query:
-                    query.reply(
-                        query.key_expr,
-                        b'{"schema":1,"type":"feedback_answer","status":"ok",'
-                        b'"signal":"approve","operator":"op_a","reason":""}',
-                    )
-
-            queryable = server.declare_queryable(keys.operator_feedback("rt", "op_a"), answer)
-            with ZenohBackend(client, "rt", timeout_s=2.0) as backend:
-                assert backend.wait_alive(["op_a"], 5.0)
-                q = FeedbackQuery(run="rt", robot="robot_0", robot_index=0, episode=0, step=0, action="open", level=1)
-                assert backend.ask("op_a", q).signal == "approve"
-                queryable.undeclare()
-                token.undeclare()
-                assert backend.wait_gone(["op_a"], 5.0)
-        assert router.stop() == 0
-    assert any("ready: zenoh router" in line for line in router.lines)
-
-
-def test_router_main_rejects_non_loopback(capsys) -> None:
-    assert router_main(["--listen", "tcp/0.0.0.0:7447"]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1
-    assert "outside 127.0.0.0/8" in err[0]
-
-
-@pytest.mark.zenoh
-def test_router_main_in_a_thread_stops_on_the_event() -> None:
-    stop = threading.Event()
-    codes: list[int] = []
-    thread = threading.Thread(
-        target=lambda: codes.append(router_main(["--listen", loopback_endpoint(free_port())], stop=stop))
-    )
-    thread.start()
-    stop.set()
-    thread.join(10.0)
-    assert codes == [0]
-
-
-def test_service_process_reports_a_service_that_dies() -> None:
-    with pytest.raises(TransportError, match="not ready"):
-        ServiceProcess(["-m", "multicas.transport.router", "--listen", "tcp/8.8.8.8:7447"], ready_timeout_s=20.0)

@@ -1,0 +1,36 @@
+"""Tests of multicas.runtime.config: every choice of a run is validated, bad ones are one clear error."""
+
+from __future__ import annotations
+
+import pytest
+
+from multicas.errors import ConfigError
+from multicas.runtime import RunConfig, run
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"robots": 0}, "--robots"),
+        ({"episodes": 0}, "--episodes"),
+        ({"discovery": "sometimes"}, "--discovery"),
+        ({"task": "ab"}, "--task"),
+    ],
+)
+def test_bad_run_config_is_a_clear_error(kwargs, message):
+    with pytest.raises(ConfigError, match=message):
+        RunConfig(**kwargs)
+
+
+def test_unknown_task_office_is_a_clear_error():
+    with pytest.raises(ConfigError, match="no office 'z'"):
+        run(RunConfig(campus="small", task="a:z", transport="memory", episodes=1), progress=False)
+
+
+def test_an_unknown_operator_model_is_a_config_error():
+    with pytest.raises(ConfigError, match="--operator-model must be one of"):
+        RunConfig(operator_model="crowd")
+
+
+def test_discovery_on_is_the_shared_service():
+    assert RunConfig(discovery="on").discovery == "shared"
