@@ -9,6 +9,7 @@ import tomllib
 from pathlib import Path
 
 import pytest
+from campus_files import write_campus
 
 from multicas.campus import Campus, load_campus, parse_campus
 
@@ -101,9 +102,7 @@ traffic_entry = [1.0, 0.0, 0.0]
 @pytest.fixture(scope="session")
 def tiny8_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The tiny campus with 8 offices as a TOML file."""
-    path = tmp_path_factory.mktemp("campus") / "tiny8.toml"
-    path.write_text(TINY8_TOML, encoding="utf-8")
-    return path
+    return write_campus(tmp_path_factory.mktemp("campus"), TINY8_TOML, "tiny8.toml")
 
 
 @pytest.fixture(scope="session")

@@ -9,8 +9,9 @@ from pathlib import Path
 
 import pytest
 import zenoh
+from campus_files import campus_from_text
 
-from multicas.campus import Campus, load_campus
+from multicas.campus import Campus
 from multicas.transport import peer_pair
 
 #: A one-row campus "a <token> b": office, one obstacle, office.
@@ -37,9 +38,8 @@ def line_campus(tmp_path: Path) -> Callable[[str], Campus]:
     """``line_campus(token)``: the campus "a <token> b" with a door ("D") or a crosswalk ("C") in the middle."""
 
     def make(token: str) -> Campus:
-        path = tmp_path / f"line_{token}.toml"
-        path.write_text(LINE_CAMPUS.format(token=token, region="b1" if token == "D" else "r1"), encoding="utf-8")
-        return load_campus(path)
+        text = LINE_CAMPUS.format(token=token, region="b1" if token == "D" else "r1")
+        return campus_from_text(tmp_path, text, f"line_{token}.toml")
 
     return make
 

@@ -7,8 +7,9 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
+from campus_files import campus_from_text
 
-from multicas.campus import Campus, load_campus
+from multicas.campus import Campus
 from multicas.domain import DomainModel, build_domain, complete_features
 from multicas.feedback import CountsProfile, FeedbackRecord, FeedbackTable
 from multicas.ga2m import GA2MProfile
@@ -49,12 +50,6 @@ def campus_toml(
             lines += ["[[obstacle]]", f"at = [{row}, {2 * i + 1}]"]
             lines += [f'{k} = "{v}"' for k, v in values.items()]
     return "\n".join(lines) + "\n"
-
-
-def write_campus(tmp_path: Path, text: str) -> Campus:
-    path = tmp_path / "campus.toml"
-    path.write_text(text, encoding="utf-8")
-    return load_campus(path)
 
 
 def records_over_states(
@@ -161,7 +156,7 @@ def region_trap_campus(tmp_path: Path) -> tuple[Campus, SimulatedOperator, dict[
         }
         for i in range(20)
     ]
-    campus = write_campus(
+    campus = campus_from_text(
         tmp_path,
         campus_toml(
             door_features={

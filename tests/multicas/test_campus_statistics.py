@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from campus_files import write_campus
 
 import multicas.campus as campus_module
 from multicas.campus import Campus, Obstacle, load_campus
@@ -256,8 +257,7 @@ crosswalk = ["region", "traffic"]
 at = [1, 2]
 region = "b1"
 '''
-    path = tmp_path / "sealed.toml"
-    path.write_text(text, encoding="utf-8")
+    path = write_campus(tmp_path, text, "sealed.toml")
     with pytest.raises(ConfigError, match=r"sealed.toml: grid line 4: office 'b' at \[3, 1\] cannot be reached"):
         load_campus(path)
     monkeypatch.setattr(campus_module, "check_reachable", lambda *args: None)

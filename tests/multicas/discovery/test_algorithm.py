@@ -8,9 +8,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from campus_files import campus_from_text
 
 import multicas
-from multicas.campus import Campus, load_campus
+from multicas.campus import Campus
 from multicas.discovery import DiscoverySettings, active_features, discover, indiscriminate_states, split
 from multicas.domain import build_domain, complete_features
 from multicas.feedback import CountsProfile, FeedbackLog, FeedbackProfile, FeedbackRecord, FeedbackTable
@@ -40,12 +41,6 @@ def swap_declarations(text: str, kind: str, first: str, second: str) -> str:
     assert b is not None
     swapped = section.replace(a.group(0), "\0").replace(b.group(0), a.group(0)).replace("\0", b.group(0))
     return text[:start] + swapped + text[end:]
-
-
-def write(tmp_path: Path, name: str, text: str) -> Campus:
-    path = tmp_path / f"{name}.toml"
-    path.write_text(text, encoding="utf-8")
-    return load_campus(path)
 
 
 def door_records(
@@ -91,8 +86,8 @@ def test_swapping_two_feature_declarations_discovers_the_same_feature(tmp_path: 
     """Door size and colour map one-to-one in building b1 of the small campus; the human uses size."""
     text = SMALL.read_text(encoding="utf-8")
     campuses = [
-        write(tmp_path, "given", text),
-        write(tmp_path, "swapped", swap_declarations(text, "door", "size", "color")),
+        campus_from_text(tmp_path, text, "given.toml"),
+        campus_from_text(tmp_path, swap_declarations(text, "door", "size", "color"), "swapped.toml"),
     ]
     assert campuses[1].kind_features("door").index("color") < campuses[1].kind_features("door").index("size")
     operator = load_pool("paper", campuses[0]).operators[0]
@@ -113,11 +108,13 @@ def test_swapping_declarations_with_ga2m_profiles(tmp_path: Path) -> None:
     text = SMALL.read_text(encoding="utf-8")
     features = []
     for name, campus_text in (("given", text), ("swapped", swap_declarations(text, "door", "size", "color"))):
-        campus = write(tmp_path, name, campus_text)
+        campus = campus_from_text(tmp_path, campus_text, f"{name}.toml")
         operator = load_pool("paper", campus).operators[0]
         log = FeedbackLog(campus)
         log.extend(
-            door_records(write(tmp_path, "base", text), operator_answer(operator), 1200, np.random.default_rng(3))
+            door_records(
+                campus_from_text(tmp_path, text, "base.toml"), operator_answer(operator), 1200, np.random.default_rng(3)
+            )
         )
         domain = build_domain(campus, {**campus.active, "door": ("region", "mechanism", "state")})
         result = discover(log, domain, ga2m, np.random.default_rng(4), DiscoverySettings(k=1))
@@ -151,7 +148,7 @@ PROXY_WEIGHTS = {(1, 1 + 2 * 12): 0.3}
 @pytest.mark.parametrize("proxy_first", [True, False])
 @pytest.mark.parametrize("k", [1, 3])
 def test_a_proxy_that_fails_in_another_region_loses_to_the_cause(tmp_path: Path, proxy_first: bool, k: int) -> None:
-    campus = write(tmp_path, "proxy", proxy_campus_text(proxy_first))
+    campus = campus_from_text(tmp_path, proxy_campus_text(proxy_first), "proxy.toml")
     log = FeedbackLog(campus)
     human = lambda features, level, rng: features["x"] == "on"  # noqa: E731
     log.extend(door_records(campus, human, 3000, np.random.default_rng(1), PROXY_WEIGHTS))
@@ -173,7 +170,7 @@ def test_fully_duplicated_features_are_chosen_by_the_seeded_draw(tmp_path: Path)
 
     chosen: dict[int, list[tuple[str, ...]]] = {}
     for order in (("y", "x"), ("x", "y")):
-        campus = write(tmp_path, "".join(order), text(order))
+        campus = campus_from_text(tmp_path, text(order), "".join(order) + ".toml")
         log = FeedbackLog(campus)
         log.extend(door_records(campus, lambda f, level, rng: f["x"] == "on", 1200, np.random.default_rng(5)))
         for seed in range(8):
@@ -253,7 +250,7 @@ def rare_value_table(campus: Campus, seed: int, flipped: int) -> FeedbackTable:
 
 @pytest.mark.parametrize("seed", range(3))
 def test_a_gain_of_one_validation_row_is_not_accepted(tmp_path: Path, seed: int) -> None:
-    campus = write(tmp_path, "one", ONE_DOOR)
+    campus = campus_from_text(tmp_path, ONE_DOOR, "one.toml")
     settings = DiscoverySettings(alpha=0.05)  # one row of 20 is a gain of 0.05: alpha alone would accept it
     table = rare_value_table(campus, seed, flipped=1)
     result = discover({"open": table}, build_domain(campus), counts, np.random.default_rng(seed), settings)

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from campus_files import campus_from_text
 from discovery_helpers import (
     BETA_OFF_B_CELLS,
     campus_toml,
@@ -15,7 +16,6 @@ from discovery_helpers import (
     region_trap_campus,
     rule_operator,
     states_at,
-    write_campus,
 )
 
 from multicas.campus import load_campus
@@ -59,7 +59,7 @@ def test_causal_feature_beats_a_highly_correlated_distractor(tmp_path: Path) -> 
     # alpha decides; beta agrees with alpha on 8 of the 10 doors.
     alpha = ["on"] * 5 + ["off"] * 5
     beta = ["on"] * 4 + ["off"] + ["on"] + ["off"] * 4
-    campus = write_campus(
+    campus = campus_from_text(
         tmp_path,
         campus_toml(
             door_features={
@@ -124,7 +124,7 @@ def test_no_new_indiscriminate_check_rejects_a_tied_distractor(tmp_path: Path) -
 def test_discovers_a_door_feature_the_default_campuses_do_not_have(tmp_path: Path) -> None:
     sensors = ["ok", "faulty", "ok", "faulty", "ok", "faulty"]
     paint = ["red", "blue", "red", "blue", "blue", "red"]
-    campus = write_campus(
+    campus = campus_from_text(
         tmp_path,
         campus_toml(
             door_features={
@@ -154,7 +154,7 @@ def test_discovers_a_door_feature_the_default_campuses_do_not_have(tmp_path: Pat
 
 
 def test_discovers_a_global_feature(tmp_path: Path) -> None:
-    campus = write_campus(
+    campus = campus_from_text(
         tmp_path,
         campus_toml(
             door_features={"region": ["b1"], "state": ["closed", "open"]},
@@ -203,7 +203,7 @@ def test_a_pair_gives_way_to_its_causal_feature_when_that_alone_is_as_good(tmp_p
     """Parsimony: "alpha+beta" is not added when "alpha" alone is within alpha of it."""
     alpha = ["on"] * 5 + ["off"] * 5
     beta = ["on"] * 4 + ["off"] + ["on"] + ["off"] * 4
-    campus = write_campus(
+    campus = campus_from_text(
         tmp_path,
         campus_toml(
             door_features={
@@ -230,7 +230,7 @@ def test_a_pair_gives_way_to_its_causal_feature_when_that_alone_is_as_good(tmp_p
 def test_a_pair_the_human_really_needs_is_kept(tmp_path: Path) -> None:
     """Approval needs alpha AND gamma: neither alone comes within alpha of the pair, so the pair is added."""
     values = [("on", "on"), ("on", "off"), ("off", "on"), ("off", "off")] * 3
-    campus = write_campus(
+    campus = campus_from_text(
         tmp_path,
         campus_toml(
             door_features={

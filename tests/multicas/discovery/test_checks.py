@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from campus_files import campus_from_text
 from discovery_helpers import (
     BETA_OFF_B_CELLS,
     _toml_list,
@@ -17,10 +18,9 @@ from discovery_helpers import (
     rule_operator,
     states_at,
     table_of,
-    write_campus,
 )
 
-from multicas.campus import Campus, load_campus
+from multicas.campus import Campus
 from multicas.discovery import (
     DiscoverySettings,
     active_features,
@@ -59,12 +59,6 @@ region = "r1"
 at = [1, 3]
 region = "r2"
 """
-
-
-def guard_campus(tmp_path: Path) -> Campus:
-    path = tmp_path / "campus.toml"
-    path.write_text(CAMPUS, encoding="utf-8")
-    return load_campus(path)
 
 
 def records(rows: Sequence[tuple[str, str, int, bool]]) -> list[FeedbackRecord]:
@@ -121,7 +115,7 @@ def test_credible_ambiguity_needs_disagreeing_answers() -> None:
 
 
 def test_level_counts_split_the_context_rows_by_level(tmp_path: Path) -> None:
-    campus = guard_campus(tmp_path)
+    campus = campus_from_text(tmp_path, CAMPUS)
     log = FeedbackLog(campus)
     log.extend(
         records([("r1", "dry", 1, True), ("r1", "wet", 2, False), ("r1", "dry", 2, True), ("r2", "dry", 1, False)])
@@ -154,7 +148,7 @@ R1 = [("r1", "dry", 1 + i % 2, i % 4 < 2) for i in range(100)]
 
 
 def test_the_posterior_guard_rejects_a_refinement_that_credibly_breaks_a_small_context(tmp_path: Path) -> None:
-    campus = guard_campus(tmp_path)
+    campus = campus_from_text(tmp_path, CAMPUS)
     # r2 has 27 < m rows: 25 yes. Its wet rows split 2 / 2: refined by weather, that context is credibly 50/50.
     r2 = [("r2", "dry", 1, True)] * 23 + [("r2", "wet", 1, True)] * 2 + [("r2", "wet", 1, False)] * 2
     assert len(r2) < 30
@@ -163,7 +157,7 @@ def test_the_posterior_guard_rejects_a_refinement_that_credibly_breaks_a_small_c
 
 
 def test_an_unseen_or_barely_seen_refined_context_does_not_block(tmp_path: Path) -> None:
-    campus = guard_campus(tmp_path)
+    campus = campus_from_text(tmp_path, CAMPUS)
     # r2: consistent yes when dry or wet; snow (a refined context of every r2 state) is never seen ...
     r2 = [("r2", "dry", 1, True)] * 20 + [("r2", "wet", 1, True)] * 5
     assert guard_check(campus, R1 + r2).size == 0
@@ -174,7 +168,7 @@ def test_an_unseen_or_barely_seen_refined_context_does_not_block(tmp_path: Path)
 
 
 def test_an_already_ambiguous_small_context_is_not_newly_broken(tmp_path: Path) -> None:
-    campus = guard_campus(tmp_path)
+    campus = campus_from_text(tmp_path, CAMPUS)
     # r2's own rows (3 yes, 3 no) credibly show ambiguity before any refinement: nothing new breaks there.
     r2 = [("r2", "dry", 1, True)] * 3 + [("r2", "wet", 1, False)] * 3
     assert guard_check(campus, R1 + r2).size == 0
@@ -193,7 +187,7 @@ def test_split_is_seeded_disjoint_and_complete() -> None:
 
 
 def test_context_counts_and_indiscriminate_states_thresholds(tmp_path: Path) -> None:
-    campus = write_campus(
+    campus = campus_from_text(
         tmp_path,
         campus_toml(
             door_features={"region": ["b1", "b2"], "size": ["s", "l"], "state": ["closed", "open"]},
@@ -245,7 +239,7 @@ def test_newly_indiscriminate_flags_exactly_the_broken_states(tmp_path: Path) ->
 
 def test_newly_indiscriminate_refines_by_every_value_of_a_global_feature(tmp_path: Path) -> None:
     weather = ["clear", "sunny", "mild", "cloudy", "windy", "dry", "grey", "warm", "cool", "storm"]
-    campus = write_campus(
+    campus = campus_from_text(
         tmp_path,
         campus_toml(
             door_features={"region": ["b1"], "paint": ["red", "blue"], "state": ["closed", "open"]},
