@@ -10,11 +10,13 @@ import copy
 import dataclasses
 import pickle
 import re
+from collections.abc import Callable
 from pathlib import Path
 from types import MappingProxyType
 
 import numpy as np
 import pytest
+from campus_files import write_campus
 
 from multicas.campus import BUILTIN_CAMPUSES, DEFAULT_TRAFFIC_MATRIX, Campus, load_campus
 from multicas.domain import build_domain
@@ -63,19 +65,6 @@ visibility = "high"
 '''
 
 
-def write(tmp_path: Path, text: str, name: str = "campus.toml") -> Path:
-    """Write ``text`` to ``tmp_path / name``."""
-    path = tmp_path / name
-    path.write_text(text, encoding="utf-8")
-    return path
-
-
-def broken(tmp_path: Path, old: str, new: str) -> Path:
-    """ROAD_CAMPUS with the single occurrence of ``old`` replaced by ``new``, written to a file."""
-    assert ROAD_CAMPUS.count(old) == 1, f"test set-up: {old!r} must occur exactly once"
-    return write(tmp_path, ROAD_CAMPUS.replace(old, new))
-
-
 def load_error(path: Path) -> str:
     """Load ``path``, expect a ConfigError and return its message (checked to be one line naming the file)."""
     with pytest.raises(ConfigError) as info:
@@ -90,7 +79,7 @@ def load_error(path: Path) -> str:
 
 
 def test_road_campus_loads_as_written(tmp_path: Path) -> None:
-    campus = load_campus(write(tmp_path, ROAD_CAMPUS))
+    campus = load_campus(write_campus(tmp_path, ROAD_CAMPUS))
     assert campus.name == "road"
     assert campus.description == "two offices on either side of a road"
     assert (campus.height, campus.width) == (5, 7)
@@ -111,7 +100,7 @@ def test_road_campus_loads_as_written(tmp_path: Path) -> None:
 
 
 def test_road_campus_domain_states_and_shortest_path(tmp_path: Path) -> None:
-    campus = load_campus(write(tmp_path, ROAD_CAMPUS))
+    campus = load_campus(write_campus(tmp_path, ROAD_CAMPUS))
     domain = build_domain(campus)
     # 6 free cells + 2 offices + 8 per door + 12 per crosswalk.
     assert domain.n_states == 6 + 2 + 2 * 8 + 12
@@ -158,7 +147,7 @@ def _plain(campus: Campus) -> dict[str, object]:
 @pytest.mark.parametrize("how", ["pickle", "deepcopy"])
 def test_a_copied_campus_equals_the_original_and_stays_read_only(tmp_path: Path, how: str) -> None:
     road = load_campus(
-        write(tmp_path, ROAD_CAMPUS.replace("[[obstacle]]", "[dynamics]\ndoor_hold_steps = 5\n[[obstacle]]", 1))
+        write_campus(tmp_path, ROAD_CAMPUS.replace("[[obstacle]]", "[dynamics]\ndoor_hold_steps = 5\n[[obstacle]]", 1))
     )
     for original in (road, load_campus("reference")):
         twin = pickle.loads(pickle.dumps(original)) if how == "pickle" else copy.deepcopy(original)
@@ -188,154 +177,137 @@ def test_a_copied_campus_equals_the_original_and_stays_read_only(tmp_path: Path,
 
 # --- loader errors: each names the file, the key or grid line, and the reason ---------------------
 
-
-def test_unknown_grid_token(tmp_path: Path) -> None:
-    path = broken(tmp_path, ". . . C . . .", ". . . C . Z .")
-    message = load_error(path)
-    assert re.fullmatch(rf"{re.escape(str(path))}: grid line 3: unknown token 'Z' .*", message), message
+Edit = Callable[[str], str]
 
 
-def test_ragged_grid(tmp_path: Path) -> None:
-    path = broken(tmp_path, "X D X X X X X", "X D X X X X")
-    message = load_error(path)
-    assert message.startswith(f"{path}: grid line 2: ragged grid: 6 cells, expected 7"), message
+def swap(old: str, new: str) -> Edit:
+    """ROAD_CAMPUS (or an edit of it) with the single occurrence of ``old`` replaced by ``new``."""
+
+    def edit(text: str) -> str:
+        assert text.count(old) == 1, f"test set-up: {old!r} must occur exactly once"
+        return text.replace(old, new)
+
+    return edit
 
 
-def test_empty_grid(tmp_path: Path) -> None:
-    start, end = ROAD_CAMPUS.index('grid = """'), ROAD_CAMPUS.index('"""\n[features.door]')
-    path = write(tmp_path, ROAD_CAMPUS[:start] + 'grid = """\n\n' + ROAD_CAMPUS[end:])
-    assert load_error(path) == f"{path}: grid: the grid is empty"
+def both(first: Edit, second: Edit) -> Edit:
+    return lambda text: second(first(text))
 
 
-def test_obstacle_on_a_plain_cell(tmp_path: Path) -> None:
-    path = broken(tmp_path, "at = [2, 3]", "at = [2, 4]")
-    message = load_error(path)
-    assert message == f"{path}: obstacle at [2, 4]: cell is '.', not a C or D cell", message
+def exactly(message: str) -> str:
+    return re.escape(message)
 
 
-def test_obstacle_outside_the_grid(tmp_path: Path) -> None:
-    path = broken(tmp_path, "at = [2, 3]", "at = [9, 3]")
-    assert load_error(path) == f"{path}: obstacle at [9, 3]: outside the grid"
+def starting(prefix: str) -> str:
+    return re.escape(prefix) + ".*"
 
 
-def test_obstacle_given_twice(tmp_path: Path) -> None:
-    path = write(tmp_path, ROAD_CAMPUS + '[[obstacle]]\nat = [1, 1]\nregion = "b2"\nsize = "large"\n')
-    assert load_error(path) == f"{path}: obstacle at [1, 1]: given twice"
+#: id -> (how ROAD_CAMPUS is broken, a pattern for the message after "<file>: ").
+LOADER_ERRORS: dict[str, tuple[Edit, str]] = {
+    "unknown_grid_token": (swap(". . . C . . .", ". . . C . Z ."), r"grid line 3: unknown token 'Z' .*"),
+    "ragged_grid": (
+        swap("X D X X X X X", "X D X X X X"),
+        starting("grid line 2: ragged grid: 6 cells, expected 7"),
+    ),
+    "empty_grid": (
+        lambda t: t[: t.index('grid = """')] + 'grid = """\n\n' + t[t.index('"""\n[features.door]') :],
+        exactly("grid: the grid is empty"),
+    ),
+    "obstacle_on_a_plain_cell": (
+        swap("at = [2, 3]", "at = [2, 4]"),
+        exactly("obstacle at [2, 4]: cell is '.', not a C or D cell"),
+    ),
+    "obstacle_outside_the_grid": (swap("at = [2, 3]", "at = [9, 3]"), exactly("obstacle at [9, 3]: outside the grid")),
+    "obstacle_given_twice": (
+        lambda t: t + '[[obstacle]]\nat = [1, 1]\nregion = "b2"\nsize = "large"\n',
+        exactly("obstacle at [1, 1]: given twice"),
+    ),
+    "unknown_obstacle_feature": (
+        swap('size = "large"', 'size = "large"\nweight = "heavy"'),
+        exactly("obstacle at [3, 5].weight: unknown door feature 'weight'"),
+    ),
+    "crosswalk_feature_on_a_door": (
+        swap('size = "small"', 'size = "small"\nvisibility = "low"'),
+        exactly("obstacle at [1, 1].visibility: unknown door feature 'visibility'"),
+    ),
+    "unknown_obstacle_value": (
+        swap('size = "large"', 'size = "huge"'),
+        starting("obstacle at [3, 5].size: unknown value 'huge' (allowed: "),
+    ),
+    "missing_obstacle_value": (
+        swap('visibility = "high"\n', ""),
+        exactly("obstacle at [2, 3]: missing value for 'visibility'"),
+    ),
+    "unknown_active_feature": (
+        swap('door = ["region", "state"]', 'door = ["region", "state", "colour"]'),
+        exactly("active.door: unknown feature 'colour'"),
+    ),
+    "fewer_than_two_offices": (
+        swap("X X X X X b X", "X X X X X . X"),
+        starting("grid: needs at least two offices"),
+    ),
+    "no_office_at_all": (
+        both(swap("X a X X X X X", "X . X X X X X"), swap("X X X X X b X", "X X X X X . X")),
+        starting("grid: needs at least two offices"),
+    ),
+    "office_letter_twice": (swap("X X X X X b X", "X X X X X a X"), exactly("grid line 5: office 'a' appears twice")),
+    "door_cell_without_obstacle_entry": (
+        swap(". . . C . . .", ". . . C . . D"),
+        exactly("grid line 3: D cell at [2, 6] has no [[obstacle]] entry"),
+    ),
+    "crosswalk_cell_without_obstacle_entry": (
+        swap("X X X X X D X\n", "X X X X X D C\n"),
+        exactly("grid line 4: C cell at [3, 6] has no [[obstacle]] entry"),
+    ),
+    "missing_door_state_feature": (
+        both(swap('state = ["closed", "open"]\n', ""), swap('door = ["region", "state"]', 'door = ["region"]')),
+        exactly("features.door: the dynamic feature 'state' must be declared"),
+    ),
+    "door_state_not_active": (
+        swap('door = ["region", "state"]', 'door = ["region"]'),
+        exactly("active.door: the dynamic feature 'state' must be active"),
+    ),
+    "missing_crosswalk_traffic_feature": (
+        both(
+            swap('traffic = ["empty", "light", "busy"]\n', ""),
+            swap('crosswalk = ["region", "traffic"]', 'crosswalk = ["region"]'),
+        ),
+        exactly("features.crosswalk: the dynamic feature 'traffic' must be declared"),
+    ),
+    "door_state_values_are_fixed": (
+        swap('state = ["closed", "open"]', 'state = ["shut", "open"]'),
+        exactly('features.door.state: must be exactly ["closed", "open"]'),
+    ),
+    "repeated_feature_values": (
+        swap('size = ["small", "large"]', 'size = ["small", "small"]'),
+        exactly("features.door.size: values repeat"),
+    ),
+    "global_feature_clashing_with_a_kind_feature": (
+        swap('time_of_day = ["morning", "afternoon"]', 'size = ["small", "large"]'),
+        exactly("features.global.size: also declared for doors"),
+    ),
+    "toml_syntax_error": (swap('name = "road"', 'name = "road'), r".*line 2.*"),
+    "unknown_top_level_key": (
+        lambda t: "colour_scheme = 1\n" + t,
+        starting("top level: unknown key 'colour_scheme' (allowed: "),
+    ),
+    "unknown_feature_kind": (
+        swap("[features.global]", "[features.window]"),
+        starting("features: unknown key 'window'"),
+    ),
+    "bad_traffic_matrix": (
+        lambda t: t.replace("[[obstacle]]", "[dynamics]\ntraffic_matrix = [[1, 0]]\n[[obstacle]]", 1),
+        exactly("dynamics.traffic_matrix: expected shape (3, 3), got (1, 2)"),
+    ),
+}
 
 
-def test_unknown_obstacle_feature(tmp_path: Path) -> None:
-    path = broken(tmp_path, 'size = "large"', 'size = "large"\nweight = "heavy"')
-    message = load_error(path)
-    assert message == f"{path}: obstacle at [3, 5].weight: unknown door feature 'weight'", message
-
-
-def test_crosswalk_feature_on_a_door(tmp_path: Path) -> None:
-    path = broken(tmp_path, 'size = "small"', 'size = "small"\nvisibility = "low"')
-    message = load_error(path)
-    assert message == f"{path}: obstacle at [1, 1].visibility: unknown door feature 'visibility'", message
-
-
-def test_unknown_obstacle_value(tmp_path: Path) -> None:
-    path = broken(tmp_path, 'size = "large"', 'size = "huge"')
-    message = load_error(path)
-    assert message.startswith(f"{path}: obstacle at [3, 5].size: unknown value 'huge' (allowed: "), message
-
-
-def test_missing_obstacle_value(tmp_path: Path) -> None:
-    path = broken(tmp_path, 'visibility = "high"\n', "")
-    assert load_error(path) == f"{path}: obstacle at [2, 3]: missing value for 'visibility'"
-
-
-def test_unknown_active_feature(tmp_path: Path) -> None:
-    path = broken(tmp_path, 'door = ["region", "state"]', 'door = ["region", "state", "colour"]')
-    assert load_error(path) == f"{path}: active.door: unknown feature 'colour'"
-
-
-def test_fewer_than_two_offices(tmp_path: Path) -> None:
-    path = broken(tmp_path, "X X X X X b X", "X X X X X . X")
-    message = load_error(path)
-    assert message.startswith(f"{path}: grid: needs at least two offices"), message
-
-
-def test_no_office_at_all(tmp_path: Path) -> None:
-    path = broken(tmp_path, "X a X X X X X", "X . X X X X X")
-    path = write(tmp_path, path.read_text(encoding="utf-8").replace("X X X X X b X", "X X X X X . X"))
-    assert load_error(path).startswith(f"{path}: grid: needs at least two offices")
-
-
-def test_office_letter_twice(tmp_path: Path) -> None:
-    path = broken(tmp_path, "X X X X X b X", "X X X X X a X")
-    assert load_error(path) == f"{path}: grid line 5: office 'a' appears twice"
-
-
-def test_door_cell_without_obstacle_entry(tmp_path: Path) -> None:
-    path = broken(tmp_path, ". . . C . . .", ". . . C . . D")
-    message = load_error(path)
-    assert message == f"{path}: grid line 3: D cell at [2, 6] has no [[obstacle]] entry", message
-
-
-def test_crosswalk_cell_without_obstacle_entry(tmp_path: Path) -> None:
-    path = broken(tmp_path, "X X X X X D X\n", "X X X X X D C\n")
-    assert load_error(path) == f"{path}: grid line 4: C cell at [3, 6] has no [[obstacle]] entry"
-
-
-def test_missing_door_state_feature(tmp_path: Path) -> None:
-    text = ROAD_CAMPUS.replace('state = ["closed", "open"]\n', "").replace(
-        'door = ["region", "state"]', 'door = ["region"]'
-    )
-    path = write(tmp_path, text)
-    assert load_error(path) == f"{path}: features.door: the dynamic feature 'state' must be declared"
-
-
-def test_door_state_not_active(tmp_path: Path) -> None:
-    path = broken(tmp_path, 'door = ["region", "state"]', 'door = ["region"]')
-    assert load_error(path) == f"{path}: active.door: the dynamic feature 'state' must be active"
-
-
-def test_missing_crosswalk_traffic_feature(tmp_path: Path) -> None:
-    text = ROAD_CAMPUS.replace('traffic = ["empty", "light", "busy"]\n', "").replace(
-        'crosswalk = ["region", "traffic"]', 'crosswalk = ["region"]'
-    )
-    path = write(tmp_path, text)
-    assert load_error(path) == f"{path}: features.crosswalk: the dynamic feature 'traffic' must be declared"
-
-
-def test_door_state_values_are_fixed(tmp_path: Path) -> None:
-    path = broken(tmp_path, 'state = ["closed", "open"]', 'state = ["shut", "open"]')
-    assert load_error(path) == f'{path}: features.door.state: must be exactly ["closed", "open"]'
-
-
-def test_repeated_feature_values(tmp_path: Path) -> None:
-    path = broken(tmp_path, 'size = ["small", "large"]', 'size = ["small", "small"]')
-    assert load_error(path) == f"{path}: features.door.size: values repeat"
-
-
-def test_global_feature_clashing_with_a_kind_feature(tmp_path: Path) -> None:
-    path = broken(tmp_path, 'time_of_day = ["morning", "afternoon"]', 'size = ["small", "large"]')
-    assert load_error(path) == f"{path}: features.global.size: also declared for doors"
-
-
-def test_toml_syntax_error(tmp_path: Path) -> None:
-    path = broken(tmp_path, 'name = "road"', 'name = "road')
-    message = load_error(path)
-    assert "line 2" in message, message
-
-
-def test_unknown_top_level_key(tmp_path: Path) -> None:
-    path = write(tmp_path, "colour_scheme = 1\n" + ROAD_CAMPUS)
-    message = load_error(path)
-    assert message.startswith(f"{path}: top level: unknown key 'colour_scheme' (allowed: "), message
-
-
-def test_unknown_feature_kind(tmp_path: Path) -> None:
-    path = write(tmp_path, ROAD_CAMPUS.replace("[features.global]", "[features.window]"))
-    assert load_error(path).startswith(f"{path}: features: unknown key 'window'")
-
-
-def test_bad_traffic_matrix(tmp_path: Path) -> None:
-    dynamics = "[dynamics]\ntraffic_matrix = [[1, 0]]\n[[obstacle]]"
-    path = write(tmp_path, ROAD_CAMPUS.replace("[[obstacle]]", dynamics, 1))
-    assert load_error(path) == f"{path}: dynamics.traffic_matrix: expected shape (3, 3), got (1, 2)"
+@pytest.mark.parametrize("case", list(LOADER_ERRORS))
+def test_a_broken_campus_file_is_one_line_naming_the_place(tmp_path: Path, case: str) -> None:
+    edit, expected = LOADER_ERRORS[case]
+    path = write_campus(tmp_path, edit(ROAD_CAMPUS))
+    message = load_error(path)  # one line, starting with the file
+    assert re.fullmatch(expected, message[len(f"{path}: ") :]), message
 
 
 def test_non_existent_file(tmp_path: Path) -> None:
@@ -350,12 +322,13 @@ def test_unknown_builtin_name_is_treated_as_a_missing_file() -> None:
 
 
 def test_grid_errors_name_the_line_of_the_grid_text_even_after_blank_lines(tmp_path):
-    path = tmp_path / "blank.toml"
-    path.write_text(
+    path = write_campus(
+        tmp_path,
         'grid = """\na . b\n\n. . D\n"""\n'
         '[features.door]\nstate = ["closed", "open"]\n'
         '[features.crosswalk]\ntraffic = ["empty", "light", "busy"]\n'
-        '[active]\ndoor = ["state"]\ncrosswalk = ["traffic"]\n'
+        '[active]\ndoor = ["state"]\ncrosswalk = ["traffic"]\n',
+        "blank.toml",
     )
     with pytest.raises(ConfigError, match=r"grid line 3: D cell at \[1, 2\] has no \[\[obstacle\]\] entry"):
         load_campus(path)

@@ -6,6 +6,7 @@ import subprocess
 import sys
 
 import pytest
+from campus_files import write_campus
 
 from multicas.cli import main
 
@@ -56,6 +57,7 @@ def test_cli_run_writes_every_output_file(tmp_path, capsys):
         ["run", "--robots", "0"],
         ["study", "no-such-study"],
     ],
+    ids=" ".join,
 )
 def test_bad_flags_exit_2_with_one_line(argv):
     proc = subprocess.run([sys.executable, "-m", "multicas.cli", *argv], capture_output=True, text=True, timeout=120)
@@ -71,10 +73,10 @@ def test_bad_flags_exit_2_with_one_line(argv):
         ('name = "x"\ngrid = """\na . Q\n"""\n', "grid line"),
         ("this is [ not toml", "broken.toml"),
     ],
+    ids=["unknown-grid-token", "not-toml"],
 )
 def test_a_broken_campus_file_exits_2_with_one_line(tmp_path, text, expected):
-    path = tmp_path / "broken.toml"
-    path.write_text(text)
+    path = write_campus(tmp_path, text, "broken.toml")
     proc = subprocess.run(
         [sys.executable, "-m", "multicas.cli", "run", "--campus", str(path), "--transport", "memory"],
         capture_output=True,

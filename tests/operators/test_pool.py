@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import re
 from pathlib import Path
 from types import MappingProxyType
 
@@ -91,82 +92,105 @@ def test_pool_file_loads(tmp_path: Path, large: Campus) -> None:
         pool.get("op_three")
 
 
-def test_unknown_feature(tmp_path: Path, large: Campus) -> None:
-    message = pool_error(tmp_path, large, 'size = ["small"]', 'weight = ["light"]')
-    assert message == "operator op_one.approve.door[0].weight: unknown feature 'weight' for doors on large"
+def exactly(message: str) -> str:
+    return re.escape(message)
 
 
-def test_feature_of_the_other_kind(tmp_path: Path, large: Campus) -> None:
-    message = pool_error(tmp_path, large, 'traffic = "empty"', 'size = "small"')
-    assert message == "operator op_one.approve.crosswalk[0].size: unknown feature 'size' for crosswalks on large"
+def starting(prefix: str) -> str:
+    return re.escape(prefix) + ".*"
 
 
-def test_unknown_value(tmp_path: Path, large: Campus) -> None:
-    message = pool_error(tmp_path, large, 'size = ["small"]', 'size = ["small", "huge"]')
-    assert message.startswith("operator op_one.approve.door[0].size: unknown value 'huge' (allowed: ")
+#: The line of POOL that the TOML syntax error case breaks.
+OP_TWO_LINE = POOL.splitlines().index('id = "op_two"') + 1
+
+#: id -> (text of POOL, its replacement, a pattern for the message after "<file>: ", the campus).
+POOL_ERRORS: dict[str, tuple[str, str, str, str]] = {
+    "unknown_feature": (
+        'size = ["small"]',
+        'weight = ["light"]',
+        exactly("operator op_one.approve.door[0].weight: unknown feature 'weight' for doors on large"),
+        "large",
+    ),
+    "feature_of_the_other_kind": (
+        'traffic = "empty"',
+        'size = "small"',
+        exactly("operator op_one.approve.crosswalk[0].size: unknown feature 'size' for crosswalks on large"),
+        "large",
+    ),
+    "unknown_value": (
+        'size = ["small"]',
+        'size = ["small", "huge"]',
+        starting("operator op_one.approve.door[0].size: unknown value 'huge' (allowed: "),
+        "large",
+    ),
+    "value_unknown_on_a_smaller_campus": (
+        'size = ["small"]',
+        'region = ["b3"]',
+        starting("operator op_one.approve.door[0].region: unknown value 'b3'"),
+        "small",
+    ),
+    "unknown_kind": (
+        "door = [",
+        "window = [",
+        exactly("operator op_one.approve.window: unknown obstacle kind (allowed: door, crosswalk)"),
+        "large",
+    ),
+    "empty_clause": (
+        '[{ traffic = "empty" }]',
+        "[{}]",
+        exactly("operator op_one.approve.crosswalk[0]: expected a non-empty table feature = [values]"),
+        "large",
+    ),
+    "duplicate_id": ('id = "op_two"', 'id = "op_one"', exactly("operator[1].id: duplicate id 'op_one'"), "large"),
+    "bad_id": (
+        'id = "op_two"',
+        'id = "Op-Two"',
+        exactly("operator[1].id: expected a lower-case id of letters, digits and _"),
+        "large",
+    ),
+    **{
+        f"bad_noise={noise}": (
+            "noise = 0.1",
+            f"noise = {noise}",
+            exactly("operator op_one.noise: expected a number in [0, 1]"),
+            "large",
+        )
+        for noise in ["1.5", "-0.1", '"low"', "true"]
+    },
+    "bad_response_steps": (
+        "response_steps = 2",
+        "response_steps = -1",
+        exactly("operator op_one.response_steps: expected an integer >= 0"),
+        "large",
+    ),
+    "unknown_assignment_policy": (
+        'assignment = "fixed"',
+        'assignment = "lottery"',
+        exactly("pool.assignment: unknown policy 'lottery' (allowed: round_robin, least_busy, fixed)"),
+        "large",
+    ),
+    "unknown_operator_key": (
+        "response_steps = 2",
+        "response_steps = 2\npatience = 3",
+        exactly("operator[0].patience: unknown key"),
+        "large",
+    ),
+    "unknown_top_level_key": ("[pool]", "mood = 1\n[pool]", exactly("top level: unknown key 'mood'"), "large"),
+    "toml_syntax_error": ('id = "op_two"', 'id = "op_two', rf".*{re.escape(f'(at line {OP_TWO_LINE}, ')}.*", "large"),
+}
 
 
-def test_value_unknown_on_a_smaller_campus(tmp_path: Path) -> None:
-    message = pool_error(tmp_path, load_campus("small"), 'size = ["small"]', 'region = ["b3"]')
-    assert message.startswith("operator op_one.approve.door[0].region: unknown value 'b3'")
-
-
-def test_unknown_kind(tmp_path: Path, large: Campus) -> None:
-    message = pool_error(tmp_path, large, "door = [", "window = [")
-    assert message == "operator op_one.approve.window: unknown obstacle kind (allowed: door, crosswalk)"
-
-
-def test_empty_clause(tmp_path: Path, large: Campus) -> None:
-    message = pool_error(tmp_path, large, '[{ traffic = "empty" }]', "[{}]")
-    assert message == "operator op_one.approve.crosswalk[0]: expected a non-empty table feature = [values]"
-
-
-def test_duplicate_id(tmp_path: Path, large: Campus) -> None:
-    message = pool_error(tmp_path, large, 'id = "op_two"', 'id = "op_one"')
-    assert message == "operator[1].id: duplicate id 'op_one'"
-
-
-def test_bad_id(tmp_path: Path, large: Campus) -> None:
-    message = pool_error(tmp_path, large, 'id = "op_two"', 'id = "Op-Two"')
-    assert message == "operator[1].id: expected a lower-case id of letters, digits and _"
-
-
-@pytest.mark.parametrize("noise", ["1.5", "-0.1", '"low"', "true"])
-def test_bad_noise(tmp_path: Path, large: Campus, noise: str) -> None:
-    message = pool_error(tmp_path, large, "noise = 0.1", f"noise = {noise}")
-    assert message == "operator op_one.noise: expected a number in [0, 1]"
-
-
-def test_bad_response_steps(tmp_path: Path, large: Campus) -> None:
-    message = pool_error(tmp_path, large, "response_steps = 2", "response_steps = -1")
-    assert message == "operator op_one.response_steps: expected an integer >= 0"
-
-
-def test_unknown_assignment_policy(tmp_path: Path, large: Campus) -> None:
-    message = pool_error(tmp_path, large, 'assignment = "fixed"', 'assignment = "lottery"')
-    assert message == "pool.assignment: unknown policy 'lottery' (allowed: round_robin, least_busy, fixed)"
-
-
-def test_unknown_operator_key(tmp_path: Path, large: Campus) -> None:
-    message = pool_error(tmp_path, large, "response_steps = 2", "response_steps = 2\npatience = 3")
-    assert message == "operator[0].patience: unknown key"
-
-
-def test_unknown_top_level_key(tmp_path: Path, large: Campus) -> None:
-    message = pool_error(tmp_path, large, "[pool]", "mood = 1\n[pool]")
-    assert message == "top level: unknown key 'mood'"
+@pytest.mark.parametrize("case", list(POOL_ERRORS))
+def test_a_broken_pool_file_is_one_line_naming_the_place(tmp_path: Path, large: Campus, case: str) -> None:
+    old, new, expected, campus = POOL_ERRORS[case]
+    message = pool_error(tmp_path, large if campus == "large" else load_campus(campus), old, new)
+    assert re.fullmatch(expected, message), message
 
 
 def test_no_operator(tmp_path: Path, large: Campus) -> None:
     path = write(tmp_path, '[pool]\nassignment = "round_robin"\n')
     with pytest.raises(ConfigError, match=r": operator: needs at least one \[\[operator\]\] table$"):
         load_pool(path, large)
-
-
-def test_toml_syntax_error(tmp_path: Path, large: Campus) -> None:
-    message = pool_error(tmp_path, large, 'id = "op_two"', 'id = "op_two')
-    line = POOL.splitlines().index('id = "op_two"') + 1
-    assert f"(at line {line}, " in message
 
 
 def test_non_existent_file(tmp_path: Path, large: Campus) -> None:

@@ -9,20 +9,23 @@ import pytest
 from multicas.discovery import DiscoverySettings
 from multicas.errors import ConfigError
 
+#: One bad value per setting of Algorithm 1 (and of the significance test and the small-context guard).
+BAD_SETTINGS: list[dict[str, Any]] = [
+    {"m": 0},
+    {"delta": 0.0},
+    {"delta": 0.95},
+    {"k": 0},
+    {"alpha": 1.0},
+    {"train_fraction": 1.0},
+    {"significance": 0.5},
+    {"significance": 0.0},
+    {"min_validation_rows": 0},
+    {"ambiguity_prior": 0.0},
+]
 
-@pytest.mark.parametrize(
-    "kwargs", [{"m": 0}, {"delta": 0.0}, {"delta": 0.95}, {"k": 0}, {"alpha": 1.0}, {"train_fraction": 1.0}]
-)
-def test_settings_are_validated(kwargs: dict[str, float]) -> None:
-    with pytest.raises(ConfigError):
-        DiscoverySettings(**kwargs)
 
-
-@pytest.mark.parametrize(
-    "kwargs",
-    [{"significance": 0.5}, {"significance": 0.0}, {"min_validation_rows": 0}, {"ambiguity_prior": 0.0}],
-)
-def test_new_settings_are_validated(kwargs: dict[str, Any]) -> None:
+@pytest.mark.parametrize("kwargs", BAD_SETTINGS, ids=lambda kw: ",".join(f"{k}={v}" for k, v in kw.items()))
+def test_settings_are_validated(kwargs: dict[str, Any]) -> None:
     with pytest.raises(ConfigError):
         DiscoverySettings(**kwargs)
 

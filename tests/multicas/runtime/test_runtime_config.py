@@ -15,7 +15,9 @@ from multicas.runtime import RunConfig, run
         ({"episodes": 0}, "--episodes"),
         ({"discovery": "sometimes"}, "--discovery"),
         ({"task": "ab"}, "--task"),
+        ({"operator_model": "crowd"}, "--operator-model must be one of"),
     ],
+    ids=["robots=0", "episodes=0", "discovery=sometimes", "task=ab", "operator_model=crowd"],
 )
 def test_bad_run_config_is_a_clear_error(kwargs, message):
     with pytest.raises(ConfigError, match=message):
@@ -25,11 +27,6 @@ def test_bad_run_config_is_a_clear_error(kwargs, message):
 def test_unknown_task_office_is_a_clear_error():
     with pytest.raises(ConfigError, match="no office 'z'"):
         run(RunConfig(campus="small", task="a:z", transport="memory", episodes=1), progress=False)
-
-
-def test_an_unknown_operator_model_is_a_config_error():
-    with pytest.raises(ConfigError, match="--operator-model must be one of"):
-        RunConfig(operator_model="crowd")
 
 
 def test_discovery_on_is_the_shared_service():

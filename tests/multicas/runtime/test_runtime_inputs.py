@@ -13,39 +13,12 @@ import time
 from pathlib import Path
 
 import pytest
+from campus_files import tiny_campus_toml, write_campus
 
 from multicas.cli import main
 
-CAMPUS = '''name = "t"
-grid = """
-a . D . b
-C X X X C
-c . D . d
-"""
-[features.door]
-region = ["b1", "b2"]
-state = ["closed", "open"]
-[features.crosswalk]
-region = ["r1"]
-traffic = ["empty", "light", "busy"]
-[features.global]
-time_of_day = ["morning", "evening"]
-[active]
-door = ["region", "state"]
-crosswalk = ["region", "traffic"]
-[[obstacle]]
-at = [0, 2]
-region = "b1"
-[[obstacle]]
-at = [2, 2]
-region = "b2"
-[[obstacle]]
-at = [1, 0]
-region = "r1"
-[[obstacle]]
-at = [1, 4]
-region = "r1"
-'''
+#: The tiny campus without its [dynamics] table (two cases append one of their own).
+CAMPUS = tiny_campus_toml(dynamics=False)
 POOL = """[pool]
 assignment = "fixed"
 [[operator]]
@@ -99,6 +72,20 @@ FILE_CASES = {
 }
 
 
+#: Flags that must be refused before a run, and what the one error line says.
+BAD_FLAGS = [
+    (["--log-level", "LOUD", "run"], "--log-level"),
+    (["run", "--seed", "-1"], "--seed"),
+    (["run", "--seed", "99999999999999999999"], "--seed"),
+    (["run", "--robots", "1000"], "--robots"),
+    (["run", "--episodes", "0"], "--episodes"),
+    (["run", "--max-cycles", "10000000"], "--max-cycles"),
+    (["run", "--resume"], "--resume needs --out"),
+    (["run", "--run-id", "a/b", "--transport", "memory"], "run id"),
+    (["run", "--transport", "zenoh", "--operators-at", "tcp/10.0.0.1:7447"], "outside 127.0.0.0/8"),
+]
+
+
 def cli(argv: list[str]) -> int:
     """``multicas ARGV`` in process: its exit code (argparse exits with SystemExit(2) on usage errors)."""
     try:
@@ -120,7 +107,7 @@ def test_a_broken_file_is_one_line_naming_file_and_key(
     case: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     campus_text, pool_text, expected = FILE_CASES[case]
-    (tmp_path / "campus.toml").write_text(campus_text, encoding="utf-8")
+    write_campus(tmp_path, campus_text)
     (tmp_path / "pool.toml").write_text(pool_text, encoding="utf-8")
     started = time.monotonic()
     code = main(
@@ -150,7 +137,7 @@ def test_a_broken_file_is_one_line_naming_file_and_key(
 
 
 def test_the_file_cases_are_valid_without_their_fault(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    (tmp_path / "campus.toml").write_text(CAMPUS, encoding="utf-8")
+    write_campus(tmp_path, CAMPUS)
     (tmp_path / "pool.toml").write_text(POOL, encoding="utf-8")
     argv = ["run", "--campus", str(tmp_path / "campus.toml"), "--pool", str(tmp_path / "pool.toml")]
     argv += ["--robots", "2", "--episodes", "1", "--transport", "memory", "--out", str(tmp_path / "out"), "--quiet"]
@@ -158,20 +145,7 @@ def test_the_file_cases_are_valid_without_their_fault(tmp_path: Path, capsys: py
     assert (tmp_path / "out" / "metrics.csv").is_file()
 
 
-@pytest.mark.parametrize(
-    ("argv", "expected"),
-    [
-        (["--log-level", "LOUD", "run"], "--log-level"),
-        (["run", "--seed", "-1"], "--seed"),
-        (["run", "--seed", "99999999999999999999"], "--seed"),
-        (["run", "--robots", "1000"], "--robots"),
-        (["run", "--episodes", "0"], "--episodes"),
-        (["run", "--max-cycles", "10000000"], "--max-cycles"),
-        (["run", "--resume"], "--resume needs --out"),
-        (["run", "--run-id", "a/b", "--transport", "memory"], "run id"),
-        (["run", "--transport", "zenoh", "--operators-at", "tcp/10.0.0.1:7447"], "outside 127.0.0.0/8"),
-    ],
-)
+@pytest.mark.parametrize(("argv", "expected"), BAD_FLAGS, ids=[" ".join(argv) for argv, _ in BAD_FLAGS])
 def test_bad_flags_are_one_line_and_exit_2(
     argv: list[str], expected: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -214,7 +188,7 @@ def test_an_occupied_out_is_refused_and_overwrite_replaces_it(
     assert (other / "thesis.tex").is_file()
 
 
-@pytest.mark.parametrize("argv", [["discovery", "--seed", "abc"], ["operators", "--seed", "-1"]])
+@pytest.mark.parametrize("argv", [["discovery", "--seed", "abc"], ["operators", "--seed", "-1"]], ids=" ".join)
 def test_service_flags_are_one_line(argv: list[str]) -> None:
     proc = subprocess.run(
         [sys.executable, "-m", "multicas.cli", *argv], capture_output=True, text=True, timeout=120, check=False

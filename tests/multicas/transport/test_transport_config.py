@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import threading
 import time
+from collections.abc import Callable
 
 import pytest
 import zenoh
@@ -65,20 +66,28 @@ def test_non_loopback_or_malformed_endpoints_are_rejected(endpoint: str) -> None
         TransportConfig(mode="client", connect=(endpoint,))
 
 
-def test_config_validation() -> None:
+def test_a_listen_endpoint_may_ask_for_any_free_port() -> None:
     assert parse_endpoint("tcp/127.1.2.3:0", listen=True) == ("tcp", "127.1.2.3", 0)
-    with pytest.raises(ConfigError, match="port 0"):
-        parse_endpoint("tcp/127.0.0.1:0", listen=False)
-    with pytest.raises(ConfigError, match="mode"):
-        TransportConfig(mode="broker")
-    with pytest.raises(ConfigError, match="client mode needs"):
-        TransportConfig(mode="client")
-    with pytest.raises(ConfigError, match="not a string"):
-        TransportConfig(listen="tcp/127.0.0.1:1")  # type: ignore[arg-type]
-    with pytest.raises(ConfigError, match="lease_s"):
-        TransportConfig(lease_s=0)
-    with pytest.raises(ConfigError, match="unknown option"):
-        zenoh_config(scouting=True)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize(
+    ("make", "message"),
+    [
+        pytest.param(lambda: parse_endpoint("tcp/127.0.0.1:0", listen=False), "port 0", id="connect-to-port-0"),
+        pytest.param(lambda: TransportConfig(mode="broker"), "mode", id="unknown-mode"),
+        pytest.param(lambda: TransportConfig(mode="client"), "client mode needs", id="client-without-connect"),
+        pytest.param(
+            lambda: TransportConfig(listen="tcp/127.0.0.1:1"),  # type: ignore[arg-type]
+            "not a string",
+            id="listen-is-a-string",
+        ),
+        pytest.param(lambda: TransportConfig(lease_s=0), "lease_s", id="lease-0"),
+        pytest.param(lambda: zenoh_config(scouting=True), "unknown option", id="unknown-option"),  # type: ignore[arg-type]
+    ],
+)
+def test_bad_settings_are_a_config_error(make: Callable[[], object], message: str) -> None:
+    with pytest.raises(ConfigError, match=message):
+        make()
 
 
 def test_free_port_and_wait_until() -> None:
