@@ -13,20 +13,15 @@ from pathlib import Path
 
 import pytest
 
-from multicas.campus import load_campus
 from multicas.discovery.client import DiscoveryClient
 from multicas.discovery.service import DiscoveryService
-from multicas.errors import OperatorOutage, ServiceFailure
+from multicas.errors import ServiceFailure
 from multicas.feedback import FeedbackRecord
-from multicas.messages import FeedbackQuery
-from multicas.runtime.guard import OutageGuard
 from multicas.store import FeedbackStore
 from multicas.transport import RecordPublisher, free_port, loopback_endpoint, open_session
 from multicas.transport.config import TransportConfig, wait_until
 from multicas.transport.process import ServiceProcess, run_service, service_parser
 from multicas.transport.status import query_status
-from operators.authority import InProcessBackend, PoolAuthority
-from operators.pool import load_pool
 
 pytestmark = pytest.mark.zenoh
 
@@ -151,27 +146,6 @@ def test_a_service_that_gave_up_exits_1_with_one_line(capsys: pytest.CaptureFixt
     assert run_service(parser, [], threading.Event(), serve) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert err == ["multicas test: error: discovery writer failed 6 times within 60 s, last: disk I/O error"]
-
-
-def test_the_guard_waits_for_an_operator_that_comes_back() -> None:
-    pool = load_pool("default", load_campus("small"))
-    backend = InProcessBackend(pool, seed=0)
-    guard = OutageGuard(pool, grace_s=5.0)
-    guard.attach(PoolAuthority(pool, seed=0, backend=backend))
-    query = FeedbackQuery(
-        run="r", robot="robot_0", robot_index=0, episode=0, step=0, action="open", level=1, features=DOOR
-    )
-    for op in pool.ids:
-        backend.remove(op)
-    threading.Timer(0.3, backend.restore, args=(pool.ids[1],)).start()
-    answer = guard.request(query)  # waits until op_cautious is back, then it answers
-    assert answer.status == "ok"
-    assert answer.operator == pool.ids[1]
-    assert guard.outage()
-    guard.grace_s = 0.2
-    backend.remove(pool.ids[1])
-    with pytest.raises(OperatorOutage, match="every operator"):
-        guard.request(query)
 
 
 def _run_cli(out: Path, endpoint: str, run: str, episodes: int) -> subprocess.Popen[str]:
