@@ -114,3 +114,22 @@ def test_source_points_at_no_document_outside_the_repository_and_tells_no_histor
     text = path.read_text(encoding="utf-8")
     assert not OUTSIDE_DOCUMENTS.search(text), OUTSIDE_DOCUMENTS.search(text)
     assert not HISTORY.search(text), HISTORY.search(text)
+
+
+def suite_files() -> list[Path]:
+    return sorted(p for p in (REPO / "tests").rglob("*.py") if "__pycache__" not in p.parts)
+
+
+def test_test_modules_have_unique_names_and_the_test_folders_are_no_packages() -> None:
+    """tests/ has no __init__.py (tests/multicas would shadow the real package), so pytest imports every test
+    module (and helper) by its basename: two files with the same name in different folders would collide."""
+    assert [p.relative_to(REPO) for p in suite_files() if p.name == "__init__.py"] == []
+    names = [p.name for p in suite_files() if p.name != "conftest.py"]  # pytest keeps conftests apart itself
+    assert sorted({n for n in names if names.count(n) > 1}) == []
+
+
+def test_no_test_module_is_longer_than_the_limit() -> None:
+    long = {
+        str(p.relative_to(REPO)): n for p in suite_files() if (n := len(p.read_text("utf-8").splitlines())) > MAX_LINES
+    }
+    assert long == {}
