@@ -12,6 +12,7 @@ import threading
 from pathlib import Path
 
 import pytest
+from service_helpers import DOOR
 
 from multicas.discovery.client import DiscoveryClient
 from multicas.discovery.service import DiscoveryService
@@ -24,15 +25,6 @@ from multicas.transport.process import ServiceProcess, run_service, service_pars
 from multicas.transport.status import query_status
 
 pytestmark = pytest.mark.zenoh
-
-DOOR = {
-    "region": "b1",
-    "size": "small",
-    "color": "red",
-    "mechanism": "push",
-    "state": "closed",
-    "time_of_day": "morning",
-}
 
 
 def record(i: int, robot: str, run: str) -> FeedbackRecord:
