@@ -1,13 +1,18 @@
-"""Fixtures of the multicas tests: a one-row campus with one obstacle between two offices."""
+"""Fixtures of the multicas tests: a one-row campus with one obstacle between two offices; a Zenoh peer pair and
+fresh run ids for the service tests."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import itertools
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
+import zenoh
+from campus_files import campus_from_text
 
-from multicas.campus import Campus, load_campus
+from multicas.campus import Campus
+from multicas.transport import peer_pair
 
 #: A one-row campus "a <token> b": office, one obstacle, office.
 LINE_CAMPUS = """
@@ -33,8 +38,23 @@ def line_campus(tmp_path: Path) -> Callable[[str], Campus]:
     """``line_campus(token)``: the campus "a <token> b" with a door ("D") or a crosswalk ("C") in the middle."""
 
     def make(token: str) -> Campus:
-        path = tmp_path / f"line_{token}.toml"
-        path.write_text(LINE_CAMPUS.format(token=token, region="b1" if token == "D" else "r1"), encoding="utf-8")
-        return load_campus(path)
+        text = LINE_CAMPUS.format(token=token, region="b1" if token == "D" else "r1")
+        return campus_from_text(tmp_path, text, f"line_{token}.toml")
 
     return make
+
+
+_runs = itertools.count()
+
+
+@pytest.fixture(scope="module")
+def pair() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
+    """Two connected Zenoh peers on loopback, one pair per test module."""
+    with peer_pair() as sessions:
+        yield sessions
+
+
+@pytest.fixture
+def run() -> str:
+    """A run id no other test of the session uses."""
+    return f"disc{next(_runs)}"
