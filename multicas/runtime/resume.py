@@ -7,7 +7,7 @@ states each robot visited. A :class:`ResumePoint` pickles all of it after an epi
 (``resume.pkl``, written to a temporary file and renamed, so a crash leaves the previous point). The
 objects a run rebuilds from its configuration (the campus, the authority the env asks) are stored by
 name and put back when the point is loaded. Loading a point and running the remaining episodes gives
-exactly the outputs of a run that was never interrupted; ``tests/multicas/test_resume.py`` checks it
+exactly the outputs of a run that was never interrupted; ``tests/multicas/runtime/test_runtime_resume.py`` checks it
 byte for byte.
 
 Points are written when it is cheap: after the first episode, after the last, and after any episode
