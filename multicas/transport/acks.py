@@ -57,6 +57,9 @@ def parse_attachment(raw: bytes | None) -> tuple[str, int, int] | None:
     parts = raw.split(b":")
     if len(parts) != 3:
         return None
+    # Only the digits format_attachment writes: int() alone would take " 1", "+1" and "1_0" as well.
+    if not parts[1].isdigit() or not (parts[2].isdigit() or parts[2] == b"-1"):
+        return None
     try:
         stream = parts[0].decode("ascii")
         seq, acked = int(parts[1]), int(parts[2])
@@ -127,26 +130,27 @@ class AckTracker:
         self._clock += 1
         state = self._streams.get(stream)
         if state is None or state.robot != robot:
-            if len(self._streams) >= self.max_streams:
+            if state is None and len(self._streams) >= self.max_streams:  # a taken-over stream keeps its slot
                 oldest = min(self._streams, key=lambda s: self._streams[s].last_used)
                 del self._streams[oldest]
             state = self._streams[stream] = _Stream(robot=robot, contiguous=acked)
         state.last_used = self._clock
-        if rejected is not None:
-            state.rejected += 1
-            state.reason = rejected[:200]
         if acked > state.contiguous:  # the publisher heard of more (from an earlier incarnation of us)
             state.contiguous = acked
             state.ahead = {s for s in state.ahead if s > acked}
+        new = seq > state.contiguous and seq not in state.ahead
+        if rejected is not None and new:  # a resent rejected record is counted once
+            state.rejected += 1
+            state.reason = rejected[:200]
         if seq == state.contiguous + 1:
             state.contiguous = seq
-            while state.contiguous + 1 in state.ahead:
-                state.contiguous += 1
-                state.ahead.discard(state.contiguous)
         elif seq > state.contiguous + 1:
             state.ahead.add(seq)
             if len(state.ahead) > self.max_ahead:
                 state.contiguous, state.ahead = acked, set()
+        while state.contiguous + 1 in state.ahead:  # also after a higher acked reached processed records
+            state.contiguous += 1
+            state.ahead.discard(state.contiguous)
 
     def acks(self, streams: Iterable[str]) -> list[tuple[str, RecordAck]]:
         """(robot, ack) for each of ``streams`` that is known."""
