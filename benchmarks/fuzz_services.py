@@ -42,6 +42,7 @@ from multicas.messages import FeedbackQuery, decode_record, encode_record
 from multicas.transport import RecordPublisher, ZenohBackend, free_port, keys, loopback_endpoint, open_session
 from multicas.transport.config import TransportConfig
 from multicas.transport.process import ServiceProcess
+from multicas.transport.security import generate_credentials, identities
 from multicas.transport.status import query_status
 from multicas.validation import RecordRules
 
@@ -154,13 +155,16 @@ def fuzz(payloads: int, seed: int, folder: Path) -> dict[str, object]:
     discovery_args += ["--profile", "counts", "--wait-timeout", "0.5", "--listen", disc_ep]
     operator_args = ["-m", "operators.service", "--pool", "default", "--campus", CAMPUS, "--run", RUN]
     operator_args += ["--listen", ops_ep]
+    credentials = generate_credentials(folder / "credentials", identities(4))
+    discovery_args += ["--credentials", str(credentials.path)]
+    operator_args += ["--credentials", str(credentials.path)]
     counts: Counter[str] = Counter()
     started = time.monotonic()
     valid_ids: set[str] = set()
     with (
         ServiceProcess(discovery_args) as discovery,
         ServiceProcess(operator_args) as operators,
-        open_session(TransportConfig(connect=(disc_ep, ops_ep))) as session,
+        open_session(TransportConfig(connect=(disc_ep, ops_ep), auth=credentials.auth(RUN, "agents"))) as session,
     ):
         # records
         base_record = json.loads(encode_record(record(0)))

@@ -43,6 +43,7 @@ from multicas.messages import FeedbackQuery
 from multicas.transport import RecordPublisher, ZenohBackend, free_port, loopback_endpoint, open_session
 from multicas.transport.config import TransportConfig
 from multicas.transport.process import ServiceProcess
+from multicas.transport.security import generate_credentials, identities
 from operators.authority import PoolAuthority
 from operators.pool import load_pool
 
@@ -94,8 +95,11 @@ class Pieces:
     def __init__(self, folder: Path) -> None:
         self.router_ep = loopback_endpoint(free_port())
         (folder / "pool.toml").write_text(POOL, encoding="utf-8")
-        base = ["--run", RUN, "--campus", CAMPUS, "--connect", self.router_ep]
-        self.args: dict[str, list[str]] = {"router": ["-m", "multicas.transport.router", "--listen", self.router_ep]}
+        self.credentials = generate_credentials(folder / "credentials", identities(16))
+        secure = ["--credentials", str(self.credentials.path)]
+        base = ["--run", RUN, "--campus", CAMPUS, "--connect", self.router_ep, *secure]
+        router = ["-m", "multicas.transport.router", "--listen", self.router_ep, "--run", RUN, *secure]
+        self.args: dict[str, list[str]] = {"router": router}
         for k in range(4):
             self.args[f"op_{k}"] = ["-m", "operators.service", "--pool", str(folder / "pool.toml"), *base]
             self.args[f"op_{k}"] += ["--operator", f"op_{k}", "--seed", "0"]
@@ -180,7 +184,8 @@ def soak(minutes: float, faults: bool, folder: Path) -> dict[str, object]:
     started = time.monotonic()
     watcher = Watcher(pieces, seconds, FAULTS if faults else [])
     watcher.start()
-    with open_session(TransportConfig(mode="client", connect=(pieces.router_ep,))) as session:
+    auth = pieces.credentials.auth(RUN, "agents")
+    with open_session(TransportConfig(mode="client", connect=(pieces.router_ep,), auth=auth)) as session:
         backend = ZenohBackend(session, RUN, timeout_s=1.0)
         if not backend.wait_alive(pool.ids, 30.0):
             raise SystemExit("the operators did not come up")

@@ -44,7 +44,7 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
     def add(flag: str, help_text: str, **kwargs: Any) -> None:
         name = flag[2:].replace("-", "_")
         default = getattr(d, name, None)
-        shown = f" (default {default})" if default not in (None, "") else ""
+        shown = f" (default {default})" if default not in (None, "", False) else ""
         p.add_argument(flag, default=argparse.SUPPRESS, help=help_text + shown, **kwargs)
 
     add("--campus", "small, large, reference, or a campus TOML file")
@@ -87,6 +87,13 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
         metavar="tcp/127.0.0.1:PORT",
     )
     add("--run-id", "run id in the Zenoh keys (match the operators' --run)")
+    add(
+        "--credentials",
+        "credentials file (multicas credentials) for authentication and access control; default: fresh "
+        "ones in the run folder",
+        metavar="FILE",
+    )
+    add("--insecure", "no authentication, no access control (debugging only)", action="store_true")
     existing = p.add_mutually_exclusive_group()
     existing.add_argument(
         "--resume",
@@ -183,6 +190,7 @@ DELEGATED: dict[str, tuple[str, str]] = {
     "operators": ("operators.service:main", "serve a pool of simulated operators over Zenoh"),
     "router": ("multicas.transport.router:router_main", "run a Zenoh router on 127.0.0.1"),
     "discovery": ("multicas.discovery.cli:main", "run the shared discovery service over Zenoh"),
+    "credentials": ("multicas.transport.credentials:credentials_main", "make a run's credentials file (0600)"),
 }
 
 

@@ -21,6 +21,7 @@ A file that is not a SQLite database (or not a multicas store) raises
 from __future__ import annotations
 
 import json
+import os
 import sqlite3
 import threading
 from collections.abc import Iterable, Sequence
@@ -103,6 +104,13 @@ class FeedbackStore:
                 raise ConfigError(f"{path}: not a SQLite database (refusing to overwrite it)")
         elif not path.parent.is_dir():
             raise ConfigError(f"{path}: folder {path.parent} does not exist")
+        else:  # created private: the records (and SQLite's -wal/-shm files, which copy its mode) are the run's
+            try:
+                os.close(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
+            except FileExistsError:
+                pass
+            except OSError as err:
+                raise ConfigError(f"{path}: cannot create the feedback store: {err.strerror}") from err
 
     def _setup(self) -> None:
         conn = self._conn

@@ -18,12 +18,14 @@ clock; the service itself is stateless apart from its counters.
 
 Command line (``multicas operators``)::
 
-    multicas operators --pool default --campus reference --run demo --seed 0 --listen tcp/127.0.0.1:7448
+    multicas operators --pool default --campus reference --run demo --seed 0 --listen tcp/127.0.0.1:7448 \\
+        --credentials demo.credentials
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import logging
 import sys
@@ -36,7 +38,7 @@ from multicas.campus import Campus, load_campus
 from multicas.errors import ConfigError, TransportError
 from multicas.messages import FeedbackQuery
 from multicas.transport import keys
-from multicas.transport.config import add_zenoh_arguments, config_from_args, open_session
+from multicas.transport.config import add_zenoh_arguments, auth_from_args, config_from_args, open_session
 from multicas.transport.process import MAX_SEED, bounded_int, run_service, service_parser, wait_stopped
 from multicas.transport.status import HealthEndpoint
 from multicas.validation import RecordRules
@@ -227,6 +229,8 @@ def main(argv: Sequence[str] | None = None, *, stop: threading.Event | None = No
         config = config_from_args(args)
         campus = load_campus(args.campus)
         pool = load_pool(args.pool, campus)
+        auth = auth_from_args(args, run=args.run, role="operators", what="multicas operators")
+        config = dataclasses.replace(config, auth=auth)
         with (
             open_session(config) as session,
             OperatorService(

@@ -54,6 +54,14 @@ visibility = "high"
 """
 
 
+@pytest.fixture
+def credentials(tmp_path: Path) -> Path:
+    """A fresh credentials file (every role and robot_0 .. robot_3), mode 0600, as `multicas credentials` writes."""
+    from multicas.transport.security import generate_credentials, identities
+
+    return generate_credentials(tmp_path / "credentials", identities(4)).path
+
+
 def write_campus(directory: Path, text: str, name: str = "campus.toml") -> Path:
     """Write a campus TOML text to ``directory / name`` and return the path."""
     path = directory / name

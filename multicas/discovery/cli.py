@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import sys
 import threading
@@ -20,7 +21,7 @@ from multicas.operator_models import DEFAULT_OPERATOR_MODEL, OPERATOR_MODELS
 from multicas.profiles import PROFILES, make_profile_factory
 from multicas.store import FeedbackStore
 from multicas.transport import keys
-from multicas.transport.config import add_zenoh_arguments, config_from_args, open_session
+from multicas.transport.config import add_zenoh_arguments, auth_from_args, config_from_args, open_session
 from multicas.transport.process import MAX_SEED, bounded_int, run_service, service_parser, wait_stopped
 from multicas.validation import RecordRules
 
@@ -98,6 +99,8 @@ def main(
         keys.validate_id(args.run, "run")
         config = config_from_args(args)
         campus = load_campus(args.campus)
+        auth = auth_from_args(args, run=args.run, role="discovery", what="multicas discovery")
+        config = dataclasses.replace(config, auth=auth)
         algorithm = on_step
         if algorithm is None and not args.store_only:
             algorithm = engine_for(args.campus, args.profile, args.seed, args.operator_model).on_step

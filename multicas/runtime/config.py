@@ -60,6 +60,9 @@ class RunConfig:
             ``off`` is the paper's behaviour).
         operator_model: who answered, in the profiles and in discovery (:mod:`multicas.operator_models`):
             ``pooled`` (ignored), ``per-operator`` or ``mixture`` (latent operator types).
+        credentials: with transport "zenoh", the run's credentials file (``multicas credentials``); "" =
+            generate fresh ones in the run folder (``credentials``, mode 0600). Needed with ``operators_at``.
+        insecure: with transport "zenoh", no authentication and no access control (debugging only).
     """
 
     campus: str = "large"
@@ -80,6 +83,8 @@ class RunConfig:
     checkpoint_every: int = 0
     learner: str = "cas"
     operator_model: str = DEFAULT_OPERATOR_MODEL
+    credentials: str = ""
+    insecure: bool = False
 
     def __post_init__(self) -> None:
         for name, (low, high) in LIMITS.items():
@@ -89,7 +94,18 @@ class RunConfig:
             if not low <= value <= high:
                 bound = f">= {low}" if value < low else f"<= {high}"
                 raise ConfigError(f"{flag} must be {bound}, got {value}")
-        for name in ("campus", "pool", "discovery", "profile", "transport", "task", "out", "operators_at", "run_id"):
+        for name in (
+            "campus",
+            "pool",
+            "discovery",
+            "profile",
+            "transport",
+            "task",
+            "out",
+            "operators_at",
+            "run_id",
+            "credentials",
+        ):
             if not isinstance(getattr(self, name), str):
                 raise ConfigError(f"--{name.replace('_', '-')} must be a string, got {getattr(self, name)!r}")
         object.__setattr__(self, "discovery", DISCOVERY_ALIASES.get(self.discovery, self.discovery))
@@ -111,6 +127,16 @@ class RunConfig:
             raise ConfigError("--operators-at needs --transport zenoh")
         if self.operators_at:
             parse_endpoint(self.operators_at, listen=False)
+        if not isinstance(self.insecure, bool):
+            raise ConfigError(f"--insecure must be true or false, got {self.insecure!r}")
+        if (self.credentials or self.insecure) and self.transport != "zenoh":
+            raise ConfigError("--credentials and --insecure need --transport zenoh")
+        if self.credentials and self.insecure:
+            raise ConfigError("give either --credentials FILE or --insecure, not both")
+        if self.operators_at and not (self.credentials or self.insecure):
+            raise ConfigError(
+                "--operators-at needs --credentials FILE (the file the operators were started with) or --insecure"
+            )
         if self.run_id:
             validate_id(self.run_id, "run")
         if self.task and (self.task.count(":") != 1 or not all(self.task.split(":"))):

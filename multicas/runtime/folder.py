@@ -36,6 +36,7 @@ RUN_FILES: tuple[str, ...] = (
     "feedback.sqlite",
     "feedback.sqlite-wal",
     "feedback.sqlite-shm",
+    "credentials",
     "summary.md",
     "regret.png",
     "level_optimality.png",

@@ -23,6 +23,8 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import shutil
+import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -50,6 +52,15 @@ from multicas.transport.config import (
 )
 from multicas.transport.operator_client import OperatorBackend, ZenohBackend
 from multicas.transport.records import RecordPublisher
+from multicas.transport.security import (
+    CREDENTIALS_FILE,
+    Auth,
+    Credentials,
+    generate_credentials,
+    identities,
+    load_credentials,
+    warn_insecure,
+)
 from multicas.validation import RecordRules
 from operators.authority import InProcessBackend
 from operators.pool import OperatorPool
@@ -87,6 +98,26 @@ class TransportSetup:
     answer_seed: int
     on_step: OnStep | None
     resumed: bool = False
+
+    def credentials(self, stack: contextlib.ExitStack) -> Credentials | None:
+        """The run's credentials: ``--credentials``, the run folder's (made fresh, 0600), or None if insecure.
+
+        A run that writes no files keeps fresh credentials in a private temporary folder, removed on close.
+        """
+        config = self.config
+        if config.insecure:
+            warn_insecure(f"run {self.run_name}")
+            return None
+        if config.credentials:
+            return load_credentials(config.credentials)
+        if config.out:
+            path = Path(config.out) / CREDENTIALS_FILE
+            if self.resumed and path.exists():
+                return load_credentials(path)
+            return generate_credentials(path, identities(config.robots), overwrite=True)
+        folder = tempfile.mkdtemp(prefix="multicas-credentials-")
+        stack.callback(shutil.rmtree, folder, True)
+        return generate_credentials(Path(folder) / CREDENTIALS_FILE, identities(config.robots))
 
     @property
     def store_path(self) -> str:
@@ -150,10 +181,20 @@ class ZenohTransport:
         config, run = setup.config, setup.run_name
         self._stack = contextlib.ExitStack()
         try:
+            credentials = setup.credentials(self._stack)
+
+            def auth(role: str) -> Auth | None:
+                return None if credentials is None else credentials.auth(run, role)
+
             if config.operators_at:
-                discovery_session, robot_session = self._open_external(config.operators_at)
+                discovery_session, robot_session = self._open_external(
+                    config.operators_at, auth("discovery"), auth("agents")
+                )
             else:
-                operator_session, discovery_session, robot_session = self._stack.enter_context(peer_cluster(3))
+                auths = [auth("operators"), auth("discovery"), auth("agents")]
+                operator_session, discovery_session, robot_session = self._stack.enter_context(
+                    peer_cluster(3, auths=auths)
+                )
                 operators = OperatorService(operator_session, setup.pool, run=run, seed=setup.answer_seed)
                 self._stack.callback(operators.close)
             backend = ZenohBackend(robot_session, run, QUERY_TIMEOUT_S)
@@ -193,12 +234,14 @@ class ZenohTransport:
             self._stack.close()
             raise
 
-    def _open_external(self, endpoint: str) -> tuple[zenoh.Session, zenoh.Session]:
+    def _open_external(
+        self, endpoint: str, discovery_auth: Auth | None, robots_auth: Auth | None
+    ) -> tuple[zenoh.Session, zenoh.Session]:
         """A discovery and a robots session; the robots' one also connects to the external operators."""
         discovery_endpoint = loopback_endpoint(free_port())
-        discovery = open_raw(TransportConfig(listen=(discovery_endpoint,)))
+        discovery = open_raw(TransportConfig(listen=(discovery_endpoint,), auth=discovery_auth))
         self._stack.callback(discovery.close)
-        robots = open_raw(TransportConfig(connect=(discovery_endpoint, endpoint)))
+        robots = open_raw(TransportConfig(connect=(discovery_endpoint, endpoint), auth=robots_auth))
         self._stack.callback(robots.close)
         wait_connected(robots, [discovery.zid()])
         return discovery, robots

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 import zenoh
 
 from multicas.errors import ConfigError, TransportError
+from multicas.transport.security import Auth, load_credentials, warn_insecure
 
 log = logging.getLogger(__name__)
 
@@ -91,6 +92,8 @@ class TransportConfig:
         lease_s: optional link lease in seconds; a hung peer is declared gone after this long
             (Zenoh's default is 10 s).
         connect_timeout_s: optional time a client waits for its router when opening.
+        auth: user/password authentication (and, when the session listens, the dictionary of every
+            user it admits and the access control it enforces); None = no authentication.
     """
 
     mode: str = "peer"
@@ -98,6 +101,7 @@ class TransportConfig:
     connect: tuple[str, ...] = ()
     lease_s: float | None = None
     connect_timeout_s: float | None = None
+    auth: Auth | None = None
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -129,11 +133,19 @@ class TransportConfig:
             config.insert_json5("transport/link/tx/lease", json.dumps(int(self.lease_s * 1000)))
         if self.connect_timeout_s is not None:
             config.insert_json5("connect/timeout_ms", json.dumps(int(self.connect_timeout_s * 1000)))
+        if self.auth is not None:
+            for key, value in self.auth.settings(listening=bool(self.listen)):
+                config.insert_json5(key, value)
         return config
 
 
 def zenoh_config(
-    mode: str = "peer", listen: Iterable[str] = (), connect: Iterable[str] = (), **options: float | None
+    mode: str = "peer",
+    listen: Iterable[str] = (),
+    connect: Iterable[str] = (),
+    *,
+    auth: Auth | None = None,
+    **options: float | None,
 ) -> zenoh.Config:
     """A loopback-only :class:`zenoh.Config`; see :class:`TransportConfig` (``options``: lease_s, ...).
 
@@ -143,7 +155,14 @@ def zenoh_config(
     unknown = sorted(set(options) - {"lease_s", "connect_timeout_s"})
     if unknown:
         raise ConfigError(f"zenoh_config: unknown option {unknown[0]!r}")
-    return TransportConfig(mode=mode, listen=tuple(listen), connect=tuple(connect), **options).to_zenoh()
+    return TransportConfig(
+        mode=mode,
+        listen=tuple(listen),
+        connect=tuple(connect),
+        auth=auth,
+        lease_s=options.get("lease_s"),
+        connect_timeout_s=options.get("connect_timeout_s"),
+    ).to_zenoh()
 
 
 def free_port() -> int:
@@ -241,18 +260,23 @@ def wait_connected(session: zenoh.Session, zids: Iterable[object], timeout_s: fl
 
 
 @contextlib.contextmanager
-def peer_cluster(n: int, *, timeout_s: float = 5.0, attempts: int = 3) -> Iterator[list[zenoh.Session]]:
+def peer_cluster(
+    n: int, *, timeout_s: float = 5.0, attempts: int = 3, auths: Sequence[Auth | None] | None = None
+) -> Iterator[list[zenoh.Session]]:
     """``n`` peer sessions in this process, fully meshed on loopback (no router, no scouting).
 
     Session ``i`` listens on a free port (except the last) and connects to every earlier session,
     because with gossip off peers only talk to peers they are linked to. Returns once every
-    session sees all the others; every session is closed on exit.
+    session sees all the others; every session is closed on exit. ``auths[i]`` is how session ``i``
+    authenticates (and what it enforces as a listener); None = no authentication.
 
     Raises:
-        ConfigError: n < 1. TransportError: the mesh did not form in time.
+        ConfigError: n < 1 or ``auths`` of another length. TransportError: the mesh did not form in time.
     """
     if n < 1:
         raise ConfigError(f"peer_cluster needs n >= 1, got {n}")
+    if auths is not None and len(auths) != n:
+        raise ConfigError(f"peer_cluster: {len(auths)} auths for {n} sessions")
     sessions: list[zenoh.Session] = []
     try:
         endpoints: list[str] = []
@@ -262,7 +286,11 @@ def peer_cluster(n: int, *, timeout_s: float = 5.0, attempts: int = 3) -> Iterat
                 endpoint = loopback_endpoint(free_port()) if listen else None
                 try:
                     session = open_raw(
-                        TransportConfig(listen=(endpoint,) if endpoint else (), connect=tuple(endpoints))
+                        TransportConfig(
+                            listen=(endpoint,) if endpoint else (),
+                            connect=tuple(endpoints),
+                            auth=None if auths is None else auths[i],
+                        )
                     )
                 except TransportError:
                     if attempt == attempts - 1:
@@ -304,12 +332,50 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="tcp/127.0.0.1:PORT",
         help="endpoint to connect to (repeatable)",
     )
+    add_security_arguments(group)
+
+
+def add_security_arguments(group: argparse._ArgumentGroup | argparse.ArgumentParser) -> None:
+    """Add ``--credentials FILE`` and ``--insecure`` (one of them is required by :func:`auth_from_args`)."""
+    group.add_argument(
+        "--credentials",
+        default=None,
+        metavar="FILE",
+        help="the run's credentials file (made by `multicas credentials`, mode 0600): authenticate with it "
+        "and, when listening, admit only its users under the run's access control",
+    )
+    group.add_argument(
+        "--insecure",
+        action="store_true",
+        help="no authentication and no access control (debugging only; logged as a warning)",
+    )
+
+
+def auth_from_args(args: argparse.Namespace, *, run: str, role: str, what: str) -> Auth | None:
+    """The :class:`Auth` of ``--credentials`` for a session of ``role``; None with ``--insecure`` (logged).
+
+    Raises:
+        ConfigError: neither or both flags given, or a bad credentials file.
+    """
+    credentials, insecure = getattr(args, "credentials", None), bool(getattr(args, "insecure", False))
+    if credentials and insecure:
+        raise ConfigError("give either --credentials FILE or --insecure, not both")
+    if insecure:
+        warn_insecure(what)
+        return None
+    if not credentials:
+        raise ConfigError("give --credentials FILE (made by `multicas credentials`) or --insecure (debugging only)")
+    return load_credentials(credentials).auth(run, role)
 
 
 def config_from_args(
-    args: argparse.Namespace, *, default_mode: str | None = None, require_endpoint: bool = True
+    args: argparse.Namespace,
+    *,
+    default_mode: str | None = None,
+    require_endpoint: bool = True,
+    auth: Auth | None = None,
 ) -> TransportConfig:
-    """The TransportConfig for flags added by :func:`add_zenoh_arguments`.
+    """The TransportConfig for flags added by :func:`add_zenoh_arguments` (``auth``: see :func:`auth_from_args`).
 
     Raises:
         ConfigError: no endpoint given (when required) or an invalid endpoint.
@@ -319,4 +385,4 @@ def config_from_args(
     if require_endpoint and not listen and not connect:
         raise ConfigError("give --listen tcp/127.0.0.1:PORT or --connect tcp/127.0.0.1:PORT")
     mode = args.mode or default_mode or ("client" if connect and not listen else "peer")
-    return TransportConfig(mode=mode, listen=tuple(listen), connect=tuple(connect))
+    return TransportConfig(mode=mode, listen=tuple(listen), connect=tuple(connect), auth=auth)

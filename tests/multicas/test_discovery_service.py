@@ -31,6 +31,7 @@ from multicas.transport.memory import (
     MemoryRecordPublisher,
 )
 from multicas.transport.process import ServiceProcess
+from multicas.transport.security import load_credentials
 
 _runs = itertools.count()
 #: Complete feature values that fit every built-in campus (the CLI checks records against its campus).
@@ -418,10 +419,12 @@ def test_memory_transport_behaves_like_zenoh(pair, run) -> None:
 
 
 # --- the entry point ------------------------------------------------------------------------------
-def test_main_rejects_bad_input(tmp_path: Path, capsys) -> None:
+def test_main_rejects_bad_input(tmp_path: Path, capsys, credentials: Path) -> None:
     bad = tmp_path / "bad.sqlite"
     bad.write_text("hello")
-    assert main(["--store", str(bad), "--run", "r", "--listen", "tcp/127.0.0.1:0"]) == 2
+    assert (
+        main(["--store", str(bad), "--run", "r", "--listen", "tcp/127.0.0.1:0", "--credentials", str(credentials)]) == 2
+    )
     assert "not a SQLite database" in capsys.readouterr().err
     assert main(["--store", str(tmp_path / "f.sqlite"), "--run", "r", "--connect", "tcp/192.168.1.1:7447"]) == 2
     assert "outside 127.0.0.0/8" in capsys.readouterr().err
@@ -429,19 +432,18 @@ def test_main_rejects_bad_input(tmp_path: Path, capsys) -> None:
 
 
 @pytest.mark.zenoh
-def test_main_serves_in_a_thread_until_stopped(tmp_path: Path) -> None:
+def test_main_serves_in_a_thread_until_stopped(tmp_path: Path, credentials: Path) -> None:
     port = free_port()
     stop = threading.Event()
     codes: list[int] = []
-    thread = threading.Thread(
-        target=lambda: codes.append(
-            main(["--store", str(tmp_path / "f.sqlite"), "--run", "m", "--listen", loopback_endpoint(port)], stop=stop)
-        )
-    )
+    argv = ["--store", str(tmp_path / "f.sqlite"), "--run", "m", "--listen", loopback_endpoint(port)]
+    argv += ["--credentials", str(credentials)]
+    thread = threading.Thread(target=lambda: codes.append(main(argv, stop=stop)))
     thread.start()
     try:
+        auth = load_credentials(credentials).auth("m", "agents")
         with (
-            open_session(TransportConfig(connect=(loopback_endpoint(port),))) as session,
+            open_session(TransportConfig(connect=(loopback_endpoint(port),), auth=auth)) as session,
             DiscoveryClient(session, "m") as discovery,
             RecordPublisher(session, "m", "robot_0") as publisher,
         ):
@@ -457,7 +459,7 @@ def test_main_serves_in_a_thread_until_stopped(tmp_path: Path) -> None:
 
 
 @pytest.mark.zenoh
-def test_main_as_a_process(tmp_path: Path) -> None:
+def test_main_as_a_process(tmp_path: Path, credentials: Path) -> None:
     port = free_port()
     with ServiceProcess(
         [
@@ -469,10 +471,13 @@ def test_main_as_a_process(tmp_path: Path) -> None:
             "p",
             "--listen",
             loopback_endpoint(port),
+            "--credentials",
+            str(credentials),
         ]
     ) as proc:
+        auth = load_credentials(credentials).auth("p", "agents")
         with (
-            open_session(TransportConfig(connect=(loopback_endpoint(port),))) as session,
+            open_session(TransportConfig(connect=(loopback_endpoint(port),), auth=auth)) as session,
             DiscoveryClient(session, "p") as discovery,
         ):
             assert discovery.step(0, expected_records=0, timeout_s=10.0) is None

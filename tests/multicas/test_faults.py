@@ -24,6 +24,7 @@ from multicas.store import FeedbackStore
 from multicas.transport import RecordPublisher, free_port, loopback_endpoint, open_session
 from multicas.transport.config import TransportConfig, wait_until
 from multicas.transport.process import ServiceProcess, run_service, service_parser
+from multicas.transport.security import Auth, load_credentials
 from multicas.transport.status import query_status
 from operators.authority import InProcessBackend, PoolAuthority
 from operators.pool import load_pool
@@ -55,8 +56,13 @@ def record(i: int, robot: str, run: str) -> FeedbackRecord:
     )
 
 
-def discovery_args(store: Path, run: str) -> list[str]:
-    return ["-m", "multicas.discovery.cli", "--store", str(store), "--run", run, "--campus", "small", "--store-only"]
+def discovery_args(store: Path, run: str, credentials: Path) -> list[str]:
+    args = ["-m", "multicas.discovery.cli", "--store", str(store), "--run", run, "--campus", "small", "--store-only"]
+    return [*args, "--credentials", str(credentials)]
+
+
+def as_agents(credentials: Path, run: str) -> Auth:
+    return load_credentials(credentials).auth(run, "agents")
 
 
 def stored_ids(path: Path) -> set[str]:
@@ -64,14 +70,14 @@ def stored_ids(path: Path) -> set[str]:
         return {row[0] for row in conn.execute("SELECT record_id FROM feedback")}
 
 
-def test_killing_and_restarting_the_discovery_service_loses_no_record(tmp_path: Path) -> None:
+def test_killing_and_restarting_the_discovery_service_loses_no_record(tmp_path: Path, credentials: Path) -> None:
     run, store = "kill-disc", tmp_path / "f.sqlite"
     endpoint = loopback_endpoint(free_port())
-    args = [*discovery_args(store, run), "--listen", endpoint]
+    args = [*discovery_args(store, run, credentials), "--listen", endpoint]
     records = [record(i, f"robot_{i % 4}", run) for i in range(2400)]
     service = ServiceProcess(args)
     try:
-        with open_session(TransportConfig(connect=(endpoint,))) as session:
+        with open_session(TransportConfig(connect=(endpoint,), auth=as_agents(credentials, run))) as session:
             publishers = {
                 f"robot_{k}": RecordPublisher(session, run, f"robot_{k}", resend_after_s=0.5) for k in range(4)
             }
@@ -95,15 +101,17 @@ def test_killing_and_restarting_the_discovery_service_loses_no_record(tmp_path: 
     assert stored_ids(store) == {r.record_id for r in records}
 
 
-def test_restarting_the_router_loses_no_record(tmp_path: Path) -> None:
+def test_restarting_the_router_loses_no_record(tmp_path: Path, credentials: Path) -> None:
     run, store = "kill-router", tmp_path / "f.sqlite"
     router_endpoint = loopback_endpoint(free_port())
-    router_args = ["-m", "multicas.transport.router", "--listen", router_endpoint]
+    router_args = ["-m", "multicas.transport.router", "--listen", router_endpoint, "--run", run]
+    router_args += ["--credentials", str(credentials)]
     router = ServiceProcess(router_args)
     try:
-        with ServiceProcess([*discovery_args(store, run), "--connect", router_endpoint]) as service:
+        with ServiceProcess([*discovery_args(store, run, credentials), "--connect", router_endpoint]) as service:
             records = [record(i, f"robot_{i % 2}", run) for i in range(1200)]
-            with open_session(TransportConfig(mode="client", connect=(router_endpoint,))) as session:
+            config = TransportConfig(mode="client", connect=(router_endpoint,), auth=as_agents(credentials, run))
+            with open_session(config) as session:
                 publishers = {k: RecordPublisher(session, run, k, resend_after_s=0.5) for k in ("robot_0", "robot_1")}
                 for i, r in enumerate(records):
                     publishers[r.robot].publish(r)
@@ -174,9 +182,10 @@ def test_the_guard_waits_for_an_operator_that_comes_back() -> None:
         guard.request(query)
 
 
-def _run_cli(out: Path, endpoint: str, run: str, episodes: int) -> subprocess.Popen[str]:
+def _run_cli(out: Path, endpoint: str, run: str, episodes: int, credentials: Path) -> subprocess.Popen[str]:
     argv = ["run", "--campus", "small", "--robots", "2", "--episodes", str(episodes), "--profile", "counts"]
     argv += ["--operators-at", endpoint, "--run-id", run, "--out", str(out), "--quiet", "--seed", "1"]
+    argv += ["--credentials", str(credentials)]
     return subprocess.Popen(
         [sys.executable, "-m", "multicas.cli", *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
     )
@@ -187,16 +196,19 @@ def _episodes_written(out: Path) -> int:
     return max(len(path.read_text(encoding="utf-8").splitlines()) - 1, 0) // 2 if path.is_file() else 0
 
 
-def operators_args(run: str, *extra: str) -> list[str]:
-    return ["-m", "operators.service", "--pool", "default", "--campus", "small", "--run", run, "--seed", "1", *extra]
+def operators_args(run: str, credentials: Path, *extra: str) -> list[str]:
+    args = ["-m", "operators.service", "--pool", "default", "--campus", "small", "--run", run, "--seed", "1", *extra]
+    return [*args, "--credentials", str(credentials)]
 
 
-def test_a_run_whose_operators_die_stops_with_one_line_and_keeps_its_episodes(tmp_path: Path) -> None:
+def test_a_run_whose_operators_die_stops_with_one_line_and_keeps_its_episodes(
+    tmp_path: Path, credentials: Path
+) -> None:
     run, out = "kill-ops", tmp_path / "run"
     endpoint = loopback_endpoint(free_port())
-    operators = ServiceProcess([*operators_args(run), "--listen", endpoint])
+    operators = ServiceProcess([*operators_args(run, credentials), "--listen", endpoint])
     try:
-        proc = _run_cli(out, endpoint, run, episodes=200)
+        proc = _run_cli(out, endpoint, run, episodes=200, credentials=credentials)
         assert wait_until(lambda: _episodes_written(out) >= 2 or proc.poll() is not None, 120.0)
         operators.kill()
         _, stderr = proc.communicate(timeout=120)
@@ -214,20 +226,23 @@ def test_a_run_whose_operators_die_stops_with_one_line_and_keeps_its_episodes(tm
     assert "stopped after" in (out / "summary.md").read_text(encoding="utf-8")
 
 
-def test_a_run_carries_on_when_one_of_its_operators_dies(tmp_path: Path) -> None:
+def test_a_run_carries_on_when_one_of_its_operators_dies(tmp_path: Path, credentials: Path) -> None:
     run, out = "kill-one-op", tmp_path / "run"
     router_endpoint = loopback_endpoint(free_port())
-    with ServiceProcess(["-m", "multicas.transport.router", "--listen", router_endpoint]):
-        lone = ServiceProcess([*operators_args(run, "--operator", "op_paper"), "--connect", router_endpoint])
+    router_args = ["-m", "multicas.transport.router", "--listen", router_endpoint, "--run", run]
+    with ServiceProcess([*router_args, "--credentials", str(credentials)]):
+        lone = ServiceProcess(
+            [*operators_args(run, credentials, "--operator", "op_paper"), "--connect", router_endpoint]
+        )
         others = ServiceProcess(
             [
-                *operators_args(run, "--operator", "op_cautious", "--operator", "op_daytime"),
+                *operators_args(run, credentials, "--operator", "op_cautious", "--operator", "op_daytime"),
                 "--connect",
                 router_endpoint,
             ]
         )
         try:
-            proc = _run_cli(out, router_endpoint, run, episodes=8)
+            proc = _run_cli(out, router_endpoint, run, episodes=8, credentials=credentials)
             assert wait_until(lambda: _episodes_written(out) >= 2 or proc.poll() is not None, 120.0)
             lone.kill()
             _, stderr = proc.communicate(timeout=300)

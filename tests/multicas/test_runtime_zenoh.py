@@ -105,7 +105,7 @@ def test_bad_flags_exit_2_with_one_line(argv):
     assert "error" in lines[0]
 
 
-def test_operators_in_another_process_answer_exactly_like_in_process_ones():
+def test_operators_in_another_process_answer_exactly_like_in_process_ones(credentials):
     """Distributed: `multicas operators --listen` in a child process, the run connects to it."""
     from multicas.transport.config import free_port, loopback_endpoint
     from multicas.transport.process import ServiceProcess
@@ -125,9 +125,12 @@ def test_operators_in_another_process_answer_exactly_like_in_process_ones():
         "5",
         "--listen",
         endpoint,
+        "--credentials",
+        str(credentials),
     ]
     with ServiceProcess(args, ready_timeout_s=30.0) as service:
-        remote = run(_config("zenoh", operators_at=endpoint, run_id="dist-test", episodes=4), progress=False)
+        config = _config("zenoh", operators_at=endpoint, run_id="dist-test", episodes=4, credentials=str(credentials))
+        remote = run(config, progress=False)
         assert service.returncode is None  # still serving
     local = run(_config("memory", episodes=4), progress=False)
     assert json.dumps(remote.metrics) == json.dumps(local.metrics)

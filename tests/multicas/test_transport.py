@@ -25,6 +25,7 @@ from multicas.transport import (
 from multicas.transport.config import parse_endpoint
 from multicas.transport.process import ServiceProcess
 from multicas.transport.router import router_main
+from multicas.transport.security import load_credentials
 
 
 # --- keys -----------------------------------------------------------------------------------------
@@ -177,12 +178,15 @@ def test_open_session_closes_and_wraps_errors() -> None:
 
 
 @pytest.mark.zenoh
-def test_router_process_routes_between_clients() -> None:
+def test_router_process_routes_between_clients(credentials) -> None:
     port = free_port()
     endpoint = loopback_endpoint(port)
-    with ServiceProcess(["-m", "multicas.transport.router", "--listen", endpoint]) as router:
-        config = TransportConfig(mode="client", connect=(endpoint,))
-        with open_session(config) as server, open_session(config) as client:
+    args = ["-m", "multicas.transport.router", "--listen", endpoint, "--run", "rt", "--credentials", str(credentials)]
+    with ServiceProcess(args) as router:
+        table = load_credentials(credentials)
+        config = TransportConfig(mode="client", connect=(endpoint,), auth=table.auth("rt", "operators"))
+        client_config = TransportConfig(mode="client", connect=(endpoint,), auth=table.auth("rt", "agents"))
+        with open_session(config) as server, open_session(client_config) as client:
             assert len(client.info.routers_zid()) == 1
             token = server.liveliness().declare_token(keys.operator_alive("rt", "op_a"))
 
@@ -214,12 +218,11 @@ def test_router_main_rejects_non_loopback(capsys) -> None:
 
 
 @pytest.mark.zenoh
-def test_router_main_in_a_thread_stops_on_the_event() -> None:
+def test_router_main_in_a_thread_stops_on_the_event(credentials) -> None:
     stop = threading.Event()
     codes: list[int] = []
-    thread = threading.Thread(
-        target=lambda: codes.append(router_main(["--listen", loopback_endpoint(free_port())], stop=stop))
-    )
+    argv = ["--listen", loopback_endpoint(free_port()), "--run", "r", "--credentials", str(credentials)]
+    thread = threading.Thread(target=lambda: codes.append(router_main(argv, stop=stop)))
     thread.start()
     stop.set()
     thread.join(10.0)

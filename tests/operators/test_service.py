@@ -19,6 +19,7 @@ from multicas.messages import FeedbackAnswer, FeedbackQuery
 from multicas.transport import ZenohBackend, free_port, keys, loopback_endpoint, open_session, peer_pair
 from multicas.transport.config import TransportConfig
 from multicas.transport.process import ServiceProcess
+from multicas.transport.security import load_credentials
 from operators.authority import InProcessBackend, PoolAuthority
 from operators.pool import OperatorPool, load_pool
 from operators.service import OperatorService, main
@@ -222,7 +223,7 @@ def test_main_rejects_bad_input_with_exit_2(capsys) -> None:
     assert main(["--pool", "default"]) == 2  # argparse: --run is required
 
 
-def test_main_serves_until_sigterm(pool) -> None:
+def test_main_serves_until_sigterm(pool, credentials) -> None:
     port = free_port()
     run = "svcmain"
     with ServiceProcess(
@@ -237,11 +238,14 @@ def test_main_serves_until_sigterm(pool) -> None:
             "4",
             "--listen",
             loopback_endpoint(port),
+            "--credentials",
+            str(credentials),
         ]
     ) as proc:
         assert any("ready: operators op_paper,op_cautious,op_daytime" in line for line in proc.lines)
+        auth = load_credentials(credentials).auth(run, "agents")
         with (
-            open_session(TransportConfig(connect=(loopback_endpoint(port),))) as session,
+            open_session(TransportConfig(connect=(loopback_endpoint(port),), auth=auth)) as session,
             ZenohBackend(session, run, timeout_s=2.0) as backend,
         ):
             assert backend.wait_alive(pool.ids, 10.0)
