@@ -86,6 +86,11 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
         "use the operators a `multicas operators --listen` process serves there (zenoh only)",
         metavar="tcp/127.0.0.1:PORT",
     )
+    add(
+        "--discovery-at",
+        "use the discovery service a `multicas discovery` process serves there (zenoh, shared discovery)",
+        metavar="tcp/127.0.0.1:PORT",
+    )
     add("--run-id", "run id in the Zenoh keys (match the operators' --run)")
     add(
         "--credentials",

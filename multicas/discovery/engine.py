@@ -34,6 +34,22 @@ from multicas.operator_models import OPERATOR_MODELS
 
 log = logging.getLogger(__name__)
 
+
+def result_summary(result: DiscoveryResult) -> dict[str, str | int | float]:
+    """What an accepted discriminator scored, as ``discoveries.csv`` shows it (without episode and robot)."""
+    return {
+        "obstacle": str(result.kind),
+        "features": "+".join(result.features),
+        "score": round(float(result.score), 6),
+        "gain": round(float(result.gain), 6),
+        "accuracy_current": round(float(result.accuracy_current), 6),
+        "accuracy_new": round(float(result.accuracy_new), 6),
+        "p_value": round(float(result.p_value), 6),
+        "validation_rows": int(result.validation_rows),
+        "explains": ";".join(result.explains),
+    }
+
+
 #: A state of an action whose candidates were all rejected is sampled again once the action has this share
 #: more answers: a pass on nearly the same data would mostly repeat the same test (and repeating a
 #: significance test on the same evidence inflates its false acceptances), at the cost of a GA2M fit per
@@ -101,7 +117,12 @@ class DiscoveryEngine:
         self.accepted.append((episode, result))
         log.info("discovery (%s) episode %d: added %s (gain %.3f)", self.scope, episode, result.features, result.gain)
         return FeatureUpdate(
-            version=self.version, active=self.active, scope=self.scope, episode=episode, added=tuple(result.features)
+            version=self.version,
+            active=self.active,
+            scope=self.scope,
+            episode=episode,
+            added=tuple(result.features),
+            result=result_summary(result),
         )
 
     def _pass(self) -> DiscoveryResult:

@@ -8,14 +8,47 @@ Every decoder here is total: any bytes decode or raise :class:`~multicas.errors.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from multicas.errors import TransportError
 from multicas.messages import decode_message, encode_message, message_counter, message_field, parse_json
 from multicas.validation import MAX_COUNTER, MAX_FEATURES, clean_text, counter
 
+#: The fields of :attr:`FeatureUpdate.result` and their types.
+RESULT_FIELDS: dict[str, type] = {
+    "obstacle": str,
+    "features": str,
+    "score": float,
+    "gain": float,
+    "accuracy_current": float,
+    "accuracy_new": float,
+    "p_value": float,
+    "validation_rows": int,
+    "explains": str,
+}
 STEP_KIND = "discovery_step"
+
+
+def _result(raw: object, kind: str) -> dict[str, str | int | float]:
+    """The ``result`` of a feature update, checked field by field (null is a float's NaN)."""
+    if not isinstance(raw, dict) or not set(raw) <= set(RESULT_FIELDS):
+        raise TransportError(f"{kind}: result must be an object with fields among {', '.join(RESULT_FIELDS)}")
+    out: dict[str, str | int | float] = {}
+    for name, value in raw.items():
+        wanted = RESULT_FIELDS[name]
+        if wanted is float and (value is None or (type(value) in (int, float))):
+            out[name] = math.nan if value is None else float(value)
+        elif wanted is int and type(value) is int:
+            out[name] = counter(value, f"{kind}: result {name}")
+        elif wanted is str and isinstance(value, str):
+            out[name] = clean_text(value, f"{kind}: result {name}")
+        else:
+            raise TransportError(f"{kind}: result field {name!r} must be a {wanted.__name__}")
+    return out
+
+
 NO_UPDATE_KIND = "no_update"
 
 
@@ -29,6 +62,8 @@ class FeatureUpdate:
         scope: "shared" or the robot id it applies to.
         episode: the episode after which the update was made.
         added: the features the last accepted discriminator added.
+        result: what the accepted discriminator scored (:data:`RESULT_FIELDS`; a ``discoveries.csv``
+            row without episode and robot), empty when unknown.
     """
 
     version: int
@@ -36,6 +71,7 @@ class FeatureUpdate:
     scope: str = "shared"
     episode: int = -1
     added: tuple[str, ...] = ()
+    result: Mapping[str, str | int | float] = field(default_factory=dict)
 
     KIND = "feature_update"
 
@@ -49,6 +85,9 @@ class FeatureUpdate:
                 "scope": self.scope,
                 "episode": self.episode,
                 "added": list(self.added),
+                "result": {
+                    k: None if isinstance(v, float) and not math.isfinite(v) else v for k, v in self.result.items()
+                },
             },
         )
 
@@ -74,6 +113,7 @@ class FeatureUpdate:
             scope=message_field(data, kind, "scope", str),
             episode=counter(message_field(data, kind, "episode", int), f"{kind}: field 'episode'", low=-1),
             added=tuple(clean_text(x, f"{kind}: added name") for x in added),
+            result=_result(data.get("result", {}), kind),
         )
 
 

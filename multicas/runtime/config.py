@@ -60,6 +60,9 @@ class RunConfig:
             ``off`` is the paper's behaviour).
         operator_model: who answered, in the profiles and in discovery (:mod:`multicas.operator_models`):
             ``pooled`` (ignored), ``per-operator`` or ``mixture`` (latent operator types).
+        discovery_at: with transport "zenoh" and shared discovery, use the discovery service a ``multicas
+            discovery`` process serves there (started with the run's --run, --seed, --campus, --profile and
+            --operator-model, so that it draws what the in-process service would) instead of one in process.
         credentials: with transport "zenoh", the run's credentials file (``multicas credentials``); "" =
             generate fresh ones in the run folder (``credentials``, mode 0600). Needed with ``operators_at``.
         insecure: with transport "zenoh", no authentication and no access control (debugging only).
@@ -83,6 +86,7 @@ class RunConfig:
     checkpoint_every: int = 0
     learner: str = "cas"
     operator_model: str = DEFAULT_OPERATOR_MODEL
+    discovery_at: str = ""
     credentials: str = ""
     insecure: bool = False
 
@@ -133,10 +137,16 @@ class RunConfig:
             raise ConfigError("--credentials and --insecure need --transport zenoh")
         if self.credentials and self.insecure:
             raise ConfigError("give either --credentials FILE or --insecure, not both")
-        if self.operators_at and not (self.credentials or self.insecure):
-            raise ConfigError(
-                "--operators-at needs --credentials FILE (the file the operators were started with) or --insecure"
-            )
+        if self.discovery_at:
+            parse_endpoint(self.discovery_at, listen=False)
+            if self.transport != "zenoh" or self.discovery != "shared":
+                raise ConfigError("--discovery-at needs --transport zenoh and --discovery shared")
+        for name in ("operators_at", "discovery_at"):
+            if getattr(self, name) and not (self.credentials or self.insecure):
+                flag = "--" + name.replace("_", "-")
+                raise ConfigError(
+                    f"{flag} needs --credentials FILE (the file its services were started with) or --insecure"
+                )
         if self.run_id:
             validate_id(self.run_id, "run")
         if self.task and (self.task.count(":") != 1 or not all(self.task.split(":"))):

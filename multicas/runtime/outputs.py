@@ -9,6 +9,7 @@ from multicas import __version__
 from multicas.campus import Campus
 from multicas.consistency import CONSISTENCY_COLUMNS, format_consistency
 from multicas.discovery import DiscoveryResult
+from multicas.discovery.engine import result_summary
 from multicas.feedback import FeedbackRecord
 from multicas.report import baseline_summary, format_tables, plot_run, robot_summary, write_csv
 from multicas.runtime.config import RunConfig
@@ -94,19 +95,7 @@ class RunResult:
 
 def discovery_row(episode: int, scope: str, result: DiscoveryResult) -> MetricsRow:
     """The ``discoveries.csv`` row of an accepted discriminator (``scope``: "shared" or the robot)."""
-    return {
-        "episode": episode,
-        "robot": scope,
-        "obstacle": result.kind,
-        "features": "+".join(result.features),
-        "score": round(float(result.score), 6),
-        "gain": round(float(result.gain), 6),
-        "accuracy_current": round(float(result.accuracy_current), 6),
-        "accuracy_new": round(float(result.accuracy_new), 6),
-        "p_value": round(float(result.p_value), 6),
-        "validation_rows": result.validation_rows,
-        "explains": ";".join(result.explains),
-    }
+    return {"episode": episode, "robot": scope, **result_summary(result)}
 
 
 def config_body(result: RunResult, campus: Campus, pool: OperatorPool) -> dict[str, object]:

@@ -186,7 +186,11 @@ class ZenohTransport:
             def auth(role: str) -> Auth | None:
                 return None if credentials is None else credentials.auth(run, role)
 
-            if config.operators_at:
+            operator_session: zenoh.Session | None = None
+            discovery_session: zenoh.Session | None = None
+            if config.discovery_at:
+                operator_session, robot_session = self._open_remote_discovery(config, auth)
+            elif config.operators_at:
                 discovery_session, robot_session = self._open_external(
                     config.operators_at, auth("discovery"), auth("agents")
                 )
@@ -195,6 +199,7 @@ class ZenohTransport:
                 operator_session, discovery_session, robot_session = self._stack.enter_context(
                     peer_cluster(3, auths=auths)
                 )
+            if operator_session is not None:
                 operators = OperatorService(operator_session, setup.pool, run=run, seed=setup.answer_seed)
                 self._stack.callback(operators.close)
             backend = ZenohBackend(robot_session, run, QUERY_TIMEOUT_S)
@@ -206,20 +211,26 @@ class ZenohTransport:
                 raise TransportError(f"operators {ids} of run {run!r} did not come alive over Zenoh ({where})")
             self.store = FeedbackStore(setup.store_path)
             self._stack.callback(self.store.close)
-            self.service = DiscoveryService(
-                discovery_session,
-                self.store,
-                run=run,
-                on_step=setup.on_step,
-                rules=RecordRules.for_campus(setup.campus),
-                wait_timeout_s=STEP_TIMEOUT_S,
-                skip_stored=setup.resumed,
-            )
-            self._stack.callback(self.service.close)
+            self.service: DiscoveryService | None = None
+            self._unstored: list[FeedbackRecord] = []
+            if discovery_session is not None:
+                self.service = DiscoveryService(
+                    discovery_session,
+                    self.store,
+                    run=run,
+                    on_step=setup.on_step,
+                    rules=RecordRules.for_campus(setup.campus),
+                    wait_timeout_s=STEP_TIMEOUT_S,
+                    skip_stored=setup.resumed,
+                )
+                self._stack.callback(self.service.close)
             self._client = DiscoveryClient(robot_session, run)
             self._stack.callback(self._client.close)
             if not self._client.wait_service(timeout_s=START_TIMEOUT_S):
-                raise TransportError("the discovery service did not appear over Zenoh in time")
+                where = config.discovery_at or "in process"
+                raise TransportError(
+                    f"the discovery service of run {run!r} did not appear over Zenoh in time ({where})"
+                )
             # One publisher per robot, declared together so that their matching (a few hundred ms each
             # when waited for one by one at the first record) overlaps.
             self._publishers = {
@@ -246,9 +257,30 @@ class ZenohTransport:
         wait_connected(robots, [discovery.zid()])
         return discovery, robots
 
+    def _open_remote_discovery(
+        self, config: RunConfig, auth: Callable[[str], Auth | None]
+    ) -> tuple[zenoh.Session | None, zenoh.Session]:
+        """An operators session (unless they are external too) and a robots session that reaches both."""
+        endpoints = [config.discovery_at]
+        operators = None
+        if config.operators_at:
+            endpoints.append(config.operators_at)
+        else:
+            operators_endpoint = loopback_endpoint(free_port())
+            operators = open_raw(TransportConfig(listen=(operators_endpoint,), auth=auth("operators")))
+            self._stack.callback(operators.close)
+            endpoints.append(operators_endpoint)
+        robots = open_raw(TransportConfig(connect=tuple(dict.fromkeys(endpoints)), auth=auth("agents")))
+        self._stack.callback(robots.close)
+        if operators is not None:
+            wait_connected(robots, [operators.zid()])
+        return operators, robots
+
     def publish(self, record: FeedbackRecord) -> None:
         """Publish a record to the discovery service (reliable, congestion control BLOCK)."""
         self._publishers[record.robot].publish(record)
+        if self.service is None:  # the external service stores it; the run folder keeps its own copy
+            self._unstored.append(record)
 
     def step(self, episode: int, published: int) -> FeatureUpdate | None:
         """Wait until the store acknowledged every record (resending what went missing), then ask for the step.
@@ -257,7 +289,7 @@ class ZenohTransport:
             ServiceFailure: the discovery service gave up. TransportError: records stayed unacknowledged
                 or were rejected (the message names them), or the step failed.
         """
-        if self.service.fatal is not None:
+        if self.service is not None and self.service.fatal is not None:
             raise ServiceFailure(f"the discovery service gave up: {self.service.fatal}")
         deadline = time.monotonic() + STEP_TIMEOUT_S
         for publisher in self._publishers.values():
@@ -269,7 +301,10 @@ class ZenohTransport:
         rejected = [f"{p.robot}: {p.rejected} ({p.reject_reason})" for p in self._publishers.values() if p.rejected]
         if rejected:
             raise TransportError(f"the discovery service rejected records: {'; '.join(rejected)}")
-        return self._client.step(episode, expected_records=published, timeout_s=max(deadline - time.monotonic(), 1.0))
+        update = self._client.step(episode, expected_records=published, timeout_s=max(deadline - time.monotonic(), 1.0))
+        records, self._unstored = self._unstored, []
+        self.store.add_many(records)
+        return update
 
     def close(self) -> None:
         """Close sessions, the service and the store, newest first."""

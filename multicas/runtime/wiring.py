@@ -10,6 +10,7 @@ import numpy as np
 from multicas.agent import CASAgent
 from multicas.campus import Campus
 from multicas.discovery import DiscoveryEngine
+from multicas.errors import ConfigError
 from multicas.feedback import FeedbackRecord
 from multicas.profiles import make_profile_factory
 from multicas.runtime.config import RunConfig
@@ -53,9 +54,11 @@ class Wiring:
         factory = make_profile_factory(config.profile, int(discovery_seq.generate_state(1)[0] >> 1))
         self.shared: DiscoveryEngine | None = None
         self.per_robot: dict[str, DiscoveryEngine] = {}
+        if resumed is not None and config.discovery_at:
+            raise ConfigError("--resume does not support --discovery-at (the external service holds the engine)")
         if resumed is not None:
             self.shared, self.per_robot = resumed
-        elif config.discovery == "shared":
+        elif config.discovery == "shared" and not config.discovery_at:
             self.shared = DiscoveryEngine(
                 campus, factory, np.random.default_rng(discovery_seq), operator_model=config.operator_model
             )
@@ -93,10 +96,13 @@ class Wiring:
         """Run discovery after an episode and apply any feature update; returns discoveries.csv rows."""
         rows: list[MetricsRow] = []
         update = self.transport.step(episode, self.published)
-        if update is not None and self.shared is not None:
+        if update is not None and update.scope == "shared":
             for agent in agents.values():
                 agent.set_active_features(update.active, update.version)
-            rows.append(discovery_row(episode, "shared", self.shared.accepted[-1][1]))
+            if self.shared is not None:
+                rows.append(discovery_row(episode, "shared", self.shared.accepted[-1][1]))
+            else:  # an external discovery service: its update says what it accepted
+                rows.append({"episode": episode, "robot": "shared", **update.result})
         records, self._pending = self._pending, []
         for name, engine in self.per_robot.items():
             update = engine.on_step(episode, [r for r in records if r.robot == name])

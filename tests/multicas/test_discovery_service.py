@@ -482,3 +482,19 @@ def test_main_as_a_process(tmp_path: Path, credentials: Path) -> None:
         ):
             assert discovery.step(0, expected_records=0, timeout_s=10.0) is None
         assert proc.stop() == 0
+
+
+def test_a_feature_update_carries_what_its_discriminator_scored() -> None:
+    import math
+
+    result = {"obstacle": "door", "features": "size", "score": 0.5, "p_value": math.nan, "validation_rows": 8}
+    update = FeatureUpdate(version=1, active={"door": ("region", "size")}, added=("size",), result=result)
+    back = FeatureUpdate.from_json(update.to_json())
+    assert back.result["score"] == 0.5
+    assert back.result["validation_rows"] == 8
+    assert math.isnan(float(back.result["p_value"]))  # a non-finite score travels as null
+    for bad in ({"colour": "red"}, {"score": "high"}, {"validation_rows": 1.5}, []):
+        message = json.loads(update.to_json())
+        message["result"] = bad
+        with pytest.raises(TransportError, match="result"):
+            FeatureUpdate.from_json(json.dumps(message))

@@ -10,7 +10,9 @@ import sys
 import pytest
 
 from multicas.cli import main
+from multicas.errors import ConfigError
 from multicas.runtime import RunConfig, run
+from multicas.store import FeedbackStore
 
 pytestmark = pytest.mark.zenoh
 
@@ -162,3 +164,34 @@ def test_a_broken_campus_file_exits_2_with_one_line(tmp_path, text, expected):
 
 def test_discovery_on_is_the_shared_service():
     assert RunConfig(discovery="on").discovery == "shared"
+
+
+def test_an_external_discovery_service_gives_the_metrics_of_the_in_process_one(tmp_path, credentials):
+    """`multicas run --discovery-at`: a `multicas discovery` process with the run's seed discovers alike."""
+    from multicas.transport.config import free_port, loopback_endpoint
+    from multicas.transport.process import ServiceProcess
+
+    endpoint = loopback_endpoint(free_port())
+    args = ["-m", "multicas.cli", "discovery", "--store", str(tmp_path / "service.sqlite"), "--run", "ext-disc"]
+    args += ["--campus", "small", "--profile", "counts", "--seed", "5", "--listen", endpoint]
+    args += ["--credentials", str(credentials)]
+    out = tmp_path / "run"
+    with ServiceProcess(args, ready_timeout_s=30.0) as service:
+        config = _config(
+            "zenoh", discovery_at=endpoint, run_id="ext-disc", credentials=str(credentials), out=str(out), max_cycles=60
+        )
+        remote = run(config, progress=False)
+        assert service.returncode is None
+    local = run(_config("memory", max_cycles=60), progress=False)
+    assert remote.discoveries  # something was discovered, by the external service
+    assert json.dumps(remote.discoveries) == json.dumps(local.discoveries)
+    assert json.dumps(remote.metrics) == json.dumps(local.metrics)
+    with FeedbackStore(out / "feedback.sqlite") as mine, FeedbackStore(tmp_path / "service.sqlite") as theirs:
+        assert {r.record_id for r in mine.records()} == {r.record_id for r in theirs.records()} != set()
+
+
+def test_discovery_at_needs_credentials_and_shared_discovery():
+    with pytest.raises(ConfigError, match="--discovery-at needs --credentials"):
+        _config("zenoh", discovery_at="tcp/127.0.0.1:7447")
+    with pytest.raises(ConfigError, match="--discovery shared"):
+        _config("zenoh", discovery_at="tcp/127.0.0.1:7447", discovery="off", insecure=True)
