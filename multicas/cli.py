@@ -107,6 +107,12 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
     )
     existing.add_argument("--overwrite", action="store_true", help="replace the run in --out")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--processes",
+        action="store_true",
+        help="run the default topology as processes: a router, the operators, the discovery service and the "
+        "run, each authenticated (see multicas launch)",
+    )
 
 
 def _run_config(args: argparse.Namespace) -> RunConfig:
@@ -135,6 +141,12 @@ def _run(args: argparse.Namespace) -> int:
 
     config = _run_config(args)
     existing = "resume" if args.resume else "overwrite" if args.overwrite else "refuse"
+    if args.processes:
+        from multicas.runtime.launch import default_topology, launch
+
+        if existing != "refuse" or config.operators_at or config.discovery_at or config.transport != "zenoh":
+            raise ConfigError("--processes starts every piece itself: no --resume, --overwrite, --*-at or --transport")
+        return launch(default_topology(config))
     try:
         with stop_on_signals() as stop:
             result = run(config, progress=not args.quiet, stop=stop, existing=existing)
@@ -196,6 +208,7 @@ DELEGATED: dict[str, tuple[str, str]] = {
     "router": ("multicas.transport.router:router_main", "run a Zenoh router on 127.0.0.1"),
     "discovery": ("multicas.discovery.cli:main", "run the shared discovery service over Zenoh"),
     "credentials": ("multicas.transport.credentials:credentials_main", "make a run's credentials file (0600)"),
+    "launch": ("multicas.runtime.launch:launch_main", "start and supervise a topology of processes (TOML)"),
 }
 
 

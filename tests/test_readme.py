@@ -9,7 +9,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text(encoding="utf-8")
-COMMANDS = (["run"], ["operators"], ["router"], ["discovery"], ["credentials"], ["study", "reproduce-seed"])
+COMMANDS = (["run"], ["operators"], ["router"], ["discovery"], ["credentials"], ["launch"], ["study", "reproduce-seed"])
 
 
 def _help(command: list[str]) -> str:

@@ -48,6 +48,9 @@ RUN_FILES: tuple[str, ...] = (
     "discoveries.csv.tmp",
     "baselines.csv.tmp",
 )
+#: Files a launcher (``multicas launch``) puts in the run folder before the run starts: the credentials of
+#: its pieces and the discovery service's store. A folder holding only these counts as empty.
+LAUNCH_FILES: tuple[str, ...] = ("credentials", "discovery.sqlite", "discovery.sqlite-wal", "discovery.sqlite-shm")
 #: Settings a resumed run may change: how many episodes in all (more than it finished).
 RESUMABLE_CHANGES = ("episodes", "out")
 
@@ -64,7 +67,7 @@ def prepare_out(out: Path, existing: str) -> bool:
     where = f"--out {out}"
     if out.exists() and not out.is_dir():
         raise ConfigError(f"{where}: exists and is not a folder")
-    entries = sorted(p.name for p in out.iterdir()) if out.is_dir() else []
+    entries = sorted(p.name for p in out.iterdir() if p.name not in LAUNCH_FILES) if out.is_dir() else []
     resume = False
     if entries:
         if existing == "refuse":

@@ -1,0 +1,296 @@
+"""``multicas launch TOPOLOGY.toml``: start a run's pieces as processes over one router, supervise, stop.
+
+A topology file names the run and how its pieces are spread::
+
+    [run]                      # the settings of `multicas run` (campus, pool, robots, episodes, seed, ...)
+    campus = "small"
+    robots = 2
+    episodes = 3
+    out = "runs/demo"          # the run folder, as `multicas run --out` writes it
+    run_id = "demo"
+
+    [router]
+    listen = "tcp/127.0.0.1:7447"   # optional (default: a free port)
+
+    [[operators]]              # one process per table (default: one process for the whole pool)
+    ids = ["op_paper"]
+    [[operators]]
+    ids = ["op_cautious", "op_daytime"]
+
+    [discovery]
+    process = true             # the shared discovery service as a process of its own (default true)
+
+The launcher writes fresh credentials (0600) into the run folder (or uses ``credentials = FILE`` of the
+``[run]`` table), starts the router, the operators and the discovery service, each with its own identity,
+waits for each one's ready line, then starts the run itself (``multicas run --operators-at ROUTER
+--discovery-at ROUTER``: the world and the robots, in one process) with its live progress
+bar. A piece that exits while the
+run goes on is reported by name and makes the launch exit 1: without the router or the discovery service the
+run is stopped at once (its finished episodes are kept); without an operators process it carries on with the
+other operators, as a run does when an operator leaves. SIGINT / SIGTERM stop the run first (it writes what
+it finished), then the pieces, newest first.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import subprocess
+import sys
+import time
+import tomllib
+from collections.abc import Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+from multicas.errors import ConfigError, MulticasError, TransportError
+from multicas.runtime.config import RunConfig
+from multicas.runtime.folder import LAUNCH_FILES
+from multicas.transport.config import free_port, loopback_endpoint, parse_endpoint
+from multicas.transport.process import ServiceProcess
+from multicas.transport.security import CREDENTIALS_FILE, generate_credentials, identities
+
+log = logging.getLogger(__name__)
+
+#: Settings of ``[run]`` that belong to the launcher, not to the run's own flags.
+_LAUNCHER_OWNED = ("transport", "operators_at", "discovery_at", "out", "run_id", "credentials", "insecure")
+#: How long a piece may take to log its ready line.
+READY_TIMEOUT_S = 60.0
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Topology:
+    """Which processes a run is made of (see the module docstring)."""
+
+    run: RunConfig
+    router: str = ""
+    operators: tuple[tuple[str, ...], ...] = ((),)
+    discovery_process: bool = True
+    source: str = "topology"
+
+    def __post_init__(self) -> None:
+        if not self.run.out:
+            raise ConfigError(f"{self.source}: [run] needs out = FOLDER (the run folder)")
+        if self.router:
+            try:
+                parse_endpoint(self.router, listen=False)
+            except ConfigError as err:
+                raise ConfigError(f"{self.source}: [router] listen: {err}") from None
+        if self.run.discovery != "shared" and self.discovery_process:
+            raise ConfigError(f"{self.source}: [discovery] process = true needs the run's discovery = 'shared'")
+
+
+def _table(data: Mapping[str, Any], name: str, allowed: Sequence[str], source: str) -> dict[str, Any]:
+    value = data.get(name, {})
+    if not isinstance(value, dict):
+        raise ConfigError(f"{source}: [{name}] must be a table")
+    unknown = sorted(set(value) - set(allowed))
+    if unknown:
+        raise ConfigError(f"{source}: [{name}] has unknown key {unknown[0]!r} (known: {', '.join(allowed)})")
+    return value
+
+
+def load_topology(path: str | Path) -> Topology:
+    """Read and check a topology file.
+
+    Raises:
+        ConfigError: a missing file, broken TOML, an unknown table or key, or a bad value (all named).
+    """
+    source = str(path)
+    try:
+        data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"{source}: no such topology file") from None
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as err:
+        raise ConfigError(f"{source}: {err}") from err
+    unknown = sorted(set(data) - {"run", "router", "operators", "discovery"})
+    if unknown:
+        raise ConfigError(f"{source}: unknown table {unknown[0]!r} (known: run, router, operators, discovery)")
+    run_keys = [f.name for f in fields(RunConfig) if f.name not in ("transport", "operators_at", "discovery_at")]
+    settings = _table(data, "run", run_keys, source)
+    router = _table(data, "router", ["listen"], source).get("listen", "")
+    discovery = _table(data, "discovery", ["process"], source).get("process", True)
+    raw_ops = data.get("operators", [{}])
+    if not isinstance(raw_ops, list) or not all(isinstance(t, dict) and set(t) <= {"ids"} for t in raw_ops):
+        raise ConfigError(f"{source}: [[operators]] tables take one key, ids = [operator ids]")
+    groups = []
+    for table in raw_ops:
+        ids = table.get("ids", [])
+        if not isinstance(ids, list) or not all(isinstance(i, str) for i in ids):
+            raise ConfigError(f"{source}: [[operators]] ids must be a list of operator ids")
+        groups.append(tuple(ids))
+    if not isinstance(router, str) or not isinstance(discovery, bool):
+        raise ConfigError(f"{source}: [router] listen must be a string and [discovery] process a boolean")
+    try:
+        run = RunConfig(**{**settings, "transport": "zenoh"})
+    except (ConfigError, TypeError) as err:
+        raise ConfigError(f"{source}: [run]: {err}") from err
+    return Topology(run=run, router=router, operators=tuple(groups), discovery_process=discovery, source=source)
+
+
+def default_topology(config: RunConfig) -> Topology:
+    """The topology of ``multicas run --processes``: a router, the operators, the discovery service, the run."""
+    return Topology(run=config, source="multicas run --processes")
+
+
+def _flags(values: Mapping[str, Any]) -> list[str]:
+    out: list[str] = []
+    defaults = asdict(RunConfig())
+    for name, value in values.items():
+        if name in _LAUNCHER_OWNED or value == defaults.get(name):
+            continue
+        flag = "--" + name.replace("_", "-")
+        out += [flag] if value is True else [flag, str(value)]
+    return out
+
+
+@dataclass(slots=True)
+class Launch:
+    """The running pieces of one topology (see :func:`launch`)."""
+
+    topology: Topology
+    pieces: dict[str, ServiceProcess] = field(default_factory=dict)
+    run: subprocess.Popen[bytes] | None = None
+
+    def start(self) -> None:
+        """Start the router, the services and then the run (raises TransportError if a piece does not come up)."""
+        config, out = self.topology.run, Path(self.topology.run.out)
+        out.mkdir(parents=True, exist_ok=True)
+        run_id = config.run_id or f"{Path(config.campus).stem}-s{config.seed}"
+        if config.insecure:
+            secure = ["--insecure"]
+        else:
+            credentials = Path(config.credentials) if config.credentials else out / CREDENTIALS_FILE
+            if not config.credentials:
+                generate_credentials(credentials, identities(config.robots), overwrite=True)
+            secure = ["--credentials", str(credentials)]
+        router = self.topology.router or loopback_endpoint(free_port())
+        common = ["--run", run_id, "--campus", config.campus, *secure]
+        self._start({"router": ["router", "--listen", router, "--run", run_id, *secure]})
+        services: dict[str, list[str]] = {}
+        for n, ids in enumerate(self.topology.operators):
+            chosen = [x for i in ids for x in ("--operator", i)]
+            name = f"operators-{n}" if len(self.topology.operators) > 1 else "operators"
+            services[name] = ["operators", *common, "--pool", config.pool, "--seed", str(config.seed)]
+            services[name] += ["--connect", router, *chosen]
+        run_flags = ["--operators-at", router, "--run-id", run_id, "--out", str(out), *secure]
+        if self.topology.discovery_process:
+            args = ["discovery", *common, "--store", str(out / "discovery.sqlite"), "--seed", str(config.seed)]
+            args += ["--profile", config.profile, "--operator-model", config.operator_model, "--connect", router]
+            services["discovery"] = args
+            run_flags += ["--discovery-at", router]
+        self._start(services)
+        argv = [sys.executable, "-m", "multicas.cli", "run", *_flags(asdict(config)), *run_flags]
+        log.info("starting the run: %s", " ".join(argv[3:]))
+        self.run = subprocess.Popen(argv, stdin=subprocess.DEVNULL)
+
+    def _start(self, pieces: Mapping[str, list[str]]) -> None:
+        """Start ``pieces`` (name -> ``multicas`` arguments) side by side and wait until each is ready."""
+        log.info("starting %s", ", ".join(pieces))
+
+        def start(args: list[str]) -> ServiceProcess:
+            return ServiceProcess(["-m", "multicas.cli", *args], ready_timeout_s=READY_TIMEOUT_S)
+
+        with ThreadPoolExecutor(max_workers=max(len(pieces), 1)) as pool:
+            futures = {name: pool.submit(start, args) for name, args in pieces.items()}
+        failures = []
+        for name, future in futures.items():
+            try:
+                self.pieces[name] = future.result()
+            except TransportError as err:
+                failures.append(f"{name}: {err}")
+        if failures:
+            raise TransportError("; ".join(failures))
+
+    def supervise(self, poll_s: float = 0.2) -> int:
+        """Wait for the run, reporting every piece that dies; returns the exit code (see the module docstring).
+
+        Without the router or the discovery service the run cannot go on: it is stopped at once. Without an
+        operators process it goes on with the other operators (as a run does when an operator leaves); the
+        launch then ends non-zero all the same, because a piece is missing.
+        """
+        run = self.run
+        if run is None:
+            raise TransportError("the run was not started")
+        dead: set[str] = set()
+        while True:
+            code = run.poll()
+            for name, piece in self.pieces.items():
+                if name in dead or piece.returncode is None:
+                    continue
+                dead.add(name)
+                tail = " | ".join(piece.lines[-3:])
+                sys.stderr.write(f"multicas launch: {name} exited with code {piece.returncode} ({tail})\n")
+                if code is None and not name.startswith("operators"):
+                    self.stop_run()
+                    return 1
+            if code is not None:
+                return code or int(bool(dead))
+            time.sleep(poll_s)
+
+    def stop_run(self, timeout_s: float = 60.0) -> None:
+        """SIGTERM the run (it writes its finished episodes) and wait; SIGKILL if it does not end."""
+        run = self.run
+        if run is not None and run.poll() is None:
+            run.send_signal(signal.SIGTERM)
+            try:
+                run.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                run.kill()
+                run.wait(timeout_s)
+
+    def stop(self) -> None:
+        """Stop the run, then every piece, newest first."""
+        self.stop_run()
+        for piece in reversed(list(self.pieces.values())):
+            piece.stop()
+
+
+def launch(topology: Topology) -> int:
+    """Run ``topology`` to its end; returns the exit code (the run's; 1 if a piece died; 130/143 on signals).
+
+    Raises:
+        ConfigError: the run folder holds something already.
+    """
+    out = Path(topology.run.out)
+    if out.is_dir() and any(p.name not in LAUNCH_FILES for p in out.iterdir()):
+        raise ConfigError(f"--out {out}: the folder is not empty (a launch starts a fresh run)")
+    job = Launch(topology)
+    stopped: list[int] = []
+
+    def handler(signum: int, frame: FrameType | None) -> None:
+        stopped.append(signum)
+        job.stop_run()
+
+    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        job.start()
+        code = job.supervise()
+    except TransportError as err:
+        sys.stderr.write(f"multicas launch: error: {err}\n")
+        code = 1
+    finally:
+        job.stop()
+        for sig, old in previous.items():
+            signal.signal(sig, old)
+    return 128 + stopped[0] if stopped else code
+
+
+def launch_main(argv: Sequence[str] | None = None) -> int:
+    """``multicas launch TOPOLOGY.toml``; returns the exit code (2 with one line for a bad topology)."""
+    from multicas.transport.process import OneLineParser
+
+    parser = OneLineParser(prog="multicas launch", description=(__doc__ or "").splitlines()[0])
+    parser.add_argument("topology", help="the topology file (TOML)")
+    try:
+        args = parser.parse_args(argv)
+        topology = load_topology(args.topology)
+    except SystemExit as exc:
+        return exc.code if isinstance(exc.code, int) else 2
+    except MulticasError as err:
+        sys.stderr.write(f"multicas launch: error: {err}\n")
+        return 2
+    return launch(topology)
