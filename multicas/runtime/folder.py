@@ -50,7 +50,13 @@ RUN_FILES: tuple[str, ...] = (
 )
 #: Files a launcher (``multicas launch``) puts in the run folder before the run starts: the credentials of
 #: its pieces and the discovery service's store. A folder holding only these counts as empty.
-LAUNCH_FILES: tuple[str, ...] = ("credentials", "discovery.sqlite", "discovery.sqlite-wal", "discovery.sqlite-shm")
+LAUNCH_FILES: tuple[str, ...] = (
+    "credentials",
+    "credentials.d",
+    "discovery.sqlite",
+    "discovery.sqlite-wal",
+    "discovery.sqlite-shm",
+)
 #: Settings a resumed run may change: how many episodes in all (more than it finished).
 RESUMABLE_CHANGES = ("episodes", "out")
 

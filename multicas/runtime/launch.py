@@ -21,14 +21,14 @@ A topology file names the run and how its pieces are spread::
     process = true             # the shared discovery service as a process of its own (default true)
 
 The launcher writes fresh credentials (0600) into the run folder (or uses ``credentials = FILE`` of the
-``[run]`` table), starts the router, the operators and the discovery service, each with its own identity,
-waits for each one's ready line, then starts the run itself (``multicas run --operators-at ROUTER
---discovery-at ROUTER``: the world and the robots, in one process) with its live progress
-bar. A piece that exits while the
-run goes on is reported by name and makes the launch exit 1: without the router or the discovery service the
-run is stopped at once (its finished episodes are kept); without an operators process it carries on with the
-other operators, as a run does when an operator leaves. SIGINT / SIGTERM stop the run first (it writes what
-it finished), then the pieces, newest first.
+``[run]`` table) and one file per identity into ``credentials.d/``: the router gets the whole file (its
+dictionary), every other piece only its own identity. It starts the router, then the operators and the
+discovery service side by side, waits for each one's ready line, then starts the run itself (``multicas run
+--operators-at ROUTER --discovery-at ROUTER``: the world and the robots, in one process) with its live
+progress bar. A piece that exits while the run goes on is reported by name and makes the launch exit 1:
+without the router or the discovery service the run is stopped at once (its finished episodes are kept);
+without an operators process it carries on with the other operators, as a run does when an operator leaves.
+SIGINT / SIGTERM stop the run first (it writes what it finished), then the pieces, newest first.
 """
 
 from __future__ import annotations
@@ -51,7 +51,13 @@ from multicas.runtime.config import RunConfig
 from multicas.runtime.folder import LAUNCH_FILES
 from multicas.transport.config import free_port, loopback_endpoint, parse_endpoint
 from multicas.transport.process import ServiceProcess
-from multicas.transport.security import CREDENTIALS_FILE, generate_credentials, identities
+from multicas.transport.security import (
+    CREDENTIALS_FILE,
+    generate_credentials,
+    identities,
+    load_credentials,
+    split_credentials,
+)
 
 log = logging.getLogger(__name__)
 
@@ -160,25 +166,40 @@ class Launch:
         config, out = self.topology.run, Path(self.topology.run.out)
         out.mkdir(parents=True, exist_ok=True)
         run_id = config.run_id or f"{Path(config.campus).stem}-s{config.seed}"
+        own: dict[str, list[str]] = {}  # role -> its security flags
         if config.insecure:
-            secure = ["--insecure"]
+            own = {role: ["--insecure"] for role in ("router", "operators", "discovery", "agents")}
         else:
-            credentials = Path(config.credentials) if config.credentials else out / CREDENTIALS_FILE
-            if not config.credentials:
-                generate_credentials(credentials, identities(config.robots), overwrite=True)
-            secure = ["--credentials", str(credentials)]
+            path = Path(config.credentials) if config.credentials else out / CREDENTIALS_FILE
+            if config.credentials:
+                table = load_credentials(path)
+            else:
+                table = generate_credentials(path, identities(config.robots), overwrite=True)
+            # The router admits every identity; each other piece gets only its own password.
+            files = split_credentials(table, out / f"{CREDENTIALS_FILE}.d")
+            own = {role: ["--credentials", str(files[role])] for role in ("operators", "discovery", "agents")}
+            own["router"] = ["--credentials", str(path)]
         router = self.topology.router or loopback_endpoint(free_port())
-        common = ["--run", run_id, "--campus", config.campus, *secure]
-        self._start({"router": ["router", "--listen", router, "--run", run_id, *secure]})
+        common = ["--run", run_id, "--campus", config.campus]
+        self._start({"router": ["router", "--listen", router, "--run", run_id, *own["router"]]})
         services: dict[str, list[str]] = {}
         for n, ids in enumerate(self.topology.operators):
             chosen = [x for i in ids for x in ("--operator", i)]
             name = f"operators-{n}" if len(self.topology.operators) > 1 else "operators"
-            services[name] = ["operators", *common, "--pool", config.pool, "--seed", str(config.seed)]
+            services[name] = [
+                "operators",
+                *common,
+                *own["operators"],
+                "--pool",
+                config.pool,
+                "--seed",
+                str(config.seed),
+            ]
             services[name] += ["--connect", router, *chosen]
-        run_flags = ["--operators-at", router, "--run-id", run_id, "--out", str(out), *secure]
+        run_flags = ["--operators-at", router, "--run-id", run_id, "--out", str(out), *own["agents"]]
         if self.topology.discovery_process:
-            args = ["discovery", *common, "--store", str(out / "discovery.sqlite"), "--seed", str(config.seed)]
+            args = ["discovery", *common, *own["discovery"], "--store", str(out / "discovery.sqlite")]
+            args += ["--seed", str(config.seed)]
             args += ["--profile", config.profile, "--operator-model", config.operator_model, "--connect", router]
             services["discovery"] = args
             run_flags += ["--discovery-at", router]

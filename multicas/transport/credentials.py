@@ -18,7 +18,7 @@ from pathlib import Path
 
 from multicas.errors import ConfigError
 from multicas.transport.process import OneLineParser, bounded_int
-from multicas.transport.security import generate_credentials, identities, write_private
+from multicas.transport.security import generate_credentials, identities, split_credentials
 
 
 def credentials_main(argv: Sequence[str] | None = None) -> int:
@@ -37,11 +37,8 @@ def credentials_main(argv: Sequence[str] | None = None) -> int:
     try:
         credentials = generate_credentials(args.out, [*identities(args.robots), *args.user])
         if args.split:
-            folder = args.out.with_name(args.out.name + ".d")
-            folder.mkdir(mode=0o700)
-            for user, password in credentials.users.items():
-                write_private(folder / user, f"{user}:{password}\n")
-    except (ConfigError, FileExistsError) as err:
+            split_credentials(credentials, args.out.with_name(args.out.name + ".d"))
+    except ConfigError as err:
         sys.stderr.write(f"{parser.prog}: error: {err}\n")
         return 2
     sys.stderr.write(f"wrote {len(credentials.users)} identities to {args.out} (mode 0600)\n")

@@ -160,6 +160,27 @@ def generate_credentials(path: str | Path, users: Iterable[str], *, overwrite: b
     return Credentials(target, table)
 
 
+def split_credentials(credentials: Credentials, folder: Path) -> dict[str, Path]:
+    """Write one file per identity (0600, its line only) into ``folder`` (made 0700); returns user -> file.
+
+    A process given its own file can authenticate as itself only: it holds no other identity's password.
+
+    Raises:
+        ConfigError: the folder exists already or a file cannot be written.
+    """
+    try:
+        folder.mkdir(mode=0o700)
+    except FileExistsError:
+        raise ConfigError(f"{folder}: exists already (refusing to overwrite credentials)") from None
+    except OSError as err:
+        raise ConfigError(f"{folder}: cannot create the folder: {err.strerror}") from err
+    files = {}
+    for user, password in credentials.users.items():
+        files[user] = folder / user
+        write_private(files[user], f"{user}:{password}\n")
+    return files
+
+
 def load_credentials(path: str | Path) -> Credentials:
     """Read a credentials file (``user:password`` per line).
 

@@ -55,6 +55,12 @@ def test_a_launched_topology_writes_the_run_folder_of_the_in_process_run(tmp_pat
     for name in ("metrics.csv", "discoveries.csv", "baselines.csv"):
         assert (tmp_path / "run" / name).read_text() == (local / name).read_text(), name
     assert (tmp_path / "run" / "credentials").stat().st_mode & 0o777 == 0o600
+    for role in ("operators", "discovery", "agents"):  # each piece held its own password only
+        own = tmp_path / "run" / "credentials.d" / role
+        assert own.read_text().splitlines() == [
+            line for line in (tmp_path / "run" / "credentials").read_text().splitlines() if line.startswith(f"{role}:")
+        ]
+        assert own.stat().st_mode & 0o777 == 0o600
 
 
 @pytest.mark.parametrize(("piece", "episodes"), [("discovery", 500), ("operators-1", 6)])

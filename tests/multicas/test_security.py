@@ -291,3 +291,16 @@ def test_a_listening_discovery_peer_stores_no_forged_record(tmp_path: Path, cred
         publisher.publish(record(1))
         assert publisher.flush(10.0)
         assert {r.record_id for r in store.records()} == {record(1).record_id}
+
+
+def test_insecure_is_loud_in_the_log(caplog: pytest.LogCaptureFixture) -> None:
+    import argparse
+    import logging
+
+    from multicas.transport.config import auth_from_args
+
+    with caplog.at_level(logging.WARNING):
+        assert auth_from_args(argparse.Namespace(insecure=True), run=RUN, role="operators", what="test") is None
+    assert any("INSECURE" in r.getMessage() and r.levelno == logging.WARNING for r in caplog.records)
+    with pytest.raises(ConfigError, match="--credentials FILE"):
+        auth_from_args(argparse.Namespace(insecure=False), run=RUN, role="operators", what="test")

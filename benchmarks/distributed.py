@@ -1,0 +1,228 @@
+"""Benchmark: a run as processes over one router, with authentication and access control and without.
+
+Part 1, the whole run: ``multicas launch`` topologies (a router, one operators process per operator of a
+4-operator pool, the discovery service as a process, and the run: the world and 16 robots in one process),
+on the large campus with counts profiles, alternately secure (credentials, access control) and
+``--insecure``. Measured from each run's own ``config.json`` and ``metrics.csv``: env steps per second (an
+env step moves every robot still on its way; the episode's env steps are its slowest robot's steps) and
+robot steps per second, over the run's wall time (start-up of the processes excluded).
+
+Part 2, the transport alone (sessions in this process, clients of one router): the feedback round trip
+through the router (p50/p99, 2000 requests after a warm-up) and feedback records per second into the
+discovery service's SQLite store, secure vs insecure.
+
+Not measured here: the action-to-step latency of separate agent processes (the robots still run in the
+world's process; there is no ``multicas agent`` yet).
+
+Usage: ``python benchmarks/distributed.py [--episodes 6] [--repeats 2] [--requests 2000] [--records 20000]``.
+The last printed line is one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import statistics
+import tempfile
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from multicas.campus import load_campus
+from multicas.discovery.service import DiscoveryService
+from multicas.feedback import FeedbackRecord
+from multicas.messages import FeedbackQuery
+from multicas.runtime.config import RunConfig
+from multicas.runtime.launch import Launch, Topology
+from multicas.store import FeedbackStore
+from multicas.transport import RecordPublisher, ZenohBackend, free_port, loopback_endpoint, open_session
+from multicas.transport.config import TransportConfig
+from multicas.transport.security import generate_credentials, identities
+from operators.pool import load_pool
+from operators.service import OperatorService
+
+CAMPUS = "large"
+ROBOTS = 16
+POOL = """[pool]
+assignment = "round_robin"
+""" + "".join(
+    f"""
+[[operator]]
+id = "op_{k}"
+noise = 0.05
+response_steps = 1
+[operator.approve]
+door = [{{ mechanism = ["push"], size = ["{size}"] }}]
+crosswalk = [{{ traffic = ["empty"] }}]
+"""
+    for k, size in enumerate(("small", "small", "medium", "large"))
+)
+DOOR = {
+    "region": "b1",
+    "size": "small",
+    "color": "red",
+    "mechanism": "push",
+    "state": "closed",
+    "time_of_day": "morning",
+}
+
+
+def whole_run(folder: Path, *, secure: bool, episodes: int, tag: str) -> dict[str, float]:
+    out = folder / tag
+    config = RunConfig(
+        campus=CAMPUS,
+        pool=str(folder / "pool.toml"),
+        robots=ROBOTS,
+        episodes=episodes,
+        profile="counts",
+        seed=0,
+        max_cycles=200,
+        out=str(out),
+        run_id=tag,
+        insecure=not secure,
+    )
+    job = Launch(Topology(run=config, operators=tuple((f"op_{k}",) for k in range(4))))
+    try:
+        job.start()
+        code = job.supervise()
+    finally:
+        job.stop()
+    if code != 0:
+        raise SystemExit(f"{tag}: the launched run exited {code}")
+    wall = float(json.loads((out / "config.json").read_text())["wall_s"])
+    per_episode: dict[str, list[int]] = defaultdict(list)
+    with (out / "metrics.csv").open(newline="") as fh:
+        for row in csv.DictReader(fh):
+            per_episode[row["episode"]].append(int(row["steps"]))
+    env_steps = sum(max(v) for v in per_episode.values())
+    robot_steps = sum(sum(v) for v in per_episode.values())
+    return {
+        "wall_s": wall,
+        "env_steps": env_steps,
+        "env_steps_per_s": env_steps / wall,
+        "robot_steps_per_s": robot_steps / wall,
+    }
+
+
+def transport(folder: Path, *, secure: bool, requests: int, records: int) -> dict[str, float]:
+    run = "bench-sec" if secure else "bench-insec"
+    table = generate_credentials(folder / f"credentials-{run}", identities(ROBOTS), overwrite=True) if secure else None
+
+    def config(role: str, **kw: object) -> TransportConfig:
+        return TransportConfig(auth=None if table is None else table.auth(run, role), **kw)  # type: ignore[arg-type]
+
+    endpoint = loopback_endpoint(free_port())
+    pool = load_pool(folder / "pool.toml", load_campus(CAMPUS))
+    with (
+        open_session(config("router", mode="router", listen=(endpoint,))),
+        open_session(config("operators", mode="client", connect=(endpoint,))) as ops,
+        open_session(config("discovery", mode="client", connect=(endpoint,))) as disc,
+        open_session(config("agents", mode="client", connect=(endpoint,))) as robots,
+        OperatorService(ops, pool, run=run, seed=0),
+        FeedbackStore(folder / f"{run}.sqlite") as store,
+        DiscoveryService(disc, store, run=run, on_step=None),
+        ZenohBackend(robots, run, timeout_s=2.0) as backend,
+    ):
+        if not backend.wait_alive(pool.ids, 10.0):
+            raise SystemExit("operators did not come up")
+        times = []
+        for i in range(requests + 200):
+            q = FeedbackQuery(
+                run=run, robot="robot_0", robot_index=0, episode=0, step=i, action="open", level=1, features=DOOR
+            )
+            t = time.perf_counter()
+            answer = backend.ask(f"op_{i % 4}", q)
+            if i >= 200:
+                times.append(time.perf_counter() - t)
+            if answer.status != "ok":
+                raise SystemExit(f"operator answer {answer.status}: {answer.reason}")
+        publishers = [RecordPublisher(robots, run, f"robot_{k}") for k in range(ROBOTS)]
+        for p in publishers:
+            p.wait_matched(10.0)
+        batch = [
+            FeedbackRecord(
+                record_id=FeedbackRecord.new_id(run, f"robot_{i % ROBOTS}", 0, i),
+                robot=f"robot_{i % ROBOTS}",
+                operator="op_0",
+                episode=0,
+                step=i,
+                action="open",
+                level=1,
+                signal="approve",
+                features=DOOR,
+                run=run,
+            )
+            for i in range(records)
+        ]
+        start = time.perf_counter()
+        for r in batch:
+            publishers[int(r.robot.split("_")[1])].publish(r)
+        for p in publishers:
+            p.flush(60.0)
+        rate = records / (time.perf_counter() - start)
+        stored = store.count()
+        for p in publishers:
+            p.close()
+    ms = np.array(times) * 1000
+    return {
+        "rtt_p50_ms": float(np.percentile(ms, 50)),
+        "rtt_p99_ms": float(np.percentile(ms, 99)),
+        "records_per_s": rate,
+        "records_stored": stored,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0] if __doc__ else None)
+    parser.add_argument("--episodes", type=int, default=6)
+    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--requests", type=int, default=2000)
+    parser.add_argument("--records", type=int, default=20000)
+    parser.add_argument("--transport-only", action="store_true", help="skip part 1 (the launched runs)")
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp)
+        (folder / "pool.toml").write_text(POOL, encoding="utf-8")
+        runs: dict[str, list[dict[str, float]]] = {"secure": [], "insecure": []}
+        parts: dict[str, list[dict[str, float]]] = {"secure": [], "insecure": []}
+        for rep in range(args.repeats):
+            for mode in ("secure", "insecure") if rep % 2 == 0 else ("insecure", "secure"):
+                if not args.transport_only:
+                    result = whole_run(folder, secure=mode == "secure", episodes=args.episodes, tag=f"{mode}-{rep}")
+                    runs[mode].append(result)
+                    print(mode, "run", json.dumps(result))
+                part = transport(folder, secure=mode == "secure", requests=args.requests, records=args.records)
+                parts[mode].append(part)
+                print(mode, "transport", json.dumps(part))
+
+    def median(mode: str, table: dict[str, list[dict[str, float]]], key: str) -> float:
+        return float(statistics.median(r[key] for r in table[mode]))
+
+    summary = {
+        f"{key}_{mode}": round(median(mode, table, key), 3)
+        for table, keys in (
+            (runs, ("env_steps_per_s", "robot_steps_per_s")),
+            (parts, ("rtt_p50_ms", "rtt_p99_ms", "records_per_s")),
+        )
+        if table["secure"]
+        for key in keys
+        for mode in ("secure", "insecure")
+    }
+    if runs["secure"]:
+        summary["env_steps_secure_over_insecure"] = round(
+            summary["env_steps_per_s_secure"] / summary["env_steps_per_s_insecure"], 3
+        )
+    summary["records_secure_over_insecure"] = round(
+        summary["records_per_s_secure"] / summary["records_per_s_insecure"], 3
+    )
+    summary["robots"] = ROBOTS
+    summary["episodes"] = args.episodes
+    summary["repeats"] = args.repeats
+    print(json.dumps(summary))
+
+
+if __name__ == "__main__":
+    main()
