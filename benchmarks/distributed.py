@@ -11,6 +11,9 @@ Part 2, the transport alone (sessions in this process, clients of one router): t
 through the router (p50/p99, 2000 requests after a warm-up) and feedback records per second into the
 discovery service's SQLite store, secure vs insecure.
 
+Part 3, Zenoh alone (``--acl-only``): a bare ``get`` through the router to a queryable, 1000 after a warm-up,
+with no authentication, authentication only, and authentication with the run's access control (p50/p99).
+
 Not measured here: the action-to-step latency of separate agent processes (the robots still run in the
 world's process; there is no ``multicas agent`` yet).
 
@@ -27,9 +30,11 @@ import statistics
 import tempfile
 import time
 from collections import defaultdict
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import zenoh
 
 from multicas.campus import load_campus
 from multicas.discovery.service import DiscoveryService
@@ -38,9 +43,9 @@ from multicas.messages import FeedbackQuery
 from multicas.runtime.config import RunConfig
 from multicas.runtime.launch import Launch, Topology
 from multicas.store import FeedbackStore
-from multicas.transport import RecordPublisher, ZenohBackend, free_port, loopback_endpoint, open_session
-from multicas.transport.config import TransportConfig
-from multicas.transport.security import generate_credentials, identities
+from multicas.transport import RecordPublisher, ZenohBackend, free_port, keys, loopback_endpoint, open_session
+from multicas.transport.config import TransportConfig, wait_until
+from multicas.transport.security import Auth, generate_credentials, identities
 from operators.pool import load_pool
 from operators.service import OperatorService
 
@@ -175,6 +180,42 @@ def transport(folder: Path, *, secure: bool, requests: int, records: int) -> dic
     }
 
 
+def zenoh_rtt(folder: Path, kind: str, gets: int = 1000) -> tuple[float, float]:
+    """p50/p99 ms of a bare get through a router: kind "none", "auth" (no ACL) or "acl" (the run's ACL)."""
+    table = generate_credentials(folder / "credentials-rtt", identities(4), overwrite=True)
+
+    def auth(role: str) -> Auth | None:
+        if kind == "none":
+            return None
+        full = table.auth("rtt", role)
+        return full if kind == "acl" else replace(full, access_control=json.dumps({"enabled": False}))
+
+    endpoint = loopback_endpoint(free_port())
+    key = keys.operator_feedback("rtt", "op_0")
+
+    def answer(query: zenoh.Query) -> None:
+        with query:
+            query.reply(key, b"ok")
+
+    times = []
+    with (
+        open_session(TransportConfig(mode="router", listen=(endpoint,), auth=auth("router"))),
+        open_session(TransportConfig(mode="client", connect=(endpoint,), auth=auth("operators"))) as ops,
+        open_session(TransportConfig(mode="client", connect=(endpoint,), auth=auth("agents"))) as robots,
+    ):
+        ops.declare_queryable(key, answer, complete=True)
+        wait_until(lambda: any(r.ok is not None for r in robots.get(key, timeout=0.5)), 5.0)
+        for i in range(gets + 200):
+            start = time.perf_counter()
+            replies = [r for r in robots.get(key, timeout=2.0) if r.ok is not None]
+            if i >= 200:
+                times.append(time.perf_counter() - start)
+            if not replies:
+                raise SystemExit(f"{kind}: no reply")
+    ms = np.array(times) * 1000
+    return float(np.percentile(ms, 50)), float(np.percentile(ms, 99))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0] if __doc__ else None)
     parser.add_argument("--episodes", type=int, default=6)
@@ -182,7 +223,21 @@ def main() -> None:
     parser.add_argument("--requests", type=int, default=2000)
     parser.add_argument("--records", type=int, default=20000)
     parser.add_argument("--transport-only", action="store_true", help="skip part 1 (the launched runs)")
+    parser.add_argument("--acl-only", action="store_true", help="only part 3 (bare gets: none, auth, auth + ACL)")
     args = parser.parse_args()
+    if args.acl_only:
+        with tempfile.TemporaryDirectory() as tmp:
+            samples: dict[str, list[tuple[float, float]]] = {"none": [], "auth": [], "acl": []}
+            for _ in range(args.repeats):
+                for kind, found in samples.items():
+                    found.append(zenoh_rtt(Path(tmp), kind))
+        result = {
+            f"get_{q}_ms_{kind}": round(statistics.median(x[i] for x in found), 3)
+            for kind, found in samples.items()
+            for i, q in enumerate(("p50", "p99"))
+        }
+        print(json.dumps({**result, "repeats": args.repeats}))
+        return
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         (folder / "pool.toml").write_text(POOL, encoding="utf-8")
