@@ -44,7 +44,7 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
     def add(flag: str, help_text: str, **kwargs: Any) -> None:
         name = flag[2:].replace("-", "_")
         default = getattr(d, name, None)
-        shown = f" (default {default})" if default not in (None, "") else ""
+        shown = f" (default {default})" if default not in (None, "", False) else ""
         p.add_argument(flag, default=argparse.SUPPRESS, help=help_text + shown, **kwargs)
 
     add("--campus", "small, large, reference, or a campus TOML file")
@@ -86,7 +86,19 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
         "use the operators a `multicas operators --listen` process serves there (zenoh only)",
         metavar="tcp/127.0.0.1:PORT",
     )
+    add(
+        "--discovery-at",
+        "use the discovery service a `multicas discovery` process serves there (zenoh, shared discovery)",
+        metavar="tcp/127.0.0.1:PORT",
+    )
     add("--run-id", "run id in the Zenoh keys (match the operators' --run)")
+    add(
+        "--credentials",
+        "credentials file (multicas credentials) for authentication and access control; default: fresh "
+        "ones in the run folder",
+        metavar="FILE",
+    )
+    add("--insecure", "no authentication, no access control (debugging only)", action="store_true")
     existing = p.add_mutually_exclusive_group()
     existing.add_argument(
         "--resume",
@@ -95,6 +107,12 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
     )
     existing.add_argument("--overwrite", action="store_true", help="replace the run in --out")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--processes",
+        action="store_true",
+        help="run the default topology as processes: a router, the operators, the discovery service and the "
+        "run, each authenticated (see multicas launch)",
+    )
 
 
 def _run_config(args: argparse.Namespace) -> RunConfig:
@@ -123,6 +141,12 @@ def _run(args: argparse.Namespace) -> int:
 
     config = _run_config(args)
     existing = "resume" if args.resume else "overwrite" if args.overwrite else "refuse"
+    if args.processes:
+        from multicas.runtime.launch import default_topology, launch
+
+        if existing != "refuse" or config.operators_at or config.discovery_at or config.transport != "zenoh":
+            raise ConfigError("--processes starts every piece itself: no --resume, --overwrite, --*-at or --transport")
+        return launch(default_topology(config))
     try:
         with stop_on_signals() as stop:
             result = run(config, progress=not args.quiet, stop=stop, existing=existing)
@@ -183,6 +207,8 @@ DELEGATED: dict[str, tuple[str, str]] = {
     "operators": ("operators.service:main", "serve a pool of simulated operators over Zenoh"),
     "router": ("multicas.transport.router:router_main", "run a Zenoh router on 127.0.0.1"),
     "discovery": ("multicas.discovery.cli:main", "run the shared discovery service over Zenoh"),
+    "credentials": ("multicas.transport.credentials:credentials_main", "make a run's credentials file (0600)"),
+    "launch": ("multicas.runtime.launch:launch_main", "start and supervise a topology of processes (TOML)"),
 }
 
 

@@ -3,6 +3,8 @@ reference campus. Tests that write a campus of their own use ``campus_files.writ
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 from campus_files import TINY_CAMPUS, write_campus
 
@@ -19,3 +21,11 @@ def tiny_campus(tmp_path_factory: pytest.TempPathFactory) -> Campus:
 def reference_campus() -> Campus:
     """The built-in pyCAS reference campus (836 domain states)."""
     return load_campus("reference")
+
+
+@pytest.fixture
+def credentials(tmp_path: Path) -> Path:
+    """A fresh credentials file (every role and robot_0 .. robot_3), mode 0600, as `multicas credentials` writes."""
+    from multicas.transport.security import generate_credentials, identities
+
+    return generate_credentials(tmp_path / "credentials", identities(4)).path

@@ -14,6 +14,8 @@ COMMANDS = (
     ["-m", "multicas.cli", "operators"],
     ["-m", "multicas.cli", "router"],
     ["-m", "multicas.cli", "discovery"],
+    ["-m", "multicas.cli", "credentials"],
+    ["-m", "multicas.cli", "launch"],
     *(["-m", "multicas.cli", "study", name] for name in ("reproduce-seed", "operator-consistency")),
     *([str(ROOT / "benchmarks" / name)] for name in ("fuzz_services.py", "soak.py")),
 )

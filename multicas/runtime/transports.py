@@ -23,6 +23,8 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import shutil
+import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -50,6 +52,15 @@ from multicas.transport.config import (
 )
 from multicas.transport.operator_client import OperatorBackend, ZenohBackend
 from multicas.transport.records import RecordPublisher
+from multicas.transport.security import (
+    CREDENTIALS_FILE,
+    Auth,
+    Credentials,
+    generate_credentials,
+    identities,
+    load_credentials,
+    warn_insecure,
+)
 from multicas.validation import RecordRules
 from operators.authority import InProcessBackend
 from operators.pool import OperatorPool
@@ -87,6 +98,26 @@ class TransportSetup:
     answer_seed: int
     on_step: OnStep | None
     resumed: bool = False
+
+    def credentials(self, stack: contextlib.ExitStack) -> Credentials | None:
+        """The run's credentials: ``--credentials``, the run folder's (made fresh, 0600), or None if insecure.
+
+        A run that writes no files keeps fresh credentials in a private temporary folder, removed on close.
+        """
+        config = self.config
+        if config.insecure:
+            warn_insecure(f"run {self.run_name}")
+            return None
+        if config.credentials:
+            return load_credentials(config.credentials)
+        if config.out:
+            path = Path(config.out) / CREDENTIALS_FILE
+            if self.resumed and path.exists():
+                return load_credentials(path)
+            return generate_credentials(path, identities(config.robots), overwrite=True)
+        folder = tempfile.mkdtemp(prefix="multicas-credentials-")
+        stack.callback(shutil.rmtree, folder, True)
+        return generate_credentials(Path(folder) / CREDENTIALS_FILE, identities(config.robots))
 
     @property
     def store_path(self) -> str:
@@ -150,10 +181,25 @@ class ZenohTransport:
         config, run = setup.config, setup.run_name
         self._stack = contextlib.ExitStack()
         try:
-            if config.operators_at:
-                discovery_session, robot_session = self._open_external(config.operators_at)
+            credentials = setup.credentials(self._stack)
+
+            def auth(role: str) -> Auth | None:
+                return None if credentials is None else credentials.auth(run, role)
+
+            operator_session: zenoh.Session | None = None
+            discovery_session: zenoh.Session | None = None
+            if config.discovery_at:
+                operator_session, robot_session = self._open_remote_discovery(config, auth)
+            elif config.operators_at:
+                discovery_session, robot_session = self._open_external(
+                    config.operators_at, auth("discovery"), auth("agents")
+                )
             else:
-                operator_session, discovery_session, robot_session = self._stack.enter_context(peer_cluster(3))
+                auths = [auth("operators"), auth("discovery"), auth("agents")]
+                operator_session, discovery_session, robot_session = self._stack.enter_context(
+                    peer_cluster(3, auths=auths)
+                )
+            if operator_session is not None:
                 operators = OperatorService(operator_session, setup.pool, run=run, seed=setup.answer_seed)
                 self._stack.callback(operators.close)
             backend = ZenohBackend(robot_session, run, QUERY_TIMEOUT_S)
@@ -165,20 +211,26 @@ class ZenohTransport:
                 raise TransportError(f"operators {ids} of run {run!r} did not come alive over Zenoh ({where})")
             self.store = FeedbackStore(setup.store_path)
             self._stack.callback(self.store.close)
-            self.service = DiscoveryService(
-                discovery_session,
-                self.store,
-                run=run,
-                on_step=setup.on_step,
-                rules=RecordRules.for_campus(setup.campus),
-                wait_timeout_s=STEP_TIMEOUT_S,
-                skip_stored=setup.resumed,
-            )
-            self._stack.callback(self.service.close)
+            self.service: DiscoveryService | None = None
+            self._unstored: list[FeedbackRecord] = []
+            if discovery_session is not None:
+                self.service = DiscoveryService(
+                    discovery_session,
+                    self.store,
+                    run=run,
+                    on_step=setup.on_step,
+                    rules=RecordRules.for_campus(setup.campus),
+                    wait_timeout_s=STEP_TIMEOUT_S,
+                    skip_stored=setup.resumed,
+                )
+                self._stack.callback(self.service.close)
             self._client = DiscoveryClient(robot_session, run)
             self._stack.callback(self._client.close)
             if not self._client.wait_service(timeout_s=START_TIMEOUT_S):
-                raise TransportError("the discovery service did not appear over Zenoh in time")
+                where = config.discovery_at or "in process"
+                raise TransportError(
+                    f"the discovery service of run {run!r} did not appear over Zenoh in time ({where})"
+                )
             # One publisher per robot, declared together so that their matching (a few hundred ms each
             # when waited for one by one at the first record) overlaps.
             self._publishers = {
@@ -193,19 +245,42 @@ class ZenohTransport:
             self._stack.close()
             raise
 
-    def _open_external(self, endpoint: str) -> tuple[zenoh.Session, zenoh.Session]:
+    def _open_external(
+        self, endpoint: str, discovery_auth: Auth | None, robots_auth: Auth | None
+    ) -> tuple[zenoh.Session, zenoh.Session]:
         """A discovery and a robots session; the robots' one also connects to the external operators."""
         discovery_endpoint = loopback_endpoint(free_port())
-        discovery = open_raw(TransportConfig(listen=(discovery_endpoint,)))
+        discovery = open_raw(TransportConfig(listen=(discovery_endpoint,), auth=discovery_auth))
         self._stack.callback(discovery.close)
-        robots = open_raw(TransportConfig(connect=(discovery_endpoint, endpoint)))
+        robots = open_raw(TransportConfig(connect=(discovery_endpoint, endpoint), auth=robots_auth))
         self._stack.callback(robots.close)
         wait_connected(robots, [discovery.zid()])
         return discovery, robots
 
+    def _open_remote_discovery(
+        self, config: RunConfig, auth: Callable[[str], Auth | None]
+    ) -> tuple[zenoh.Session | None, zenoh.Session]:
+        """An operators session (unless they are external too) and a robots session that reaches both."""
+        endpoints = [config.discovery_at]
+        operators = None
+        if config.operators_at:
+            endpoints.append(config.operators_at)
+        else:
+            operators_endpoint = loopback_endpoint(free_port())
+            operators = open_raw(TransportConfig(listen=(operators_endpoint,), auth=auth("operators")))
+            self._stack.callback(operators.close)
+            endpoints.append(operators_endpoint)
+        robots = open_raw(TransportConfig(connect=tuple(dict.fromkeys(endpoints)), auth=auth("agents")))
+        self._stack.callback(robots.close)
+        if operators is not None:
+            wait_connected(robots, [operators.zid()])
+        return operators, robots
+
     def publish(self, record: FeedbackRecord) -> None:
         """Publish a record to the discovery service (reliable, congestion control BLOCK)."""
         self._publishers[record.robot].publish(record)
+        if self.service is None:  # the external service stores it; the run folder keeps its own copy
+            self._unstored.append(record)
 
     def step(self, episode: int, published: int) -> FeatureUpdate | None:
         """Wait until the store acknowledged every record (resending what went missing), then ask for the step.
@@ -214,7 +289,7 @@ class ZenohTransport:
             ServiceFailure: the discovery service gave up. TransportError: records stayed unacknowledged
                 or were rejected (the message names them), or the step failed.
         """
-        if self.service.fatal is not None:
+        if self.service is not None and self.service.fatal is not None:
             raise ServiceFailure(f"the discovery service gave up: {self.service.fatal}")
         deadline = time.monotonic() + STEP_TIMEOUT_S
         for publisher in self._publishers.values():
@@ -226,7 +301,10 @@ class ZenohTransport:
         rejected = [f"{p.robot}: {p.rejected} ({p.reject_reason})" for p in self._publishers.values() if p.rejected]
         if rejected:
             raise TransportError(f"the discovery service rejected records: {'; '.join(rejected)}")
-        return self._client.step(episode, expected_records=published, timeout_s=max(deadline - time.monotonic(), 1.0))
+        update = self._client.step(episode, expected_records=published, timeout_s=max(deadline - time.monotonic(), 1.0))
+        records, self._unstored = self._unstored, []
+        self.store.add_many(records)
+        return update
 
     def close(self) -> None:
         """Close sessions, the service and the store, newest first."""
