@@ -51,20 +51,8 @@ from operators.service import OperatorService
 
 CAMPUS = "large"
 ROBOTS = 16
-POOL = """[pool]
-assignment = "round_robin"
-""" + "".join(
-    f"""
-[[operator]]
-id = "op_{k}"
-noise = 0.05
-response_steps = 1
-[operator.approve]
-door = [{{ mechanism = ["push"], size = ["{size}"] }}]
-crosswalk = [{{ traffic = ["empty"] }}]
-"""
-    for k, size in enumerate(("small", "small", "medium", "large"))
-)
+#: The four operators of the benchmark (a pool file next to this script).
+POOL = (Path(__file__).parent / "four_operators.toml").read_text(encoding="utf-8")
 DOOR = {
     "region": "b1",
     "size": "small",

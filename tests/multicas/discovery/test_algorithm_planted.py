@@ -27,7 +27,7 @@ from multicas.discovery import (
     discover,
 )
 from multicas.discovery.algorithm import Evaluated, _prefer_singles, validation_order
-from multicas.domain import build_domain
+from multicas.domain import DomainModel, build_domain
 from multicas.feedback import CountsProfile, FeedbackLog, FeedbackRecord
 from operators.pool import load_pool
 
@@ -55,8 +55,8 @@ def test_discovery_on_empty_or_tiny_data_does_nothing() -> None:
 # -- planted causal features and distractors -------------------------------------------------------
 
 
-def test_causal_feature_beats_a_highly_correlated_distractor(tmp_path: Path) -> None:
-    # alpha decides; beta agrees with alpha on 8 of the 10 doors.
+def _alpha_decides_beta_correlates(tmp_path: Path) -> tuple[FeedbackLog, DomainModel]:
+    """Ten doors in one region: the operator approves where alpha is on; beta agrees with alpha on 8 of them."""
     alpha = ["on"] * 5 + ["off"] * 5
     beta = ["on"] * 4 + ["off"] + ["on"] + ["off"] * 4
     campus = campus_from_text(
@@ -75,6 +75,11 @@ def test_causal_feature_beats_a_highly_correlated_distractor(tmp_path: Path) -> 
     log = FeedbackLog(campus)
     log.extend(records_over_states(campus, operator, 800, np.random.default_rng(2)))
     domain = build_domain(campus)
+    return log, domain
+
+
+def test_causal_feature_beats_a_highly_correlated_distractor(tmp_path: Path) -> None:
+    log, domain = _alpha_decides_beta_correlates(tmp_path)
     result = discover(log, domain, ga2m_factory, np.random.default_rng(3), DiscoverySettings(k=1))
     assert result.accepted, result.reason
     assert result.features == ("alpha",)
@@ -83,7 +88,7 @@ def test_causal_feature_beats_a_highly_correlated_distractor(tmp_path: Path) -> 
     assert scores[("alpha",)] > scores[("beta",)] > 0
     assert result.gain >= 0.1
     assert result.accuracy_new > 0.9
-    assert apply(domain.active, result, campus)["door"] == ("region", "alpha", "state")
+    assert apply(domain.active, result, log.campus)["door"] == ("region", "alpha", "state")
 
 
 def test_no_new_indiscriminate_check_rejects_a_tied_distractor(tmp_path: Path) -> None:
@@ -201,24 +206,7 @@ def test_reference_campus_paper_operator_journal_settings_find_the_causal_pair()
 
 def test_a_pair_gives_way_to_its_causal_feature_when_that_alone_is_as_good(tmp_path: Path) -> None:
     """Parsimony: "alpha+beta" is not added when "alpha" alone is within alpha of it."""
-    alpha = ["on"] * 5 + ["off"] * 5
-    beta = ["on"] * 4 + ["off"] + ["on"] + ["off"] * 4
-    campus = campus_from_text(
-        tmp_path,
-        campus_toml(
-            door_features={
-                "region": ["b1"],
-                "beta": ["on", "off"],
-                "alpha": ["on", "off"],
-                "state": ["closed", "open"],
-            },
-            doors=[{"region": "b1", "alpha": a, "beta": b} for a, b in zip(alpha, beta, strict=True)],
-        ),
-    )
-    operator = rule_operator(tmp_path, campus, approve_door='[{ alpha = ["on"] }]')
-    log = FeedbackLog(campus)
-    log.extend(records_over_states(campus, operator, 800, np.random.default_rng(2)))
-    domain = build_domain(campus)
+    log, domain = _alpha_decides_beta_correlates(tmp_path)
     settings = DiscoverySettings(k=3, parsimony=True)
     result = discover(log, domain, counts_factory, np.random.default_rng(3), settings)
     assert result.accepted, result.reason
