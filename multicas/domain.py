@@ -139,6 +139,29 @@ class DomainModel:
         values.update(zip(self.active[GLOBAL], ctx, strict=True))
         return values
 
+    @cached_property
+    def _codes(self) -> dict[str, tuple[tuple[str, ...], np.ndarray]]:
+        return {}
+
+    def feature_codes(self, kind: str) -> tuple[tuple[str, ...], np.ndarray]:
+        """The active features of ``kind`` (its own, then the globals) and their value codes (campus value
+        order) in every state, shape ``(n_states, n_features)``; -1 in states of another kind. Read-only,
+        computed once per domain."""
+        cached = self._codes.get(kind)
+        if cached is not None:
+            return cached
+        names = (*self.active[kind], *self.active[GLOBAL])
+        lookups = [{v: i for i, v in enumerate(self.campus.feature_values(kind, f))} for f in names]
+        codes = np.full((self.n_states, len(names)), -1, dtype=np.int16)
+        for s in range(self.n_states):
+            if self.kind(s) != kind:
+                continue
+            values = self.features(s)
+            codes[s] = [lookup.get(values[f], -1) for f, lookup in zip(names, lookups, strict=True)]
+        codes.setflags(write=False)
+        self._codes[kind] = (names, codes)
+        return names, codes
+
     def cell_state(self, row: int, col: int, context: tuple[str, ...] = ()) -> int:
         """The state number of a plain cell or office."""
         return self.index[(context, row, col, NO_HEADING, "")]

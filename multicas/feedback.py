@@ -284,15 +284,16 @@ class CountsProfile:
 
 
 def state_codes(domain: DomainModel, features: Sequence[str], states: np.ndarray, kind: str) -> np.ndarray:
-    """Codes of ``features`` (a subset of the domain's active features) in each of ``states``."""
-    campus = domain.campus
-    lookups = [{v: i for i, v in enumerate(campus.feature_values(kind, f))} for f in features]
-    out = np.empty((len(states), len(features)), dtype=np.int16)
-    for i, s in enumerate(states):
-        values = domain.features(int(s))
-        for j, f in enumerate(features):
-            out[i, j] = lookups[j].get(values[f], -1)
-    return out
+    """Codes of ``features`` (a subset of the domain's active features) in each of ``states``.
+
+    Raises:
+        ConfigError: a feature the domain does not sense for ``kind``.
+    """
+    names, codes = domain.feature_codes(kind)
+    missing = [f for f in features if f not in names]
+    if missing:
+        raise ConfigError(f"state_codes: {missing[0]!r} is not an active {kind} feature (active: {', '.join(names)})")
+    return codes[np.asarray(states, dtype=np.int64)][:, [names.index(f) for f in features]]
 
 
 def feedback_array(domain: DomainModel, profiles: Mapping[str, FeedbackProfile]) -> np.ndarray:

@@ -6,8 +6,9 @@ level 2. Every input is nominal (the integer codes of :class:`~multicas.feedback
 included), so EBM bins are exactly the categories.
 
 Costs are kept small because the profile is refitted during a run: fast EBM settings
-(one outer bag, one worker, a modest round budget with early stopping: as accurate as EBM's defaults from
-about 2,000 rows up and 15x faster), a fit cache keyed on
+(one outer bag, one worker, no smoothing rounds, 50 rounds at learning rate 0.2 with early stopping: on the
+feedback of a run as accurate on held-out answers as 300 rounds at 0.05 with EBM's 75 smoothing rounds, and
+three times faster; ``benchmarks/learning.py`` measures both), a fit cache keyed on
 (features, number of rows, a digest of the rows, hyperparameters) so refitting on unchanged data is free,
 an optional one-off hyperparameter search (the paper grid-searched its GAM) whose result is kept for every
 later refit, and a prediction cache per fitted model so the ~200 states x 2 levels asked at every replan
@@ -47,6 +48,7 @@ TUNABLE: frozenset[str] = frozenset(
         "max_leaves",
         "min_samples_leaf",
         "smoothing_rounds",
+        "interaction_smoothing_rounds",
         "greedy_ratio",
         "inner_bags",
         "outer_bags",
@@ -55,7 +57,7 @@ TUNABLE: frozenset[str] = frozenset(
     }
 )
 
-_DEFAULT_GRID: Mapping[str, tuple[Any, ...]] = MappingProxyType({"interactions": (0, 3), "learning_rate": (0.02, 0.05)})
+_DEFAULT_GRID: Mapping[str, tuple[Any, ...]] = MappingProxyType({"interactions": (0, 3), "learning_rate": (0.1, 0.2)})
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -65,6 +67,8 @@ class GA2MSettings:
     Attributes:
         interactions: pairwise terms (an int, or a string such as ``"3x"`` = 3 x number of inputs).
         learning_rate, max_rounds, early_stopping_rounds: the boosting budget (fast defaults).
+        smoothing_rounds: EBM's initial rounds of random (smoothing) splits, for the main and the pair terms
+            alike; every input is nominal, where smoothing buys nothing, so 0.
         outer_bags: EBM outer bags (1 = fast; EBM's default is 14).
         n_jobs: EBM workers (1 keeps fits predictable on the 2-core CI machine).
         min_rows: below this many rows the counts fallback is used.
@@ -88,9 +92,10 @@ class GA2MSettings:
     """
 
     interactions: int | str = 3
-    learning_rate: float = 0.05
-    max_rounds: int = 300
+    learning_rate: float = 0.2
+    max_rounds: int = 50
     early_stopping_rounds: int = 20
+    smoothing_rounds: int = 0
     outer_bags: int = 1
     n_jobs: int = 1
     min_rows: int = 10
@@ -117,6 +122,9 @@ class GA2MSettings:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ConfigError(f"GA2MSettings.{name}: expected an integer >= 1, got {value!r}")
+        smoothing = self.smoothing_rounds
+        if not isinstance(smoothing, int) or isinstance(smoothing, bool) or smoothing < 0:
+            raise ConfigError(f"GA2MSettings.smoothing_rounds: expected an integer >= 0, got {smoothing!r}")
         if not isinstance(self.n_jobs, int) or self.n_jobs == 0:
             raise ConfigError(f"GA2MSettings.n_jobs: expected a non-zero integer, got {self.n_jobs!r}")
         if not 0.0 <= self.eps < 0.5:
@@ -146,6 +154,8 @@ class GA2MSettings:
             "max_rounds": self.max_rounds,
             "early_stopping_rounds": self.early_stopping_rounds,
             "outer_bags": self.outer_bags,
+            "smoothing_rounds": self.smoothing_rounds,
+            "interaction_smoothing_rounds": self.smoothing_rounds,
         }
 
 

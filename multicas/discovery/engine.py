@@ -34,10 +34,10 @@ from multicas.operator_models import OPERATOR_MODELS
 
 log = logging.getLogger(__name__)
 
-#: A state of an action whose candidates were all rejected is sampled again once the action has this share
-#: more answers: a pass on nearly the same data would mostly repeat the same test (and repeating a
-#: significance test on the same evidence inflates its false acceptances), at the cost of a GA2M fit per
-#: candidate.
+#: A state of an action whose candidates were all rejected (in a pass over every record or within a group of
+#: operators) is sampled again once the action has this share more answers: a pass on nearly the same data
+#: would mostly repeat the same test (and repeating a significance test on the same evidence inflates its
+#: false acceptances), at the cost of a GA2M fit per candidate.
 REVISIT_GROWTH = 0.1
 
 #: Algorithm 1's settings in a run: k = 3 candidates per pass, as in the journal version of the paper (with
@@ -108,33 +108,44 @@ class DiscoveryEngine:
         """One pass of Algorithm 1 over the log (within groups of operators unless pooled)."""
         tables = {action: self.log.table(action) for action in KIND_OF_ACTION}
         answered = {str(o) for table in tables.values() for o in table.operator}
-        if self.operator_model != "pooled" and len(answered) > 1:
-            return grouped_discover(
-                tables, self.domain, self.profile_factory, self.rng, self.settings, self.operator_model, self._types
-            )
-        for action, table in tables.items():
-            if len(table) >= self.settings.m:
-                profile = self.profiles.setdefault(action, self.profile_factory())
-                profile.fit(table, active_features(self.domain, KIND_OF_ACTION[action]))
         fresh = [
             action
             for action, table in tables.items()
             if len(table) >= self._rejected_at.get(action, 0) * (1.0 + REVISIT_GROWTH)
         ]
-        result = discover(
-            tables,
-            self.domain,
-            self.profile_factory,
-            self.rng,
-            self.settings,
-            profiles=self.profiles,
-            sample_actions=fresh,
-        )
+        grouped = self.operator_model != "pooled" and len(answered) > 1
+        if grouped:
+            result = grouped_discover(
+                tables,
+                self.domain,
+                self.profile_factory,
+                self.rng,
+                self.settings,
+                self.operator_model,
+                self._types,
+                sample_actions=fresh,
+            )
+        else:
+            for action, table in tables.items():
+                if len(table) >= self.settings.m:
+                    if action not in self.profiles:
+                        self.profiles[action] = self.profile_factory()
+                    profile = self.profiles[action]
+                    profile.fit(table, active_features(self.domain, KIND_OF_ACTION[action]))
+            result = discover(
+                tables,
+                self.domain,
+                self.profile_factory,
+                self.rng,
+                self.settings,
+                profiles=self.profiles,
+                sample_actions=fresh,
+            )
         if not result.accepted:
             if result.action is not None and result.evaluated:
                 self._rejected_at[result.action] = len(tables[result.action])
             return result
-        if result.action is None:
+        if grouped or result.action is None:
             return result
         everyone = sorted({str(o) for o in tables[result.action].operator})
         return replace(result, explains=(f"all={'+'.join(everyone)}",))

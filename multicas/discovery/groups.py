@@ -23,7 +23,7 @@ Algorithm 1 works on what is inconsistent **within** a group of operators:
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import replace
 
 import numpy as np
@@ -100,9 +100,11 @@ def grouped_discover(
     settings: DiscoverySettings,
     model: str,
     choice: TypeChoice | None = None,
+    sample_actions: Collection[str] | None = None,
 ) -> DiscoveryResult:
     """One pass of Algorithm 1 within a group of operators (see the module docstring); ``choice`` keeps the
-    mixture's choice of K between passes."""
+    mixture's choice of K between passes; the (group, state) pair is sampled among ``sample_actions``' states
+    only (default all)."""
     groups: dict[str, list[Group]] = {}
     pairs: list[tuple[str, Group]] = []
     for action, table in tables.items():
@@ -116,7 +118,8 @@ def grouped_discover(
                 continue
             profile = CountsProfile().fit(sub, feats)
             found = indiscriminate_states(domain, {action: profile}, {action: sub}, settings)
-            pairs.extend((action, group) for _ in found)
+            if sample_actions is None or action in sample_actions:
+                pairs.extend((action, group) for _ in found)
     if not pairs:
         return DiscoveryResult(
             accepted=False,

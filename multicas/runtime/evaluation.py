@@ -71,7 +71,7 @@ class Evaluator:
         self._obstacle_actions = self.complete.obstacle_action[self.complete.obstacle_states]
         self._projections: weakref.WeakKeyDictionary[DomainModel, np.ndarray] = weakref.WeakKeyDictionary()
         self._initial = build_domain(campus)
-        self._baseline_values: dict[tuple[str, int, tuple[int, int]], tuple[Plan, np.ndarray]] = {}
+        self._baseline_values: dict[tuple[str, bytes, tuple[int, int]], tuple[Plan, np.ndarray]] = {}
 
     def projection(self, domain: DomainModel) -> np.ndarray:
         """Complete state -> state of ``domain`` (kept while the domain lives)."""
@@ -126,7 +126,8 @@ class Evaluator:
     def score_baseline(self, name: str, robot: int, goal: tuple[int, int], start: int, visited: set[int]) -> PlanScores:
         """Score a never-learning baseline (:data:`BASELINES`) on the same task."""
         truth = self.competence(robot, goal)
-        key = (name, robot, goal)
+        # Robots answered by the same mixture of operators share a truth, so they share the baseline's values.
+        key = (name, self.truth.weights(robot).tobytes(), goal)
         cached = self._baseline_values.get(key)
         if cached is None:
             baseline = self._baseline_plan(name, goal)

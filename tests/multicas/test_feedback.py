@@ -8,8 +8,8 @@ import pytest
 from multicas.campus import Campus
 from multicas.domain import build_domain
 from multicas.errors import ConfigError, NotFittedError
-from multicas.feedback import CountsProfile, FeedbackLog, FeedbackProfile, FeedbackRecord, feedback_array
-from multicas.types import CROSS, OPEN
+from multicas.feedback import CountsProfile, FeedbackLog, FeedbackProfile, FeedbackRecord, feedback_array, state_codes
+from multicas.types import ACTION_INDEX, CROSS, OPEN
 
 DOOR = {"region": "b1", "size": "small", "mechanism": "push", "state": "closed", "time_of_day": "morning"}
 
@@ -134,3 +134,18 @@ def test_feedback_array_uses_the_fitted_profile_per_level(tiny_campus: Campus) -
     crosswalks = np.flatnonzero(domain.obstacle_action == CROSS)
     np.testing.assert_array_equal(out[crosswalks, CROSS], 0.5)
     np.testing.assert_array_equal(out[~domain.flagged], 1.0)
+
+
+def test_state_codes_are_the_values_each_state_senses(tiny_campus: Campus) -> None:
+    domain = build_domain(tiny_campus, {**tiny_campus.active, "door": ("region", "size", "state")})
+    states = np.flatnonzero(domain.obstacle_action == ACTION_INDEX["open"])
+    features = ("size", "region")
+    codes = state_codes(domain, features, states, "door")
+    for row, s in zip(codes, states, strict=True):
+        values = domain.features(int(s))
+        assert [tiny_campus.feature_values("door", f)[c] for f, c in zip(features, row, strict=True)] == [
+            values[f] for f in features
+        ]
+    assert state_codes(domain, features, states, "door") is not codes  # a copy: callers may change it
+    with pytest.raises(ConfigError, match="mechanism"):
+        state_codes(domain, ("mechanism",), states, "door")

@@ -183,6 +183,8 @@ def test_seeded_fits_are_deterministic() -> None:
         {"interactions": -1},
         {"learning_rate": 0.0},
         {"max_rounds": 0},
+        {"smoothing_rounds": -1},
+        {"smoothing_rounds": True},
         {"eps": 0.5},
         {"n_jobs": 0},
         {"search_grid": {"bogus": (1, 2)}},
@@ -193,6 +195,16 @@ def test_seeded_fits_are_deterministic() -> None:
 def test_settings_are_validated(kwargs: dict[str, object]) -> None:
     with pytest.raises(ConfigError):
         GA2MSettings(**kwargs)
+
+
+def test_the_smoothing_rounds_reach_the_ebm_for_main_and_pair_terms() -> None:
+    table = make_table(*pair_data(300, np.random.default_rng(3)))
+    profile = GA2MProfile(settings=GA2MSettings(smoothing_rounds=7), seed=1).fit(table, COLUMNS)
+    model = profile._current.model if profile._current is not None else None
+    assert model is not None
+    assert model.smoothing_rounds == 7
+    assert model.interaction_smoothing_rounds == 7
+    assert GA2MSettings().ebm_params()["smoothing_rounds"] == 0
 
 
 def test_params_are_validated() -> None:

@@ -22,7 +22,7 @@ CASES: dict[str, RunConfig] = {
         campus="small", pool="default", robots=2, episodes=20, seed=3, profile="counts", transport="memory"
     ),
     "ga2m": RunConfig(
-        campus="small", pool="default", robots=2, episodes=14, seed=1, profile="ga2m", transport="memory"
+        campus="small", pool="default", robots=2, episodes=22, seed=1, profile="ga2m", transport="memory"
     ),
 }
 FILES = ("metrics.csv", "discoveries.csv")

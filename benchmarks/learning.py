@@ -1,0 +1,136 @@
+"""What learning costs: the default `multicas run` with GA2M profiles vs counts, and a 16-robot fleet.
+
+Three measurements (``--parts``, comma separated; all by default):
+
+- ``ratio``: the default ``multicas run`` (large campus, 4 robots, default pool, shared discovery, Zenoh on
+  loopback, 60 episodes) with ``--profile ga2m`` and with ``--profile counts``, in this process, interleaved
+  ``--repeats`` times; the minimum of each is compared (target: GA2M <= 1.3 x counts). interpret is imported
+  before the clock starts (its one-off import, about a second, is not part of either run);
+- ``heldout``: the GA2M settings against the previous ones on the records of the GA2M run: each robot's
+  records of each obstacle action in arrival order, a profile refitted after every episode on the robot's
+  records so far (as a robot does) and scored on the next episode's answers (prequential log-loss, the
+  answers it had not seen), over the campus's initial features and over every feature of the kind; the
+  counts profile is shown for reference;
+- ``fleet``: the large campus with 16 robots and 150 episodes, every other setting the default (target
+  <= 45 s on 2 cores).
+
+Usage: python benchmarks/learning.py [--parts ratio,heldout,fleet] [--repeats 1] [--fleet-episodes 150]
+The last printed line is one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from multicas.campus import GLOBAL, Campus, load_campus
+from multicas.feedback import KIND_OF_ACTION, CountsProfile, FeedbackLog, FeedbackProfile, FeedbackRecord
+from multicas.ga2m import GA2MProfile, GA2MSettings
+from multicas.runtime import RunConfig, run
+
+
+def previous_settings() -> GA2MSettings:
+    """The GA2M fit settings before the learning-cost work (EBM's 75 smoothing rounds, 300 rounds at 0.05)."""
+    return GA2MSettings(learning_rate=0.05, max_rounds=300, smoothing_rounds=75)
+
+
+def timed_run(config: RunConfig) -> tuple[float, list[FeedbackRecord]]:
+    """Wall seconds of one run, and its records."""
+    started = time.perf_counter()
+    result = run(config, progress=False)
+    return time.perf_counter() - started, result.records
+
+
+def prequential(
+    records: Sequence[FeedbackRecord], campus: Campus, make: Callable[[], FeedbackProfile], features: str
+) -> tuple[float, int, float]:
+    """Mean log-loss on each next episode's answers, the rows scored and the seconds spent fitting.
+
+    ``features`` is ``initial`` (the campus's starting features of the kind) or ``all`` (every feature).
+    """
+    total, rows, fit_s = 0.0, 0, 0.0
+    robots = sorted({r.robot for r in records})
+    for robot in robots:
+        mine = sorted((r for r in records if r.robot == robot), key=lambda r: (r.episode, r.step))
+        for action, kind in KIND_OF_ACTION.items():
+            own = [r for r in mine if r.action == action]
+            names = campus.active[kind] if features == "initial" else campus.features[kind]
+            feats = (*names, *(campus.active[GLOBAL] if features == "initial" else campus.features[GLOBAL]))
+            profile, log = make(), FeedbackLog(campus)
+            for episode in sorted({r.episode for r in own}):
+                new = [r for r in own if r.episode == episode]
+                if len(log):
+                    table = log.table(action)
+                    started = time.perf_counter()
+                    profile.fit(table, feats)
+                    fit_s += time.perf_counter() - started
+                    probe = FeedbackLog(campus)
+                    probe.extend(new)
+                    test = probe.table(action)
+                    p = profile.predict_yes(test.codes[:, test.column_indices(feats)], test.level)
+                    p = np.clip(p, 1e-3, 1 - 1e-3)
+                    total -= float(np.sum(np.where(test.yes, np.log(p), np.log1p(-p))))
+                    rows += len(test)
+                log.extend(new)
+    return (total / rows if rows else math.nan), rows, fit_s
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--parts", default="ratio,heldout,fleet")
+    parser.add_argument("--repeats", type=int, default=1)
+    parser.add_argument("--fleet-episodes", type=int, default=150)
+    args = parser.parse_args()
+    parts = set(args.parts.split(","))
+    import interpret.glassbox  # noqa: F401  (the one-off import is not part of either run)
+
+    out: dict[str, object] = {}
+    records: list[FeedbackRecord] = []
+    if "ratio" in parts or "heldout" in parts:
+        times: dict[str, list[float]] = {"ga2m": [], "counts": []}
+        for _ in range(args.repeats if "ratio" in parts else 1):
+            for profile in times if "ratio" in parts else ("ga2m",):
+                wall, got = timed_run(RunConfig(profile=profile))
+                times[profile].append(wall)
+                records = got if profile == "ga2m" else records
+        if "ratio" in parts:
+            best = {k: min(v) for k, v in times.items()}
+            ratio = best["ga2m"] / best["counts"]
+            print(
+                f"default run: ga2m {best['ga2m']:.1f} s, counts {best['counts']:.1f} s, "
+                f"ratio {ratio:.2f} (target <= 1.3)"
+            )
+            out.update(ga2m_s=round(best["ga2m"], 2), counts_s=round(best["counts"], 2), ratio=round(ratio, 3))
+            out["runs"] = {k: [round(x, 2) for x in v] for k, v in times.items()}
+    if "heldout" in parts:
+        campus = load_campus(RunConfig().campus)
+        makers: dict[str, Callable[[], FeedbackProfile]] = {
+            "ga2m": lambda: GA2MProfile(seed=0),
+            "ga2m_previous": lambda: GA2MProfile(settings=previous_settings(), seed=0),
+            "counts": CountsProfile,
+        }
+        heldout: dict[str, dict[str, float]] = {}
+        for features in ("initial", "all"):
+            for name, make in makers.items():
+                loss, rows, fit_s = prequential(records, campus, make, features)
+                heldout[f"{name}/{features}"] = {"logloss": round(loss, 4), "rows": rows, "fit_s": round(fit_s, 2)}
+                print(
+                    f"held-out ({features} features) {name:14s} log-loss {loss:.4f} on {rows} answers, "
+                    f"fits {fit_s:.1f} s"
+                )
+        out["heldout"] = heldout
+    if "fleet" in parts:
+        wall, _ = timed_run(RunConfig(robots=16, episodes=args.fleet_episodes))
+        print(f"16 robots x {args.fleet_episodes} episodes, large campus: {wall:.1f} s (target <= 45 s for 150)")
+        out["fleet_s"] = round(wall, 2)
+        out["fleet_episodes"] = args.fleet_episodes
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
