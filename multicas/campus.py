@@ -31,10 +31,8 @@ Errors are :class:`~multicas.errors.ConfigError` with the message ``file: key or
 
 from __future__ import annotations
 
-import tomllib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any
@@ -45,16 +43,16 @@ from multicas.campus_limits import (
     MAX_CELL_CONTEXTS,
     MAX_DOOR_HOLD_STEPS,
     MAX_FEATURES_PER_KIND,
-    MAX_FILE_BYTES,
     MAX_GRID_CELLS,
     MAX_GRID_SIDE,
     MAX_NAME_LENGTH,
     MAX_VALUES,
     OFFICE_LETTERS,
     check_reachable,
-    has_bool,
+    probability_array,
 )
 from multicas.errors import ConfigError
+from multicas.toml_files import read_toml
 
 #: Obstacle kinds, their grid token and the reserved name of their dynamic feature.
 KIND_TOKEN: dict[str, str] = {"door": "D", "crosswalk": "C"}
@@ -394,13 +392,13 @@ def parse_campus(data: Mapping[str, Any], source: str) -> Campus:
     _check_keys(source, "dynamics", dynamics, {"traffic_matrix", "traffic_entry", "door_hold_steps"})
     n_traffic = len(features["crosswalk"]["traffic"])
     if "traffic_matrix" in dynamics:
-        matrix = _probability_array(source, "dynamics.traffic_matrix", dynamics["traffic_matrix"], (n_traffic,) * 2)
+        matrix = probability_array(source, "dynamics.traffic_matrix", dynamics["traffic_matrix"], (n_traffic,) * 2)
     elif n_traffic == 3:
         matrix = np.array(DEFAULT_TRAFFIC_MATRIX)
     else:
         raise _fail(source, "dynamics.traffic_matrix", f"needed for {n_traffic} traffic values")
     default_entry = [1.0 / n_traffic] * n_traffic
-    entry_dist = _probability_array(
+    entry_dist = probability_array(
         source, "dynamics.traffic_entry", dynamics.get("traffic_entry", default_entry), (n_traffic,)
     )
     hold = dynamics.get("door_hold_steps", 3)
@@ -424,54 +422,6 @@ def parse_campus(data: Mapping[str, Any], source: str) -> Campus:
         description=data.get("description", ""),
         attribution=data.get("attribution", ""),
     )
-
-
-def _probability_array(source: str, where: str, value: object, shape: tuple[int, ...]) -> np.ndarray:
-    if has_bool(value):
-        raise _fail(source, where, "expected numbers, not true/false")
-    try:
-        array = np.asarray(value, dtype=float)
-    except (TypeError, ValueError) as err:
-        raise _fail(source, where, "expected numbers") from err
-    if array.shape != shape:
-        raise _fail(source, where, f"expected shape {shape}, got {array.shape}")
-    if not np.isfinite(array).all() or (array < 0).any() or not np.allclose(array.sum(axis=-1), 1.0, atol=1e-9):
-        raise _fail(source, where, "each row must be probabilities summing to 1")
-    array.setflags(write=False)
-    return array
-
-
-def read_toml(
-    name_or_path: str | Path, *, package: str, folder: tuple[str, ...], builtins: tuple[str, ...], what: str
-) -> tuple[dict[str, Any], str]:
-    """Read a built-in TOML file (by name, from ``package``'s data ``folder``) or a TOML file on disk.
-
-    Returns the parsed document and its source name for error messages (``file: key: reason``).
-
-    Raises:
-        ConfigError: for an unknown name, an unreadable file or invalid TOML (naming the line).
-    """
-    if isinstance(name_or_path, str) and name_or_path in builtins:
-        source = f"{name_or_path}.toml"
-        text = resources.files(package).joinpath(*folder, source).read_text(encoding="utf-8")
-    else:
-        path = Path(name_or_path)
-        source = str(path)
-        if not path.is_file():
-            plural = what + ("es" if what.endswith("s") else "s")
-            raise ConfigError(f"{source}: no such {what} file (built-in {plural}: {', '.join(builtins)})")
-        try:
-            if path.stat().st_size > MAX_FILE_BYTES:
-                raise ConfigError(f"{source}: larger than {MAX_FILE_BYTES} bytes")
-            text = path.read_text(encoding="utf-8")
-        except (OSError, UnicodeDecodeError) as err:
-            raise ConfigError(f"{source}: cannot read: {err}") from err
-    try:
-        return tomllib.loads(text), source
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"{source}: {err}") from err
-    except RecursionError as err:  # arrays nested thousands deep
-        raise ConfigError(f"{source}: nested too deeply") from err
 
 
 def load_campus(name_or_path: str | Path) -> Campus:

@@ -1,4 +1,4 @@
-"""Limits and whole-grid checks of campus files (the loader in :mod:`multicas.campus` applies them).
+"""Limits, whole-grid checks and value checks of campus files (the loader in :mod:`multicas.campus` applies them).
 
 The limits keep the models a run builds within memory and time: the complete model has about
 ``4 x cells x combinations of global values`` states, and a 600 x 600 grid took 76 s and 3.2 GB
@@ -8,6 +8,8 @@ before the first episode.
 from __future__ import annotations
 
 from collections.abc import Mapping
+
+import numpy as np
 
 from multicas.errors import ConfigError
 
@@ -50,3 +52,23 @@ def has_bool(value: object) -> bool:
     if isinstance(value, bool):
         return True
     return isinstance(value, list) and any(has_bool(v) for v in value)
+
+
+def probability_array(source: str, where: str, value: object, shape: tuple[int, ...]) -> np.ndarray:
+    """``value`` as a read-only array of ``shape`` whose rows are probabilities (each summing to 1).
+
+    Raises:
+        ConfigError: naming ``source`` and ``where``, for anything else.
+    """
+    if has_bool(value):
+        raise ConfigError(f"{source}: {where}: expected numbers, not true/false")
+    try:
+        array = np.asarray(value, dtype=float)
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"{source}: {where}: expected numbers") from err
+    if array.shape != shape:
+        raise ConfigError(f"{source}: {where}: expected shape {shape}, got {array.shape}")
+    if not np.isfinite(array).all() or (array < 0).any() or not np.allclose(array.sum(axis=-1), 1.0, atol=1e-9):
+        raise ConfigError(f"{source}: {where}: each row must be probabilities summing to 1")
+    array.setflags(write=False)
+    return array

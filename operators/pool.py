@@ -45,8 +45,9 @@ from typing import Any
 
 import numpy as np
 
-from multicas.campus import GLOBAL, KINDS, Campus, read_toml
+from multicas.campus import GLOBAL, KINDS, Campus
 from multicas.errors import ConfigError
+from multicas.toml_files import read_toml
 from multicas.types import OBSTACLE_ACTION, SIGNALS_AT_LEVEL, Signal
 
 ASSIGNMENTS: tuple[str, ...] = ("round_robin", "least_busy", "fixed")
