@@ -1,8 +1,9 @@
 """One robot's competence-aware agent: observe, plan, pick (action, level), learn from feedback.
 
 The agent owns its CAS: the domain model over its active features, kappa (allowed levels), the
-feedback profiles (one per obstacle action) and its plan. It learns only from the signals it received
-(and from feature updates a discovery service sends); it never sees an operator's rules.
+feedback profiles (one per obstacle action) and its plan. It learns only from the signals it received, or
+with a fleet-wide competence (:mod:`multicas.fleet`) from the signals every robot of the fleet received,
+and from feature updates a discovery service sends; it never sees an operator's rules.
 
 Within an episode a disapproval (or an unanswered request) at (s, a) forbids levels 1-3 of that
 state-action for the rest of the episode and triggers a warm-started replan, so the robot either
@@ -24,6 +25,7 @@ from multicas.domain import DomainModel, build_domain, normalise_features
 from multicas.errors import ConfigError
 from multicas.exploration import ExploreSettings, feedback_belief
 from multicas.feedback import KIND_OF_ACTION, CountsProfile, FeedbackLog, FeedbackProfile, FeedbackRecord
+from multicas.fleet import FleetCompetence
 from multicas.types import N_ACTIONS, N_LEVELS, OBSTACLE_ACTION, AnswerStatus, Pose, Signal, StepInfo
 
 log = logging.getLogger(__name__)
@@ -82,6 +84,7 @@ class CASAgent:
         rng: np.random.Generator,
         settings: AgentSettings | None = None,
         run: str = "",
+        fleet: FleetCompetence | None = None,
     ) -> None:
         self.name = name
         self.index = index
@@ -90,6 +93,8 @@ class CASAgent:
         self.settings = settings or AgentSettings()
         self.rng = rng
         self.profile_factory = profile_factory
+        #: The fleet-wide lambda this robot plans with (``--competence shared``), or None: its own records.
+        self.fleet = fleet
         self.log = FeedbackLog(campus)
         self.active = normalise_features(campus, campus.active)
         self.feature_version = 0
@@ -116,7 +121,10 @@ class CASAgent:
         return (*self.active[kind], *self.active[GLOBAL])
 
     def refit(self) -> bool:
-        """Refit every profile whose data or features changed; returns True if anything changed."""
+        """Refit every profile whose data or features changed (with a fleet: take the fleet's profiles for
+        this robot's features); returns True if anything changed."""
+        if self.fleet is not None:
+            return self._adopt_fleet(self.fleet)
         changed = False
         for action in OBSTACLE_ACTION.values():
             table = self.log.table(action)
@@ -132,6 +140,21 @@ class CASAgent:
             profile.fit(table, features)
             self._counts[action] = CountsProfile().fit(table, features)
             self._fitted_rows[action] = len(table)
+            changed = True
+        if changed:
+            self._believe()
+        return changed
+
+    def _adopt_fleet(self, fleet: FleetCompetence) -> bool:
+        """Take the fleet's profiles for this robot's features (fitted there once for every robot)."""
+        changed = False
+        for action in OBSTACLE_ACTION.values():
+            fitted = fleet.fitted(action, self.profile_features(action))
+            if fitted is None or self._fitted_rows.get(action) == fitted.version:
+                continue
+            self.profiles[action] = fitted.profile
+            self._counts[action] = fitted.counts
+            self._fitted_rows[action] = fitted.version
             changed = True
         if changed:
             self._believe()

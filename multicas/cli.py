@@ -31,6 +31,7 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
     """The run's flags. Only the flags given land in the namespace (the others are SUPPRESSed), so that
     ``--resume`` can take the rest from the run's ``config.json``."""
     from multicas.exploration import EXPLORE_MODES
+    from multicas.fleet import COMPETENCE_MODES
     from multicas.operator_models import OPERATOR_MODELS
     from multicas.profiles import PROFILES
     from multicas.runtime import DISCOVERY_ALIASES, DISCOVERY_MODES, LEARNERS, TRANSPORTS, RunConfig
@@ -63,6 +64,12 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
         "who answered: pooled (ignored), per-operator (partially pooled) or mixture (latent operator types), "
         "in the profiles and in discovery",
         choices=OPERATOR_MODELS,
+    )
+    add(
+        "--competence",
+        "who each robot learns lambda from: its own records (per-robot) or every robot's (shared, one "
+        "fleet-wide profile; each robot keeps its own kappa and plan)",
+        choices=COMPETENCE_MODES,
     )
     add("--transport", "zenoh = real sessions on 127.0.0.1; memory = in process", choices=TRANSPORTS)
     add(

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from multicas.campus import Campus
 from multicas.errors import ConfigError
 from multicas.exploration import EXPLORE_MODES
+from multicas.fleet import COMPETENCE_MODES
 from multicas.operator_models import DEFAULT_OPERATOR_MODEL, OPERATOR_MODELS
 from multicas.profiles import PROFILES
 from multicas.transport.config import parse_endpoint
@@ -60,6 +61,8 @@ class RunConfig:
             ``off`` is the paper's behaviour).
         operator_model: who answered, in the profiles and in discovery (:mod:`multicas.operator_models`):
             ``pooled`` (ignored), ``per-operator`` or ``mixture`` (latent operator types).
+        competence: ``per-robot`` (each robot learns lambda from its own records) or ``shared`` (one
+            fleet-wide lambda from every robot's records, :mod:`multicas.fleet`); independent of ``discovery``.
     """
 
     campus: str = "large"
@@ -80,6 +83,7 @@ class RunConfig:
     checkpoint_every: int = 0
     learner: str = "cas"
     operator_model: str = DEFAULT_OPERATOR_MODEL
+    competence: str = "per-robot"
 
     def __post_init__(self) -> None:
         for name, (low, high) in LIMITS.items():
@@ -89,7 +93,8 @@ class RunConfig:
             if not low <= value <= high:
                 bound = f">= {low}" if value < low else f"<= {high}"
                 raise ConfigError(f"{flag} must be {bound}, got {value}")
-        for name in ("campus", "pool", "discovery", "profile", "transport", "task", "out", "operators_at", "run_id"):
+        strings = ("campus", "pool", "discovery", "profile", "transport", "task", "out", "operators_at", "run_id")
+        for name in (*strings, "competence"):
             if not isinstance(getattr(self, name), str):
                 raise ConfigError(f"--{name.replace('_', '-')} must be a string, got {getattr(self, name)!r}")
         object.__setattr__(self, "discovery", DISCOVERY_ALIASES.get(self.discovery, self.discovery))
@@ -100,6 +105,7 @@ class RunConfig:
             ("explore", EXPLORE_MODES),
             ("learner", LEARNERS),
             ("operator_model", OPERATOR_MODELS),
+            ("competence", COMPETENCE_MODES),
         )
         for name, allowed in choices:
             if getattr(self, name) not in allowed:

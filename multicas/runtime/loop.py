@@ -24,6 +24,7 @@ from multicas.consistency import operator_consistency
 from multicas.errors import ConfigError
 from multicas.exploration import ExploreSettings
 from multicas.feedback import FeedbackRecord
+from multicas.fleet import FleetCompetence
 from multicas.profiles import make_profile_factory
 from multicas.runtime.config import RunConfig
 from multicas.runtime.evaluation import BASELINES, Evaluator, PlanScores
@@ -147,6 +148,7 @@ class _State:
     published: int = 0
     authority: dict[str, object] | None = None
     first: bool = True
+    fleet: FleetCompetence | None = None
 
 
 def _resume(config: RunConfig, out: Path | None, existing: str, live: dict[str, object]) -> tuple[int, _State | None]:
@@ -179,9 +181,9 @@ def run(
 ) -> RunResult:
     """Run ``config`` end to end, writing its output folder (if ``config.out``) as episodes finish.
 
-    Seeds: the root seed is split (``SeedSequence.spawn``) into the env's stream, one stream kept for
-    compatibility of the split, the discovery engines' stream and one stream per robot. The operators'
-    answers are keyed on (seed, operator, robot, episode, step) with the run's own seed, so that
+    Seeds: the root seed is split (``SeedSequence.spawn``) into the env's stream, the fleet-wide
+    competence's stream (``competence="shared"``), the discovery engines' stream and one stream per robot.
+    The operators' answers are keyed on (seed, operator, robot, episode, step) with the run's own seed, so that
     operators served by another process (``multicas operators --seed S``) answer exactly alike.
 
     Args:
@@ -206,7 +208,7 @@ def run(
     settings = AgentSettings(explore=ExploreSettings(mode=config.explore))
     run_name = name or config.run_id or f"{campus.name}-s{config.seed}"
     root = np.random.SeedSequence(config.seed)
-    env_seq, _unused, discovery_seq, *agent_seqs = root.spawn(3 + config.robots)
+    env_seq, fleet_seq, discovery_seq, *agent_seqs = root.spawn(3 + config.robots)
     env_seed = int(env_seq.generate_state(1)[0] & 0x7FFFFFFF)
     out = Path(config.out) if config.out else None
     guard = OutageGuard(pool)
@@ -237,6 +239,15 @@ def run(
                 costs=settings.costs,
             )
             names = list(env.possible_agents)
+            fleet = None
+            if config.competence == "shared" and config.learner == "cas":
+                fleet_factory = make_profile_factory(
+                    config.profile,
+                    int(fleet_seq.generate_state(1)[0] >> 1),
+                    search=True,
+                    operator_model=config.operator_model,
+                )
+                fleet = FleetCompetence(campus, fleet_factory)
             agents = {
                 agent_name: CASAgent(
                     agent_name,
@@ -251,10 +262,11 @@ def run(
                         search=True,
                         operator_model=config.operator_model,
                     ),
+                    fleet=fleet,
                 )
                 for i, agent_name in enumerate(names)
             }
-            state = _State(env, agents, {a: set() for a in names})
+            state = _State(env, agents, {a: set() for a in names}, fleet=fleet)
             evaluator = Evaluator(campus, pool, settings.costs)
             for agent in state.agents.values():
                 evaluator.make_baseline(agent, config.learner)
@@ -388,6 +400,8 @@ def _episode(
                 totals[a].outage_steps += outage
                 if record is not None:
                     wiring.publish(record)
+                    if state.fleet is not None:
+                        state.fleet.add(record)
         for a in names:
             totals[a].add(agents[a].stats)
     for a in names:
