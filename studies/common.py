@@ -1,23 +1,31 @@
-"""What every study shares: its command line, its trials on worker processes, means with error bars.
+"""What every study shares: its command line, its trials on an executor, means with error bars.
 
 A study declares its arguments as a frozen dataclass whose fields carry their help text in
 ``metadata["help"]`` (see :func:`arg`); :func:`parse_args` turns every field into a flag
 (``trials`` -> ``--trials``; booleans are switches) with that help and the default shown.
+
+Trials run through a :class:`concurrent.futures.Executor` (:func:`executor_for`): in this process
+(one job), a local process pool (``--jobs N``), or an existing Dask cluster (``--executor
+dask://HOST:PORT``, the optional extra ``multicas[dask]``). Every trial carries its own seed and its own
+run id (the prefix of its Zenoh keys), and results come back in job order, so where the trials run never
+changes a result.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
 import os
-from collections.abc import Callable, Mapping, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from concurrent.futures import Executor, Future, ProcessPoolExecutor
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, TypeVar
+from typing import TYPE_CHECKING, Any, ParamSpec, TypeVar
 
 import numpy as np
 
+from multicas.errors import ConfigError
 from multicas.report import nanmean
 from multicas.transport.process import OneLineParser
 
@@ -27,6 +35,11 @@ if TYPE_CHECKING:
 ArgsT = TypeVar("ArgsT", bound="DataclassInstance")
 JobT = TypeVar("JobT")
 ResultT = TypeVar("ResultT")
+P = ParamSpec("P")
+T = TypeVar("T")
+
+#: The scheme of ``--executor`` for an existing Dask cluster.
+DASK_SCHEME = "dask://"
 
 
 def arg(default: Any, help: str) -> Any:
@@ -48,16 +61,75 @@ def parse_args(cls: type[ArgsT], argv: Sequence[str], *, prog: str, description:
     return cls(**vars(parser.parse_args(list(argv))))
 
 
-def run_jobs(function: Callable[[JobT], ResultT], jobs: Sequence[JobT], workers: int) -> list[ResultT]:
-    """``function`` over ``jobs`` in order, on up to ``workers`` processes (in this process when 1).
+class InlineExecutor(Executor):
+    """An executor that runs each job at once, in this process (one job at a time)."""
 
-    Results come back in job order, and every job carries its own seed, so the number of workers never
-    changes a result.
+    def submit(self, fn: Callable[P, T], /, *args: P.args, **kwargs: P.kwargs) -> Future[T]:
+        future: Future[T] = Future()
+        try:
+            future.set_result(fn(*args, **kwargs))
+        except BaseException as err:  # handed to the caller through the future, as any executor does
+            future.set_exception(err)
+        return future
+
+
+def dask_address(spec: str) -> str:
+    """``tcp://HOST:PORT`` for ``dask://HOST:PORT``.
+
+    Raises:
+        ConfigError: not of that form.
     """
-    workers = max(1, min(workers, os.cpu_count() or 1, len(jobs) or 1))
+    rest = spec[len(DASK_SCHEME) :] if spec.startswith(DASK_SCHEME) else ""
+    host, _, port = rest.rpartition(":")
+    if not host or not port.isdigit() or not 0 < int(port) < 65536 or "/" in host:
+        raise ConfigError(f"--executor must be empty (a local process pool) or dask://HOST:PORT, got {spec!r}")
+    return f"tcp://{host}:{port}"
+
+
+@contextlib.contextmanager
+def executor_for(spec: str, workers: int, jobs: int = 0) -> Iterator[Executor]:
+    """The executor a study's trials run on (see the module docstring).
+
+    Args:
+        spec: "" for this machine, or ``dask://HOST:PORT`` for the scheduler of an existing Dask cluster.
+        workers: local worker processes (``--jobs``); 1 runs the trials in this process.
+        jobs: the number of trials (0 = unknown); no more local workers than trials are started.
+
+    Raises:
+        ConfigError: a malformed ``spec``, or Dask is not installed (``pip install 'multicas[dask]'``).
+    """
+    if spec:
+        address = dask_address(spec)
+        try:
+            from distributed import Client
+        except ImportError as err:
+            raise ConfigError("--executor dask://... needs Dask: pip install 'multicas[dask]'") from err
+        client = Client(address, timeout=30, set_as_default=False)
+        try:
+            yield client.get_executor(pure=False)
+        finally:
+            client.close()
+        return
+    workers = max(1, min(workers, os.cpu_count() or 1, jobs or workers))
     if workers == 1:
-        return [function(job) for job in jobs]
+        yield InlineExecutor()
+        return
     with ProcessPoolExecutor(max_workers=workers) as pool:
+        yield pool
+
+
+def run_jobs(
+    function: Callable[[JobT], ResultT], jobs: Sequence[JobT], workers: int, executor: str = ""
+) -> list[ResultT]:
+    """``function`` over ``jobs`` in order, on the executor of ``executor`` and ``workers`` (see
+    :func:`executor_for`).
+
+    Results come back in job order, and every job carries its own seed, so neither the number of workers
+    nor the executor ever changes a result.
+    """
+    if not jobs:
+        return []
+    with executor_for(executor, workers, len(jobs)) as pool:
         return list(pool.map(function, jobs))
 
 

@@ -25,8 +25,8 @@ Design (``--design``): ``oat`` varies one factor at a time around the base condi
 x policy.
 
 Command: ``multicas study operator-consistency [--quick] [--trials N] [--episodes N] [--design oat|full]
-[--jobs N]``. Outputs (``runs/operator-consistency/``): ``raw.csv`` (one row per run and model),
-``summary.json``, ``summary.md`` (the table and the targets), ``heldout.png``, ``competence.png``;
+[--jobs N] [--executor dask://HOST:PORT]``. Outputs (``runs/operator-consistency/``): ``raw.csv`` (one row
+per run and model), ``summary.json``, ``summary.md`` (the table and the targets), ``heldout.png``, ``competence.png``;
 ``--plot`` redraws them from ``raw.csv``.
 """
 
@@ -78,6 +78,7 @@ class Args:
     noise: float = arg(0.05, "the noise in the middle of every pool's noise range")
     profile: str = arg("counts", "the base feedback profile under every operator model: counts or ga2m")
     jobs: int = arg(2, "worker processes")
+    executor: str = arg("", "where trials run: empty = --jobs local processes; dask://HOST:PORT = a Dask cluster")
     out: str = arg("runs/operator-consistency", "output folder")
     quick: bool = arg(False, "a version of under a minute for tests: 3 conditions, 1 trial, 8 episodes")
     plot: bool = arg(False, "only redraw the figures and the summaries from raw.csv in --out")
@@ -255,7 +256,7 @@ def run_study(args: Args) -> Path:
         path = out / "pools" / f"{condition_name(condition)}.toml"
         path.write_text(pool_text(condition, args.noise), encoding="utf-8")
         jobs += [(condition, t, m, str(path), args) for t in range(args.trials) for m in MODELS]
-    raw = [row for rows in run_jobs(_one, jobs, args.jobs) for row in rows]
+    raw = [row for rows in run_jobs(_one, jobs, args.jobs, args.executor) for row in rows]
     write_csv(out / "raw.csv", RAW, _merge_heldout(raw))
     (out / "study.json").write_text(json.dumps(asdict(args), indent=1) + "\n", encoding="utf-8")
     return out

@@ -9,7 +9,8 @@ the never-learning baselines on the same seeds (``level0``: every obstacle to th
 initial kappa and the uniform prior; ``oracle``: chi itself), on policy regret and obstacle
 level-optimality first and on the paper's level-optimality for comparison.
 
-Command: ``multicas study reproduce-seed [--quick] [--trials N] [--episodes N] [--jobs N]``.
+Command: ``multicas study reproduce-seed [--quick] [--trials N] [--episodes N] [--jobs N]
+[--executor dask://HOST:PORT]``.
 Outputs (``runs/reproduce-seed/`` by default): ``raw.csv`` (every run's metrics), ``discoveries.csv``,
 ``summary.json`` (one row per campus x experiment x CAS), ``summary.md`` (the table, the published
 figures, the targets), ``competence_<campus>.png`` (obstacle level-optimality and regret per episode,
@@ -62,6 +63,7 @@ class Args:
     explore: str = arg("optimistic", "exploration of the learning CAS: optimistic, bounds or off (the paper)")
     checkpoint_every: int = arg(50, "random tasks: score the mean regret over every task every N episodes")
     jobs: int = arg(2, "worker processes")
+    executor: str = arg("", "where trials run: empty = --jobs local processes; dask://HOST:PORT = a Dask cluster")
     out: str = arg("runs/reproduce-seed", "output folder")
     quick: bool = arg(False, "a version of under a minute for tests: 2 trials, few episodes, the small campus")
     plot: bool = arg(False, "only redraw the figures and the summaries from the CSVs in --out")
@@ -113,7 +115,7 @@ def run_study(args: Args) -> Path:
     ]
     raw: list[dict[str, object]] = []
     disc: list[dict[str, object]] = []
-    for metrics, discoveries in run_jobs(_one, jobs, args.jobs):
+    for metrics, discoveries in run_jobs(_one, jobs, args.jobs, args.executor):
         raw.extend(metrics)
         disc.extend(discoveries)
     write_csv(out / "raw.csv", [*TAGS, *METRIC_COLUMNS], raw)
