@@ -9,7 +9,14 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text(encoding="utf-8")
-COMMANDS = (["run"], ["operators"], ["router"], ["discovery"], ["study", "reproduce-seed"])
+COMMANDS = (
+    ["run"],
+    ["operators"],
+    ["router"],
+    ["discovery"],
+    ["study", "reproduce-seed"],
+    ["study", "shared-vs-per-robot"],
+)
 
 
 def _help(command: list[str]) -> str:
