@@ -83,7 +83,7 @@ class RunConfig:
     checkpoint_every: int = 0
     learner: str = "cas"
     operator_model: str = DEFAULT_OPERATOR_MODEL
-    competence: str = "per-robot"
+    competence: str = "shared"
 
     def __post_init__(self) -> None:
         for name, (low, high) in LIMITS.items():

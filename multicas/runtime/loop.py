@@ -181,8 +181,11 @@ def run(
 ) -> RunResult:
     """Run ``config`` end to end, writing its output folder (if ``config.out``) as episodes finish.
 
-    Seeds: the root seed is split (``SeedSequence.spawn``) into the env's stream, the fleet-wide
-    competence's stream (``competence="shared"``), the discovery engines' stream and one stream per robot.
+    Seeds: the root seed is split (``SeedSequence.spawn``) into the env's stream, one stream kept for
+    compatibility of the split, the discovery engines' stream and one stream per robot. The fleet-wide
+    profiles (``competence="shared"``) are seeded as the first robot's own would be: a fleet of one
+    robot learns as a lone robot does until its first feature update (the fleet then fits a fresh profile
+    for the new features, where a lone robot refits its own).
     The operators' answers are keyed on (seed, operator, robot, episode, step) with the run's own seed, so that
     operators served by another process (``multicas operators --seed S``) answer exactly alike.
 
@@ -208,7 +211,7 @@ def run(
     settings = AgentSettings(explore=ExploreSettings(mode=config.explore))
     run_name = name or config.run_id or f"{campus.name}-s{config.seed}"
     root = np.random.SeedSequence(config.seed)
-    env_seq, fleet_seq, discovery_seq, *agent_seqs = root.spawn(3 + config.robots)
+    env_seq, _unused, discovery_seq, *agent_seqs = root.spawn(3 + config.robots)
     env_seed = int(env_seq.generate_state(1)[0] & 0x7FFFFFFF)
     out = Path(config.out) if config.out else None
     guard = OutageGuard(pool)
@@ -243,7 +246,7 @@ def run(
             if config.competence == "shared" and config.learner == "cas":
                 fleet_factory = make_profile_factory(
                     config.profile,
-                    int(fleet_seq.generate_state(1)[0] >> 1),
+                    int(agent_seqs[0].generate_state(1)[0] >> 1),
                     search=True,
                     operator_model=config.operator_model,
                 )

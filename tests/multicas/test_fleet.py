@@ -109,7 +109,7 @@ def test_the_command_line_sets_the_competence_mode() -> None:
 
     parser = OneLineParser(prog="multicas run")
     _add_run_arguments(parser)
-    config = _run_config(parser.parse_args(["--competence", "shared", "--out", "x"]))
-    assert config.competence == "shared"
+    config = _run_config(parser.parse_args(["--competence", "per-robot", "--out", "x"]))
+    assert config.competence == "per-robot"
     assert config.discovery == "shared"  # independent of discovery
-    assert _run_config(parser.parse_args(["--out", "x"])).competence == "per-robot"
+    assert _run_config(parser.parse_args(["--out", "x"])).competence == "shared"
