@@ -85,7 +85,7 @@ def test_decode_message_names_what_is_wrong(payload: bytes, message: str) -> Non
         ({"level": 3}, "level must be 0, 1 or 2"),
         ({"episode": "3"}, "field 'episode' has the wrong type str"),
         ({"step": True}, "field 'step' has the wrong type bool"),
-        ({"features": {"region": 1}}, "features must map strings to strings"),
+        ({"features": {"region": 1}}, r"features\['region'\]: expected a string, got int"),
     ],
 )
 def test_a_bad_query_field_is_a_one_line_error(change: dict[str, object], message: str) -> None:
