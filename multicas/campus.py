@@ -31,10 +31,8 @@ Errors are :class:`~multicas.errors.ConfigError` with the message ``file: key or
 
 from __future__ import annotations
 
-import tomllib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any
@@ -45,7 +43,6 @@ from multicas.campus_limits import (
     MAX_CELL_CONTEXTS,
     MAX_DOOR_HOLD_STEPS,
     MAX_FEATURES_PER_KIND,
-    MAX_FILE_BYTES,
     MAX_GRID_CELLS,
     MAX_GRID_SIDE,
     OFFICE_LETTERS,
@@ -56,7 +53,7 @@ from multicas.campus_limits import (
     probability_array,
     string_list,
 )
-from multicas.errors import ConfigError
+from multicas.toml_files import read_toml
 
 #: Obstacle kinds, their grid token and the reserved name of their dynamic feature.
 KIND_TOKEN: dict[str, str] = {"door": "D", "crosswalk": "C"}
@@ -388,39 +385,6 @@ def parse_campus(data: Mapping[str, Any], source: str) -> Campus:
         description=data.get("description", ""),
         attribution=data.get("attribution", ""),
     )
-
-
-def read_toml(
-    name_or_path: str | Path, *, package: str, folder: tuple[str, ...], builtins: tuple[str, ...], what: str
-) -> tuple[dict[str, Any], str]:
-    """Read a built-in TOML file (by name, from ``package``'s data ``folder``) or a TOML file on disk.
-
-    Returns the parsed document and its source name for error messages (``file: key: reason``).
-
-    Raises:
-        ConfigError: for an unknown name, an unreadable file or invalid TOML (naming the line).
-    """
-    if isinstance(name_or_path, str) and name_or_path in builtins:
-        source = f"{name_or_path}.toml"
-        text = resources.files(package).joinpath(*folder, source).read_text(encoding="utf-8")
-    else:
-        path = Path(name_or_path)
-        source = str(path)
-        if not path.is_file():
-            plural = what + ("es" if what.endswith("s") else "s")
-            raise ConfigError(f"{source}: no such {what} file (built-in {plural}: {', '.join(builtins)})")
-        try:
-            if path.stat().st_size > MAX_FILE_BYTES:
-                raise ConfigError(f"{source}: larger than {MAX_FILE_BYTES} bytes")
-            text = path.read_text(encoding="utf-8")
-        except (OSError, UnicodeDecodeError) as err:
-            raise ConfigError(f"{source}: cannot read: {err}") from err
-    try:
-        return tomllib.loads(text), source
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"{source}: {err}") from err
-    except RecursionError as err:  # arrays nested thousands deep
-        raise ConfigError(f"{source}: nested too deeply") from err
 
 
 def load_campus(name_or_path: str | Path) -> Campus:

@@ -16,7 +16,10 @@ COMMANDS = (
     ["-m", "multicas.cli", "discovery"],
     ["-m", "multicas.cli", "credentials"],
     ["-m", "multicas.cli", "launch"],
-    *(["-m", "multicas.cli", "study", name] for name in ("reproduce-seed", "operator-consistency")),
+    *(
+        ["-m", "multicas.cli", "study", name]
+        for name in ("reproduce-seed", "operator-consistency", "shared-vs-per-robot")
+    ),
     *([str(ROOT / "benchmarks" / name)] for name in ("fuzz_services.py", "soak.py")),
 )
 

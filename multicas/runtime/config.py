@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from multicas.campus import Campus
 from multicas.errors import ConfigError
 from multicas.exploration import EXPLORE_MODES
+from multicas.fleet import COMPETENCE_MODES
 from multicas.operator_models import DEFAULT_OPERATOR_MODEL, OPERATOR_MODELS
 from multicas.profiles import PROFILES
 from multicas.transport.config import parse_endpoint
@@ -66,6 +67,8 @@ class RunConfig:
         credentials: with transport "zenoh", the run's credentials file (``multicas credentials``); "" =
             generate fresh ones in the run folder (``credentials``, mode 0600). Needed with ``operators_at``.
         insecure: with transport "zenoh", no authentication and no access control (debugging only).
+        competence: ``per-robot`` (each robot learns lambda from its own records) or ``shared`` (one
+            fleet-wide lambda from every robot's records, :mod:`multicas.fleet`); independent of ``discovery``.
     """
 
     campus: str = "large"
@@ -89,6 +92,7 @@ class RunConfig:
     discovery_at: str = ""
     credentials: str = ""
     insecure: bool = False
+    competence: str = "shared"
 
     def __post_init__(self) -> None:
         for name, (low, high) in LIMITS.items():
@@ -109,6 +113,7 @@ class RunConfig:
             "operators_at",
             "run_id",
             "credentials",
+            "competence",
         ):
             if not isinstance(getattr(self, name), str):
                 raise ConfigError(f"--{name.replace('_', '-')} must be a string, got {getattr(self, name)!r}")
@@ -120,6 +125,7 @@ class RunConfig:
             ("explore", EXPLORE_MODES),
             ("learner", LEARNERS),
             ("operator_model", OPERATOR_MODELS),
+            ("competence", COMPETENCE_MODES),
         )
         for name, allowed in choices:
             if getattr(self, name) not in allowed:
