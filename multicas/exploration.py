@@ -49,19 +49,30 @@ class ExploreSettings:
     Attributes:
         mode: ``off`` (the paper: point estimates), ``bounds`` (credible-bound gates) or ``optimistic``
             (credible-bound gates, and the upper bound for planning while a context has few answers).
-        credibility: the one-sided credibility of the bounds (0.9: the 10% and 90% posterior quantiles).
+        credibility: the one-sided credibility of the upper bounds (0.9: the 90% posterior quantile), which
+            the lowering gate and optimistic planning read. Lowering to level 0 ends the answers in a
+            context for good (the human does the action and says nothing), and a context that mixes
+            approvals and refusals because a feature is missing must keep being asked until discovery has
+            its ``m`` answers, so this one is strict.
+        raise_credibility: the one-sided credibility of the lower bound the raising gate reads (0.75: the
+            25% quantile). Raising needs P(no override) >= 0.95 where a consistent human with 5% noise sits
+            at 0.975: at 0.9 credibility a context needs about 80 answers with two noisy overrides before
+            level 3 unlocks, at 0.75 about 40, while a context at 0.9 (where level 3 is forbidden) still
+            needs over 80 answers without an override to pass falsely.
         until: a context with fewer answers than this (levels pooled) is planned optimistically.
     """
 
     mode: str = "optimistic"
     credibility: float = 0.9
+    raise_credibility: float = 0.75
     until: int = 30
 
     def __post_init__(self) -> None:
         if self.mode not in EXPLORE_MODES:
             raise ConfigError(f"--explore must be one of {', '.join(EXPLORE_MODES)}, got {self.mode!r}")
-        if not 0.5 <= self.credibility < 1.0:
-            raise ConfigError(f"explore credibility must lie in [0.5, 1), got {self.credibility!r}")
+        for name in ("credibility", "raise_credibility"):
+            if not 0.5 <= getattr(self, name) < 1.0:
+                raise ConfigError(f"explore {name} must lie in [0.5, 1), got {getattr(self, name)!r}")
         if isinstance(self.until, bool) or not isinstance(self.until, int) or self.until < 0:
             raise ConfigError(f"explore until must be an integer >= 0, got {self.until!r}")
 
@@ -75,7 +86,7 @@ class FeedbackBelief:
 
     Attributes:
         mean: the profile's estimate.
-        lower, upper: the one-sided credible bounds around it.
+        lower, upper: the one-sided credible bounds around it (at ``raise_credibility`` and ``credibility``).
         answers: answers seen on each state's context, levels pooled, shape (n_states, N_ACTIONS).
     """
 
@@ -102,11 +113,14 @@ class FeedbackBelief:
         return np.stack([self.upper[..., 0], self.lower[..., 1]], axis=-1)
 
 
-def _beta_bounds(mean: np.ndarray, strength: np.ndarray, credibility: float) -> tuple[np.ndarray, np.ndarray]:
-    """Lower and upper one-sided credible bounds of Beta(mean * strength, (1 - mean) * strength)."""
+def _beta_bounds(
+    mean: np.ndarray, strength: np.ndarray, low: float, high: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """One-sided credible bounds of Beta(mean * strength, (1 - mean) * strength): the lower one at
+    credibility ``low``, the upper one at credibility ``high``."""
     m = np.clip(mean, 1e-9, 1.0 - 1e-9)
     a, b = m * strength, (1.0 - m) * strength
-    return betaincinv(a, b, 1.0 - credibility), betaincinv(a, b, credibility)
+    return betaincinv(a, b, 1.0 - low), betaincinv(a, b, high)
 
 
 def feedback_belief(
@@ -136,7 +150,9 @@ def feedback_belief(
             else:
                 codes = state_codes(domain, counted.features, states, kind)
                 seen = counted.level_counts(codes, np.full(states.size, level))
-            low, high = _beta_bounds(mean[states, a, slot], seen + prior, settings.credibility)
+            low, high = _beta_bounds(
+                mean[states, a, slot], seen + prior, settings.raise_credibility, settings.credibility
+            )
             lower[states, a, slot], upper[states, a, slot] = low, high
         if counted is not None:
             codes = state_codes(domain, counted.features, states, kind)

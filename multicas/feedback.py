@@ -275,8 +275,13 @@ class CountsProfile:
 
     def level_counts(self, codes: np.ndarray, levels: np.ndarray) -> np.ndarray:
         """Number of answers seen for each row's context at its level (1 or 2)."""
+        return self.level_answers(codes, levels)[0]
+
+    def level_answers(self, codes: np.ndarray, levels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Answers and yes answers seen for each row's context at its level (1 or 2)."""
         stats = self._lookup(codes)
-        return stats[np.arange(len(stats)), np.asarray(levels, dtype=np.int64), 0]
+        rows, lvl = np.arange(len(stats)), np.asarray(levels, dtype=np.int64)
+        return stats[rows, lvl, 0], stats[rows, lvl, 1]
 
     def context_counts(self, codes: np.ndarray) -> np.ndarray:
         """Number of rows (all levels) seen for each row's context."""

@@ -74,12 +74,21 @@ class GA2MSettings:
         min_rows: below this many rows the counts fallback is used.
         eps: predictions are clipped to ``[eps, 1 - eps]``.
         prior_strength: Dirichlet prior of the counts fallback (and of the counts the EBM shrinks toward).
-        shrinkage: answers a context needs before the EBM's prediction gets half the weight: the prediction
-            is ``w * EBM + (1 - w) * counts`` with ``w = n / (n + shrinkage)`` for a context seen ``n`` times
-            (levels pooled). A boosted model is confidently wrong on contexts it has seen a few times (it
-            gave P = 0.999 after 2-5 answers and 0.001 for a context never seen, where the counts posterior
-            says 0.95 and 0.5); shrinking toward the counts posterior keeps it calibrated on little data and
-            lets it take over where it has the data. 0 turns shrinkage off.
+        shrinkage: the strength ``s`` (in answers) of the EBM as the prior of each context: the prediction
+            for a context and level with ``n`` answers, ``y`` of them yes, is the Beta posterior mean
+            ``(y + s * m) / (n + s)`` with prior mean ``m`` = the EBM's prediction, clipped to
+            ``[prior_clip, 1 - prior_clip]`` and pulled toward 0.5 where the EBM has little evidence for the
+            context's feature values: ``m = (k * EBM + min_rows * 0.5) / (k + min_rows)``, ``k`` = the rows
+            of the rarest of the context's values (a value seen fewer than ``min_rows`` times is as unknown
+            to the EBM as a table of fewer rows, which it does not fit at all). The default strength, 2,
+            is the counts prior's, so the credible bounds of :mod:`multicas.exploration` (Beta with
+            strength answers + 2 around this mean) are this posterior's. So a context seen a few times is never certain (a raw boosted model
+            gave P = 0.999 after 2-5 answers), a context's own answers take over once it has many, and a
+            context never seen *as a combination* inherits what the additive model learned from its
+            values elsewhere (a small push door in an unvisited building is predicted from small doors and
+            push doors seen in the others), while a context with a value hardly seen stays near a coin.
+            This is partial pooling with the GA2M as the shared level. 0 turns it off (the raw EBM).
+        prior_clip: how certain the EBM may be as a prior (see ``shrinkage``).
         refit_growth: a refit on the same rows plus fewer than this share of new ones (same features) keeps
             the EBM and refreshes only the counts it is shrunk toward, so a profile refitted after every
             episode fits its EBM about log(n) / log(1 + refit_growth) times instead of n times; 0 refits
@@ -101,7 +110,8 @@ class GA2MSettings:
     min_rows: int = 10
     eps: float = 1e-3
     prior_strength: float = 2.0
-    shrinkage: float = 10.0
+    shrinkage: float = 2.0
+    prior_clip: float = 0.02
     refit_growth: float = 0.25
     search: bool = False
     search_min_rows: int = 200
@@ -131,6 +141,8 @@ class GA2MSettings:
             raise ConfigError(f"GA2MSettings.eps: must lie in [0, 0.5), got {self.eps!r}")
         if self.prior_strength <= 0:
             raise ConfigError("GA2MSettings.prior_strength: must be > 0")
+        if not 0.0 <= self.prior_clip < 0.5:
+            raise ConfigError(f"GA2MSettings.prior_clip: must lie in [0, 0.5), got {self.prior_clip!r}")
         for name in ("shrinkage", "refit_growth"):
             if not getattr(self, name) >= 0:
                 raise ConfigError(f"GA2MSettings.{name}: must be >= 0, got {getattr(self, name)!r}")
@@ -173,6 +185,13 @@ class _Fitted:
     features: tuple[str, ...] = ()
     pred_keys: np.ndarray = field(default_factory=lambda: np.empty(0, dtype=np.int64))
     pred_vals: np.ndarray = field(default_factory=lambda: np.empty(0))
+    #: Rows per value of each feature (all levels): the EBM's evidence for that value.
+    support: tuple[np.ndarray, ...] = ()
+
+
+def _support(codes: np.ndarray, cardinality: Sequence[int]) -> tuple[np.ndarray, ...]:
+    """Rows per value of each feature column of ``codes``."""
+    return tuple(np.bincount(codes[:, j], minlength=c).astype(float) for j, c in enumerate(cardinality))
 
 
 def _digest(codes: np.ndarray, level: np.ndarray, yes: np.ndarray) -> str:
@@ -283,6 +302,7 @@ class GA2MProfile:
                 features=current.features,
                 pred_keys=current.pred_keys,
                 pred_vals=current.pred_vals,
+                support=_support(codes, self._cardinality),
             )
             return self
         digest = _digest(codes, level, yes)
@@ -294,7 +314,14 @@ class GA2MProfile:
             return self
         if usable:
             model = self._fit_ebm(codes, level, yes, params)
-            fitted = _Fitted(model=model, counts=counts, rows=n_rows, digest=digest, features=features)
+            fitted = _Fitted(
+                model=model,
+                counts=counts,
+                rows=n_rows,
+                digest=digest,
+                features=features,
+                support=_support(codes, self._cardinality),
+            )
         else:
             fitted = _Fitted(model=None, counts=counts)
             logger.debug("GA2MProfile(%s): %d rows, %d yes: counts fallback", table.action, n_rows, n_yes)
@@ -401,10 +428,19 @@ class GA2MProfile:
         learned = self._predict_ebm(fitted, model, codes, levels)
         shrink = self.settings.shrinkage
         if shrink > 0:
-            seen = fitted.counts.context_counts(codes)
-            weight = seen / (seen + shrink)
-            learned = weight * learned + (1.0 - weight) * counted
+            learned = self._posterior(fitted, learned, codes, levels)
         return np.clip(learned, eps, 1.0 - eps)
+
+    def _posterior(self, fitted: _Fitted, learned: np.ndarray, codes: np.ndarray, levels: np.ndarray) -> np.ndarray:
+        """The context's Beta posterior mean with the EBM as its prior (see :attr:`GA2MSettings.shrinkage`)."""
+        s, clip = self.settings.shrinkage, self.settings.prior_clip
+        prior = np.clip(learned, clip, 1.0 - clip)
+        if fitted.support:
+            support = np.min([sup[codes[:, j]] for j, sup in enumerate(fitted.support)], axis=0)
+            pull = self.settings.min_rows
+            prior = (support * prior + pull * 0.5) / (support + pull)
+        n, n_yes = fitted.counts.level_answers(codes, levels)
+        return (n_yes + s * prior) / (n + s)
 
     def _predict_ebm(self, fitted: _Fitted, model: Any, codes: np.ndarray, levels: np.ndarray) -> np.ndarray:
         """The EBM's P(yes) per row; distinct (codes, level) rows are predicted once and cached per fit."""

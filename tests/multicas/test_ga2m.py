@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from multicas.errors import ConfigError, NotFittedError
-from multicas.feedback import FeedbackProfile, FeedbackTable
+from multicas.feedback import CountsProfile, FeedbackProfile, FeedbackTable
 from multicas.ga2m import GA2MProfile, GA2MSettings
 
 COLUMNS = ("a", "b", "c")
@@ -44,12 +44,17 @@ def test_learns_a_planted_pair_interaction_near_bayes() -> None:
     rng = np.random.default_rng(1)
     table = make_table(*pair_data(3000, rng))
     fresh_codes, fresh_level, fresh_yes = pair_data(20000, np.random.default_rng(2))
-    profile = GA2MProfile(seed=3).fit(table, COLUMNS)
+    # The EBM alone (no partial pooling with the contexts' own answers, which would recover any pattern
+    # in contexts this well covered): its pair terms are what learns the interaction.
+    profile = GA2MProfile(settings=GA2MSettings(shrinkage=0.0), seed=3).fit(table, COLUMNS)
     acc = np.mean((profile.predict_yes(fresh_codes, fresh_level) >= 0.5) == fresh_yes)
     assert acc >= 0.88  # Bayes accuracy is 0.90
-    additive = GA2MProfile(settings=GA2MSettings(interactions=0), seed=3).fit(table, COLUMNS)
+    additive = GA2MProfile(settings=GA2MSettings(interactions=0, shrinkage=0.0), seed=3).fit(table, COLUMNS)
     acc_additive = np.mean((additive.predict_yes(fresh_codes, fresh_level) >= 0.5) == fresh_yes)
     assert acc_additive < 0.75  # without pairs the best additive guess is "no" everywhere (~0.63)
+    pooled = GA2MProfile(settings=GA2MSettings(interactions=0), seed=3).fit(table, COLUMNS)
+    acc_pooled = np.mean((pooled.predict_yes(fresh_codes, fresh_level) >= 0.5) == fresh_yes)
+    assert acc_pooled >= 0.88  # the contexts' own answers correct the additive prior where they are many
     importances = profile.term_importances()
     top = max(importances, key=importances.__getitem__)
     assert top == "a & b"
@@ -65,9 +70,9 @@ def test_level_one_answers_inform_level_two() -> None:
     assert p2[0] > 0.8
     assert p2[1] < 0.2
     assert p2[2] < 0.2
-    # An unseen level adds nothing to the EBM; the counts it is shrunk toward back off from the level to
-    # the context, so the two levels agree up to that back-off.
-    np.testing.assert_allclose(p2, profile.predict_yes(probe, np.full(3, 1)), atol=0.02)
+    # An unseen level adds nothing to the EBM: level 2's posterior is the EBM prior alone, level 1's adds
+    # the context's own answers to the same prior, so the two levels agree up to those few answers.
+    np.testing.assert_allclose(p2, profile.predict_yes(probe, np.full(3, 1)), atol=0.04)
 
 
 def test_levels_separate_when_the_human_answers_them_differently() -> None:
@@ -228,11 +233,11 @@ def test_a_context_seen_a_few_times_is_not_certain_and_an_unseen_one_is_a_coin()
     raw = GA2MProfile(settings=GA2MSettings(shrinkage=0.0), seed=0).fit(table, COLUMNS)
     seen_thrice, unseen = np.array([[2, 0, 0]]), np.array([[2, 2, 1]])
     ones = np.ones(1)
-    # Three approvals: the counts posterior says 0.92 (backed off from the level to the context); the raw
-    # EBM says 0.999, the shrunk one stays below the 0.95 gate for level 3.
+    # Three approvals of a value seen only there: the raw EBM says 0.999; the posterior stays below the
+    # 0.95 gate for level 3, and a context with that value never seen stays near a coin.
     assert raw.predict_yes(seen_thrice, ones)[0] > 0.99
-    assert 0.8 < shrunk.predict_yes(seen_thrice, ones)[0] < 0.95
-    assert shrunk.predict_yes(unseen, ones)[0] == pytest.approx(0.5, abs=0.05)
+    assert 0.6 < shrunk.predict_yes(seen_thrice, ones)[0] < 0.95
+    assert shrunk.predict_yes(unseen, ones)[0] == pytest.approx(0.5, abs=0.15)
     # Where the data are plentiful the EBM speaks: contexts seen ~70 times follow it closely.
     common = np.array([[0, 1, 0], [1, 1, 0]])
     np.testing.assert_allclose(shrunk.predict_yes(common, np.ones(2)), raw.predict_yes(common, np.ones(2)), atol=0.06)
@@ -268,3 +273,19 @@ def test_a_little_more_data_refreshes_the_counts_and_keeps_the_ebm() -> None:
     unchanged.fit(make_table(codes[:500], level[:500], yes[:500]), COLUMNS)
     unchanged.fit(grown, COLUMNS)
     assert unchanged.fit_count == 2  # refit_growth 0 refits on every change
+
+
+def test_an_unseen_combination_of_well_known_values_follows_the_additive_model() -> None:
+    """Partial pooling: a context never seen as a whole inherits what its values say elsewhere."""
+    rng = np.random.default_rng(9)
+    codes = np.column_stack([rng.integers(0, 3, 600), rng.integers(0, 3, 600), rng.integers(0, 2, 600)])
+    keep = ~((codes[:, 0] == 0) & (codes[:, 1] == 2))  # the combination a = 0, b = 2 is never asked
+    codes = codes[keep]
+    yes = (codes[:, 0] == 0) ^ (rng.random(len(codes)) < 0.05)  # the human approves a = 0, whatever b
+    profile = GA2MProfile(seed=0).fit(make_table(codes, np.ones(len(codes)), yes), COLUMNS)
+    unseen = np.array([[0, 2, 0], [1, 2, 0]])
+    p = profile.predict_yes(unseen, np.ones(2))
+    assert p[0] > 0.85  # a = 0 is approved everywhere it was seen
+    assert p[1] < 0.15
+    counts = CountsProfile().fit(make_table(codes, np.ones(len(codes)), yes), COLUMNS)
+    np.testing.assert_allclose(counts.predict_yes(unseen[:1], np.ones(1)), 0.5)  # counts cannot generalise
