@@ -113,9 +113,7 @@ class FeedbackBelief:
         return np.stack([self.upper[..., 0], self.lower[..., 1]], axis=-1)
 
 
-def _beta_bounds(
-    mean: np.ndarray, strength: np.ndarray, low: float, high: float
-) -> tuple[np.ndarray, np.ndarray]:
+def _beta_bounds(mean: np.ndarray, strength: np.ndarray, low: float, high: float) -> tuple[np.ndarray, np.ndarray]:
     """One-sided credible bounds of Beta(mean * strength, (1 - mean) * strength): the lower one at
     credibility ``low``, the upper one at credibility ``high``."""
     m = np.clip(mean, 1e-9, 1.0 - 1e-9)

@@ -145,6 +145,8 @@ class ServiceProcess:
         args: arguments after the Python executable (e.g. ``["-m", "operators.service", ...]``).
         ready_timeout_s: how long to wait for the ready line.
         env: environment of the child (default: inherited).
+        prefix: a command the interpreter runs under (``["ip", "netns", "exec", "NAME"]`` starts the
+            service in a network namespace).
 
     Raises:
         TransportError: the process exited or stayed silent before it was ready; the message
@@ -152,13 +154,18 @@ class ServiceProcess:
     """
 
     def __init__(
-        self, args: Sequence[str], *, ready_timeout_s: float = 20.0, env: Mapping[str, str] | None = None
+        self,
+        args: Sequence[str],
+        *,
+        ready_timeout_s: float = 20.0,
+        env: Mapping[str, str] | None = None,
+        prefix: Sequence[str] = (),
     ) -> None:
         self.args = list(args)
         self.lines: list[str] = []
         self._ready = threading.Event()
         self._proc = subprocess.Popen(
-            [sys.executable, *self.args],
+            [*prefix, sys.executable, *self.args],
             stdin=subprocess.DEVNULL,
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,
