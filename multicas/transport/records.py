@@ -71,9 +71,11 @@ class RecordPublisher:
         resend_after_s: float = 2.0,
         max_unacked: int = 1_000_000,
     ) -> None:
-        for name, value in (("match_timeout_s", match_timeout_s), ("resend_after_s", resend_after_s)):
-            if not (isinstance(value, int | float) and value >= 0):
-                raise ConfigError(f"RecordPublisher: {name} must be >= 0, got {value!r}")
+        if not (isinstance(match_timeout_s, int | float) and match_timeout_s >= 0):
+            raise ConfigError(f"RecordPublisher: match_timeout_s must be >= 0, got {match_timeout_s!r}")
+        # 0 would make every record overdue at once: each publish and flush would resend the whole outbox.
+        if not (isinstance(resend_after_s, int | float) and resend_after_s > 0):
+            raise ConfigError(f"RecordPublisher: resend_after_s must be > 0, got {resend_after_s!r}")
         if not (isinstance(max_unacked, int) and max_unacked >= 1):
             raise ConfigError(f"RecordPublisher: max_unacked must be >= 1, got {max_unacked!r}")
         self.run = keys.validate_id(run, "run")
@@ -240,20 +242,26 @@ class RecordPublisher:
         return f"{self.robot}: {len(seqs)} records unacknowledged (seq {seqs[0]}-{seqs[-1]}, first {first_id})"
 
     def flush(self, timeout_s: float = 10.0) -> bool:
-        """Wait until the store acknowledged every record, resending as needed; returns whether it did."""
+        """Wait until the store acknowledged every record, resending as needed; returns whether it did.
+
+        What is due is resent before the deadline is checked, so ``flush(0.0)`` still resends overdue
+        records once (without waiting for their acknowledgement).
+        """
         deadline = time.monotonic() + timeout_s
         while True:
             with self._cond:
                 now = time.monotonic()
                 if not self._outbox:
                     return True
-                if now >= deadline:
-                    return False
                 due = self._due(now)
                 if not due:
+                    if now >= deadline:
+                        return False
                     self._cond.wait(min(deadline - now, self.resend_after_s, 0.05))
                     continue
             self._resend()
+            if time.monotonic() >= deadline:
+                return self.unacked == 0
 
     def close(self) -> None:
         """Undeclare the publisher and its subscribers (idempotent; unacknowledged records are dropped)."""

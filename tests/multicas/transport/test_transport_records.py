@@ -72,7 +72,8 @@ def service(pair, run) -> Iterator[Service]:
 def test_settings_and_records_of_other_robots_are_refused(pair, run) -> None:
     _, client = pair
     for kwargs, message in [
-        ({"resend_after_s": -1}, "resend_after_s must be >= 0"),
+        ({"resend_after_s": -1}, "resend_after_s must be > 0"),
+        ({"resend_after_s": 0}, "resend_after_s must be > 0"),
         ({"match_timeout_s": "1"}, "match_timeout_s must be >= 0"),
         ({"max_unacked": 0}, "max_unacked must be >= 1"),
         ({"max_unacked": 2.0}, "max_unacked must be >= 1"),
@@ -148,6 +149,18 @@ def test_flush_resends_what_stays_unacknowledged(pair, run, service: Service) ->
         service.ack(publisher, RecordAck(publisher.stream, 2))
         assert publisher.flush(1.0)
         assert publisher.unacked == 0
+
+
+def test_flush_with_no_time_left_still_resends_what_is_overdue(pair, run, service: Service) -> None:
+    _, client = pair
+    with RecordPublisher(client, run, "robot_0", resend_after_s=0.05) as publisher:
+        publisher.publish(record(0, run=run))
+        assert not publisher.flush(0.0)  # nothing overdue yet: no resend, and no time to wait
+        assert publisher.resent == 0
+        time.sleep(0.06)
+        assert not publisher.flush(0.0)  # overdue: resent once, then no time left for its ack
+        assert publisher.resent == 1
+        assert wait_until(lambda: len(service.seen) == 2, 5.0)
 
 
 def test_publish_resends_too_when_the_outbox_waited_long_enough(pair, run, service: Service) -> None:
