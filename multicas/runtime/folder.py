@@ -61,8 +61,11 @@ LAUNCH_FILES: tuple[str, ...] = (
 RESUMABLE_CHANGES = ("episodes", "out")
 
 
-def prepare_out(out: Path, existing: str) -> bool:
+def prepare_out(out: Path, existing: str, keep: Sequence[str | Path] = ()) -> bool:
     """Check (and create) the output folder; returns whether a run is resumed from it.
+
+    ``keep``: files the run reads (its ``--credentials``), which ``overwrite`` leaves in place even where
+    they have the name of a file a run writes.
 
     Raises:
         ConfigError: the folder holds something and ``existing`` does not say what to do, it is not a
@@ -81,7 +84,10 @@ def prepare_out(out: Path, existing: str) -> bool:
         if "config.json" not in entries:
             raise ConfigError(f"{where}: not empty and not a multicas run folder (no config.json); not touching it")
         if existing == "overwrite":
+            kept = {Path(path).resolve() for path in keep if str(path)}
             for name in RUN_FILES:
+                if (out / name).resolve() in kept:
+                    continue
                 with contextlib.suppress(FileNotFoundError):
                     (out / name).unlink()
         elif RESUME_FILE not in entries:

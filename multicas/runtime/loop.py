@@ -157,7 +157,7 @@ def _resume(config: RunConfig, out: Path | None, existing: str, live: dict[str, 
     Returns:
         (the last finished episode or -1, the state after it or None).
     """
-    if out is None or not prepare_out(out, existing):
+    if out is None or not prepare_out(out, existing, keep=(config.credentials,)):
         return -1, None
     stored = stored_config(out)
     check_resumable(config, stored, 0, out / "config.json")

@@ -70,6 +70,16 @@ def test_resume_needs_a_run(tmp_path: Path, where: str) -> None:
         prepare_out(out, "resume")
 
 
+def test_overwrite_keeps_the_credentials_the_run_reads(tmp_path: Path) -> None:
+    out = run_folder(tmp_path / "run")
+    (out / "credentials").write_text("given", encoding="utf-8")
+    assert prepare_out(out, "overwrite", keep=[str(out / "credentials")]) is False
+    assert sorted(p.name for p in out.iterdir()) == ["credentials", "notes.txt"]
+    (out / "config.json").write_text("x", encoding="utf-8")
+    assert prepare_out(out, "overwrite") is False  # not read by the new run: it writes its own
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt"]
+
+
 def test_overwrite_deletes_exactly_the_files_a_run_writes(tmp_path: Path) -> None:
     out = run_folder(tmp_path / "run")
     assert prepare_out(out, "overwrite") is False
