@@ -39,10 +39,16 @@ def previous_settings() -> GA2MSettings:
     return GA2MSettings(learning_rate=0.05, max_rounds=300, smoothing_rounds=75)
 
 
+#: CPU seconds (every thread of this process) of each timed run, in order: less sensitive than the wall
+#: time to the load other processes put on a shared machine.
+CPU_SECONDS: list[float] = []
+
+
 def timed_run(config: RunConfig) -> tuple[float, list[FeedbackRecord]]:
-    """Wall seconds of one run, and its records."""
-    started = time.perf_counter()
+    """Wall seconds of one run, and its records (its CPU seconds are appended to :data:`CPU_SECONDS`)."""
+    started, cpu = time.perf_counter(), time.process_time()
     result = run(config, progress=False)
+    CPU_SECONDS.append(time.process_time() - cpu)
     return time.perf_counter() - started, result.records
 
 
@@ -93,20 +99,26 @@ def main() -> None:
     records: list[FeedbackRecord] = []
     if "ratio" in parts or "heldout" in parts:
         times: dict[str, list[float]] = {"ga2m": [], "counts": []}
+        cpu: dict[str, list[float]] = {"ga2m": [], "counts": []}
         for _ in range(args.repeats if "ratio" in parts else 1):
             for profile in times if "ratio" in parts else ("ga2m",):
                 wall, got = timed_run(RunConfig(profile=profile))
                 times[profile].append(wall)
+                cpu[profile].append(CPU_SECONDS[-1])
                 records = got if profile == "ga2m" else records
         if "ratio" in parts:
             best = {k: min(v) for k, v in times.items()}
-            ratio = best["ga2m"] / best["counts"]
+            best_cpu = {k: min(v) for k, v in cpu.items()}
+            ratio, cpu_ratio = best["ga2m"] / best["counts"], best_cpu["ga2m"] / best_cpu["counts"]
             print(
                 f"default run: ga2m {best['ga2m']:.1f} s, counts {best['counts']:.1f} s, "
-                f"ratio {ratio:.2f} (target <= 1.3)"
+                f"ratio {ratio:.2f} (target <= 1.3); CPU {best_cpu['ga2m']:.1f} s vs {best_cpu['counts']:.1f} s, "
+                f"ratio {cpu_ratio:.2f}"
             )
             out.update(ga2m_s=round(best["ga2m"], 2), counts_s=round(best["counts"], 2), ratio=round(ratio, 3))
+            out.update(cpu_ratio=round(cpu_ratio, 3))
             out["runs"] = {k: [round(x, 2) for x in v] for k, v in times.items()}
+            out["cpu"] = {k: [round(x, 2) for x in v] for k, v in cpu.items()}
     if "heldout" in parts:
         campus = load_campus(RunConfig().campus)
         makers: dict[str, Callable[[], FeedbackProfile]] = {
@@ -126,8 +138,12 @@ def main() -> None:
         out["heldout"] = heldout
     if "fleet" in parts:
         wall, _ = timed_run(RunConfig(robots=16, episodes=args.fleet_episodes))
-        print(f"16 robots x {args.fleet_episodes} episodes, large campus: {wall:.1f} s (target <= 45 s for 150)")
+        print(
+            f"16 robots x {args.fleet_episodes} episodes, large campus: {wall:.1f} s (target <= 45 s for 150), "
+            f"CPU {CPU_SECONDS[-1]:.1f} s"
+        )
         out["fleet_s"] = round(wall, 2)
+        out["fleet_cpu_s"] = round(CPU_SECONDS[-1], 2)
         out["fleet_episodes"] = args.fleet_episodes
     print(json.dumps(out))
 

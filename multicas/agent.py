@@ -23,7 +23,7 @@ from multicas.campus import GLOBAL, KINDS, Campus
 from multicas.cas import CASModel, Plan, all_level_q, build_cas, plan
 from multicas.domain import DomainModel, build_domain, normalise_features
 from multicas.errors import ConfigError
-from multicas.exploration import ExploreSettings, feedback_belief
+from multicas.exploration import ExploreSettings, FeedbackBelief, feedback_belief
 from multicas.feedback import KIND_OF_ACTION, CountsProfile, FeedbackLog, FeedbackProfile, FeedbackRecord
 from multicas.fleet import FleetCompetence
 from multicas.types import N_ACTIONS, N_LEVELS, OBSTACLE_ACTION, AnswerStatus, Pose, Signal, StepInfo
@@ -161,10 +161,25 @@ class CASAgent:
         return changed
 
     def _believe(self) -> None:
-        """Recompute the belief about lambda from the profiles, and what planning and the gates use."""
-        self.belief = feedback_belief(self.domain, self.profiles, self._counts, self.settings.explore)
-        #: lambda as the planner uses it (the estimate, or optimistic where answers are scarce).
-        self.feedback = self.belief.for_planning(self.settings.explore)
+        """Recompute the belief about lambda from the profiles, and what planning and the gates use (with a
+        fleet, computed once for every robot on the same features and profiles: :meth:`FleetCompetence.belief`)."""
+        if self.fleet is None:
+            self.belief, self.feedback = self._belief_now()
+        else:
+            explore = self.settings.explore
+            self.belief, self.feedback = self.fleet.belief(
+                self.domain, self.profiles, self._counts, explore, lambda: self._belief_now(shared=True)
+            )
+
+    def _belief_now(self, *, shared: bool = False) -> tuple[FeedbackBelief, np.ndarray]:
+        """The belief and lambda as the planner uses it (the estimate, or optimistic where answers are scarce);
+        ``shared`` arrays are made read-only."""
+        belief = feedback_belief(self.domain, self.profiles, self._counts, self.settings.explore)
+        planning = belief.for_planning(self.settings.explore)
+        if shared:
+            for array in (belief.mean, belief.lower, belief.upper, belief.answers, planning):
+                array.flags.writeable = False
+        return belief, planning
 
     def set_active_features(self, active: Mapping[str, tuple[str, ...]], version: int | None = None) -> bool:
         """Adopt a new active feature set; rebuild the states, carry kappa over, refit and forget the plan.

@@ -156,7 +156,9 @@ def executed_policy(projection: np.ndarray, robot_plan: Plan) -> tuple[np.ndarra
     return robot_plan.action[projection], robot_plan.level[projection]
 
 
-def policy_values(truth: Competence, action: np.ndarray, level: np.ndarray, costs: CostModel) -> np.ndarray:
+def policy_values(
+    truth: Competence, action: np.ndarray, level: np.ndarray, costs: CostModel, *, only_from: np.ndarray | None = None
+) -> np.ndarray:
     """V of a policy (one action and level per complete state) under the TRUE feedback, from every state.
 
     The policy is evaluated in the CAS of Eq. (1) with the true lambda, as the robot plans it (a level-1
@@ -167,13 +169,16 @@ def policy_values(truth: Competence, action: np.ndarray, level: np.ndarray, cost
     below the raising gate) a level-3 action is therefore charged ``costs.failure_cost`` times the
     probability that the human would have overridden: the failure the supervising human would have
     prevented, stated as a penalty because the world does not simulate it.
+
+    ``only_from``: the states whose values are wanted (NaN for the states their policy never reaches), or
+    None for every state (see :func:`multicas.ssp.policy_values`).
     """
     states = np.arange(truth.values.size)
     flagged = truth.flagged[states, action]
     p_no_override = truth.true_feedback[states, action, 1]
     unsafe = (level == N_LEVELS - 1) & flagged & (p_no_override < truth.raise_gate)
     charge = np.where(unsafe, (1.0 - p_no_override) * costs.failure_cost, 0.0)
-    return ssp_policy_values(truth.model, action * N_LEVELS + level, charge)
+    return ssp_policy_values(truth.model, action * N_LEVELS + level, charge, only_from=only_from)
 
 
 def policy_regret(truth: Competence, values: np.ndarray, states: np.ndarray) -> np.ndarray:

@@ -197,7 +197,7 @@ def _contexts(campus: Campus, names: Sequence[str]) -> tuple[tuple[str, ...], ..
 def build_domain(campus: Campus, active: FeatureSet | None = None) -> DomainModel:
     """Build the domain model of ``campus`` for the feature set ``active`` (the campus's own by default)."""
     active = normalise_features(campus, campus.active if active is None else active)
-    base_states, base_rows, base_cols, base_probs, obstacle = _base_transitions(campus)
+    base_states, base_rows, base_cols, base_probs, obstacle = _shared_base(campus)
     n_base = len(base_states)
     contexts = _contexts(campus, active[GLOBAL])
     n_ctx = len(contexts)
@@ -233,6 +233,26 @@ def most_likely_outcome(transitions: sp.csr_matrix) -> sp.csr_matrix:
     totals = np.bincount(kept_rows, minlength=csr.shape[0])
     data = 1.0 / totals[kept_rows]
     return sp.csr_matrix((data, (kept_rows, kept_cols)), shape=csr.shape)
+
+
+#: The context-free transitions of the campuses built last (the same for every feature set of a campus).
+_BASE_CACHE_SIZE = 4
+_BASE: list[tuple[Campus, tuple[list[tuple[int, int, int, str]], np.ndarray, np.ndarray, np.ndarray, np.ndarray]]] = []
+
+
+def _shared_base(
+    campus: Campus,
+) -> tuple[list[tuple[int, int, int, str]], np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_base_transitions` of ``campus``, computed once per campus object (read-only arrays)."""
+    for known, base in _BASE:
+        if known is campus:
+            return base
+    base = _base_transitions(campus)
+    for array in base[1:]:
+        array.flags.writeable = False
+    _BASE.insert(0, (campus, base))
+    del _BASE[_BASE_CACHE_SIZE:]
+    return base
 
 
 def _base_transitions(

@@ -9,16 +9,29 @@ confidence by, come from the fleet.
 
 Robots may sense different features (per-robot discovery), so one profile is kept per (action, features):
 with shared discovery every robot asks for the same one, which is fitted once per change of the data,
-however many robots read it.
+however many robots read it. A profile for a new feature set of an action starts from the hyperparameters
+the action's previous profile chose by its search (:func:`multicas.profiles.carry_hyperparameters`), so a
+feature update costs a refit, not a new search. The belief about lambda that robots build from the same
+profiles on the same feature set is the same array for each of them: :meth:`FleetCompetence.belief`
+computes it once and hands every such robot the same read-only arrays.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections import OrderedDict
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from typing import Any, TypeVar
 
 from multicas.campus import Campus
+from multicas.domain import DomainModel
 from multicas.feedback import CountsProfile, FeedbackLog, FeedbackProfile, FeedbackRecord
+from multicas.profiles import carry_hyperparameters
+
+#: Beliefs kept by :meth:`FleetCompetence.belief` (robots on more feature sets recompute theirs).
+BELIEF_CACHE_SIZE = 4
+
+T = TypeVar("T")
 
 #: How robots learn lambda (``--competence``): from their own records or from the fleet's.
 COMPETENCE_MODES: tuple[str, ...] = ("per-robot", "shared")
@@ -53,7 +66,10 @@ class FleetCompetence:
         self.log = FeedbackLog(campus)
         self.profile_factory = profile_factory
         self._fitted: dict[tuple[str, tuple[str, ...]], FittedProfile] = {}
+        self._latest: dict[str, FeedbackProfile] = {}
+        self._versions: dict[int, int] = {}  # id of a profile (kept alive in _fitted) -> its last fit
         self._fits = 0
+        self._beliefs: OrderedDict[tuple[object, ...], tuple[tuple[object, ...], Any]] = OrderedDict()
 
     def add(self, record: FeedbackRecord) -> bool:
         """Take in one robot's record (idempotent by record id); returns False if it was known."""
@@ -74,9 +90,50 @@ class FleetCompetence:
         entry = self._fitted.get(key)
         if entry is not None and entry.rows == len(table):
             return entry
-        profile = self.profile_factory() if entry is None else entry.profile
+        if entry is None:
+            profile = self.profile_factory()
+            previous = self._latest.get(action)
+            if previous is not None:
+                carry_hyperparameters(previous, profile)
+        else:
+            profile = entry.profile
         profile.fit(table, features)
         self._fits += 1
         entry = FittedProfile(profile, CountsProfile().fit(table, features), len(table), self._fits)
         self._fitted[key] = entry
+        self._latest[action] = profile
+        self._versions[id(profile)] = self._fits
         return entry
+
+    def belief(
+        self,
+        domain: DomainModel,
+        profiles: Mapping[str, FeedbackProfile],
+        counts: Mapping[str, CountsProfile],
+        settings: object,
+        compute: Callable[[], T],
+    ) -> T:
+        """What ``compute`` returns for a robot on ``domain`` with these profiles, counts and settings;
+        computed once for every robot that asks with the same campus, active features and objects.
+
+        The entry holds the objects themselves (not only their ids), so an id is never reused while its
+        entry lives; a profile refitted in place has a new fit number, so it is a new key.
+        """
+        parts = (domain.campus, *profiles.values(), *counts.values())
+        key = (
+            tuple(sorted((kind, tuple(names)) for kind, names in domain.active.items())),
+            settings,
+            id(domain.campus),
+            tuple(sorted((a, id(p), self._versions.get(id(p), -1)) for a, p in profiles.items())),
+            tuple(sorted((a, id(c)) for a, c in counts.items())),
+        )
+        cached = self._beliefs.get(key)
+        if cached is not None:
+            self._beliefs.move_to_end(key)
+            value: T = cached[1]
+            return value
+        value = compute()
+        self._beliefs[key] = (parts, value)
+        while len(self._beliefs) > BELIEF_CACHE_SIZE:
+            self._beliefs.popitem(last=False)
+        return value

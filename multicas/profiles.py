@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING
 
 from multicas.errors import ConfigError
 from multicas.feedback import CountsProfile, FeedbackProfile
-from multicas.operator_models import wrap_factory
+from multicas.operator_models import OperatorProfile, wrap_factory
 
 if TYPE_CHECKING:
     from multicas.ga2m import GA2MSettings
@@ -40,6 +40,32 @@ def make_profile_factory(
     from multicas.ga2m import GA2MSettings  # imported lazily: interpret takes a second to import
 
     return wrap_factory(_GA2MFactory(GA2MSettings(search=search), seed), operator_model)
+
+
+def screen_for(kind: str) -> Callable[[], FeedbackProfile] | None:
+    """The cheap profile discovery screens its candidates with before it trains a profile of ``kind`` for the
+    best of them (:func:`multicas.discovery.algorithm.discover`): counts for ``ga2m`` (an EBM fit costs
+    about a thousand times a count), None for ``counts`` (it is the cheap profile).
+    """
+    return CountsProfile if kind == "ga2m" else None
+
+
+def carry_hyperparameters(source: FeedbackProfile, target: FeedbackProfile) -> bool:
+    """Give ``target`` (unfitted) the hyperparameters a search chose for ``source``; returns whether it did.
+
+    For the GA2M (under an operator model: its pooled base) whose search has run; ``target`` then skips its
+    own search. Other profiles have no hyperparameters to carry.
+    """
+    from multicas.ga2m import GA2MProfile
+
+    while isinstance(source, OperatorProfile) and isinstance(target, OperatorProfile):
+        source, target = source.base, target.base
+    if not (isinstance(source, GA2MProfile) and isinstance(target, GA2MProfile)):
+        return False
+    if source.params is None or target.params is not None:
+        return False
+    target.params = source.params
+    return True
 
 
 class _GA2MFactory:

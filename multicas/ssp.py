@@ -117,7 +117,9 @@ class SSP:
         return self._reach
 
 
-def policy_values(ssp: SSP, policy: np.ndarray, extra_costs: np.ndarray | None = None) -> np.ndarray:
+def policy_values(
+    ssp: SSP, policy: np.ndarray, extra_costs: np.ndarray | None = None, *, only_from: np.ndarray | None = None
+) -> np.ndarray:
     """V^pi of a deterministic policy, exactly (one sparse linear solve), ``inf`` where it may never arrive.
 
     ``V(s) = C(s, pi(s)) + extra(s) + sum_s' T(s, pi(s), s') V(s')`` with ``V = 0`` at the goals. A state
@@ -129,6 +131,9 @@ def policy_values(ssp: SSP, policy: np.ndarray, extra_costs: np.ndarray | None =
         ssp: the problem.
         policy: the action of every state, shape ``(n_states,)``.
         extra_costs: an additional cost per state under the policy (default none).
+        only_from: the states whose values are wanted, or None (every state): the system is then solved on
+            them and the states their policy can reach only (their values do not depend on any other), and
+            every other state's value is NaN.
     """
     n_s, n_a = ssp.n_states, ssp.n_actions
     policy = np.asarray(policy, dtype=np.int64)
@@ -144,6 +149,18 @@ def policy_values(ssp: SSP, policy: np.ndarray, extra_costs: np.ndarray | None =
     moves = sp.csr_matrix(moves.multiply((~goal)[:, None]))  # goals are absorbing at cost 0
     moves.eliminate_zeros()
     costs[goal] = 0.0
+    if only_from is None:
+        return _solve_policy(moves, costs, goal)
+    # The states reachable from only_from under the policy (BFS forward): a closed system.
+    sub = np.flatnonzero(_reached(moves, np.asarray(only_from, dtype=np.int64)))
+    values = np.full(n_s, np.nan)
+    values[sub] = _solve_policy(sp.csr_matrix(moves[sub][:, sub]), costs[sub], goal[sub])
+    return values
+
+
+def _solve_policy(moves: sp.csr_matrix, costs: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    """V of the policy whose transitions (goals absorbing, no goal row) and costs are given."""
+    n_s = goal.size
     # States that reach a goal with positive probability (BFS from the goals on the reversed graph) ...
     reverse = moves.T.tocsr()
     arrives = _reached(reverse, np.flatnonzero(goal))

@@ -168,6 +168,7 @@ def discover(
     *,
     profiles: Mapping[str, FeedbackProfile] | None = None,
     sample_actions: Collection[str] | None = None,
+    screen: ProfileFactory | None = None,
 ) -> DiscoveryResult:
     """One pass of Algorithm 1 (see the module docstring); never raises for empty or tiny data.
 
@@ -182,6 +183,11 @@ def discover(
             with ``profile_factory``.
         sample_actions: sample the indiscriminate state among these actions' states only (default all);
             the other actions' feedback still counts in every check.
+        screen: a cheap profile (e.g. counts) that step 4 trains and validates the top-k candidates with
+            first, to choose among them; only the screen's best (every top-k candidate with ``try_all``),
+            the singles the parsimony rule compares with it and the current profile are then trained with
+            ``profile_factory``, and ``evaluated`` and step 5 use those. None (the default) trains every
+            candidate with ``profile_factory``.
     """
     settings = DiscoverySettings() if settings is None else settings
     tables = _tables(log)
@@ -240,13 +246,12 @@ def discover(
     if not top:
         return replace(where, reason="no candidate correlates with the feedback here")
     train_table = table.subset(train)
-    current = profile_factory().fit(train_table, feats)
-    right_current = correct(current, table, val)
-    acc_current = float(np.mean(right_current))
     scores = dict(ranked)
+    first = profile_factory if screen is None else screen
+    current = profile_factory().fit(train_table, feats) if screen is None else None
 
-    def evaluate(d: Candidate) -> Evaluated:
-        prof = profile_factory().fit(train_table, _ordered(table.columns, (*feats, *d)))
+    def evaluate(d: Candidate, make: ProfileFactory = first) -> Evaluated:
+        prof = make().fit(train_table, _ordered(table.columns, (*feats, *d)))
         right = correct(prof, table, val)
         right_all = right if not on_context else correct(prof, table, val_all)
         return Evaluated(
@@ -262,8 +267,16 @@ def discover(
         )
 
     evaluated = [evaluate(d) for d, _ in top]
+    if current is None:  # the screen ranked the top k; the profile itself decides about its choice
+        current = profile_factory().fit(train_table, feats)
+        chosen = evaluated if settings.try_all else [evaluated[validation_order(evaluated)[0]]]
+        evaluated = [evaluate(e.candidate, profile_factory) for e in chosen]
+
+    def full(d: Candidate) -> Evaluated:
+        return evaluate(d, profile_factory)
+
     if settings.parsimony:
-        evaluated = _prefer_singles(evaluated, evaluate, settings.alpha)
+        evaluated = _prefer_singles(evaluated, full, settings.alpha)
     order = validation_order(evaluated)
     where = replace(
         where,
@@ -271,6 +284,8 @@ def discover(
         validated_on="context" if on_context else "action",
         validation_rows=len(val),
     )
+    right_current = correct(current, table, val)
+    acc_current = float(np.mean(right_current))
     rejected: list[DiscoveryResult] = []
     for i in order if settings.try_all else order[:1]:
         e = evaluated[i]

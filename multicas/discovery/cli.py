@@ -18,7 +18,7 @@ from multicas.discovery.engine import DiscoveryEngine
 from multicas.discovery.service import DiscoveryService
 from multicas.errors import ServiceFailure
 from multicas.operator_models import DEFAULT_OPERATOR_MODEL, OPERATOR_MODELS
-from multicas.profiles import PROFILES, make_profile_factory
+from multicas.profiles import PROFILES, make_profile_factory, screen_for
 from multicas.store import FeedbackStore
 from multicas.transport import keys
 from multicas.transport.config import add_zenoh_arguments, auth_from_args, config_from_args, open_session
@@ -50,7 +50,13 @@ def engine_for(campus: str, profile: str, seed: int, operator_model: str = "pool
     loaded = load_campus(campus)
     _, _, discovery_seq, *_ = np.random.SeedSequence(seed).spawn(3)
     factory = make_profile_factory(profile, int(discovery_seq.generate_state(1)[0] >> 1))
-    return DiscoveryEngine(loaded, factory, np.random.default_rng(discovery_seq), operator_model=operator_model)
+    return DiscoveryEngine(
+        loaded,
+        factory,
+        np.random.default_rng(discovery_seq),
+        operator_model=operator_model,
+        screen=screen_for(profile),
+    )
 
 
 def main(

@@ -72,6 +72,8 @@ class DiscoveryEngine:
         scope: ``"shared"`` or the robot id the engine serves.
         settings: Algorithm 1's parameters.
         operator_model: ``pooled``, ``per-operator`` or ``mixture`` (see the module docstring).
+        screen: the cheap profile candidates are screened with before ``profile_factory`` trains D*
+            (:func:`~multicas.discovery.algorithm.discover`), or None.
     """
 
     def __init__(
@@ -82,10 +84,12 @@ class DiscoveryEngine:
         scope: str = "shared",
         settings: DiscoverySettings = RUN_SETTINGS,
         operator_model: str = "pooled",
+        screen: ProfileFactory | None = None,
     ) -> None:
         if operator_model not in OPERATOR_MODELS:
             raise ConfigError(f"unknown operator model {operator_model!r} (allowed: {', '.join(OPERATOR_MODELS)})")
         self.operator_model = operator_model
+        self.screen = screen
         self._types = TypeChoice()
         self.campus = campus
         self.log = FeedbackLog(campus)
@@ -145,6 +149,7 @@ class DiscoveryEngine:
                 self.operator_model,
                 self._types,
                 sample_actions=fresh,
+                screen=self.screen,
             )
         else:
             for action, table in tables.items():
@@ -161,6 +166,7 @@ class DiscoveryEngine:
                 self.settings,
                 profiles=self.profiles,
                 sample_actions=fresh,
+                screen=self.screen,
             )
         if not result.accepted:
             if result.action is not None and result.evaluated:

@@ -101,10 +101,11 @@ def grouped_discover(
     model: str,
     choice: TypeChoice | None = None,
     sample_actions: Collection[str] | None = None,
+    screen: ProfileFactory | None = None,
 ) -> DiscoveryResult:
     """One pass of Algorithm 1 within a group of operators (see the module docstring); ``choice`` keeps the
     mixture's choice of K between passes; the (group, state) pair is sampled among ``sample_actions``' states
-    only (default all)."""
+    only (default all); ``screen`` is :func:`~multicas.discovery.algorithm.discover`'s."""
     groups: dict[str, list[Group]] = {}
     pairs: list[tuple[str, Group]] = []
     for action, table in tables.items():
@@ -128,7 +129,9 @@ def grouped_discover(
     action, group = pairs[int(rng.integers(len(pairs)))]
     mine = {a: t.subset(_rows_of(t, group[1])) for a, t in tables.items()}
     counted = {a: CountsProfile().fit(t, active_features(domain, KIND_OF_ACTION[a])) for a, t in mine.items() if len(t)}
-    result = discover(mine, domain, profile_factory, rng, settings, profiles=counted, sample_actions=(action,))
+    result = discover(
+        mine, domain, profile_factory, rng, settings, profiles=counted, sample_actions=(action,), screen=screen
+    )
     if not result.accepted:
         return result
     feats = active_features(domain, KIND_OF_ACTION[action])

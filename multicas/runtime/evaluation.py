@@ -120,7 +120,8 @@ class Evaluator:
             raise ConfigError(f"{agent.name}: scoring needs a plan (call begin_episode first)")
         truth = self.competence(agent.index, goal)
         action, level = executed_policy(self.projection(agent.domain), agent.current_plan)
-        values = policy_values(truth, action, level, self.costs)
+        # Only V(start) is scored: the solve is on the states the plan can reach from it.
+        values = policy_values(truth, action, level, self.costs, only_from=np.array([start]))
         return self._score(truth, agent.domain, agent.current_plan, values, start, visited)
 
     def score_baseline(self, name: str, robot: int, goal: tuple[int, int], start: int, visited: set[int]) -> PlanScores:

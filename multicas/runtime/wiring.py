@@ -12,7 +12,7 @@ from multicas.campus import Campus
 from multicas.discovery import DiscoveryEngine
 from multicas.errors import ConfigError
 from multicas.feedback import FeedbackRecord
-from multicas.profiles import make_profile_factory
+from multicas.profiles import make_profile_factory, screen_for
 from multicas.runtime.config import RunConfig
 from multicas.runtime.outputs import MetricsRow, discovery_row
 from multicas.runtime.transports import TRANSPORT_FACTORIES, TransportSetup
@@ -60,13 +60,22 @@ class Wiring:
             self.shared, self.per_robot = resumed
         elif config.discovery == "shared" and not config.discovery_at:
             self.shared = DiscoveryEngine(
-                campus, factory, np.random.default_rng(discovery_seq), operator_model=config.operator_model
+                campus,
+                factory,
+                np.random.default_rng(discovery_seq),
+                operator_model=config.operator_model,
+                screen=screen_for(config.profile),
             )
         elif config.discovery == "per-robot":
             for i, child in enumerate(discovery_seq.spawn(config.robots)):
                 name = f"robot_{i}"
                 self.per_robot[name] = DiscoveryEngine(
-                    campus, factory, np.random.default_rng(child), scope=name, operator_model=config.operator_model
+                    campus,
+                    factory,
+                    np.random.default_rng(child),
+                    scope=name,
+                    operator_model=config.operator_model,
+                    screen=screen_for(config.profile),
                 )
         setup = TransportSetup(
             config=config,
