@@ -6,7 +6,8 @@ Three measurements (``--parts``, comma separated; all by default):
   loopback, 60 episodes) with ``--profile ga2m`` and with ``--profile counts``, in this process, interleaved
   ``--repeats`` times; the minimum of each is compared (target: GA2M <= 1.3 x counts). interpret is imported
   before the clock starts (its one-off import, about a second, is not part of either run);
-- ``heldout``: the GA2M settings against the previous ones on the records of the GA2M run: each robot's
+- ``heldout``: the GA2M settings against earlier ones (early stopping after 20 rounds; the settings before
+  the learning-cost work) on the records of the GA2M run: each robot's
   records of each obstacle action in arrival order, a profile refitted after every episode on the robot's
   records so far (as a robot does) and scored on the next episode's answers (prequential log-loss, the
   answers it had not seen), over the campus's initial features and over every feature of the kind; the
@@ -42,6 +43,11 @@ def previous_settings() -> GA2MSettings:
 #: CPU seconds (every thread of this process) of each timed run, in order: less sensitive than the wall
 #: time to the load other processes put on a shared machine.
 CPU_SECONDS: list[float] = []
+
+
+def slower_stopping_settings() -> GA2MSettings:
+    """The GA2M fit settings before early stopping after 5 rounds without a gain (20 rounds)."""
+    return GA2MSettings(early_stopping_rounds=20)
 
 
 def timed_run(config: RunConfig) -> tuple[float, list[FeedbackRecord]]:
@@ -123,6 +129,7 @@ def main() -> None:
         campus = load_campus(RunConfig().campus)
         makers: dict[str, Callable[[], FeedbackProfile]] = {
             "ga2m": lambda: GA2MProfile(seed=0),
+            "ga2m_stop20": lambda: GA2MProfile(settings=slower_stopping_settings(), seed=0),
             "ga2m_previous": lambda: GA2MProfile(settings=previous_settings(), seed=0),
             "counts": CountsProfile,
         }

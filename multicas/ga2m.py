@@ -66,7 +66,9 @@ class GA2MSettings:
 
     Attributes:
         interactions: pairwise terms (an int, or a string such as ``"3x"`` = 3 x number of inputs).
-        learning_rate, max_rounds, early_stopping_rounds: the boosting budget (fast defaults).
+        learning_rate, max_rounds, early_stopping_rounds: the boosting budget (fast defaults; stopping after 5
+            rounds without a gain on EBM's validation rows is as accurate on held-out answers as after 20,
+            with a third fewer boosting steps: ``benchmarks/learning.py`` measures both).
         smoothing_rounds: EBM's initial rounds of random (smoothing) splits, for the main and the pair terms
             alike; every input is nominal, where smoothing buys nothing, so 0.
         outer_bags: EBM outer bags (1 = fast; EBM's default is 14).
@@ -94,7 +96,7 @@ class GA2MSettings:
     interactions: int | str = 3
     learning_rate: float = 0.2
     max_rounds: int = 50
-    early_stopping_rounds: int = 20
+    early_stopping_rounds: int = 5
     smoothing_rounds: int = 0
     outer_bags: int = 1
     n_jobs: int = 1

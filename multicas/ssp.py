@@ -140,22 +140,43 @@ def policy_values(
     if policy.shape != (n_s,) or ((policy < 0) | (policy >= n_a)).any():
         raise ModelError(f"a policy needs one action in 0..{n_a - 1} per state, got shape {policy.shape}")
     rows = np.arange(n_s) * n_a + policy
-    moves = ssp.transitions[rows].tocsr()
-    costs = ssp.costs[np.arange(n_s), policy].astype(float)
-    if extra_costs is not None:
-        costs = costs + np.asarray(extra_costs, dtype=float)
     goal = np.zeros(n_s, dtype=bool)
     goal[ssp.goals] = True
-    moves = sp.csr_matrix(moves.multiply((~goal)[:, None]))  # goals are absorbing at cost 0
+    # Every state, or the states reachable from only_from under the policy (a closed system).
+    if only_from is None:
+        sub = np.arange(n_s)
+        moves = ssp.transitions[rows].tocsr()
+    else:
+        sub = _closure(ssp.transitions, rows, goal, only_from)
+        moves = sp.csr_matrix(ssp.transitions[rows[sub]][:, sub])
+    costs = ssp.costs[sub, policy[sub]].astype(float)
+    if extra_costs is not None:
+        costs = costs + np.asarray(extra_costs, dtype=float)[sub]
+    moves = sp.csr_matrix(moves.multiply((~goal[sub])[:, None]))  # goals are absorbing at cost 0
     moves.eliminate_zeros()
-    costs[goal] = 0.0
+    costs[goal[sub]] = 0.0
     if only_from is None:
         return _solve_policy(moves, costs, goal)
-    # The states reachable from only_from under the policy (BFS forward): a closed system.
-    sub = np.flatnonzero(_reached(moves, np.asarray(only_from, dtype=np.int64)))
     values = np.full(n_s, np.nan)
-    values[sub] = _solve_policy(sp.csr_matrix(moves[sub][:, sub]), costs[sub], goal[sub])
+    values[sub] = _solve_policy(moves, costs, goal[sub])
     return values
+
+
+def _closure(transitions: sp.csr_matrix, rows: np.ndarray, goal: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    """The states reachable from ``starts`` through the rows ``rows[s]`` (goals absorbing), sorted."""
+    indptr, indices, data = transitions.indptr, transitions.indices, transitions.data
+    seen = {int(s) for s in np.asarray(starts, dtype=np.int64)}
+    frontier = list(seen)
+    while frontier:
+        state = frontier.pop()
+        if goal[state]:
+            continue
+        lo, hi = indptr[rows[state]], indptr[rows[state] + 1]
+        for nxt in indices[lo:hi][data[lo:hi] > 0].tolist():
+            if nxt not in seen:
+                seen.add(nxt)
+                frontier.append(nxt)
+    return np.array(sorted(seen), dtype=np.int64)
 
 
 def _solve_policy(moves: sp.csr_matrix, costs: np.ndarray, goal: np.ndarray) -> np.ndarray:

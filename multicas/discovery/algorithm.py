@@ -134,7 +134,10 @@ def validation_order(evaluated: Sequence[Evaluated]) -> list[int]:
 
 
 def _prefer_singles(
-    evaluated: Sequence[Evaluated], evaluate: Callable[[Candidate], Evaluated], alpha: float
+    evaluated: Sequence[Evaluated],
+    evaluate: Callable[[Candidate], Evaluated],
+    alpha: float,
+    screen: Callable[[Candidate], Evaluated] | None = None,
 ) -> list[Evaluated]:
     """Drop a winning pair when one of its own features alone is within ``alpha`` of it (repeatedly).
 
@@ -142,21 +145,57 @@ def _prefer_singles(
     better (by the margin alpha that any discriminator must gain) than each of its features on its own.
     Otherwise a causal feature drags a correlated distractor in with it ("visibility+street"). The winner
     and the better of the pair's two features are chosen by :func:`validation_order`; singles that were
-    not among the top k are trained and validated here (``evaluate``).
+    not among the top k are trained and validated here (``evaluate``). With ``screen`` (a cheaper
+    evaluation) the better single is chosen on the screen's evaluations, and only it is trained with
+    ``evaluate`` (unless it is among ``evaluated``) to be compared with the pair.
     """
     out = list(evaluated)
     while True:
         best = out[validation_order(out)[0]]
         if len(best.candidate) < 2:
             return out
-        singles = []
-        for f in best.candidate:
-            known = next((e for e in out if e.candidate == (f,)), None)
-            singles.append(evaluate((f,)) if known is None else known)
-        single = singles[validation_order(singles)[0]]
+        known = {e.candidate: e for e in out}
+        if screen is None:
+            singles = [known.get((f,)) or evaluate((f,)) for f in best.candidate]
+            single = singles[validation_order(singles)[0]]
+        else:
+            screened = [screen((f,)) for f in best.candidate]
+            chosen = screened[validation_order(screened)[0]].candidate
+            single = known.get(chosen) or evaluate(chosen)
         if single.accuracy < best.accuracy - alpha + 1e-12:
             return out
         out = [e for e in out if e.candidate not in (best.candidate, single.candidate)] + [single]
+
+
+#: With a screen, a pass whose screened D* gains less than this share of alpha over the screened current
+#: profile is rejected without training the profile itself. The GA2M is shrunk toward the same counts: on
+#: the default runs' passes (seeds 0-2) its gain was below alpha wherever the screen's was, and more than
+#: alpha / 2 above the screen's nowhere.
+SCREEN_MARGIN = 0.5
+
+
+def _screened_out(
+    where: DiscoveryResult, best: Evaluated, right_current: np.ndarray, settings: DiscoverySettings
+) -> DiscoveryResult | None:
+    """``where`` rejected, when the screened D* ``best`` gains less than ``SCREEN_MARGIN * alpha`` (else None)."""
+    accuracy_current = float(np.mean(right_current))
+    gain = best.accuracy - accuracy_current
+    if gain >= SCREEN_MARGIN * settings.alpha - 1e-12:
+        return None
+    b, c, p = sign_test(best.right, right_current)
+    return replace(
+        where,
+        reason=f"{'+'.join(best.candidate)}: screened accuracy gain {gain:.3f} < {SCREEN_MARGIN:g} x alpha "
+        f"{settings.alpha}",
+        best=best.candidate,
+        score=best.score,
+        gain=gain,
+        accuracy_current=accuracy_current,
+        accuracy_new=best.accuracy,
+        improved=b,
+        worsened=c,
+        p_value=p,
+    )
 
 
 def discover(
@@ -186,8 +225,9 @@ def discover(
         screen: a cheap profile (e.g. counts) that step 4 trains and validates the top-k candidates with
             first, to choose among them; only the screen's best (every top-k candidate with ``try_all``),
             the singles the parsimony rule compares with it and the current profile are then trained with
-            ``profile_factory``, and ``evaluated`` and step 5 use those. None (the default) trains every
-            candidate with ``profile_factory``.
+            ``profile_factory``, and ``evaluated`` and step 5 use those; unless the screen's best gains
+            less than :data:`SCREEN_MARGIN` x alpha over the screened current profile, which rejects the
+            pass at once. None (the default) trains every candidate with ``profile_factory``.
     """
     settings = DiscoverySettings() if settings is None else settings
     tables = _tables(log)
@@ -268,15 +308,25 @@ def discover(
 
     evaluated = [evaluate(d) for d, _ in top]
     if current is None:  # the screen ranked the top k; the profile itself decides about its choice
+        order = validation_order(evaluated)
+        chosen = [evaluated[i] for i in (order if settings.try_all else order[:1])]
+        screened = replace(
+            where,
+            evaluated=tuple((evaluated[i].candidate, evaluated[i].accuracy) for i in order),
+            validated_on="context" if on_context else "action",
+            validation_rows=len(val),
+        )
+        hopeless = _screened_out(screened, chosen[0], correct(first().fit(train_table, feats), table, val), settings)
+        if hopeless is not None and not settings.try_all:
+            return hopeless
         current = profile_factory().fit(train_table, feats)
-        chosen = evaluated if settings.try_all else [evaluated[validation_order(evaluated)[0]]]
         evaluated = [evaluate(e.candidate, profile_factory) for e in chosen]
 
     def full(d: Candidate) -> Evaluated:
         return evaluate(d, profile_factory)
 
     if settings.parsimony:
-        evaluated = _prefer_singles(evaluated, full, settings.alpha)
+        evaluated = _prefer_singles(evaluated, full, settings.alpha, None if screen is None else evaluate)
     order = validation_order(evaluated)
     where = replace(
         where,

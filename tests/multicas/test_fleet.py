@@ -113,3 +113,45 @@ def test_the_command_line_sets_the_competence_mode() -> None:
     assert config.competence == "per-robot"
     assert config.discovery == "shared"  # independent of discovery
     assert _run_config(parser.parse_args(["--out", "x"])).competence == "shared"
+
+
+def test_robots_on_the_same_features_and_profiles_share_one_read_only_belief() -> None:
+    campus = load_campus("small")
+    fleet = FleetCompetence(campus, CountsProfile)
+    for step in range(4):
+        fleet.add(_record("robot_0", step, "approve" if step % 2 else "disapprove"))
+    agents = [_agent(campus, i, fleet) for i in range(3)]
+    for agent in agents:
+        assert agent.refit()
+    assert agents[0].belief is agents[1].belief is agents[2].belief
+    assert agents[0].feedback is agents[2].feedback
+    assert not agents[0].feedback.flags.writeable
+    alone = _agent(campus, 9, None)
+    alone.log.extend(fleet.log.records())
+    alone.refit()
+    np.testing.assert_array_equal(alone.feedback, agents[0].feedback)
+    np.testing.assert_array_equal(alone.belief.upper, agents[1].belief.upper)
+    fleet.add(_record("robot_1", 20, "approve"))
+    assert agents[0].refit()
+    assert agents[0].belief is not agents[1].belief  # robot 1 has not taken the refit yet
+    assert agents[1].refit()
+    assert agents[0].belief is agents[1].belief
+
+
+def test_a_profile_for_new_features_starts_from_the_searched_hyperparameters_of_its_action() -> None:
+    from multicas.ga2m import GA2MProfile
+    from multicas.profiles import carry_hyperparameters, make_profile_factory
+
+    campus = load_campus("small")
+    factory = make_profile_factory("ga2m", 0, search=True, operator_model="mixture")
+    fleet = FleetCompetence(campus, factory)
+    fleet.add(_record("robot_0", 0, "approve"))
+    first = fleet.fitted("open", ("region", "state"))
+    assert first is not None
+    base = first.profile.base  # type: ignore[attr-defined]
+    assert isinstance(base, GA2MProfile)
+    base.params = {"interactions": 0, "learning_rate": 0.1}  # as if its search had run
+    other = fleet.fitted("open", ("region", "state", "size"))
+    assert other is not None
+    assert dict(other.profile.base.params) == {"interactions": 0, "learning_rate": 0.1}  # type: ignore[attr-defined]
+    assert not carry_hyperparameters(CountsProfile(), CountsProfile())

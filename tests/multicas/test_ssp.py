@@ -115,3 +115,25 @@ def test_policy_values_solve_the_linear_system_and_mark_what_never_arrives() -> 
     np.testing.assert_allclose(policy_values(ssp, np.array([0, 0, 0]), np.array([1.0, 2.0, 5.0])), [7.0, 3.0, 0.0])
     with pytest.raises(ModelError, match="one action"):
         policy_values(ssp, np.array([0, 2, 0]))
+
+
+def test_policy_values_from_some_states_match_the_full_solve_on_what_they_reach() -> None:
+    from multicas.autonomy import initial_allowed_levels, level_mask
+    from multicas.campus import load_campus
+    from multicas.cas import build_cas, plan
+    from multicas.domain import build_domain
+    from multicas.feedback import feedback_array
+
+    domain = build_domain(load_campus("large"))
+    goals = domain.goal_states(*load_campus("large").offices["a"])
+    model = build_cas(
+        domain, feedback_array(domain, {}), level_mask(initial_allowed_levels(domain.flagged)), goals, int(goals[0])
+    )
+    policy = plan(model).solution.policy
+    full = policy_values(model, policy)
+    for start in (0, 100, domain.n_states - 1):
+        some = policy_values(model, policy, only_from=np.array([start]))
+        reached = ~np.isnan(some)
+        assert reached[start]
+        assert reached.sum() < domain.n_states
+        np.testing.assert_allclose(some[reached], full[reached], rtol=1e-10)
