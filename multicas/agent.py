@@ -344,7 +344,7 @@ class CASAgent:
             warm_start=None if self.current_plan is None else self.current_plan.values,
             tolerance=self.settings.tolerance,
         )
-        q = all_level_q(ssp, solved.values)
+        q = all_level_q(ssp, solved.values, only=self.domain.flagged)  # the gates read these only
         self.allowed_levels = update_allowed_levels(
             self.allowed_levels,
             self.domain.flagged,

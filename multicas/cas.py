@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
-from multicas._cas_fast import FastData, build_matrix, layout_of, prepare
+from multicas._cas_fast import FastData, Layout, build_matrix, layout_of, prepare
 from multicas.autonomy import CostModel
 from multicas.domain import DomainModel
 from multicas.planning import DEFAULT_TOLERANCE, PreparedSSP, Solution, solve, solve_prepared
@@ -126,6 +126,21 @@ def _matrix_generic(domain: DomainModel, feedback: np.ndarray) -> sp.csr_matrix:
     return sp.csr_matrix((data[nonzero], (rows[nonzero], cols[nonzero])), shape=(n_sa * N_LEVELS, n_s))
 
 
+def _built(layout: Layout, feedback: np.ndarray) -> tuple[sp.csr_matrix, FastData]:
+    """:func:`multicas._cas_fast.build_matrix`, reused for the same read-only feedback array.
+
+    A replan after a refusal, and the next episode's first plan, use the feedback the previous build did:
+    the matrix (read-only) and its data are shared by those models. A writeable array is built every time.
+    """
+    cached = layout.grids.get("build")
+    if cached is not None and cached[0] is feedback and not feedback.flags.writeable:
+        return cached[1], cached[2]
+    matrix, fast = build_matrix(layout, feedback)
+    if not feedback.flags.writeable:
+        layout.grids["build"] = (feedback, matrix, fast)
+    return matrix, fast
+
+
 def build_cas(
     domain: DomainModel,
     feedback: np.ndarray,
@@ -150,7 +165,7 @@ def build_cas(
     if layout is None:
         matrix = _matrix_generic(domain, feedback)
     else:
-        matrix, fast = build_matrix(layout, feedback)
+        matrix, fast = _built(layout, feedback)
     level_cost = np.asarray(costs.human_cost) + np.asarray(costs.autonomy_cost)
     cost = np.empty((n_s, N_ACTIONS, N_LEVELS))
     for lvl in range(N_LEVELS):  # level by level: much faster than broadcasting over a short last axis
@@ -202,19 +217,35 @@ def plan(ssp: SSP, *, warm_start: np.ndarray | None = None, tolerance: float = D
     return Plan(solution, action, level)
 
 
-def all_level_q(ssp: SSP, values: np.ndarray) -> np.ndarray:
-    """Q(s, (a, l)) for every level, allowed or not, given V; shape (n_states, N_ACTIONS, N_LEVELS)."""
-    full = SSP(ssp.transitions, ssp.costs, ssp.goals, ssp.start)
+def all_level_q(ssp: SSP, values: np.ndarray, only: np.ndarray | None = None) -> np.ndarray:
+    """Q(s, (a, l)) for every level, allowed or not, given V; shape (n_states, N_ACTIONS, N_LEVELS).
+
+    ``only``: boolean (n_states, N_ACTIONS): compute the levels of these state-actions only (the same
+    numbers), inf elsewhere; None computes every state-action.
+    """
     n_s = ssp.n_states
-    coo = full.transitions.tocoo()
-    on_diag = coo.col == coo.row // ssp.n_actions
+    if only is None:
+        rows = None
+        coo = ssp.transitions.tocoo()
+        row_of = coo.row
+    else:
+        sa = np.flatnonzero(np.asarray(only, dtype=bool).ravel())
+        rows = (sa[:, None] * N_LEVELS + np.arange(N_LEVELS)[None, :]).ravel()
+        coo = ssp.transitions[rows].tocoo()
+        row_of = rows[coo.row]
+    on_diag = coo.col == row_of // ssp.n_actions
     p_self = np.bincount(coo.row[on_diag], weights=coo.data[on_diag], minlength=coo.shape[0])
     off = sp.csr_matrix((coo.data[~on_diag], (coo.row[~on_diag], coo.col[~on_diag])), shape=coo.shape)
     finite = np.where(np.isfinite(values), values, 0.0)
     expected = off @ finite
     dead = (off @ (~np.isfinite(values)).astype(float)) > 0
     escape = 1.0 - p_self
+    costs = ssp.costs.ravel() if rows is None else ssp.costs.ravel()[rows]
     with np.errstate(divide="ignore", invalid="ignore"):
-        q = np.where(escape > 1e-12, (full.costs.ravel() + expected) / np.where(escape > 1e-12, escape, 1.0), np.inf)
+        q = np.where(escape > 1e-12, (costs + expected) / np.where(escape > 1e-12, escape, 1.0), np.inf)
     q[dead] = np.inf
+    if rows is not None:
+        full = np.full(n_s * ssp.n_actions, np.inf)
+        full[rows] = q
+        q = full
     return q.reshape(n_s, N_ACTIONS, N_LEVELS)

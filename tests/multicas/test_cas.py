@@ -169,6 +169,10 @@ def test_policy_never_picks_a_level_outside_kappa(tiny_campus: Campus, seed: int
     # all_level_q agrees with the solver's Q wherever the level is allowed.
     q_all = all_level_q(ssp, result.values)
     np.testing.assert_allclose(q_all[live][mask[live]], result.q[live][mask[live]], rtol=1e-9)
+    # ... and computed for some state-actions only, it gives their very numbers (inf elsewhere).
+    q_some = all_level_q(ssp, result.values, only=domain.flagged)
+    np.testing.assert_array_equal(q_some[domain.flagged], q_all[domain.flagged])
+    assert np.isinf(q_some[~domain.flagged]).all()
 
 
 def test_the_model_owns_its_matrix_and_plans_generically_once_it_is_replaced(
@@ -223,3 +227,18 @@ def test_the_model_owns_its_matrix_and_plans_generically_once_it_is_replaced(
     assert_same_plan(replanned, reference_solve(SSP(matrix.copy(), model.costs, goals, start, model.allowed)))
     assert replanned.values[start] < fast.values[start]
     assert generic == [plain, model]
+
+
+def test_a_read_only_feedback_array_is_built_once_for_every_model_that_uses_it(reference_campus: Campus) -> None:
+    domain = build_domain(reference_campus)
+    feedback = no_feedback(domain.n_states)
+    feedback[domain.flagged] = 0.7
+    goals = domain.goal_states(*reference_campus.offices["a"])
+    mask = level_mask(initial_allowed_levels(domain.flagged))
+    fresh = [build_cas(domain, feedback, mask, goals, int(goals[0])) for _ in range(2)]
+    assert not np.shares_memory(fresh[0].transitions.data, fresh[1].transitions.data)
+    feedback.flags.writeable = False
+    shared = [build_cas(domain, feedback, mask, goals, int(goals[0])) for _ in range(2)]
+    assert np.shares_memory(shared[0].transitions.data, shared[1].transitions.data)
+    np.testing.assert_array_equal(shared[0].transitions.toarray(), fresh[0].transitions.toarray())
+    np.testing.assert_array_equal(plan(shared[1]).values, plan(fresh[1]).values)
