@@ -71,7 +71,9 @@ class Evaluator:
         self._obstacle_actions = self.complete.obstacle_action[self.complete.obstacle_states]
         self._projections: weakref.WeakKeyDictionary[DomainModel, np.ndarray] = weakref.WeakKeyDictionary()
         self._initial = build_domain(campus)
-        self._baseline_values: dict[tuple[str, bytes, tuple[int, int]], tuple[Plan, np.ndarray]] = {}
+        self._baseline_values: dict[
+            tuple[str, bytes, tuple[int, int]], tuple[Plan, np.ndarray, tuple[float, float]]
+        ] = {}
 
     def projection(self, domain: DomainModel) -> np.ndarray:
         """Complete state -> state of ``domain`` (kept while the domain lives)."""
@@ -97,17 +99,26 @@ class Evaluator:
         values: np.ndarray,
         start: int,
         visited: set[int],
+        plan_scores: tuple[float, float] | None = None,
     ) -> PlanScores:
+        """``plan_scores``: the plan's obstacle and all-state level-optimality if known (they depend on the
+        truth and the plan only)."""
         proj = self.projection(domain)
         obstacle = set(truth.obstacle_states.tolist())
         seen = np.array(sorted(visited & obstacle), dtype=np.int64)
+        obstacle_lo, all_lo = self._plan_scores(truth, proj, robot_plan) if plan_scores is None else plan_scores
         return PlanScores(
             regret=float(policy_regret(truth, values, np.array([start]))[0]),
-            obstacle=obstacle_level_optimality(
-                truth, proj, robot_plan, self._obstacle_actions, self.complete.heading_occurs
-            ),
-            all_states=level_optimality(truth, proj, robot_plan),
+            obstacle=obstacle_lo,
+            all_states=all_lo,
             visited=level_optimality(truth, proj, robot_plan, seen) if seen.size else float("nan"),
+        )
+
+    def _plan_scores(self, truth: Competence, proj: np.ndarray, robot_plan: Plan) -> tuple[float, float]:
+        """The plan's level-optimality at the obstacle actions and over all obstacle states."""
+        return (
+            obstacle_level_optimality(truth, proj, robot_plan, self._obstacle_actions, self.complete.heading_occurs),
+            level_optimality(truth, proj, robot_plan),
         )
 
     def score(self, agent: CASAgent, goal: tuple[int, int], start: int, visited: set[int]) -> PlanScores:
@@ -132,9 +143,11 @@ class Evaluator:
         cached = self._baseline_values.get(key)
         if cached is None:
             baseline = self._baseline_plan(name, goal)
-            action, level = executed_policy(self.projection(self._initial), baseline)
-            cached = self._baseline_values[key] = (baseline, policy_values(truth, action, level, self.costs))
-        return self._score(truth, self._initial, cached[0], cached[1], start, visited)
+            proj = self.projection(self._initial)
+            action, level = executed_policy(proj, baseline)
+            values = policy_values(truth, action, level, self.costs)
+            cached = self._baseline_values[key] = (baseline, values, self._plan_scores(truth, proj, baseline))
+        return self._score(truth, self._initial, cached[0], cached[1], start, visited, cached[2])
 
     def _baseline_plan(self, name: str, goal: tuple[int, int]) -> Plan:
         domain = self._initial
