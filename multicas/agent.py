@@ -113,6 +113,9 @@ class CASAgent:
         self.current_plan: Plan | None = None
         self._ban = np.zeros((self.domain.n_states, N_ACTIONS, N_LEVELS), dtype=bool)
         self._last: tuple[int, int, int] | None = None
+        #: Per goal cell, the values of the last plan towards it without bans (the next plan's warm start).
+        self._goal_values: dict[tuple[int, int], np.ndarray] = {}
+        self._goal: tuple[int, int] = (-1, -1)
 
     # ------------------------------------------------------------------ learning state
     def profile_features(self, action: str) -> tuple[str, ...]:
@@ -202,6 +205,7 @@ class CASAgent:
         # Every new state refines exactly one old state (only globals add states): keep its learned kappa.
         self.allowed_levels = old_kappa[old_domain.project(self.domain)].copy()
         self._ban = np.zeros((self.domain.n_states, *self._ban.shape[1:]), dtype=bool)
+        self._goal_values.clear()
         self._fitted_rows.clear()
         self._counts.clear()
         self._believe()
@@ -247,7 +251,12 @@ class CASAgent:
         self.goals = self.domain.goal_states(*goal)
         self.globals = dict(globals_)
         start = self.state_of(pose, globals_)
-        result = self.replan(start, warm=False)
+        # Warm-started from the last plan towards the same goal (the same values up to the tolerance, in
+        # a few sweeps instead of a path's length of them); from scratch the first time.
+        self._goal = (int(goal[0]), int(goal[1]))
+        warm_start = self._goal_values.get(self._goal)
+        result = self.current_plan = plan(self._ssp(start), warm_start=warm_start, tolerance=self.settings.tolerance)
+        self._goal_values[self._goal] = result.values
         self.stats.expected_cost = float(result.values[start])
         return result
 
@@ -318,6 +327,7 @@ class CASAgent:
         if domain is not None:
             self.domain = domain
             self._ban = np.zeros((domain.n_states, N_ACTIONS, N_LEVELS), dtype=bool)
+            self._goal_values.clear()
         shape = (self.domain.n_states, N_ACTIONS)
         if feedback is not None:
             if feedback.shape != (*shape, 2):
@@ -344,6 +354,7 @@ class CASAgent:
             warm_start=None if self.current_plan is None else self.current_plan.values,
             tolerance=self.settings.tolerance,
         )
+        self._goal_values[self._goal] = solved.values
         q = all_level_q(ssp, solved.values, only=self.domain.flagged)  # the gates read these only
         self.allowed_levels = update_allowed_levels(
             self.allowed_levels,
