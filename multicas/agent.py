@@ -23,7 +23,7 @@ from multicas.campus import GLOBAL, KINDS, Campus
 from multicas.cas import CASModel, Plan, all_level_q, build_cas, plan
 from multicas.domain import DomainModel, build_domain, normalise_features
 from multicas.errors import ConfigError
-from multicas.exploration import ExploreSettings, feedback_belief
+from multicas.exploration import ExploreSettings, FeedbackBelief, feedback_belief
 from multicas.feedback import KIND_OF_ACTION, CountsProfile, FeedbackLog, FeedbackProfile, FeedbackRecord
 from multicas.fleet import FleetCompetence
 from multicas.types import N_ACTIONS, N_LEVELS, OBSTACLE_ACTION, AnswerStatus, Pose, Signal, StepInfo
@@ -113,6 +113,9 @@ class CASAgent:
         self.current_plan: Plan | None = None
         self._ban = np.zeros((self.domain.n_states, N_ACTIONS, N_LEVELS), dtype=bool)
         self._last: tuple[int, int, int] | None = None
+        #: Per goal cell, the values of the last plan towards it without bans (the next plan's warm start).
+        self._goal_values: dict[tuple[int, int], np.ndarray] = {}
+        self._goal: tuple[int, int] = (-1, -1)
 
     # ------------------------------------------------------------------ learning state
     def profile_features(self, action: str) -> tuple[str, ...]:
@@ -161,10 +164,25 @@ class CASAgent:
         return changed
 
     def _believe(self) -> None:
-        """Recompute the belief about lambda from the profiles, and what planning and the gates use."""
-        self.belief = feedback_belief(self.domain, self.profiles, self._counts, self.settings.explore)
-        #: lambda as the planner uses it (the estimate, or optimistic where answers are scarce).
-        self.feedback = self.belief.for_planning(self.settings.explore)
+        """Recompute the belief about lambda from the profiles, and what planning and the gates use (with a
+        fleet, computed once for every robot on the same features and profiles: :meth:`FleetCompetence.belief`)."""
+        if self.fleet is None:
+            self.belief, self.feedback = self._belief_now()
+        else:
+            explore = self.settings.explore
+            self.belief, self.feedback = self.fleet.belief(
+                self.domain, self.profiles, self._counts, explore, lambda: self._belief_now(shared=True)
+            )
+
+    def _belief_now(self, *, shared: bool = False) -> tuple[FeedbackBelief, np.ndarray]:
+        """The belief and lambda as the planner uses it (the estimate, or optimistic where answers are scarce);
+        ``shared`` arrays are made read-only."""
+        belief = feedback_belief(self.domain, self.profiles, self._counts, self.settings.explore)
+        planning = belief.for_planning(self.settings.explore)
+        if shared:
+            for array in (belief.mean, belief.lower, belief.upper, belief.answers, planning):
+                array.flags.writeable = False
+        return belief, planning
 
     def set_active_features(self, active: Mapping[str, tuple[str, ...]], version: int | None = None) -> bool:
         """Adopt a new active feature set; rebuild the states, carry kappa over, refit and forget the plan.
@@ -187,6 +205,7 @@ class CASAgent:
         # Every new state refines exactly one old state (only globals add states): keep its learned kappa.
         self.allowed_levels = old_kappa[old_domain.project(self.domain)].copy()
         self._ban = np.zeros((self.domain.n_states, *self._ban.shape[1:]), dtype=bool)
+        self._goal_values.clear()
         self._fitted_rows.clear()
         self._counts.clear()
         self._believe()
@@ -232,7 +251,12 @@ class CASAgent:
         self.goals = self.domain.goal_states(*goal)
         self.globals = dict(globals_)
         start = self.state_of(pose, globals_)
-        result = self.replan(start, warm=False)
+        # Warm-started from the last plan towards the same goal (the same values up to the tolerance, in
+        # a few sweeps instead of a path's length of them); from scratch the first time.
+        self._goal = (int(goal[0]), int(goal[1]))
+        warm_start = self._goal_values.get(self._goal)
+        result = self.current_plan = plan(self._ssp(start), warm_start=warm_start, tolerance=self.settings.tolerance)
+        self._goal_values[self._goal] = result.values
         self.stats.expected_cost = float(result.values[start])
         return result
 
@@ -303,6 +327,7 @@ class CASAgent:
         if domain is not None:
             self.domain = domain
             self._ban = np.zeros((domain.n_states, N_ACTIONS, N_LEVELS), dtype=bool)
+            self._goal_values.clear()
         shape = (self.domain.n_states, N_ACTIONS)
         if feedback is not None:
             if feedback.shape != (*shape, 2):
@@ -329,7 +354,8 @@ class CASAgent:
             warm_start=None if self.current_plan is None else self.current_plan.values,
             tolerance=self.settings.tolerance,
         )
-        q = all_level_q(ssp, solved.values)
+        self._goal_values[self._goal] = solved.values
+        q = all_level_q(ssp, solved.values, only=self.domain.flagged)  # the gates read these only
         self.allowed_levels = update_allowed_levels(
             self.allowed_levels,
             self.domain.flagged,

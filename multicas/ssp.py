@@ -117,7 +117,9 @@ class SSP:
         return self._reach
 
 
-def policy_values(ssp: SSP, policy: np.ndarray, extra_costs: np.ndarray | None = None) -> np.ndarray:
+def policy_values(
+    ssp: SSP, policy: np.ndarray, extra_costs: np.ndarray | None = None, *, only_from: np.ndarray | None = None
+) -> np.ndarray:
     """V^pi of a deterministic policy, exactly (one sparse linear solve), ``inf`` where it may never arrive.
 
     ``V(s) = C(s, pi(s)) + extra(s) + sum_s' T(s, pi(s), s') V(s')`` with ``V = 0`` at the goals. A state
@@ -129,21 +131,57 @@ def policy_values(ssp: SSP, policy: np.ndarray, extra_costs: np.ndarray | None =
         ssp: the problem.
         policy: the action of every state, shape ``(n_states,)``.
         extra_costs: an additional cost per state under the policy (default none).
+        only_from: the states whose values are wanted, or None (every state): the system is then solved on
+            them and the states their policy can reach only (their values do not depend on any other), and
+            every other state's value is NaN.
     """
     n_s, n_a = ssp.n_states, ssp.n_actions
     policy = np.asarray(policy, dtype=np.int64)
     if policy.shape != (n_s,) or ((policy < 0) | (policy >= n_a)).any():
         raise ModelError(f"a policy needs one action in 0..{n_a - 1} per state, got shape {policy.shape}")
     rows = np.arange(n_s) * n_a + policy
-    moves = ssp.transitions[rows].tocsr()
-    costs = ssp.costs[np.arange(n_s), policy].astype(float)
-    if extra_costs is not None:
-        costs = costs + np.asarray(extra_costs, dtype=float)
     goal = np.zeros(n_s, dtype=bool)
     goal[ssp.goals] = True
-    moves = sp.csr_matrix(moves.multiply((~goal)[:, None]))  # goals are absorbing at cost 0
+    # Every state, or the states reachable from only_from under the policy (a closed system).
+    if only_from is None:
+        sub = np.arange(n_s)
+        moves = ssp.transitions[rows].tocsr()
+    else:
+        sub = _closure(ssp.transitions, rows, goal, only_from)
+        moves = sp.csr_matrix(ssp.transitions[rows[sub]][:, sub])
+    costs = ssp.costs[sub, policy[sub]].astype(float)
+    if extra_costs is not None:
+        costs = costs + np.asarray(extra_costs, dtype=float)[sub]
+    moves = sp.csr_matrix(moves.multiply((~goal[sub])[:, None]))  # goals are absorbing at cost 0
     moves.eliminate_zeros()
-    costs[goal] = 0.0
+    costs[goal[sub]] = 0.0
+    if only_from is None:
+        return _solve_policy(moves, costs, goal)
+    values = np.full(n_s, np.nan)
+    values[sub] = _solve_policy(moves, costs, goal[sub])
+    return values
+
+
+def _closure(transitions: sp.csr_matrix, rows: np.ndarray, goal: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    """The states reachable from ``starts`` through the rows ``rows[s]`` (goals absorbing), sorted."""
+    indptr, indices, data = transitions.indptr, transitions.indices, transitions.data
+    seen = {int(s) for s in np.asarray(starts, dtype=np.int64)}
+    frontier = list(seen)
+    while frontier:
+        state = frontier.pop()
+        if goal[state]:
+            continue
+        lo, hi = indptr[rows[state]], indptr[rows[state] + 1]
+        for nxt in indices[lo:hi][data[lo:hi] > 0].tolist():
+            if nxt not in seen:
+                seen.add(nxt)
+                frontier.append(nxt)
+    return np.array(sorted(seen), dtype=np.int64)
+
+
+def _solve_policy(moves: sp.csr_matrix, costs: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    """V of the policy whose transitions (goals absorbing, no goal row) and costs are given."""
+    n_s = goal.size
     # States that reach a goal with positive probability (BFS from the goals on the reversed graph) ...
     reverse = moves.T.tocsr()
     arrives = _reached(reverse, np.flatnonzero(goal))
