@@ -305,8 +305,7 @@ class GA2MProfile:
         prior = np.clip(learned, clip, 1.0 - clip)
         if fitted.support:
             support = np.min([sup[codes[:, j]] for j, sup in enumerate(fitted.support)], axis=0)
-            pull = self.settings.min_rows
-            prior = (support * prior + pull * 0.5) / (support + pull)
+            prior = (support * prior + s * 0.5) / (support + s)
         n, n_yes = fitted.counts.level_answers(codes, levels)
         return (n_yes + s * prior) / (n + s)
 

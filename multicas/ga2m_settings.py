@@ -52,9 +52,9 @@ class GA2MSettings:
             for a context and level with ``n`` answers, ``y`` of them yes, is the Beta posterior mean
             ``(y + s * m) / (n + s)`` with prior mean ``m`` = the EBM's prediction, clipped to
             ``[prior_clip, 1 - prior_clip]`` and pulled toward 0.5 where the EBM has little evidence for the
-            context's feature values: ``m = (k * EBM + min_rows * 0.5) / (k + min_rows)``, ``k`` = the rows
-            of the rarest of the context's values (a value seen fewer than ``min_rows`` times is as unknown
-            to the EBM as a table of fewer rows, which it does not fit at all). So a context seen a few
+            context's feature values: ``m = (k * EBM + s * 0.5) / (k + s)``, ``k`` = the rows of the rarest
+            of the context's values (the uniform prior of the counts, with the same strength, for a value the
+            EBM has next to no rows of). So a context seen a few
             times is never certain (a raw boosted model gave P = 0.999 after 2-5 answers), a context's own
             answers take over once it has many, and a context never seen *as a combination* inherits what
             the additive model learned from its values elsewhere (a small push door in an unvisited

@@ -234,10 +234,11 @@ def test_a_context_seen_a_few_times_is_not_certain_and_an_unseen_one_is_a_coin()
     seen_thrice, unseen = np.array([[2, 0, 0]]), np.array([[2, 2, 1]])
     ones = np.ones(1)
     # Three approvals of a value seen only there: the raw EBM says 0.999; the posterior stays below the
-    # 0.95 gate for level 3, and a context with that value never seen stays near a coin.
+    # 0.95 gate for level 3. A context with that value never seen as a combination follows those three
+    # approvals no further than a uniform prior with three approvals would (0.8), and is not certain.
     assert raw.predict_yes(seen_thrice, ones)[0] > 0.99
     assert 0.6 < shrunk.predict_yes(seen_thrice, ones)[0] < 0.95
-    assert shrunk.predict_yes(unseen, ones)[0] == pytest.approx(0.5, abs=0.15)
+    assert 0.5 < shrunk.predict_yes(unseen, ones)[0] < 0.85
     # Where the data are plentiful the EBM speaks: contexts seen ~70 times follow it closely.
     common = np.array([[0, 1, 0], [1, 1, 0]])
     np.testing.assert_allclose(shrunk.predict_yes(common, np.ones(2)), raw.predict_yes(common, np.ones(2)), atol=0.06)
