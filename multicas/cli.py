@@ -27,7 +27,7 @@ EXIT_USAGE = 2
 EXIT_FAILURE = 1
 
 
-def _add_run_arguments(p: argparse.ArgumentParser) -> None:
+def _add_run_arguments(p: argparse.ArgumentParser, *, world: bool = False) -> None:
     """The run's flags. Only the flags given land in the namespace (the others are SUPPRESSed), so that
     ``--resume`` can take the rest from the run's ``config.json``."""
     from multicas.exploration import EXPLORE_MODES
@@ -114,11 +114,45 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
     )
     existing.add_argument("--overwrite", action="store_true", help="replace the run in --out")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    if world:
+        _add_world_arguments(p)
+        return
     p.add_argument(
         "--processes",
         action="store_true",
         help="run the default topology as processes: a router, the operators, the discovery service and the "
         "run, each authenticated (see multicas launch)",
+    )
+
+
+def _add_world_arguments(p: argparse.ArgumentParser) -> None:
+    """The flags of ``multicas world`` beyond the run's."""
+    from multicas.runtime.world import STEP_DEADLINE_S
+
+    p.add_argument(
+        "--agents-at",
+        required=True,
+        metavar="tcp/127.0.0.1:PORT",
+        help="the router the agent processes (multicas agent) connect to",
+    )
+    p.add_argument(
+        "--step-deadline",
+        type=float,
+        default=STEP_DEADLINE_S,
+        help="seconds a step waits for the robots' actions; a robot whose action is missing waits that step "
+        "(default %(default)s)",
+    )
+    p.add_argument(
+        "--join-timeout",
+        type=float,
+        default=60.0,
+        help="seconds to wait for agent processes to offer every robot (default %(default)s)",
+    )
+    p.add_argument(
+        "--start-deadline",
+        type=float,
+        default=300.0,
+        help="seconds a reset waits for the robots' starts (planning, scoring, refits; default %(default)s)",
     )
 
 
@@ -148,7 +182,21 @@ def _run(args: argparse.Namespace) -> int:
 
     config = _run_config(args)
     existing = "resume" if args.resume else "overwrite" if args.overwrite else "refuse"
-    if args.processes:
+    runner: Callable[..., Any] = run
+    if args.command == "world":
+        from multicas.runtime.world import WorldSettings, run_world
+
+        settings = WorldSettings(
+            agents_at=args.agents_at,
+            step_deadline_s=args.step_deadline,
+            join_timeout_s=args.join_timeout,
+            start_deadline_s=args.start_deadline,
+        )
+
+        def runner(config: RunConfig, **kwargs: Any) -> Any:
+            return run_world(config, settings, **kwargs)
+
+    elif args.processes:
         from multicas.runtime.launch import default_topology, launch
 
         if existing != "refuse" or config.operators_at or config.discovery_at or config.transport != "zenoh":
@@ -156,7 +204,7 @@ def _run(args: argparse.Namespace) -> int:
         return launch(default_topology(config))
     try:
         with stop_on_signals() as stop:
-            result = run(config, progress=not args.quiet, stop=stop, existing=existing)
+            result = runner(config, progress=not args.quiet, stop=stop, existing=existing)
     except RunInterrupted as err:
         done = _episodes_done(config.out)
         sys.stderr.write(
@@ -216,6 +264,7 @@ DELEGATED: dict[str, tuple[str, str]] = {
     "discovery": ("multicas.discovery.cli:main", "run the shared discovery service over Zenoh"),
     "credentials": ("multicas.transport.credentials:credentials_main", "make a run's credentials file (0600)"),
     "launch": ("multicas.runtime.launch:launch_main", "start and supervise a topology of processes (TOML)"),
+    "agent": ("multicas.runtime.agent_process:agent_main", "robots' CAS agents as a process, driven by multicas world"),
 }
 
 
@@ -233,6 +282,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", parser_class=OneLineParser)
     run_parser = sub.add_parser("run", help="the main job: robots, operators and discovery on a campus")
     _add_run_arguments(run_parser)
+    world_parser = sub.add_parser("world", help="the campus stepping a run whose robots are agent processes")
+    _add_run_arguments(world_parser, world=True)
     study_parser = sub.add_parser("study", help="run a study (multicas study NAME --help)")
     study_parser.add_argument("name", help="study name, e.g. reproduce-seed")
     for name, (_, help_text) in DELEGATED.items():

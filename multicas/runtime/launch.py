@@ -20,15 +20,21 @@ A topology file names the run and how its pieces are spread::
     [discovery]
     process = true             # the shared discovery service as a process of its own (default true)
 
+    [agents]
+    processes = 2              # agent processes the robots are split across (default: one per robot)
+    step_deadline = 5.0        # seconds the world waits for a step's actions (default 5)
+
 The launcher writes fresh credentials (0600) into the run folder (or uses ``credentials = FILE`` of the
 ``[run]`` table) and one file per identity into ``credentials.d/``: the router gets the whole file (its
-dictionary), every other piece only its own identity. It starts the router, then the operators and the
-discovery service side by side, waits for each one's ready line, then starts the run itself (``multicas run
---operators-at ROUTER --discovery-at ROUTER``: the world and the robots, in one process) with its live
-progress bar. A piece that exits while the run goes on is reported by name and makes the launch exit 1:
-without the router or the discovery service the run is stopped at once (its finished episodes are kept);
-without an operators process it carries on with the other operators, as a run does when an operator leaves.
-SIGINT / SIGTERM stop the run first (it writes what it finished), then the pieces, newest first.
+dictionary), every other piece only its own identity (an agent process of one robot is ``robot_N``, one of
+several robots ``agents``). It starts the router, then the operators, the discovery service and the agent
+processes side by side, waits for each one's ready line, then starts the world (``multicas world
+--operators-at ROUTER --discovery-at ROUTER --agents-at ROUTER``: the env stepping the run, which writes the
+run folder) with its live progress bar. A piece that exits while the run goes on is reported by name and
+makes the launch exit 1: without the router or the discovery service the run is stopped at once (its
+finished episodes are kept); without an operators process it carries on with the other operators, as a
+run does when an operator leaves; without an agent process the world carries on, its robots waiting.
+SIGINT / SIGTERM stop the world first (it writes what it finished), then the pieces, newest first.
 """
 
 from __future__ import annotations
@@ -75,6 +81,8 @@ class Topology:
     router: str = ""
     operators: tuple[tuple[str, ...], ...] = ((),)
     discovery_process: bool = True
+    agent_processes: int = 0
+    step_deadline_s: float = 5.0
     source: str = "topology"
 
     def __post_init__(self) -> None:
@@ -87,6 +95,22 @@ class Topology:
                 raise ConfigError(f"{self.source}: [router] listen: {err}") from None
         if self.run.discovery != "shared" and self.discovery_process:
             raise ConfigError(f"{self.source}: [discovery] process = true needs the run's discovery = 'shared'")
+        if not 0 <= self.agent_processes <= self.run.robots:
+            raise ConfigError(f"{self.source}: [agents] processes must be in 1..{self.run.robots} (the robots)")
+        if not 0 < self.step_deadline_s <= 86_400:
+            raise ConfigError(f"{self.source}: [agents] step_deadline must be in (0, 86400] seconds")
+
+    def agent_groups(self) -> list[list[str]]:
+        """The robots of each agent process: contiguous runs of ``robot_0`` .., as even as they divide."""
+        n = self.agent_processes or self.run.robots
+        names = [f"robot_{i}" for i in range(self.run.robots)]
+        size, extra = divmod(len(names), n)
+        groups, at = [], 0
+        for k in range(n):
+            take = size + (k < extra)
+            groups.append(names[at : at + take])
+            at += take
+        return groups
 
 
 def _table(data: Mapping[str, Any], name: str, allowed: Sequence[str], source: str) -> dict[str, Any]:
@@ -112,13 +136,19 @@ def load_topology(path: str | Path) -> Topology:
         raise ConfigError(f"{source}: no such topology file") from None
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as err:
         raise ConfigError(f"{source}: {err}") from err
-    unknown = sorted(set(data) - {"run", "router", "operators", "discovery"})
+    unknown = sorted(set(data) - {"run", "router", "operators", "discovery", "agents"})
     if unknown:
-        raise ConfigError(f"{source}: unknown table {unknown[0]!r} (known: run, router, operators, discovery)")
+        raise ConfigError(f"{source}: unknown table {unknown[0]!r} (known: run, router, operators, discovery, agents)")
     run_keys = [f.name for f in fields(RunConfig) if f.name not in ("transport", "operators_at", "discovery_at")]
     settings = _table(data, "run", run_keys, source)
     router = _table(data, "router", ["listen"], source).get("listen", "")
     discovery = _table(data, "discovery", ["process"], source).get("process", True)
+    agents = _table(data, "agents", ["processes", "step_deadline"], source)
+    processes, deadline = agents.get("processes", 0), agents.get("step_deadline", 5.0)
+    if "processes" in agents and (type(processes) is not int or processes < 1):
+        raise ConfigError(f"{source}: [agents] processes must be a positive integer")
+    if isinstance(deadline, bool) or not isinstance(deadline, int | float):
+        raise ConfigError(f"{source}: [agents] step_deadline must be a number of seconds")
     raw_ops = data.get("operators", [{}])
     if not isinstance(raw_ops, list) or not all(isinstance(t, dict) and set(t) <= {"ids"} for t in raw_ops):
         raise ConfigError(f"{source}: [[operators]] tables take one key, ids = [operator ids]")
@@ -134,11 +164,20 @@ def load_topology(path: str | Path) -> Topology:
         run = RunConfig(**{**settings, "transport": "zenoh"})
     except (ConfigError, TypeError) as err:
         raise ConfigError(f"{source}: [run]: {err}") from err
-    return Topology(run=run, router=router, operators=tuple(groups), discovery_process=discovery, source=source)
+    return Topology(
+        run=run,
+        router=router,
+        operators=tuple(groups),
+        discovery_process=discovery,
+        agent_processes=processes,
+        step_deadline_s=float(deadline),
+        source=source,
+    )
 
 
 def default_topology(config: RunConfig) -> Topology:
-    """The topology of ``multicas run --processes``: a router, the operators, the discovery service, the run."""
+    """The topology of ``multicas run --processes``: a router, the operators, the discovery service, the world
+    and one agent process per robot."""
     return Topology(run=config, source="multicas run --processes")
 
 
@@ -167,8 +206,10 @@ class Launch:
         out.mkdir(parents=True, exist_ok=True)
         run_id = config.run_id or f"{Path(config.campus).stem}-s{config.seed}"
         own: dict[str, list[str]] = {}  # role -> its security flags
+        groups = self.topology.agent_groups()
+        roles = ["router", "operators", "discovery", "world", *(g[0] if len(g) == 1 else "agents" for g in groups)]
         if config.insecure:
-            own = {role: ["--insecure"] for role in ("router", "operators", "discovery", "agents")}
+            own = {role: ["--insecure"] for role in roles}
         else:
             path = Path(config.credentials) if config.credentials else out / CREDENTIALS_FILE
             if config.credentials:
@@ -177,7 +218,7 @@ class Launch:
                 table = generate_credentials(path, identities(config.robots), overwrite=True)
             # The router admits every identity; each other piece gets only its own password.
             files = split_credentials(table, out / f"{CREDENTIALS_FILE}.d")
-            own = {role: ["--credentials", str(files[role])] for role in ("operators", "discovery", "agents")}
+            own = {role: ["--credentials", str(files.get(role, files["agents"]))] for role in roles[1:]}
             own["router"] = ["--credentials", str(path)]
         router = self.topology.router or loopback_endpoint(free_port())
         common = ["--run", run_id, "--campus", config.campus]
@@ -196,7 +237,12 @@ class Launch:
                 str(config.seed),
             ]
             services[name] += ["--connect", router, *chosen]
-        run_flags = ["--operators-at", router, "--run-id", run_id, "--out", str(out), *own["agents"]]
+        run_flags = ["--operators-at", router, "--agents-at", router, "--run-id", run_id, "--out", str(out)]
+        run_flags += [*own["world"], "--step-deadline", str(self.topology.step_deadline_s)]
+        for group in groups:
+            role = group[0] if len(group) == 1 else "agents"
+            args = ["agent", "--run", run_id, "--robots", ",".join(group), "--connect", router, *own[role]]
+            services[f"agent-{group[0]}"] = args
         if self.topology.discovery_process:
             args = ["discovery", *common, *own["discovery"], "--store", str(out / "discovery.sqlite")]
             args += ["--seed", str(config.seed)]
@@ -204,8 +250,8 @@ class Launch:
             services["discovery"] = args
             run_flags += ["--discovery-at", router]
         self._start(services)
-        argv = [sys.executable, "-m", "multicas.cli", "run", *_flags(asdict(config)), *run_flags]
-        log.info("starting the run: %s", " ".join(argv[3:]))
+        argv = [sys.executable, "-m", "multicas.cli", "world", *_flags(asdict(config)), *run_flags]
+        log.info("starting the world: %s", " ".join(argv[3:]))
         self.run = subprocess.Popen(argv, stdin=subprocess.DEVNULL)
 
     def _start(self, pieces: Mapping[str, list[str]]) -> None:
@@ -242,10 +288,12 @@ class Launch:
             for name, piece in self.pieces.items():
                 if name in dead or piece.returncode is None:
                     continue
+                if name.startswith("agent-") and piece.returncode == 0:
+                    continue  # the world finished the run and let it go
                 dead.add(name)
                 tail = " | ".join(piece.lines[-3:])
                 sys.stderr.write(f"multicas launch: {name} exited with code {piece.returncode} ({tail})\n")
-                if code is None and not name.startswith("operators"):
+                if code is None and not name.startswith(("operators", "agent-")):
                     self.stop_run()
                     return 1
             if code is not None:

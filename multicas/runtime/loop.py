@@ -11,23 +11,21 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from envs import CampusDeliveryEnv, parallel_env
-from multicas.agent import AgentSettings, CASAgent, EpisodeStats, format_features
+from multicas.agent import CASAgent
 from multicas.campus import Campus, load_campus
 from multicas.consistency import operator_consistency
 from multicas.errors import ConfigError
-from multicas.exploration import ExploreSettings
 from multicas.feedback import FeedbackRecord
 from multicas.fleet import FleetCompetence
-from multicas.profiles import make_profile_factory
 from multicas.runtime.config import RunConfig
-from multicas.runtime.evaluation import BASELINES, Evaluator, PlanScores
+from multicas.runtime.evaluation import Evaluator
 from multicas.runtime.folder import RESUME_FILE, RunFiles, check_resumable, prepare_out, stored_config, write_config
 from multicas.runtime.guard import OutageGuard
 from multicas.runtime.inputs import check_campus_for_run, check_pool_for_run
@@ -42,53 +40,30 @@ from multicas.runtime.outputs import (
 )
 from multicas.runtime.progress import Progress
 from multicas.runtime.resume import ResumePoint, ResumeWriter, load_point
+from multicas.runtime.robots import (
+    EpisodeStart,
+    EpisodeTotals,
+    LocalRobots,
+    Robots,
+    agent_settings,
+    baseline_row,
+    build_local,
+)
 from multicas.runtime.signals import StopRequest
 from multicas.runtime.wiring import Engines, Wiring
 from multicas.store import FeedbackStore
 from multicas.types import AnswerStatus
-from operators.pool import load_pool
+from operators.pool import OperatorPool, load_pool
 
 log = logging.getLogger(__name__)
 
 #: The CSV files a run appends to after every episode.
 TABLES = {"metrics.csv": METRIC_COLUMNS, "discoveries.csv": DISCOVERY_COLUMNS, "baselines.csv": BASELINE_COLUMNS}
 _NO_ANSWER = (AnswerStatus.TIMEOUT, AnswerStatus.ERROR)
-
-
-@dataclass(frozen=True, slots=True)
-class EpisodeStart:
-    """A robot at the start of an episode: its task, its active features, its plan's scores and V(s0).
-
-    ``task_regret`` is the mean regret over every task (at checkpoints; NaN otherwise).
-    """
-
-    scores: PlanScores
-    expected_cost: float
-    features: str
-    start: str
-    goal: str
-    task_regret: float = float("nan")
-
-
-@dataclass(slots=True)
-class EpisodeTotals:
-    """A robot's sums over the executions (trials) of one episode."""
-
-    incurred: float = 0.0
-    signals: int = 0
-    wait_steps: int = 0
-    steps: int = 0
-    reached_goal: int = 0
-    timeouts: int = 0
-    outage_steps: int = 0
-
-    def add(self, stats: EpisodeStats) -> None:
-        """Add one execution's statistics."""
-        self.incurred += stats.incurred_cost
-        self.signals += stats.signals
-        self.wait_steps += stats.wait_steps
-        self.steps += stats.steps
-        self.reached_goal += int(stats.reached_goal)
+#: Builds the robots of a run driven elsewhere (config, campus, pool, run name, robot names).
+RobotsFactory = Callable[[RunConfig, Campus, OperatorPool, str, list[str]], Robots]
+#: Re-exported: the rows and starts of the loop.
+__all__ = ["EpisodeStart", "EpisodeTotals", "baseline_row", "metrics_row", "run"]
 
 
 def metrics_row(
@@ -115,18 +90,6 @@ def metrics_row(
         "goal": start.goal,
         "timeouts": totals.timeouts,
         "outage_steps": totals.outage_steps,
-    }
-
-
-def baseline_row(episode: int, robot: str, baseline: str, scores: PlanScores) -> MetricsRow:
-    """The ``baselines.csv`` row of a never-learning baseline on a robot's task."""
-    return {
-        "episode": episode,
-        "robot": robot,
-        "baseline": baseline,
-        "policy_regret": scores.regret,
-        "level_optimality_obstacle": scores.obstacle,
-        "level_optimality_all": scores.all_states,
     }
 
 
@@ -178,6 +141,7 @@ def run(
     name: str = "",
     stop: StopRequest | None = None,
     existing: str = "refuse",
+    robots_factory: RobotsFactory | None = None,
 ) -> RunResult:
     """Run ``config`` end to end, writing its output folder (if ``config.out``) as episodes finish.
 
@@ -196,6 +160,8 @@ def run(
         stop: checked between env steps; once set, the run stops with RunInterrupted.
         existing: what to do with a non-empty output folder: "refuse", "resume" (continue the run in
             it, with the same settings; ``episodes`` may grow) or "overwrite".
+        robots_factory: builds the robots when they live elsewhere (``multicas world``: agent processes);
+            default: the agents in this process. Such a run keeps no resume point.
 
     Raises:
         ConfigError: for bad input (campus, pool, flags, output folder), before anything is written.
@@ -208,12 +174,14 @@ def run(
     check_pool_for_run(pool, config.robots)
     check_campus_for_run(campus)
     tasks = config.fixed_tasks(campus)
-    settings = AgentSettings(explore=ExploreSettings(mode=config.explore))
+    settings = agent_settings(config)
     run_name = name or config.run_id or f"{campus.name}-s{config.seed}"
     root = np.random.SeedSequence(config.seed)
-    env_seq, _unused, discovery_seq, *agent_seqs = root.spawn(3 + config.robots)
+    env_seq, _unused, discovery_seq, *_agent_seqs = root.spawn(3 + config.robots)
     env_seed = int(env_seq.generate_state(1)[0] & 0x7FFFFFFF)
     out = Path(config.out) if config.out else None
+    if robots_factory is not None and existing == "resume":
+        raise ConfigError("--resume is not supported when the robots run in agent processes")
     guard = OutageGuard(pool)
     live: dict[str, object] = {"campus": campus, "authority": guard}
     done, saved = _resume(config, out, existing, live)
@@ -229,6 +197,7 @@ def run(
     )
     result = RunResult(config=config, episodes_done=done + 1)
     files: RunFiles | None = None
+    robots: Robots | None = None
     try:
         guard.attach(wiring.authority)
         if saved is None:
@@ -242,42 +211,18 @@ def run(
                 costs=settings.costs,
             )
             names = list(env.possible_agents)
-            fleet = None
-            if config.competence == "shared" and config.learner == "cas":
-                fleet_factory = make_profile_factory(
-                    config.profile,
-                    int(agent_seqs[0].generate_state(1)[0] >> 1),
-                    search=True,
-                    operator_model=config.operator_model,
-                )
-                fleet = FleetCompetence(campus, fleet_factory)
-            agents = {
-                agent_name: CASAgent(
-                    agent_name,
-                    i,
-                    campus,
-                    settings=settings,
-                    run=run_name,
-                    rng=np.random.default_rng(agent_seqs[i]),
-                    profile_factory=make_profile_factory(
-                        config.profile,
-                        int(agent_seqs[i].generate_state(1)[0] >> 1),
-                        search=True,
-                        operator_model=config.operator_model,
-                    ),
-                    fleet=fleet,
-                )
-                for i, agent_name in enumerate(names)
-            }
-            state = _State(env, agents, {a: set() for a in names}, fleet=fleet)
-            evaluator = Evaluator(campus, pool, settings.costs)
-            for agent in state.agents.values():
-                evaluator.make_baseline(agent, config.learner)
+            if robots_factory is not None:
+                robots = robots_factory(config, campus, pool, run_name, names)
+                state = _State(env, {}, {})
+            else:
+                local = build_local(config, campus, pool, run_name, names)
+                robots = local
+                state = _State(env, local.agents, local.visited, fleet=local.fleet)
         else:
             state = saved
             if state.authority is not None:
                 wiring.authority.restore(state.authority)
-            evaluator = Evaluator(campus, pool, settings.costs)
+            robots = LocalRobots(state.agents, state.visited, Evaluator(campus, pool, settings.costs), state.fleet)
         tables = {
             "metrics.csv": result.metrics,
             "discoveries.csv": result.discoveries,
@@ -289,12 +234,13 @@ def run(
                 rows.extend(files.kept[table])
             result.status = "running"
             write_config(out, config_body(result, campus, pool))
-        writer = None if out is None else ResumeWriter(out / RESUME_FILE, live, config.episodes - 1)
+        keep = out is not None and robots_factory is None
+        writer = ResumeWriter(out / RESUME_FILE, live, config.episodes - 1) if keep and out is not None else None
         bar = Progress(config.episodes, enabled=progress)
         for episode in range(result.episodes_done, config.episodes):
             if stop is not None:
                 stop.check()
-            produced = _episode(config, episode, state, evaluator, wiring, guard, env_seed, campus, stop)
+            produced = _episode(config, episode, state, robots, wiring, guard, env_seed, campus, stop)
             for (table, rows), new in zip(tables.items(), produced, strict=True):
                 rows.extend(new)
                 if files is not None:
@@ -305,8 +251,8 @@ def run(
                 state.authority = wiring.authority.snapshot()
                 writer.write(ResumePoint(episode, state))
             metrics = produced[0]
-            mean_regret = float(np.mean([m["policy_regret"] for m in metrics]))
-            mean_lo = float(np.mean([m["level_optimality_obstacle"] for m in metrics]))
+            mean_regret = float(np.nanmean([m["policy_regret"] for m in metrics]))
+            mean_lo = float(np.nanmean([m["level_optimality_obstacle"] for m in metrics]))
             bar.update(episode + 1, f"regret {mean_regret:.3f} LO obstacle {mean_lo:.3f}")
         result.status = "complete"
         return result
@@ -316,6 +262,9 @@ def run(
     finally:
         result.operators = wiring.authority.stats()
         result.wall_s = time.perf_counter() - started
+        if robots is not None:
+            robots.close()
+            result.world = robots.report()
         wiring.close()
         result.records = _run_records(out, wiring.records, resumed=saved is not None)
         result.consistency, result.pool_alpha = operator_consistency(
@@ -341,7 +290,7 @@ def _episode(
     config: RunConfig,
     episode: int,
     state: _State,
-    evaluator: Evaluator,
+    robots: Robots,
     wiring: Wiring,
     guard: OutageGuard,
     env_seed: int,
@@ -349,66 +298,45 @@ def _episode(
     stop: StopRequest | None,
 ) -> tuple[list[MetricsRow], list[MetricsRow], list[MetricsRow]]:
     """Run one episode (its trials); returns its metrics, discoveries and baselines rows."""
-    env, agents, visited = state.env, state.agents, state.visited
-    names = list(agents)
-    episode_tasks: list[tuple[str, str]] | None = None
+    env = state.env
+    names = list(env.possible_agents)
+    episode_tasks: dict[str, tuple[str, str]] | None = None
     totals = {a: EpisodeTotals() for a in names}
     begin: dict[str, EpisodeStart] = {}
     baselines: list[MetricsRow] = []
+    checkpoint = config.checkpoint_every > 0 and (
+        episode % config.checkpoint_every == 0 or episode == config.episodes - 1
+    )
     for trial in range(config.trials):
         number = episode * config.trials + trial
         options: dict[str, object] = {"episode": number}
         if episode_tasks is not None:
-            options["tasks"] = episode_tasks
+            options["tasks"] = list(episode_tasks.values())
         _, infos = env.reset(seed=env_seed if state.first else None, options=options)
         state.first = False
         if episode_tasks is None:
-            episode_tasks = [
-                (_office_letter(campus, infos[a]["start"]), _office_letter(campus, infos[a]["goal"])) for a in names
-            ]
-        poses = {a: infos[a]["pose"] for a in names}
-        for i, a in enumerate(names):
-            agent = agents[a]
-            goal = infos[a]["goal"]
-            agent.begin_episode(number, poses[a], goal, infos[a]["globals"])
-            here = evaluator.complete_state(poses[a], infos[a]["globals"])
-            visited[a].add(here)
-            if trial == 0:
-                checkpoint = config.checkpoint_every > 0 and (
-                    episode % config.checkpoint_every == 0 or episode == config.episodes - 1
-                )
-                begin[a] = EpisodeStart(
-                    scores=evaluator.score(agent, goal, here, visited[a]),
-                    expected_cost=agent.stats.expected_cost,
-                    features=format_features(agent.active),
-                    start=episode_tasks[i][0],
-                    goal=episode_tasks[i][1],
-                    task_regret=evaluator.task_regret(agent) if checkpoint else float("nan"),
-                )
-                for baseline in BASELINES:
-                    scored = evaluator.score_baseline(baseline, agent.index, goal, here, visited[a])
-                    baselines.append(baseline_row(episode, a, baseline, scored))
+            episode_tasks = {
+                a: (_office_letter(campus, infos[a]["start"]), _office_letter(campus, infos[a]["goal"])) for a in names
+            }
+        starts, rows = robots.begin(number, episode, trial, {a: infos[a] for a in names}, episode_tasks, checkpoint)
+        begin.update(starts)
+        baselines.extend(rows)
         while env.agents:
             if stop is not None:
                 stop.check()
-            actions = {a: agents[a].act(poses[a]) for a in env.agents}
+            actions = robots.act(list(env.agents))
             _, rewards, _, _, step_infos = env.step(actions)
             outage = guard.outage()
             for a in actions:
-                info = step_infos[a]
-                record = agents[a].observe(info, float(rewards[a]))
-                poses[a] = info["pose"]
-                visited[a].add(evaluator.complete_state(poses[a], info["globals"]))
-                totals[a].timeouts += info["status"] in _NO_ANSWER
+                totals[a].timeouts += step_infos[a]["status"] in _NO_ANSWER
                 totals[a].outage_steps += outage
-                if record is not None:
-                    wiring.publish(record)
-                    if state.fleet is not None:
-                        state.fleet.add(record)
+            for record in robots.observe(actions, step_infos, rewards):
+                wiring.publish(record)
+        for record in robots.end_trial():
+            wiring.publish(record)
         for a in names:
-            totals[a].add(agents[a].stats)
-    for a in names:
-        agents[a].end_episode()
-    discoveries = wiring.discover(episode, agents)
-    metrics = [metrics_row(episode, a, begin[a], totals[a], config.trials, agents[a].signals_total) for a in names]
+            totals[a].add(robots.stats(a))
+    robots.end_episode()
+    discoveries = wiring.discover(episode, robots.takers())
+    metrics = [metrics_row(episode, a, begin[a], totals[a], config.trials, robots.signals_total(a)) for a in names]
     return metrics, discoveries, baselines

@@ -91,6 +91,8 @@ class RunResult:
     #: "complete", or why the run stopped early (its outputs hold every episode it finished).
     status: str = "complete"
     episodes_done: int = 0
+    #: With agent processes: missed actions (the robot waited) per robot, and the agent processes that left.
+    world: dict[str, object] = field(default_factory=dict)
 
 
 def discovery_row(episode: int, scope: str, result: DiscoveryResult) -> MetricsRow:
@@ -110,6 +112,7 @@ def config_body(result: RunResult, campus: Campus, pool: OperatorPool) -> dict[s
         "wall_s": round(result.wall_s, 3),
         "status": result.status,
         "episodes_done": result.episodes_done,
+        **({"world": result.world} if result.world else {}),
     }
 
 

@@ -7,7 +7,6 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from multicas.agent import CASAgent
 from multicas.campus import Campus
 from multicas.discovery import DiscoveryEngine
 from multicas.errors import ConfigError
@@ -15,6 +14,7 @@ from multicas.feedback import FeedbackRecord
 from multicas.profiles import make_profile_factory
 from multicas.runtime.config import RunConfig
 from multicas.runtime.outputs import MetricsRow, discovery_row
+from multicas.runtime.robots import FeatureTaker
 from multicas.runtime.transports import TRANSPORT_FACTORIES, TransportSetup
 from operators.authority import PoolAuthority
 from operators.pool import OperatorPool
@@ -92,7 +92,7 @@ class Wiring:
         self._pending.append(record)
         self.records.append(record)
 
-    def discover(self, episode: int, agents: Mapping[str, CASAgent]) -> list[MetricsRow]:
+    def discover(self, episode: int, agents: Mapping[str, FeatureTaker]) -> list[MetricsRow]:
         """Run discovery after an episode and apply any feature update; returns discoveries.csv rows."""
         rows: list[MetricsRow] = []
         update = self.transport.step(episode, self.published)

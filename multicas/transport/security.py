@@ -11,8 +11,9 @@ user           may send (ingress at the listener)
 ``operators``  feedback queryables and replies, operator liveliness tokens, its status
 ``discovery``  subscribe to records, acknowledgements, feature updates, the step queryable, its token
 ``agents``     records of any robot, actions; queries to operators and discovery; acks, features, obs
-``robot_N``    as ``agents`` but for robot ``robot_N`` only (its records, acks, actions, observations)
-``world``      observations; subscribe to actions; queries to operators; robot liveliness
+``robot_N``    as ``agents`` but for robot ``robot_N`` only (its records, acks, actions, its token)
+``world``      observations (``world/step``), its token; subscribe to actions and agents' liveliness;
+               the agents' records forwarded to discovery, queries to operators and discovery
 ``router``     its status only
 =============  ==========================================================================================
 
@@ -251,12 +252,11 @@ def _role_rules(run: str, user: str) -> list[tuple[tuple[str, ...], tuple[str, .
         ]
     if user == "world":
         return [
-            (("put",), ("world/obs/*", "world/step")),
+            (("put",), ("world/step",)),
             (("liveliness_token",), ("world/alive",)),
             (("declare_subscriber",), ("world/action/*",)),
-            (("query",), ("operators/*/feedback",)),
-            (_LIVELINESS_READ, ("operators/*/alive", "agents/*/alive")),
-            query_status,
+            (_LIVELINESS_READ, ("agents/*/alive",)),
+            *_record_rules("*", world=True),
         ]
     if user == "router":
         return [status, query_status]
@@ -265,13 +265,22 @@ def _role_rules(run: str, user: str) -> list[tuple[tuple[str, ...], tuple[str, .
         if not user.startswith("robot_"):
             return []
         robot = user
+    return _record_rules(robot, world=False)
+
+
+def _record_rules(robot: str, *, world: bool) -> list[tuple[tuple[str, ...], tuple[str, ...]]]:
+    """What an agent (``robot`` = ``*`` or its own robot) may send; the world forwards records as agents do,
+    but neither acts nor holds an agent's token."""
+    own = () if world else (f"world/action/{robot}",)
+    token = () if world else (f"agents/{robot}/alive",)
+    watch = () if world else ("world/step",)
     return [
-        (("put",), (f"feedback/{robot}", f"world/action/{robot}")),
-        (("liveliness_token",), (f"agents/{robot}/alive", "discovery/features/@adv/sub/**")),
-        (("declare_subscriber",), (f"acks/{robot}", f"world/obs/{robot}", "world/step", "discovery/features")),
+        (("put",), (f"feedback/{robot}", *own)),
+        (("liveliness_token",), (*token, "discovery/features/@adv/sub/**")),
+        (("declare_subscriber",), (f"acks/{robot}", *watch, "discovery/features")),
         (("query",), ("operators/*/feedback", "discovery/step", "discovery/features/@adv/**")),
         (_LIVELINESS_READ, ("operators/*/alive", "discovery/alive", "discovery/features/@adv/**", "world/alive")),
-        query_status,
+        (("query",), ("status/**",)),
     ]
 
 

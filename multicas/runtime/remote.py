@@ -1,0 +1,408 @@
+"""The world's side of agent processes: the robots of a run driven over Zenoh, with a deadline per step.
+
+:class:`RemoteRobots` is the :class:`~multicas.runtime.robots.Robots` of ``multicas world``. Every step it
+publishes one :class:`~multicas.runtime.world_messages.WorldMessage` carrying every robot's observation and
+waits, until the step deadline at most, for each live agent process's reply. A robot whose action is
+missing at the deadline waits that step (``wait`` alone), which is logged and counted (``config.json``,
+``world.missed_actions``). Agent processes hold liveliness tokens: one that leaves is reported by name
+and its robots wait from then on while the others go on. Every wait has a timeout.
+
+The world forwards each robot's records to the discovery service and, with every message, to every agent
+process (a fleet-wide competence learns from every robot's records, in the run's order). It computes each
+robot's execution statistics from the outcomes it applied, so the metrics of a robot whose process is
+gone are still written (its plan's scores are then NaN).
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import time
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from multicas.agent import EpisodeStats
+from multicas.campus import Campus
+from multicas.errors import TransportError
+from multicas.feedback import FeedbackRecord
+from multicas.runtime.evaluation import BASELINES, PlanScores
+from multicas.runtime.outputs import MetricsRow
+from multicas.runtime.robots import UNKNOWN_SCORES, EpisodeStart, FeatureTaker, Starts, baseline_row
+from multicas.runtime.world_messages import AgentReply, WorldMessage, reset_observation, step_observation
+from multicas.types import N_LEVELS, WAIT, AnswerStatus, ResetInfo, StepInfo
+from multicas.validation import RecordRules
+
+log = logging.getLogger(__name__)
+
+#: What a robot does when its action is missing at the deadline: wait, alone (nobody is asked).
+WAIT_ACTION = WAIT * N_LEVELS + 3
+#: How many missed actions are logged one by one (then every 100th).
+_LOGGED_MISSES = 20
+
+
+class _Taker:
+    """A remote robot as a feature update sees it: the update goes out with the next reset."""
+
+    def __init__(self, owner: RemoteRobots, name: str) -> None:
+        self.owner, self.name = owner, name
+
+    def set_active_features(self, active: Mapping[str, tuple[str, ...]], version: int | None = None) -> bool:
+        self.owner.updates[self.name] = {"active": {k: list(v) for k, v in active.items()}, "version": version}
+        return True
+
+
+class RemoteRobots:
+    """The robots of agent processes (see the module docstring).
+
+    Args:
+        session: the world's session (connected to the router the agents use).
+        run: the run id in every key.
+        names: the run's robots, in order.
+        config: the run's settings, sent to the agent processes (``dataclasses.asdict`` of a RunConfig).
+        campus: records are checked against it.
+        step_deadline_s: how long the world waits for a step's actions.
+        start_deadline_s: how long it waits for the replies to a reset (planning and scoring take longer).
+        join_timeout_s: how long it waits for agent processes to offer every robot.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        run: str,
+        names: Sequence[str],
+        config: Mapping[str, Any],
+        campus: Campus,
+        *,
+        step_deadline_s: float,
+        start_deadline_s: float = 300.0,
+        join_timeout_s: float = 60.0,
+    ) -> None:
+        self.run, self.names, self.config = run, list(names), dict(config)
+        self.step_deadline_s, self.start_deadline_s, self.join_timeout_s = (
+            step_deadline_s,
+            start_deadline_s,
+            join_timeout_s,
+        )
+        self.rules = RecordRules.for_campus(campus)
+        self.procs: dict[str, tuple[str, ...]] = {}
+        self.owner: dict[str, str] = {}
+        self.dead: set[str] = set()
+        self.lost: list[str] = []
+        self.missed: dict[str, int] = dict.fromkeys(self.names, 0)
+        self.bad_replies = 0
+        self.updates: dict[str, dict[str, Any]] = {}
+        self.rounds_ms: list[float] = []
+        self.env_steps = 0
+        self._events: queue.Queue[tuple[str, str, bytes]] = queue.Queue()
+        self._round = 0
+        self._pending: dict[str, dict[str, Any]] = {}
+        self._outbox: list[FeedbackRecord] = []
+        self._ready: list[FeedbackRecord] = []
+        self._prefetched: dict[str, int] | None = None
+        self._stats = {a: EpisodeStats() for a in self.names}
+        self._signals = dict.fromkeys(self.names, 0)
+        self._started: float | None = None
+        self._closed = False
+        prefix = f"multicas/{run}"
+        self._prefix = prefix
+        self._pub = session.declare_publisher(
+            f"{prefix}/world/step",
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE,
+        )
+        self._sub = session.declare_subscriber(f"{prefix}/world/action/*", self._on_reply)
+        liveliness = session.liveliness()
+        self._token = liveliness.declare_token(f"{prefix}/world/alive")
+        self._alive = liveliness.declare_subscriber(f"{prefix}/agents/*/alive", self._on_alive, history=True)
+
+    # ------------------------------------------------------------------ events (Zenoh threads)
+    def _on_reply(self, sample: zenoh.Sample) -> None:
+        self._events.put(("reply", str(sample.key_expr).rsplit("/", 1)[-1], sample.payload.to_bytes()))
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        proc = str(sample.key_expr).split("/")[-2]
+        self._events.put(("left" if sample.kind == zenoh.SampleKind.DELETE else "alive", proc, b""))
+
+    def _next(self, deadline: float) -> tuple[str, str, AgentReply | None] | None:
+        """The next event before ``deadline`` (None when it passed); replies decoded, bad ones counted."""
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
+            return None
+        try:
+            event, proc, payload = self._events.get(timeout=remaining)
+        except queue.Empty:
+            return None
+        if event == "left":
+            self._left(proc)
+            return event, proc, None
+        if event != "reply":
+            return event, proc, None
+        try:
+            reply = AgentReply.from_json(payload, self.rules)
+        except TransportError as err:
+            self._bad(proc, str(err))
+            return event, proc, None
+        if reply.proc != proc:
+            self._bad(proc, f"a reply names process {reply.proc!r}")
+            return event, proc, None
+        return event, proc, reply
+
+    def _bad(self, proc: str, reason: str) -> None:
+        self.bad_replies += 1
+        if self.bad_replies <= _LOGGED_MISSES or self.bad_replies % 100 == 0:
+            log.warning("world: bad reply #%d on world/action/%s: %s", self.bad_replies, proc[:40], reason)
+
+    def _left(self, proc: str) -> None:
+        if proc not in self.procs or proc in self.dead:
+            return
+        self.dead.add(proc)
+        self.lost.append(proc)
+        robots = ", ".join(self.procs[proc])
+        log.error("world: agent process %s (%s) left; its robots wait from now on, the others go on", proc, robots)
+
+    # ------------------------------------------------------------------ start
+    def connect(self) -> None:
+        """Wait until agent processes offer every robot, send them the run, wait until each is ready.
+
+        Raises:
+            TransportError: a robot was offered by no process in time, or a process did not get ready.
+        """
+        deadline = time.monotonic() + self.join_timeout_s
+        while set(self.names) - set(self.owner):
+            event = self._next(deadline)
+            if event is None:
+                missing = sorted(set(self.names) - set(self.owner))
+                raise TransportError(
+                    f"no agent process offered {', '.join(missing)} within {self.join_timeout_s:g} s "
+                    f"(start `multicas agent --run {self.run} --robot ID`)"
+                )
+            kind, proc, reply = event
+            if kind == "left" and proc in self.procs:
+                for robot in self.procs.pop(proc):
+                    self.owner.pop(robot, None)
+                self.dead.discard(proc)
+                self.lost.remove(proc)
+            if reply is not None and reply.kind == "join":
+                self._join(proc, reply.robots)
+        self._round += 1
+        welcome = WorldMessage(kind="welcome", round=self._round, run=self.run, config=self.config, procs=self.procs)
+        payload = welcome.to_json()
+        self._pub.put(payload)
+        ready: set[str] = set()
+        deadline = time.monotonic() + self.start_deadline_s
+        resent = time.monotonic()
+        while set(self.procs) - ready - self.dead:
+            event = self._next(min(deadline, time.monotonic() + 0.5))
+            if time.monotonic() >= deadline:
+                waiting = sorted(set(self.procs) - ready - self.dead)
+                raise TransportError(
+                    f"agent processes {', '.join(waiting)} not ready within {self.start_deadline_s:g} s"
+                )
+            reply = None if event is None else event[2]
+            if reply is not None and reply.kind == "ready" and reply.round == self._round:
+                ready.add(reply.proc)
+            elif (event is None or (reply is not None and reply.kind == "join")) and time.monotonic() - resent > 0.2:
+                self._pub.put(payload)  # a process that joined before it was subscribed asks again
+                resent = time.monotonic()
+        log.info("world: %d agent processes ready: %s", len(self.procs), ", ".join(self.procs))
+
+    def _join(self, proc: str, robots: Sequence[str]) -> None:
+        if proc in self.procs:
+            return
+        wrong = [r for r in robots if r not in self.names or r in self.owner]
+        if not robots or wrong:
+            self._bad(proc, f"join with unknown or taken robots {', '.join(wrong) or '(none)'}")
+            return
+        self.procs[proc] = tuple(r for r in self.names if r in robots)
+        for robot in robots:
+            self.owner[robot] = proc
+        log.info("world: agent process %s drives %s", proc, ", ".join(robots))
+
+    # ------------------------------------------------------------------ rounds
+    def _exchange(self, message: WorldMessage, robots: Sequence[str], timeout_s: float) -> dict[str, AgentReply]:
+        """Publish ``message`` and collect the replies of the live processes of ``robots`` until the deadline."""
+        expected = {self.owner[r] for r in robots} - self.dead
+        begun = time.perf_counter()
+        self._pub.put(message.to_json())
+        replies: dict[str, AgentReply] = {}
+        deadline = time.monotonic() + timeout_s
+        while expected - set(replies) - self.dead:
+            event = self._next(deadline)
+            if event is None:
+                break
+            reply = event[2]
+            if reply is not None and reply.kind == "act" and reply.round == message.round and reply.proc in expected:
+                replies[reply.proc] = reply
+        if replies and not expected - set(replies):
+            self.rounds_ms.append((time.perf_counter() - begun) * 1000.0)
+        return replies
+
+    def _actions(self, replies: Mapping[str, AgentReply], live: Sequence[str], step: int) -> dict[str, int]:
+        """Each live robot's action from its process's reply, or a wait (counted) where it is missing."""
+        actions = {}
+        for robot in live:
+            reply = replies.get(self.owner[robot])
+            action = None if reply is None else reply.actions.get(robot)
+            if action is None:
+                action = WAIT_ACTION
+                self.missed[robot] += 1
+                total = sum(self.missed.values())
+                if total <= _LOGGED_MISSES or total % 100 == 0:
+                    log.warning(
+                        "world: no action from %s by the deadline at step %d: it waits (miss #%d)", robot, step, total
+                    )
+            actions[robot] = action
+        own_records: dict[str, list[FeedbackRecord]] = {}
+        for proc, reply in replies.items():
+            for record in reply.records:
+                if record.robot in self.procs[proc]:
+                    own_records.setdefault(record.robot, []).append(record)
+                else:
+                    self._bad(proc, f"a record of {record.robot!r}, not one of its robots")
+        for robot in self.names:
+            self._ready.extend(own_records.get(robot, ()))
+        return actions
+
+    def _message(self, kind: str, **fields: Any) -> WorldMessage:
+        self._round += 1
+        records, self._outbox = tuple(self._outbox), []
+        return WorldMessage(kind=kind, round=self._round, records=records, **fields)
+
+    # ------------------------------------------------------------------ the Robots protocol
+    def begin(
+        self,
+        number: int,
+        episode: int,
+        trial: int,
+        infos: Mapping[str, ResetInfo],
+        tasks: Mapping[str, tuple[str, str]],
+        checkpoint: bool,
+    ) -> Starts:
+        """Send the reset, wait for the starts and the first actions (start deadline)."""
+        if self._started is None:
+            self._started = time.perf_counter()
+        self._stats = {a: EpisodeStats() for a in self.names}
+        robots = {a: reset_observation(i["pose"], i["globals"], tasks[a], i["goal"]) for a, i in infos.items()}
+        updates, self.updates = self.updates, {}
+        message = self._message(
+            "reset",
+            robots=robots,
+            live=tuple(infos),
+            episode=episode,
+            trial=trial,
+            number=number,
+            checkpoint=checkpoint,
+            updates=updates,
+        )
+        replies = self._exchange(message, list(infos), self.start_deadline_s)
+        self._prefetched = self._actions(replies, list(infos), 0)
+        if trial != 0:
+            return {}, []
+        starts: dict[str, EpisodeStart] = {}
+        baselines: list[MetricsRow] = []
+        for a in infos:
+            reply = replies.get(self.owner[a])
+            got = None if reply is None else reply.starts.get(a)
+            if reply is None or got is None:
+                starts[a] = EpisodeStart(UNKNOWN_SCORES, float("nan"), "", tasks[a][0], tasks[a][1])
+                continue
+            scores = PlanScores(got["regret"], got["obstacle"], got["all_states"], got["visited"])
+            starts[a] = EpisodeStart(
+                scores, got["expected_cost"], got["features"], tasks[a][0], tasks[a][1], got["task_regret"]
+            )
+            rows = {(r, b): (x, y, z) for r, b, x, y, z in reply.baselines if r == a}
+            for baseline in BASELINES:
+                if (a, baseline) in rows:
+                    baselines.append(baseline_row(episode, a, baseline, PlanScores(*rows[(a, baseline)], float("nan"))))
+        return starts, baselines
+
+    def act(self, live: Sequence[str]) -> dict[str, int]:
+        """The actions of the first step (fetched with the reset), or one round with the agent processes."""
+        self.env_steps += 1
+        if self._prefetched is not None:
+            actions, self._prefetched = self._prefetched, None
+            return {a: actions[a] for a in live}
+        pending, self._pending = self._pending, {}
+        message = self._message("step", robots=pending, live=tuple(live))
+        replies = self._exchange(message, sorted(set(pending) | set(live)), self.step_deadline_s)
+        return self._actions(replies, live, self.env_steps)
+
+    def observe(
+        self, actions: Mapping[str, int], infos: Mapping[str, StepInfo], rewards: Mapping[str, float]
+    ) -> list[FeedbackRecord]:
+        """Count the outcomes (the robots' statistics), keep them for the next message; returns the records
+        the agents sent with this step's actions."""
+        for a, action in actions.items():
+            info, reward = infos[a], float(rewards[a])
+            stats = self._stats[a]
+            stats.incurred_cost -= reward
+            stats.steps += 1
+            stats.wait_steps += bool(info["waited"])
+            stats.reached_goal = stats.reached_goal or bool(info["at_goal"])
+            level = action % N_LEVELS
+            if info["status"] is AnswerStatus.OK and level in (1, 2) and info["signal"] is not None:
+                stats.signals += 1
+                self._signals[a] += 1
+            self._pending[a] = step_observation(info, reward, action)
+        return self._take_ready()
+
+    def _take_ready(self) -> list[FeedbackRecord]:
+        ready, self._ready = self._ready, []
+        self._outbox.extend(ready)
+        return ready
+
+    def end_trial(self) -> list[FeedbackRecord]:
+        """Send the last step's outcome and collect the records it produced."""
+        pending, self._pending = self._pending, {}
+        if pending:
+            message = self._message("step", robots=pending, live=())
+            replies = self._exchange(message, sorted(pending), self.step_deadline_s)
+            self._actions(replies, (), self.env_steps)
+        return self._take_ready()
+
+    def stats(self, name: str) -> EpisodeStats:
+        """Robot ``name``'s statistics of the current execution, from the outcomes the world applied."""
+        return self._stats[name]
+
+    def signals_total(self, name: str) -> int:
+        """Robot ``name``'s signals so far."""
+        return self._signals[name]
+
+    def end_episode(self) -> None:
+        """Tell the agent processes the episode is over (they refit and update kappa before the next reset)."""
+        self._pub.put(self._message("end").to_json())
+
+    def takers(self) -> Mapping[str, FeatureTaker]:
+        """Stand-ins that send feature updates with the next reset."""
+        return {a: _Taker(self, a) for a in self.names}
+
+    def report(self) -> dict[str, object]:
+        """Missed actions, lost processes, bad replies and the round trips (``config.json``'s ``world``)."""
+        rounds = np.asarray(self.rounds_ms) if self.rounds_ms else np.asarray([float("nan")])
+        return {
+            "agent_processes": {p: list(r) for p, r in self.procs.items()},
+            "missed_actions": sum(self.missed.values()),
+            "missed_by_robot": dict(self.missed),
+            "agents_lost": list(self.lost),
+            "bad_replies": self.bad_replies,
+            "step_deadline_s": self.step_deadline_s,
+            "env_steps": self.env_steps,
+            "round_ms_p50": round(float(np.percentile(rounds, 50)), 3),
+            "round_ms_p99": round(float(np.percentile(rounds, 99)), 3),
+            "steps_per_s": round(self.env_steps / max(time.perf_counter() - (self._started or 0.0), 1e-9), 2),
+        }
+
+    def close(self) -> None:
+        """Tell the agent processes the run is over and undeclare (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._pub.put(self._message("finish").to_json())
+            for entity in (self._alive, self._token, self._sub, self._pub):
+                entity.undeclare()
+        except zenoh.ZError as err:
+            log.warning("world: closing its Zenoh entities failed: %s", err)

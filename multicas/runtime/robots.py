@@ -1,0 +1,330 @@
+"""The robots' side of a run: CAS agents that start episodes, act, learn and are scored at each start.
+
+The episode loop (:mod:`multicas.runtime.loop`) drives the robots through the :class:`Robots` protocol.
+:class:`LocalRobots` holds the agents in this process: ``multicas run`` uses it for every robot, and each
+``multicas agent`` process for its own robots (the world then drives them over Zenoh through
+:class:`multicas.runtime.remote.RemoteRobots`). Both build the agents with :func:`build_local`, so a robot
+gets the same seeds, the same fleet profile seed and the same baselines wherever it runs.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from multicas.agent import AgentSettings, CASAgent, EpisodeStats, format_features
+from multicas.campus import Campus
+from multicas.exploration import ExploreSettings
+from multicas.feedback import FeedbackRecord
+from multicas.fleet import FleetCompetence
+from multicas.profiles import make_profile_factory
+from multicas.runtime.config import RunConfig
+from multicas.runtime.evaluation import BASELINES, Evaluator, PlanScores
+from multicas.runtime.outputs import MetricsRow
+from multicas.types import ResetInfo, StepInfo
+from operators.pool import OperatorPool
+
+#: What a robot's start of an episode reports when the robot could not say (its process is gone).
+UNKNOWN_SCORES = PlanScores(float("nan"), float("nan"), float("nan"), float("nan"))
+
+
+@dataclass(frozen=True, slots=True)
+class EpisodeStart:
+    """A robot at the start of an episode: its task, its active features, its plan's scores and V(s0).
+
+    ``task_regret`` is the mean regret over every task (at checkpoints; NaN otherwise).
+    """
+
+    scores: PlanScores
+    expected_cost: float
+    features: str
+    start: str
+    goal: str
+    task_regret: float = float("nan")
+
+
+@dataclass(slots=True)
+class EpisodeTotals:
+    """A robot's sums over the executions (trials) of one episode."""
+
+    incurred: float = 0.0
+    signals: int = 0
+    wait_steps: int = 0
+    steps: int = 0
+    reached_goal: int = 0
+    timeouts: int = 0
+    outage_steps: int = 0
+
+    def add(self, stats: EpisodeStats) -> None:
+        """Add one execution's statistics."""
+        self.incurred += stats.incurred_cost
+        self.signals += stats.signals
+        self.wait_steps += stats.wait_steps
+        self.steps += stats.steps
+        self.reached_goal += int(stats.reached_goal)
+
+
+class FeatureTaker(Protocol):
+    """What a feature update is applied to (an agent, or the world's stand-in for a remote one)."""
+
+    def set_active_features(self, active: Mapping[str, tuple[str, ...]], version: int | None = None) -> bool:
+        """Adopt ``active`` (if newer than the current version)."""
+        ...
+
+
+#: One start per robot (first trial of an episode only) and the baselines' rows on the same tasks.
+Starts = tuple[dict[str, EpisodeStart], list[MetricsRow]]
+
+
+class Robots(Protocol):
+    """The robots of a run as the episode loop sees them."""
+
+    def begin(
+        self,
+        number: int,
+        episode: int,
+        trial: int,
+        infos: Mapping[str, ResetInfo],
+        tasks: Mapping[str, tuple[str, str]],
+        checkpoint: bool,
+    ) -> Starts:
+        """Start execution ``number`` (trial ``trial`` of ``episode``); scores and baselines on trial 0."""
+        ...
+
+    def act(self, live: Sequence[str]) -> dict[str, int]:
+        """The env action of each robot in ``live``."""
+        ...
+
+    def observe(
+        self, actions: Mapping[str, int], infos: Mapping[str, StepInfo], rewards: Mapping[str, float]
+    ) -> list[FeedbackRecord]:
+        """Take in a step's outcome; returns the feedback records ready to publish, in the run's order."""
+        ...
+
+    def end_trial(self) -> list[FeedbackRecord]:
+        """After the last step of an execution: the records still to publish."""
+        ...
+
+    def stats(self, name: str) -> EpisodeStats:
+        """What robot ``name`` did in the current execution."""
+        ...
+
+    def signals_total(self, name: str) -> int:
+        """The signals robot ``name`` received so far in the run."""
+        ...
+
+    def end_episode(self) -> None:
+        """After an episode's last execution: refit and update kappa."""
+        ...
+
+    def takers(self) -> Mapping[str, FeatureTaker]:
+        """Each robot, as a feature update is applied to it."""
+        ...
+
+    def report(self) -> dict[str, object]:
+        """What ``config.json`` records about the robots beyond the metrics (empty in process)."""
+        ...
+
+    def close(self) -> None:
+        """Release the robots (idempotent)."""
+        ...
+
+
+def agent_settings(config: RunConfig) -> AgentSettings:
+    """How the robots of ``config`` plan and learn."""
+    return AgentSettings(explore=ExploreSettings(mode=config.explore))
+
+
+def agent_seeds(config: RunConfig) -> list[np.random.SeedSequence]:
+    """One seed sequence per robot, split from the root seed as :func:`multicas.runtime.loop.run` splits it."""
+    return list(np.random.SeedSequence(config.seed).spawn(3 + config.robots)[3:])
+
+
+def build_local(
+    config: RunConfig, campus: Campus, pool: OperatorPool, run_name: str, names: Sequence[str]
+) -> LocalRobots:
+    """The agents ``names`` (of the run's ``robot_0`` ..), seeded as in a run of every robot, with baselines.
+
+    The fleet-wide profiles (``competence="shared"``) are seeded as the first robot's own would be.
+    """
+    settings = agent_settings(config)
+    seqs = agent_seeds(config)
+    fleet = None
+    if config.competence == "shared" and config.learner == "cas":
+        fleet_factory = make_profile_factory(
+            config.profile, int(seqs[0].generate_state(1)[0] >> 1), search=True, operator_model=config.operator_model
+        )
+        fleet = FleetCompetence(campus, fleet_factory)
+    agents = {}
+    for name in names:
+        i = int(name.rsplit("_", 1)[1])
+        agents[name] = CASAgent(
+            name,
+            i,
+            campus,
+            settings=settings,
+            run=run_name,
+            rng=np.random.default_rng(seqs[i]),
+            profile_factory=make_profile_factory(
+                config.profile,
+                int(seqs[i].generate_state(1)[0] >> 1),
+                search=True,
+                operator_model=config.operator_model,
+            ),
+            fleet=fleet,
+        )
+    evaluator = Evaluator(campus, pool, settings.costs)
+    for agent in agents.values():
+        evaluator.make_baseline(agent, config.learner)
+    return LocalRobots(agents, {a: set() for a in names}, evaluator, fleet)
+
+
+class LocalRobots:
+    """Agents in this process (see the module docstring).
+
+    Args:
+        agents: the agents by robot name, in the run's order.
+        visited: the complete states each robot visited (the visited-states level-optimality).
+        evaluator: scores each start against the truth (metrics only).
+        fleet: the fleet-wide competence, or None.
+        feed_fleet: add each record to ``fleet`` as it is produced (False: the caller feeds the fleet every
+            robot's records in the run's order, as an agent process does at the end of an episode).
+    """
+
+    def __init__(
+        self,
+        agents: dict[str, CASAgent],
+        visited: dict[str, set[int]],
+        evaluator: Evaluator,
+        fleet: FleetCompetence | None,
+        *,
+        feed_fleet: bool = True,
+    ) -> None:
+        self.agents = agents
+        self.visited = visited
+        self.evaluator = evaluator
+        self.fleet = fleet
+        self.feed_fleet = feed_fleet
+        self.poses: dict[str, object] = {}
+
+    def begin(
+        self,
+        number: int,
+        episode: int,
+        trial: int,
+        infos: Mapping[str, ResetInfo],
+        tasks: Mapping[str, tuple[str, str]],
+        checkpoint: bool,
+    ) -> Starts:
+        """Start every agent named in ``infos`` (see :class:`Robots`)."""
+        evaluator = self.evaluator
+        starts: dict[str, EpisodeStart] = {}
+        baselines: list[MetricsRow] = []
+        for a, info in infos.items():
+            agent = self.agents[a]
+            goal = info["goal"]
+            self.poses[a] = info["pose"]
+            agent.begin_episode(number, info["pose"], goal, info["globals"])
+            here = evaluator.complete_state(info["pose"], info["globals"])
+            self.visited[a].add(here)
+            if trial != 0:
+                continue
+            starts[a] = EpisodeStart(
+                scores=evaluator.score(agent, goal, here, self.visited[a]),
+                expected_cost=agent.stats.expected_cost,
+                features=format_features(agent.active),
+                start=tasks[a][0],
+                goal=tasks[a][1],
+                task_regret=evaluator.task_regret(agent) if checkpoint else float("nan"),
+            )
+            for baseline in BASELINES:
+                scored = evaluator.score_baseline(baseline, agent.index, goal, here, self.visited[a])
+                baselines.append(baseline_row(episode, a, baseline, scored))
+        return starts, baselines
+
+    def act(self, live: Sequence[str]) -> dict[str, int]:
+        """The action each agent in ``live`` picks at its pose."""
+        return {a: self.agents[a].act(self.poses[a]) for a in live}  # type: ignore[arg-type]
+
+    def observe_one(self, name: str, info: StepInfo, reward: float) -> FeedbackRecord | None:
+        """One agent takes in its step's outcome; returns its record, if any."""
+        record = self.agents[name].observe(info, reward)
+        self.poses[name] = info["pose"]
+        self.visited[name].add(self.evaluator.complete_state(info["pose"], info["globals"]))
+        if record is not None and self.feed_fleet and self.fleet is not None:
+            self.fleet.add(record)
+        return record
+
+    def observe(
+        self, actions: Mapping[str, int], infos: Mapping[str, StepInfo], rewards: Mapping[str, float]
+    ) -> list[FeedbackRecord]:
+        """Every robot that acted takes in its outcome; returns their records in the order they acted."""
+        records = []
+        for a in actions:
+            record = self.observe_one(a, infos[a], float(rewards[a]))
+            if record is not None:
+                records.append(record)
+        return records
+
+    def end_trial(self) -> list[FeedbackRecord]:
+        """Nothing is left to publish: every record came out of :meth:`observe`."""
+        return []
+
+    def stats(self, name: str) -> EpisodeStats:
+        """The agent's own statistics of the current execution."""
+        return self.agents[name].stats
+
+    def signals_total(self, name: str) -> int:
+        """The agent's signal count."""
+        return self.agents[name].signals_total
+
+    def end_episode(self) -> None:
+        """Every agent refits and updates kappa."""
+        for agent in self.agents.values():
+            agent.end_episode()
+
+    def takers(self) -> Mapping[str, FeatureTaker]:
+        """The agents themselves."""
+        return self.agents
+
+    def report(self) -> dict[str, object]:
+        """Nothing beyond the metrics."""
+        return {}
+
+    def close(self) -> None:
+        """Nothing to release."""
+
+
+def baseline_row(episode: int, robot: str, baseline: str, scores: PlanScores) -> MetricsRow:
+    """The ``baselines.csv`` row of a never-learning baseline on a robot's task."""
+    return {
+        "episode": episode,
+        "robot": robot,
+        "baseline": baseline,
+        "policy_regret": scores.regret,
+        "level_optimality_obstacle": scores.obstacle,
+        "level_optimality_all": scores.all_states,
+    }
+
+
+def start_fields(start: EpisodeStart) -> dict[str, object]:
+    """A start as an agent process reports it (its scores, V(s0), features and task regret)."""
+    scores = start.scores
+    return {
+        "regret": scores.regret,
+        "obstacle": scores.obstacle,
+        "all_states": scores.all_states,
+        "visited": scores.visited,
+        "expected_cost": start.expected_cost,
+        "task_regret": start.task_regret,
+        "features": start.features,
+    }
+
+
+def baseline_fields(row: MetricsRow) -> tuple[str, str, float, float, float]:
+    """A ``baselines.csv`` row as an agent process reports it: (robot, baseline, regret, obstacle, all)."""
+    numbers = (row["policy_regret"], row["level_optimality_obstacle"], row["level_optimality_all"])
+    return (str(row["robot"]), str(row["baseline"]), *(float(str(x)) for x in numbers))  # type: ignore[return-value]

@@ -1,0 +1,344 @@
+"""The messages between ``multicas world`` and ``multicas agent`` processes, with total decoders.
+
+One :class:`WorldMessage` per round on ``multicas/{run}/world/step`` carries every robot's observation,
+keyed by robot; each agent process answers with one :class:`AgentReply` on
+``multicas/{run}/world/action/{proc}`` carrying the actions (and the records, scores, baselines) of all
+its robots. ``round`` numbers every message that expects replies; a reply for another round is stale.
+
+Kinds of world message: ``welcome`` (the run's settings and which process drives which robots), ``reset``
+(an execution starts: poses, goals, tasks, feature updates to apply first), ``step`` (the outcome of the
+last step and who acts next), ``end`` (the episode is over: refit and update kappa), ``finish`` (the run
+is over). Kinds of reply: ``join`` (a process offers its robots), ``ready``, ``act``.
+
+Every decoder is total: any bytes decode or raise :class:`~multicas.errors.TransportError` with a one-line
+reason (the receiver counts it and goes on).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, TypeVar
+
+from multicas.errors import TransportError
+from multicas.feedback import FeedbackRecord
+from multicas.messages import decode_message, decode_record, encode_message, encode_record, message_field
+from multicas.types import ACTIONS, N_ACTIONS, N_LEVELS, AnswerStatus, Signal
+from multicas.validation import MAX_COUNTER, RecordRules, is_clean, text_map, validate_id
+
+WORLD_KIND = "world_step"
+REPLY_KIND = "agent_reply"
+WORLD_KINDS = ("welcome", "reset", "step", "end", "finish")
+REPLY_KINDS = ("join", "ready", "act")
+#: The env actions: domain action x levels.
+N_ENV_ACTIONS = N_ACTIONS * N_LEVELS
+_STATUSES = frozenset(s.value for s in AnswerStatus)
+_SIGNALS = frozenset(s.value for s in Signal)
+#: The fields of a start's scores (see :class:`multicas.runtime.robots.EpisodeStart`).
+START_FIELDS = ("regret", "obstacle", "all_states", "visited", "expected_cost", "task_regret")
+BASELINE_FIELDS = ("regret", "obstacle", "all_states")
+T = TypeVar("T")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class WorldMessage:
+    """What the world sends every agent process (see the module docstring).
+
+    ``robots`` maps robot -> its reset or step observation (plain JSON values); ``records`` are every
+    robot's records since the last message, in the run's order (fleet-wide competence learns from them).
+    """
+
+    kind: str
+    round: int = 0
+    robots: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    live: tuple[str, ...] = ()
+    records: tuple[FeedbackRecord, ...] = ()
+    episode: int = 0
+    trial: int = 0
+    number: int = 0
+    checkpoint: bool = False
+    updates: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    run: str = ""
+    config: Mapping[str, Any] = field(default_factory=dict)
+    procs: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
+
+    def to_json(self) -> bytes:
+        """Encode (records as their own JSON text)."""
+        body = {
+            "kind": self.kind,
+            "round": self.round,
+            "robots": self.robots,
+            "live": list(self.live),
+            "records": [encode_record(r).decode("utf-8") for r in self.records],
+            "episode": self.episode,
+            "trial": self.trial,
+            "number": self.number,
+            "checkpoint": self.checkpoint,
+            "updates": self.updates,
+            "run": self.run,
+            "config": self.config,
+            "procs": {k: list(v) for k, v in self.procs.items()},
+        }
+        return encode_message(WORLD_KIND, body)
+
+    @classmethod
+    def from_json(cls, payload: bytes | str) -> WorldMessage:
+        """Decode a world message; TransportError with the reason."""
+        return _total(WORLD_KIND, lambda: cls._decode(payload))
+
+    @classmethod
+    def _decode(cls, payload: bytes | str) -> WorldMessage:
+        kind = WORLD_KIND
+        data = decode_message(payload, kind)
+        what = _choice(message_field(data, kind, "kind", str), WORLD_KINDS, f"{kind}: kind")
+        robots = _mapping(message_field(data, kind, "robots", dict), f"{kind}: robots")
+        updates = _mapping(message_field(data, kind, "updates", dict), f"{kind}: updates")
+        procs = {
+            validate_id(p, "proc"): _ids(v, f"{kind}: procs")
+            for p, v in message_field(data, kind, "procs", dict).items()
+        }
+        return cls(
+            kind=what,
+            round=_count(message_field(data, kind, "round", int), f"{kind}: round"),
+            robots=robots,
+            live=_ids(message_field(data, kind, "live", list), f"{kind}: live"),
+            records=_records(message_field(data, kind, "records", list), None),
+            episode=_count(message_field(data, kind, "episode", int), f"{kind}: episode"),
+            trial=_count(message_field(data, kind, "trial", int), f"{kind}: trial"),
+            number=_count(message_field(data, kind, "number", int), f"{kind}: number"),
+            checkpoint=message_field(data, kind, "checkpoint", bool),
+            updates=updates,
+            run=message_field(data, kind, "run", str),
+            config=message_field(data, kind, "config", dict),
+            procs=procs,
+        )
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class AgentReply:
+    """What an agent process answers (see the module docstring).
+
+    ``starts`` maps robot -> its start's numbers (:data:`START_FIELDS`, plus ``features``); ``baselines``
+    are (robot, baseline, regret, obstacle, all_states) in the order the baselines were scored.
+    """
+
+    kind: str
+    proc: str
+    round: int = 0
+    robots: tuple[str, ...] = ()
+    actions: Mapping[str, int] = field(default_factory=dict)
+    records: tuple[FeedbackRecord, ...] = ()
+    starts: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    baselines: tuple[tuple[str, str, float, float, float], ...] = ()
+
+    def to_json(self) -> bytes:
+        """Encode (records as their own JSON text)."""
+        body = {
+            "kind": self.kind,
+            "proc": self.proc,
+            "round": self.round,
+            "robots": list(self.robots),
+            "actions": dict(self.actions),
+            "records": [encode_record(r).decode("utf-8") for r in self.records],
+            "starts": self.starts,
+            "baselines": [list(b) for b in self.baselines],
+        }
+        return encode_message(REPLY_KIND, body)
+
+    @classmethod
+    def from_json(cls, payload: bytes | str, rules: RecordRules | None = None) -> AgentReply:
+        """Decode and check a reply (records against ``rules`` too); TransportError with the reason."""
+        return _total(REPLY_KIND, lambda: cls._decode(payload, rules))
+
+    @classmethod
+    def _decode(cls, payload: bytes | str, rules: RecordRules | None) -> AgentReply:
+        kind = REPLY_KIND
+        data = decode_message(payload, kind)
+        actions = {}
+        for robot, action in message_field(data, kind, "actions", dict).items():
+            if type(action) is not int or not 0 <= action < N_ENV_ACTIONS:
+                raise TransportError(f"{kind}: action of {robot!r} must be an integer in 0..{N_ENV_ACTIONS - 1}")
+            actions[validate_id(robot, "robot")] = action
+        starts = {}
+        for robot, start in _mapping(message_field(data, kind, "starts", dict), f"{kind}: starts").items():
+            numbers = {name: _number(start.get(name), f"{kind}: starts.{robot}.{name}") for name in START_FIELDS}
+            features = start.get("features")
+            if not isinstance(features, str) or not is_clean(features):
+                raise TransportError(f"{kind}: starts.{robot}.features must be text")
+            starts[robot] = {**numbers, "features": features}
+        baselines = []
+        for row in message_field(data, kind, "baselines", list):
+            if not isinstance(row, list) or len(row) != 5 or not all(isinstance(x, str) for x in row[:2]):
+                raise TransportError(f"{kind}: a baseline is [robot, baseline, regret, obstacle, all_states]")
+            values = [_number(x, f"{kind}: baselines") for x in row[2:]]
+            baselines.append((validate_id(row[0], "robot"), validate_id(row[1], "baseline"), *values))
+        return cls(
+            kind=_choice(message_field(data, kind, "kind", str), REPLY_KINDS, f"{kind}: kind"),
+            proc=validate_id(message_field(data, kind, "proc", str), "proc"),
+            round=_count(message_field(data, kind, "round", int), f"{kind}: round"),
+            robots=_ids(message_field(data, kind, "robots", list), f"{kind}: robots"),
+            actions=actions,
+            records=_records(message_field(data, kind, "records", list), rules),
+            starts=starts,
+            baselines=tuple(baselines),  # type: ignore[arg-type]
+        )
+
+
+def reset_observation(pose: Sequence[Any], globals_: Mapping[str, str], task: tuple[str, str], goal: Any) -> dict:
+    """A robot's observation at a reset, as a world message carries it."""
+    return {"pose": _pose_out(pose), "globals": dict(globals_), "task": list(task), "goal": [int(g) for g in goal]}
+
+
+def step_observation(info: Mapping[str, Any], reward: float, executed: int) -> dict:
+    """A robot's observation after a step (``executed``: the env action the world applied for it)."""
+    status = info["status"]
+    return {
+        "pose": _pose_out(info["pose"]),
+        "globals": dict(info["globals"]),
+        "status": None if status is None else str(status.value),
+        "signal": None if info["signal"] is None else str(info["signal"]),
+        "operator": info["operator"],
+        "action": info["action"],
+        "level": int(info["level"]),
+        "features": dict(info["features"]),
+        "step": int(info["step"]),
+        "waited": bool(info["waited"]),
+        "at_goal": bool(info["at_goal"]),
+        "reward": float(reward),
+        "executed": int(executed),
+    }
+
+
+def decode_reset(data: Mapping[str, Any], where: str) -> dict[str, Any]:
+    """A reset observation as the agent's ResetInfo (plus ``task``); TransportError with the reason."""
+    return _total(where, lambda: _decode_reset(data, where))
+
+
+def _decode_reset(data: Mapping[str, Any], where: str) -> dict[str, Any]:
+    task = data.get("task")
+    goal = data.get("goal")
+    if not isinstance(task, list) or len(task) != 2 or not all(isinstance(t, str) and is_clean(t) for t in task):
+        raise TransportError(f"{where}: task must be [start office, goal office]")
+    if not isinstance(goal, list) or len(goal) != 2 or not all(type(g) is int and 0 <= g < 10_000 for g in goal):
+        raise TransportError(f"{where}: goal must be [row, col]")
+    return {
+        "pose": _pose_in(data.get("pose"), where),
+        "globals": text_map(data.get("globals"), f"{where}: globals"),
+        "task": (task[0], task[1]),
+        "goal": (goal[0], goal[1]),
+    }
+
+
+def decode_step(data: Mapping[str, Any], where: str) -> tuple[dict[str, Any], float]:
+    """A step observation as the agent's StepInfo and the reward; TransportError with the reason."""
+    return _total(where, lambda: _decode_step(data, where))
+
+
+def _decode_step(data: Mapping[str, Any], where: str) -> tuple[dict[str, Any], float]:
+    status, signal, operator, action = (data.get(k) for k in ("status", "signal", "operator", "action"))
+    if status is not None and status not in _STATUSES:
+        raise TransportError(f"{where}: unknown status {status!r}")
+    if signal is not None and signal not in _SIGNALS:
+        raise TransportError(f"{where}: unknown signal {signal!r}")
+    if operator is not None:
+        operator = validate_id(operator, "operator")
+    if action not in ACTIONS:
+        raise TransportError(f"{where}: unknown action {action!r}")
+    ints = {k: data.get(k) for k in ("level", "step", "executed")}
+    for k, v in ints.items():
+        if type(v) is not int or not 0 <= v <= MAX_COUNTER:
+            raise TransportError(f"{where}: {k} must be a counter")
+    flags = {k: data.get(k) for k in ("waited", "at_goal")}
+    if not all(isinstance(v, bool) for v in flags.values()):
+        raise TransportError(f"{where}: waited and at_goal must be booleans")
+    info = {
+        "pose": _pose_in(data.get("pose"), where),
+        "globals": text_map(data.get("globals"), f"{where}: globals"),
+        "status": None if status is None else AnswerStatus(status),
+        "signal": None if signal is None else Signal(signal),
+        "operator": operator,
+        "action": action,
+        "level": ints["level"],
+        "cost": {"domain": 0.0, "autonomy": 0.0, "human": 0.0},
+        "features": text_map(data.get("features"), f"{where}: features"),
+        "step": ints["step"],
+        "executed": ints["executed"],
+        **flags,
+    }
+    return info, _number(data.get("reward"), f"{where}: reward")
+
+
+def _total(kind: str, decode: Callable[[], T]) -> T:
+    """``decode()``, with every error of a malformed value turned into a one-line TransportError."""
+    try:
+        return decode()
+    except TransportError:
+        raise
+    except (ValueError, TypeError, AttributeError, KeyError, IndexError, RecursionError) as err:
+        raise TransportError(f"{kind}: {type(err).__name__}: {str(err)[:200]}") from None
+
+
+def _pose_out(pose: Sequence[Any]) -> list[Any]:
+    return [int(pose[0]), int(pose[1]), int(pose[2]), str(pose[3])]
+
+
+def _pose_in(value: object, where: str) -> tuple[int, int, int, str]:
+    if (
+        not isinstance(value, list)
+        or len(value) != 4
+        or not all(type(v) is int and -1 <= v < 10_000 for v in value[:3])
+        or not isinstance(value[3], str)
+        or not is_clean(value[3])
+    ):
+        raise TransportError(f"{where}: pose must be [row, col, heading, dynamic value]")
+    return (value[0], value[1], value[2], value[3])
+
+
+def _choice(value: str, allowed: Sequence[str], where: str) -> str:
+    if value not in allowed:
+        raise TransportError(f"{where} must be one of {', '.join(allowed)}, got {value[:40]!r}")
+    return value
+
+
+def _count(value: int, where: str) -> int:
+    if not 0 <= value <= MAX_COUNTER:
+        raise TransportError(f"{where} is outside 0..{MAX_COUNTER}")
+    return value
+
+
+def _number(value: object, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise TransportError(f"{where} must be a number")
+    number = float(value)
+    if math.isinf(number) and number < 0:
+        raise TransportError(f"{where} must not be -inf")
+    return number
+
+
+def _ids(value: list[Any], where: str) -> tuple[str, ...]:
+    try:
+        return tuple(validate_id(v, "id") for v in value)
+    except ValueError as err:
+        raise TransportError(f"{where}: {err}") from None
+
+
+def _mapping(value: dict[str, Any], where: str) -> dict[str, dict[str, Any]]:
+    out = {}
+    for key, item in value.items():
+        if not isinstance(item, dict):
+            raise TransportError(f"{where}: the entry of {key[:40]!r} must be an object")
+        try:
+            out[validate_id(key, "robot")] = item
+        except ValueError as err:
+            raise TransportError(f"{where}: {err}") from None
+    return out
+
+
+def _records(value: list[Any], rules: RecordRules | None) -> tuple[FeedbackRecord, ...]:
+    records = []
+    for item in value:
+        if not isinstance(item, str):
+            raise TransportError("records must be JSON texts")
+        records.append(decode_record(item, rules))
+    return tuple(records)
