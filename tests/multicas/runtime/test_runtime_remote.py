@@ -1,0 +1,175 @@
+"""The world's side of agent processes over real Zenoh sessions: deadlines, garbage, processes that leave.
+
+A scripted agent (a second peer session in this process) plays the agent processes: it offers robots, gets
+ready, and answers each step as the test says (in time, late, with garbage, or not at all).
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable, Iterator
+
+import pytest
+import zenoh
+
+from multicas.campus import Campus, load_campus
+from multicas.runtime.remote import WAIT_ACTION, RemoteRobots
+from multicas.runtime.world_messages import AgentReply, WorldMessage
+from multicas.transport import peer_pair
+from multicas.transport.config import wait_until
+
+pytestmark = pytest.mark.zenoh
+RUN = "remote"
+NAMES = ["robot_0", "robot_1"]
+
+
+class ScriptedAgent:
+    """Agent processes on one session: ``answer(proc, message)`` returns the payloads to send (or none)."""
+
+    def __init__(self, session: zenoh.Session, procs: dict[str, list[str]]) -> None:
+        self.session, self.procs = session, procs
+        self.answer: Callable[[str, WorldMessage], list[bytes]] = self.in_time
+        self.seen: list[WorldMessage] = []
+        self.tokens = {p: session.liveliness().declare_token(f"multicas/{RUN}/agents/{p}/alive") for p in procs}
+        self.sub = session.declare_subscriber(f"multicas/{RUN}/world/step", self._on)
+
+    def put(self, proc: str, payload: bytes) -> None:
+        self.session.put(f"multicas/{RUN}/world/action/{proc}", payload)
+
+    def join(self) -> None:
+        for proc, robots in self.procs.items():
+            self.put(proc, AgentReply(kind="join", proc=proc, robots=tuple(robots)).to_json())
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        message = WorldMessage.from_json(sample.payload.to_bytes())
+        self.seen.append(message)
+        for proc in self.procs:
+            if message.kind == "welcome":
+                self.put(proc, AgentReply(kind="ready", proc=proc, round=message.round).to_json())
+            elif message.kind in ("reset", "step"):
+                for payload in self.answer(proc, message):
+                    self.put(proc, payload)
+
+    def in_time(self, proc: str, message: WorldMessage) -> list[bytes]:
+        actions = {a: 6 * 4 + 3 - 4 for a in message.live if a in self.procs[proc]}  # cross alone: 23
+        return [AgentReply(kind="act", proc=proc, round=message.round, actions=actions).to_json()]
+
+    def leave(self, proc: str) -> None:
+        self.tokens.pop(proc).undeclare()
+
+
+@pytest.fixture(scope="module")
+def small() -> Campus:
+    return load_campus("small")
+
+
+@pytest.fixture
+def pair() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
+    with peer_pair() as sessions:
+        yield sessions
+
+
+def connected(pair, small: Campus, procs: dict[str, list[str]], deadline_s: float = 0.3):
+    """A world with ``procs`` joined and ready (the agent offers its robots until the world took them)."""
+    world_session, agent_session = pair
+    robots = RemoteRobots(world_session, RUN, NAMES, {"robots": 2}, small, step_deadline_s=deadline_s,
+                          start_deadline_s=5.0, join_timeout_s=10.0)  # fmt: skip
+    agent = ScriptedAgent(agent_session, procs)
+    stop = threading.Event()
+
+    def offer() -> None:
+        while not stop.is_set():
+            agent.join()
+            stop.wait(0.1)
+
+    joiner = threading.Thread(target=offer)
+    joiner.start()
+    try:
+        robots.connect()
+    finally:
+        stop.set()
+        joiner.join()
+    return robots, agent
+
+
+def start(robots: RemoteRobots) -> dict[str, int]:
+    infos = {a: {"pose": (1, 1, -1, ""), "globals": {}, "goal": (2, 2)} for a in NAMES}
+    robots.begin(0, 0, 1, infos, {a: ("a", "b") for a in NAMES}, False)  # type: ignore[arg-type]
+    return robots.act(NAMES)
+
+
+def test_every_robot_acts_when_its_process_answers_in_time(pair, small: Campus) -> None:
+    robots, agent = connected(pair, small, {"robot_0": ["robot_0"], "robot_1": ["robot_1"]})
+    try:
+        assert start(robots) == {"robot_0": 23, "robot_1": 23}
+        assert robots.act(NAMES) == {"robot_0": 23, "robot_1": 23}
+        report = robots.report()
+        assert report["missed_actions"] == 0
+        assert report["agents_lost"] == []
+        assert report["agent_processes"] == {"robot_0": ["robot_0"], "robot_1": ["robot_1"]}
+    finally:
+        robots.close()
+    assert wait_until(lambda: agent.seen[-1].kind == "finish", 5.0)
+
+
+def test_a_missing_action_at_the_deadline_makes_the_robot_wait_and_is_counted(pair, small: Campus) -> None:
+    robots, agent = connected(pair, small, {"both": NAMES})
+    try:
+        start(robots)
+        agent.answer = lambda proc, m: [
+            AgentReply(kind="act", proc=proc, round=m.round, actions={"robot_0": 5}).to_json()
+        ]
+        assert robots.act(NAMES) == {"robot_0": 5, "robot_1": WAIT_ACTION}
+        agent.answer = lambda proc, m: []  # silent: both wait, once the deadline passed
+        assert robots.act(NAMES) == {"robot_0": WAIT_ACTION, "robot_1": WAIT_ACTION}
+        assert robots.report()["missed_by_robot"] == {"robot_0": 1, "robot_1": 2}
+        assert robots.report()["missed_actions"] == 3
+    finally:
+        robots.close()
+
+
+def test_garbage_replies_are_counted_and_never_stop_the_world(pair, small: Campus) -> None:
+    robots, agent = connected(pair, small, {"robot_0": ["robot_0"], "robot_1": ["robot_1"]})
+    try:
+        start(robots)
+
+        def garbage_first(proc: str, message: WorldMessage) -> list[bytes]:
+            stale = AgentReply(kind="act", proc=proc, round=message.round - 1, actions={proc: 1}).to_json()
+            other = AgentReply(kind="act", proc="robot_0", round=message.round, actions={"robot_0": 2}).to_json()
+            return [b"\x00\xff", b"{}", b'{"schema":1,"type":"agent_reply","kind":"act"}', stale,
+                    *([other] if proc == "robot_1" else []), *agent.in_time(proc, message)]  # fmt: skip
+
+        agent.answer = garbage_first
+        assert robots.act(NAMES) == {"robot_0": 23, "robot_1": 23}
+        assert robots.report()["bad_replies"] >= 7  # 3 undecodable each, and robot_1 posing as robot_0
+        assert robots.report()["missed_actions"] == 0
+    finally:
+        robots.close()
+
+
+def test_a_process_that_leaves_is_reported_and_its_robots_wait_while_the_others_go_on(
+    pair, small: Campus, caplog
+) -> None:
+    robots, agent = connected(pair, small, {"robot_0": ["robot_0"], "robot_1": ["robot_1"]}, deadline_s=30.0)
+    try:
+        start(robots)
+        agent.leave("robot_1")
+        agent.answer = lambda proc, m: [] if proc == "robot_1" else agent.in_time(proc, m)
+        assert robots.act(NAMES) == {"robot_0": 23, "robot_1": WAIT_ACTION}  # well before the 30 s deadline
+        assert robots.act(NAMES) == {"robot_0": 23, "robot_1": WAIT_ACTION}
+        assert robots.report()["agents_lost"] == ["robot_1"]
+    finally:
+        robots.close()
+    assert "agent process robot_1 (robot_1) left" in caplog.text
+
+
+def test_no_process_for_a_robot_is_a_one_line_error_in_time(pair, small: Campus) -> None:
+    from multicas.errors import TransportError
+
+    world_session, _ = pair
+    robots = RemoteRobots(world_session, RUN, NAMES, {}, small, step_deadline_s=1.0, join_timeout_s=0.5)
+    try:
+        with pytest.raises(TransportError, match=r"no agent process offered robot_0, robot_1 within 0\.5 s"):
+            robots.connect()
+    finally:
+        robots.close()
