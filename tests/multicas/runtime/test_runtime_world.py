@@ -1,0 +1,109 @@
+"""``multicas world`` and ``multicas agent`` as real processes over one authenticated router.
+
+The same seed gives the same metrics as the in-process run (with a generous deadline no step is missed,
+which ``config.json`` says); an agent process that is killed is named and the run finishes without it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import pytest
+
+from multicas.cli import main
+from multicas.runtime import RunConfig, run
+from multicas.runtime.launch import Launch, load_topology
+from multicas.transport.config import wait_until
+
+pytestmark = pytest.mark.zenoh
+
+TOPOLOGY = """
+[run]
+campus = "small"
+robots = 2
+episodes = {episodes}
+profile = "{profile}"
+seed = 3
+max_cycles = 60
+out = "{out}"
+run_id = "worlds"
+
+[agents]
+processes = {processes}
+step_deadline = {deadline}
+"""
+#: The columns a robot's learning decides (everything but wall-clock effects).
+LEARNING = ("policy_regret", "level_optimality_obstacle", "expected_cost", "signals", "active_features", "steps")
+
+
+def topology(tmp_path: Path, *, episodes: int, processes: int, profile: str = "counts", deadline: float = 30.0):
+    path = tmp_path / "topology.toml"
+    text = TOPOLOGY.format(
+        episodes=episodes, processes=processes, profile=profile, deadline=deadline, out=tmp_path / "run"
+    )
+    path.write_text(text, encoding="utf-8")
+    return load_topology(path)
+
+
+def test_two_robots_in_one_agent_process_learn_exactly_as_in_process(tmp_path: Path) -> None:
+    job = Launch(topology(tmp_path, episodes=4, processes=1, profile="ga2m"))
+    try:
+        job.start()
+        assert job.supervise() == 0
+    finally:
+        job.stop()
+    local = tmp_path / "memory"
+    config = RunConfig(campus="small", robots=2, episodes=4, profile="ga2m", seed=3, max_cycles=60)
+    run(dataclasses.replace(config, transport="memory", out=str(local)), progress=False)
+    world = json.loads((tmp_path / "run" / "config.json").read_text())["world"]
+    assert world["missed_actions"] == 0  # no step missed its deadline, so the runs must agree exactly
+    assert world["agent_processes"] == {"robot_0": ["robot_0", "robot_1"]}
+    assert world["agents_lost"] == []
+    for name in ("metrics.csv", "discoveries.csv", "baselines.csv"):
+        assert (tmp_path / "run" / name).read_text() == (local / name).read_text(), name
+    header = (local / "metrics.csv").read_text().splitlines()[0].split(",")
+    assert set(LEARNING) <= set(header)
+
+
+def test_a_killed_agent_process_is_named_and_the_run_finishes_without_it(tmp_path: Path, capsys) -> None:
+    episodes = 8
+    job = Launch(topology(tmp_path, episodes=episodes, processes=2, deadline=0.5))
+    metrics = tmp_path / "run" / "metrics.csv"
+    try:
+        job.start()
+        assert wait_until(lambda: metrics.is_file() and len(metrics.read_text().splitlines()) > 2, 120.0)
+        job.pieces["agent-robot_1"].kill()
+        assert job.supervise() == 1  # a piece is missing: the launch says so
+    finally:
+        job.stop()
+    assert "agent-robot_1 exited with code -9" in capsys.readouterr().err
+    assert job.run is not None
+    assert job.run.returncode == 0  # the world finished the run
+    rows = metrics.read_text().splitlines()[1:]
+    assert len(rows) == 2 * episodes
+    world = json.loads((tmp_path / "run" / "config.json").read_text())["world"]
+    assert world["agents_lost"] == ["robot_1"]
+    assert world["missed_by_robot"]["robot_1"] > 0
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["status"] == "complete"
+
+
+@pytest.mark.parametrize(
+    ("argv", "reason"),
+    [
+        (["world", "--agents-at", "tcp/127.0.0.1:1", "--insecure", "--out", "x"], "needs --run-id"),
+        (["world", "--agents-at", "tcp/10.1.1.1:7447", "--run-id", "r", "--insecure"], "outside 127.0.0.0/8"),
+        (["world", "--agents-at", "tcp/127.0.0.1:1", "--run-id", "r", "--step-deadline", "0"], "--step-deadline"),
+        (["agent", "--run", "r", "--robot", "bob", "--connect", "tcp/127.0.0.1:1", "--insecure"], "not a robot id"),
+        (["agent", "--run", "r", "--connect", "tcp/127.0.0.1:1", "--insecure"], "--robot ID or --robots"),
+        (["agent", "--run", "r", "--robots", "robot_0,robot_0", "--connect", "tcp/127.0.0.1:1"], "twice"),
+    ],
+)
+def test_bad_world_and_agent_flags_exit_2_with_one_line(tmp_path: Path, capsys, argv, reason: str) -> None:
+    if argv[0] == "world":
+        argv = [*argv, "--out", str(tmp_path / "out")] if "--out" not in argv else argv
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert reason in err[0]
