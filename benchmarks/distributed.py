@@ -1,11 +1,13 @@
 """Benchmark: a run as processes over one router, with authentication and access control and without.
 
 Part 1, the whole run: ``multicas launch`` topologies (a router, one operators process per operator of a
-4-operator pool, the discovery service as a process, and the run: the world and 16 robots in one process),
+4-operator pool, the discovery service as a process, the world, and 16 agent processes of one robot each),
 on the large campus with counts profiles, alternately secure (credentials, access control) and
 ``--insecure``. Measured from each run's own ``config.json`` and ``metrics.csv``: env steps per second (an
-env step moves every robot still on its way; the episode's env steps are its slowest robot's steps) and
-robot steps per second, over the run's wall time (start-up of the processes excluded).
+env step moves every robot still on its way) from the world's first reset to its end (``world_steps_per_s``:
+resets, starts scored by the agents and discovery steps included; start-up of the processes excluded) and
+over the run's wall time (world start-up included), robot steps per second, and the action round trip
+(the world publishes a step's observations -> every live robot's action is in; p50/p99 over the run's steps).
 
 Part 2, the transport alone (sessions in this process, clients of one router): the feedback round trip
 through the router (p50/p99, 2000 requests after a warm-up) and feedback records per second into the
@@ -13,9 +15,6 @@ discovery service's SQLite store, secure vs insecure.
 
 Part 3, Zenoh alone (``--acl-only``): a bare ``get`` through the router to a queryable, 1000 after a warm-up,
 with no authentication, authentication only, and authentication with the run's access control (p50/p99).
-
-Not measured here: the action-to-step latency of separate agent processes (the robots still run in the
-world's process; there is no ``multicas agent`` yet).
 
 Usage: ``python benchmarks/distributed.py [--episodes 6] [--repeats 2] [--requests 2000] [--records 20000]``.
 The last printed line is one JSON object.
@@ -85,7 +84,8 @@ def whole_run(folder: Path, *, secure: bool, episodes: int, tag: str) -> dict[st
         job.stop()
     if code != 0:
         raise SystemExit(f"{tag}: the launched run exited {code}")
-    wall = float(json.loads((out / "config.json").read_text())["wall_s"])
+    body = json.loads((out / "config.json").read_text())
+    wall, world = float(body["wall_s"]), body["world"]
     per_episode: dict[str, list[int]] = defaultdict(list)
     with (out / "metrics.csv").open(newline="") as fh:
         for row in csv.DictReader(fh):
@@ -96,7 +96,12 @@ def whole_run(folder: Path, *, secure: bool, episodes: int, tag: str) -> dict[st
         "wall_s": wall,
         "env_steps": env_steps,
         "env_steps_per_s": env_steps / wall,
+        "world_steps_per_s": float(world["steps_per_s"]),
         "robot_steps_per_s": robot_steps / wall,
+        "action_round_ms_p50": float(world["round_ms_p50"]),
+        "action_round_ms_p99": float(world["round_ms_p99"]),
+        "missed_actions": float(world["missed_actions"]),
+        "agent_processes": float(len(world["agent_processes"])),
     }
 
 
@@ -247,7 +252,17 @@ def main() -> None:
     summary = {
         f"{key}_{mode}": round(median(mode, table, key), 3)
         for table, keys in (
-            (runs, ("env_steps_per_s", "robot_steps_per_s")),
+            (
+                runs,
+                (
+                    "world_steps_per_s",
+                    "env_steps_per_s",
+                    "robot_steps_per_s",
+                    "action_round_ms_p50",
+                    "action_round_ms_p99",
+                    "missed_actions",
+                ),
+            ),
             (parts, ("rtt_p50_ms", "rtt_p99_ms", "records_per_s")),
         )
         if table["secure"]
@@ -257,6 +272,9 @@ def main() -> None:
     if runs["secure"]:
         summary["env_steps_secure_over_insecure"] = round(
             summary["env_steps_per_s_secure"] / summary["env_steps_per_s_insecure"], 3
+        )
+        summary["world_steps_secure_over_insecure"] = round(
+            summary["world_steps_per_s_secure"] / summary["world_steps_per_s_insecure"], 3
         )
     summary["records_secure_over_insecure"] = round(
         summary["records_per_s_secure"] / summary["records_per_s_insecure"], 3

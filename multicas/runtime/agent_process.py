@@ -214,7 +214,7 @@ class AgentProcess:
     def _step(self, local: LocalRobots, message: WorldMessage, own: list[str]) -> None:
         records = []
         for a in own:
-            info, reward = decode_step(message.robots[a], f"step of {a}")
+            info, reward = decode_step(message.robots[a], f"step of {a}", getattr(local.agents[a], "globals", {}))
             record = local.observe_one(a, info, reward)  # type: ignore[arg-type]
             if record is not None:
                 records.append(record)

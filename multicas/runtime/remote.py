@@ -95,6 +95,9 @@ class RemoteRobots:
         self.bad_replies = 0
         self.updates: dict[str, dict[str, Any]] = {}
         self.rounds_ms: list[float] = []
+        #: Wall time between consecutive steps of an execution (a round, the env's step and the bookkeeping).
+        self.cycles_ms: list[float] = []
+        self._last_act: float | None = None
         self.env_steps = 0
         self._events: queue.Queue[tuple[str, str, bytes]] = queue.Queue()
         self._round = 0
@@ -236,7 +239,7 @@ class RemoteRobots:
             reply = event[2]
             if reply is not None and reply.kind == "act" and reply.round == message.round and reply.proc in expected:
                 replies[reply.proc] = reply
-        if replies and not expected - set(replies):
+        if message.kind == "step" and message.live and replies and not expected - set(replies):
             self.rounds_ms.append((time.perf_counter() - begun) * 1000.0)
         return replies
 
@@ -322,9 +325,14 @@ class RemoteRobots:
     def act(self, live: Sequence[str]) -> dict[str, int]:
         """The actions of the first step (fetched with the reset), or one round with the agent processes."""
         self.env_steps += 1
+        now = time.perf_counter()
         if self._prefetched is not None:
             actions, self._prefetched = self._prefetched, None
+            self._last_act = now
             return {a: actions[a] for a in live}
+        if self._last_act is not None:
+            self.cycles_ms.append((now - self._last_act) * 1000.0)
+        self._last_act = now
         pending, self._pending = self._pending, {}
         message = self._message("step", robots=pending, live=tuple(live))
         replies = self._exchange(message, sorted(set(pending) | set(live)), self.step_deadline_s)
@@ -357,6 +365,7 @@ class RemoteRobots:
     def end_trial(self) -> list[FeedbackRecord]:
         """Send the last step's outcome and collect the records it produced."""
         pending, self._pending = self._pending, {}
+        self._last_act = None
         if pending:
             message = self._message("step", robots=pending, live=())
             replies = self._exchange(message, sorted(pending), self.step_deadline_s)
@@ -380,8 +389,10 @@ class RemoteRobots:
         return {a: _Taker(self, a) for a in self.names}
 
     def report(self) -> dict[str, object]:
-        """Missed actions, lost processes, bad replies and the round trips (``config.json``'s ``world``)."""
+        """Missed actions, lost processes, bad replies, the step rounds (observations published -> every live
+        robot's action in) and the step cycles (``config.json``'s ``world``)."""
         rounds = np.asarray(self.rounds_ms) if self.rounds_ms else np.asarray([float("nan")])
+        cycles = np.asarray(self.cycles_ms) if self.cycles_ms else np.asarray([float("nan")])
         return {
             "agent_processes": {p: list(r) for p, r in self.procs.items()},
             "missed_actions": sum(self.missed.values()),
@@ -392,6 +403,8 @@ class RemoteRobots:
             "env_steps": self.env_steps,
             "round_ms_p50": round(float(np.percentile(rounds, 50)), 3),
             "round_ms_p99": round(float(np.percentile(rounds, 99)), 3),
+            "stepping_steps_per_s": round(1000.0 / float(np.mean(cycles)), 2),
+            "step_cycle_ms_p50": round(float(np.percentile(cycles, 50)), 3),
             "steps_per_s": round(self.env_steps / max(time.perf_counter() - (self._started or 0.0), 1e-9), 2),
         }
 

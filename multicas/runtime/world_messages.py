@@ -16,14 +16,16 @@ reason (the receiver counts it and goes on).
 
 from __future__ import annotations
 
+import functools
+import json
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
 from multicas.errors import TransportError
-from multicas.feedback import FeedbackRecord
-from multicas.messages import decode_message, decode_record, encode_message, encode_record, message_field
+from multicas.feedback import KIND_OF_ACTION, FeedbackRecord
+from multicas.messages import SCHEMA_VERSION, decode_record, encode_message, encode_record, message_field
 from multicas.types import ACTIONS, N_ACTIONS, N_LEVELS, AnswerStatus, Signal
 from multicas.validation import MAX_COUNTER, RecordRules, is_clean, text_map, validate_id
 
@@ -39,6 +41,8 @@ _SIGNALS = frozenset(s.value for s in Signal)
 START_FIELDS = ("regret", "obstacle", "all_states", "visited", "expected_cost", "task_regret")
 BASELINE_FIELDS = ("regret", "obstacle", "all_states")
 T = TypeVar("T")
+#: The largest world message or reply (a step message carries about 350 bytes per robot).
+MAX_MESSAGE_BYTES = 1024 * 1024
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -90,14 +94,11 @@ class WorldMessage:
     @classmethod
     def _decode(cls, payload: bytes | str) -> WorldMessage:
         kind = WORLD_KIND
-        data = decode_message(payload, kind)
+        data = _decode_message(payload, kind)
         what = _choice(message_field(data, kind, "kind", str), WORLD_KINDS, f"{kind}: kind")
         robots = _mapping(message_field(data, kind, "robots", dict), f"{kind}: robots")
         updates = _mapping(message_field(data, kind, "updates", dict), f"{kind}: updates")
-        procs = {
-            validate_id(p, "proc"): _ids(v, f"{kind}: procs")
-            for p, v in message_field(data, kind, "procs", dict).items()
-        }
+        procs = {_id(p, "proc"): _ids(v, f"{kind}: procs") for p, v in message_field(data, kind, "procs", dict).items()}
         return cls(
             kind=what,
             round=_count(message_field(data, kind, "round", int), f"{kind}: round"),
@@ -154,12 +155,12 @@ class AgentReply:
     @classmethod
     def _decode(cls, payload: bytes | str, rules: RecordRules | None) -> AgentReply:
         kind = REPLY_KIND
-        data = decode_message(payload, kind)
+        data = _decode_message(payload, kind)
         actions = {}
         for robot, action in message_field(data, kind, "actions", dict).items():
             if type(action) is not int or not 0 <= action < N_ENV_ACTIONS:
                 raise TransportError(f"{kind}: action of {robot!r} must be an integer in 0..{N_ENV_ACTIONS - 1}")
-            actions[validate_id(robot, "robot")] = action
+            actions[_id(robot, "robot")] = action
         starts = {}
         for robot, start in _mapping(message_field(data, kind, "starts", dict), f"{kind}: starts").items():
             numbers = {name: _number(start.get(name), f"{kind}: starts.{robot}.{name}") for name in START_FIELDS}
@@ -172,10 +173,10 @@ class AgentReply:
             if not isinstance(row, list) or len(row) != 5 or not all(isinstance(x, str) for x in row[:2]):
                 raise TransportError(f"{kind}: a baseline is [robot, baseline, regret, obstacle, all_states]")
             values = [_number(x, f"{kind}: baselines") for x in row[2:]]
-            baselines.append((validate_id(row[0], "robot"), validate_id(row[1], "baseline"), *values))
+            baselines.append((_id(row[0], "robot"), _id(row[1], "baseline"), *values))
         return cls(
             kind=_choice(message_field(data, kind, "kind", str), REPLY_KINDS, f"{kind}: kind"),
-            proc=validate_id(message_field(data, kind, "proc", str), "proc"),
+            proc=_id(message_field(data, kind, "proc", str), "proc"),
             round=_count(message_field(data, kind, "round", int), f"{kind}: round"),
             robots=_ids(message_field(data, kind, "robots", list), f"{kind}: robots"),
             actions=actions,
@@ -191,17 +192,20 @@ def reset_observation(pose: Sequence[Any], globals_: Mapping[str, str], task: tu
 
 
 def step_observation(info: Mapping[str, Any], reward: float, executed: int) -> dict:
-    """A robot's observation after a step (``executed``: the env action the world applied for it)."""
+    """A robot's observation after a step (``executed``: the env action the world applied for it).
+
+    The episode's globals came with the reset (they do not change within an episode); the features where
+    the robot acted come only with an obstacle action (``open``, ``cross``: the only ones a record holds).
+    """
     status = info["status"]
     return {
         "pose": _pose_out(info["pose"]),
-        "globals": dict(info["globals"]),
         "status": None if status is None else str(status.value),
         "signal": None if info["signal"] is None else str(info["signal"]),
         "operator": info["operator"],
         "action": info["action"],
         "level": int(info["level"]),
-        "features": dict(info["features"]),
+        "features": dict(info["features"]) if info["action"] in KIND_OF_ACTION else {},
         "step": int(info["step"]),
         "waited": bool(info["waited"]),
         "at_goal": bool(info["at_goal"]),
@@ -230,19 +234,22 @@ def _decode_reset(data: Mapping[str, Any], where: str) -> dict[str, Any]:
     }
 
 
-def decode_step(data: Mapping[str, Any], where: str) -> tuple[dict[str, Any], float]:
-    """A step observation as the agent's StepInfo and the reward; TransportError with the reason."""
-    return _total(where, lambda: _decode_step(data, where))
+def decode_step(
+    data: Mapping[str, Any], where: str, globals_: Mapping[str, str] | None = None
+) -> tuple[dict[str, Any], float]:
+    """A step observation as the agent's StepInfo (with the episode's ``globals_``) and the reward;
+    TransportError with the reason."""
+    return _total(where, lambda: _decode_step(data, where, globals_ or {}))
 
 
-def _decode_step(data: Mapping[str, Any], where: str) -> tuple[dict[str, Any], float]:
+def _decode_step(data: Mapping[str, Any], where: str, globals_: Mapping[str, str]) -> tuple[dict[str, Any], float]:
     status, signal, operator, action = (data.get(k) for k in ("status", "signal", "operator", "action"))
     if status is not None and status not in _STATUSES:
         raise TransportError(f"{where}: unknown status {status!r}")
     if signal is not None and signal not in _SIGNALS:
         raise TransportError(f"{where}: unknown signal {signal!r}")
     if operator is not None:
-        operator = validate_id(operator, "operator")
+        operator = _id(operator, "operator")
     if action not in ACTIONS:
         raise TransportError(f"{where}: unknown action {action!r}")
     ints = {k: data.get(k) for k in ("level", "step", "executed")}
@@ -254,7 +261,7 @@ def _decode_step(data: Mapping[str, Any], where: str) -> tuple[dict[str, Any], f
         raise TransportError(f"{where}: waited and at_goal must be booleans")
     info = {
         "pose": _pose_in(data.get("pose"), where),
-        "globals": text_map(data.get("globals"), f"{where}: globals"),
+        "globals": dict(globals_),
         "status": None if status is None else AnswerStatus(status),
         "signal": None if signal is None else Signal(signal),
         "operator": operator,
@@ -277,6 +284,48 @@ def _total(kind: str, decode: Callable[[], T]) -> T:
         raise
     except (ValueError, TypeError, AttributeError, KeyError, IndexError, RecursionError) as err:
         raise TransportError(f"{kind}: {type(err).__name__}: {str(err)[:200]}") from None
+
+
+@functools.lru_cache(maxsize=4096)
+def _known_id(value: str, what: str) -> str:
+    return validate_id(value, what)
+
+
+def _id(value: object, what: str) -> str:
+    """:func:`~multicas.validation.validate_id`, remembered for the ids that come back every step."""
+    if not isinstance(value, str):
+        return validate_id(value, what)
+    return _known_id(value, what)
+
+
+def _decode_message(payload: bytes | str, kind: str) -> dict[str, Any]:
+    """Parse a message of at most :data:`MAX_MESSAGE_BYTES` and check its schema and type.
+
+    Unlike :func:`multicas.messages.decode_message` it lets the JSON parser itself refuse deep nesting
+    (RecursionError, caught) instead of scanning the text first: a step message of many robots holds
+    more brackets than that scan lets pass cheaply, and it is decoded by every agent process every step.
+    """
+    if isinstance(payload, str):
+        payload = payload.encode("utf-8", "surrogatepass")
+    if not isinstance(payload, bytes | bytearray | memoryview):
+        raise TransportError(f"{kind}: payload must be bytes or text")
+    if len(payload) > MAX_MESSAGE_BYTES:
+        raise TransportError(f"{kind}: payload of {len(payload)} bytes exceeds {MAX_MESSAGE_BYTES}")
+    try:
+        data = json.loads(bytes(payload).decode("utf-8"))
+    except UnicodeDecodeError:
+        raise TransportError(f"{kind}: payload is not UTF-8") from None
+    except json.JSONDecodeError as err:
+        raise TransportError(f"{kind}: not JSON ({err.msg} at char {err.pos})") from None
+    except (ValueError, RecursionError) as err:
+        raise TransportError(f"{kind}: not usable JSON ({type(err).__name__})") from None
+    if not isinstance(data, dict):
+        raise TransportError(f"{kind}: expected a JSON object")
+    if data.get("schema") != SCHEMA_VERSION:
+        raise TransportError(f"{kind}: unsupported schema {str(data.get('schema'))[:20]!r} (expected {SCHEMA_VERSION})")
+    if data.get("type") != kind:
+        raise TransportError(f"{kind}: message type is {str(data.get('type'))[:40]!r}")
+    return data
 
 
 def _pose_out(pose: Sequence[Any]) -> list[Any]:
@@ -318,7 +367,7 @@ def _number(value: object, where: str) -> float:
 
 def _ids(value: list[Any], where: str) -> tuple[str, ...]:
     try:
-        return tuple(validate_id(v, "id") for v in value)
+        return tuple(_id(v, "id") for v in value)
     except ValueError as err:
         raise TransportError(f"{where}: {err}") from None
 
@@ -329,7 +378,7 @@ def _mapping(value: dict[str, Any], where: str) -> dict[str, dict[str, Any]]:
         if not isinstance(item, dict):
             raise TransportError(f"{where}: the entry of {key[:40]!r} must be an object")
         try:
-            out[validate_id(key, "robot")] = item
+            out[_id(key, "robot")] = item
         except ValueError as err:
             raise TransportError(f"{where}: {err}") from None
     return out
