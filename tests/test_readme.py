@@ -16,6 +16,8 @@ COMMANDS = (
     ["-m", "multicas.cli", "discovery"],
     ["-m", "multicas.cli", "credentials"],
     ["-m", "multicas.cli", "launch"],
+    ["-m", "multicas.cli", "world"],
+    ["-m", "multicas.cli", "agent"],
     *(
         ["-m", "multicas.cli", "study", name]
         for name in ("reproduce-seed", "operator-consistency", "shared-vs-per-robot")

@@ -4,7 +4,13 @@
 module             what
 =================  ==========================================================================
 ``config``         :class:`RunConfig`, every choice of a run, validated
-``loop``           :func:`run`: the episode loop (typed per-episode starts and totals)
+``loop``           :func:`run`: the episode loop
+``robots``         the robots as the loop drives them: agents in this process (typed starts and totals)
+``remote``         the world's side of agent processes: one message per step, deadlines, liveliness
+``world``          ``multicas world``: the loop with its robots in agent processes
+``agent_process``  ``multicas agent``: one or several robots' agents as a process
+``world_messages`` the world/agent messages and their total decoders
+``launch``         ``multicas launch``: a topology of processes over one router
 ``evaluation``     truth-side metrics (level-optimality against the operators' competence)
 ``wiring``         the operator pool as an authority, the discovery engines, the transport
 ``transports``     the memory and Zenoh transports, picked from one table
