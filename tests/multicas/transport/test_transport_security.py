@@ -128,7 +128,7 @@ def stored_ids(campus: Campus) -> set[str]:
 
 
 @pytest.mark.zenoh
-@pytest.mark.parametrize("kind", ["none", "wrong-password", "operators", "world", "discovery", "robot_1"])
+@pytest.mark.parametrize("kind", ["none", "wrong-password", "operators", "discovery", "robot_1"])
 def test_a_rogue_cannot_inject_records(campus: Campus, kind: str) -> None:
     with rogue_session(campus, kind) as rogue:
         forged = record(99)
@@ -233,7 +233,7 @@ def test_a_bad_credentials_file_is_named_with_its_line(tmp_path: Path, text: str
 
 
 def test_the_access_control_denies_by_default_and_lets_each_role_do_only_its_part() -> None:
-    acl = access_control(RUN, ["operators", "agents", "robot_0", "stranger"])
+    acl = access_control(RUN, ["operators", "agents", "robot_0", "world", "stranger"])
     assert acl["default_permission"] == "deny"
     rules = {r["id"]: r for r in acl["rules"]}
     policies = {p["subjects"][0]: p["rules"] for p in acl["policies"]}
@@ -251,6 +251,9 @@ def test_the_access_control_denies_by_default_and_lets_each_role_do_only_its_par
     assert allowed("agents", "put") == {f"multicas/{RUN}/feedback/*", f"multicas/{RUN}/world/action/*"}
     assert allowed("robot_0", "put") == {f"multicas/{RUN}/feedback/robot_0", f"multicas/{RUN}/world/action/robot_0"}
     assert not any(k.startswith(f"multicas/{RUN}/feedback") for k in allowed("agents", "declare_subscriber"))
+    # The world publishes the observations and forwards the agents' records; it never acts for a robot.
+    assert allowed("world", "put") == {f"multicas/{RUN}/world/step", f"multicas/{RUN}/feedback/*"}
+    assert not any("world/step" in k for u in ("agents", "robot_0", "operators") for k in allowed(u, "put"))
     assert allowed("stranger", "query") == set()
 
 
