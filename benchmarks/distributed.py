@@ -7,7 +7,9 @@ on the large campus with counts profiles, alternately secure (credentials, acces
 env step moves every robot still on its way) from the world's first reset to its end (``world_steps_per_s``:
 resets, starts scored by the agents and discovery steps included; start-up of the processes excluded) and
 over the run's wall time (world start-up included), robot steps per second, and the action round trip
-(the world publishes a step's observations -> every live robot's action is in; p50/p99 over the run's steps).
+(the world publishes a step's observations -> every live robot's action is in; p50/p99 over the run's steps),
+and the stepping rate (env steps per second of the steps themselves: a round, the env's step and the world's
+bookkeeping, without resets, scoring and discovery).
 
 Part 2, the transport alone (sessions in this process, clients of one router): the feedback round trip
 through the router (p50/p99, 2000 requests after a warm-up) and feedback records per second into the
@@ -16,7 +18,8 @@ discovery service's SQLite store, secure vs insecure.
 Part 3, Zenoh alone (``--acl-only``): a bare ``get`` through the router to a queryable, 1000 after a warm-up,
 with no authentication, authentication only, and authentication with the run's access control (p50/p99).
 
-Usage: ``python benchmarks/distributed.py [--episodes 6] [--repeats 2] [--requests 2000] [--records 20000]``.
+Usage: ``python benchmarks/distributed.py [--episodes 6] [--repeats 2] [--requests 2000] [--records 20000]
+[--agent-processes 16]``.
 The last printed line is one JSON object.
 """
 
@@ -62,7 +65,7 @@ DOOR = {
 }
 
 
-def whole_run(folder: Path, *, secure: bool, episodes: int, tag: str) -> dict[str, float]:
+def whole_run(folder: Path, *, secure: bool, episodes: int, tag: str, processes: int = ROBOTS) -> dict[str, float]:
     out = folder / tag
     config = RunConfig(
         campus=CAMPUS,
@@ -76,7 +79,8 @@ def whole_run(folder: Path, *, secure: bool, episodes: int, tag: str) -> dict[st
         run_id=tag,
         insecure=not secure,
     )
-    job = Launch(Topology(run=config, operators=tuple((f"op_{k}",) for k in range(4))))
+    topology = Topology(run=config, operators=tuple((f"op_{k}",) for k in range(4)), agent_processes=processes)
+    job = Launch(topology)
     try:
         job.start()
         code = job.supervise()
@@ -101,6 +105,7 @@ def whole_run(folder: Path, *, secure: bool, episodes: int, tag: str) -> dict[st
         "action_round_ms_p50": float(world["round_ms_p50"]),
         "action_round_ms_p99": float(world["round_ms_p99"]),
         "missed_actions": float(world["missed_actions"]),
+        "stepping_steps_per_s": float(world["stepping_steps_per_s"]),
         "agent_processes": float(len(world["agent_processes"])),
     }
 
@@ -215,6 +220,9 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--requests", type=int, default=2000)
     parser.add_argument("--records", type=int, default=20000)
+    parser.add_argument(
+        "--agent-processes", type=int, default=ROBOTS, help="agent processes the 16 robots are split across"
+    )
     parser.add_argument("--transport-only", action="store_true", help="skip part 1 (the launched runs)")
     parser.add_argument("--acl-only", action="store_true", help="only part 3 (bare gets: none, auth, auth + ACL)")
     args = parser.parse_args()
@@ -239,7 +247,11 @@ def main() -> None:
         for rep in range(args.repeats):
             for mode in ("secure", "insecure") if rep % 2 == 0 else ("insecure", "secure"):
                 if not args.transport_only:
-                    result = whole_run(folder, secure=mode == "secure", episodes=args.episodes, tag=f"{mode}-{rep}")
+                    secure = mode == "secure"
+                    tag = f"{mode}-{rep}"
+                    result = whole_run(
+                        folder, secure=secure, episodes=args.episodes, tag=tag, processes=args.agent_processes
+                    )
                     runs[mode].append(result)
                     print(mode, "run", json.dumps(result))
                 part = transport(folder, secure=mode == "secure", requests=args.requests, records=args.records)
@@ -256,6 +268,7 @@ def main() -> None:
                 runs,
                 (
                     "world_steps_per_s",
+                    "stepping_steps_per_s",
                     "env_steps_per_s",
                     "robot_steps_per_s",
                     "action_round_ms_p50",
@@ -280,6 +293,7 @@ def main() -> None:
         summary["records_per_s_secure"] / summary["records_per_s_insecure"], 3
     )
     summary["robots"] = ROBOTS
+    summary["agent_processes"] = args.agent_processes
     summary["episodes"] = args.episodes
     summary["repeats"] = args.repeats
     print(json.dumps(summary))

@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
-import queue
 import re
 import threading
 import time
@@ -74,7 +73,10 @@ class AgentProcess:
         self.local: LocalRobots | None = None
         self.bad_messages = 0
         self._fleet_pending: list[FeedbackRecord] = []
-        self._events: queue.Queue[tuple[str, bytes]] = queue.Queue()
+        self._outcome = threading.Event()
+        self._failure: Exception | None = None
+        self._heard = time.monotonic()
+        self._world_left: float | None = None
         prefix = f"multicas/{validate_id(run, 'run')}"
         self._pub = session.declare_publisher(
             f"{prefix}/world/action/{self.proc}",
@@ -87,53 +89,56 @@ class AgentProcess:
         self._token = liveliness.declare_token(f"{prefix}/agents/{self.proc}/alive")
 
     def _on_message(self, sample: zenoh.Sample) -> None:
-        self._events.put(("message", sample.payload.to_bytes()))
+        """Handle one world message on the subscriber's own thread (messages come one at a time, in order;
+        handling them here saves a hand-over to the main thread on every step)."""
+        if self._outcome.is_set():
+            return
+        try:
+            self._take(sample.payload.to_bytes())
+        except Exception as err:  # handed to the main thread, which raises it (serve's Raises)
+            self._failure = err
+            self._outcome.set()
 
     def _on_world(self, sample: zenoh.Sample) -> None:
-        self._events.put(("world-left" if sample.kind == zenoh.SampleKind.DELETE else "world-alive", b""))
+        self._world_left = time.monotonic() if sample.kind == zenoh.SampleKind.DELETE else None
 
     def _reply(self, **fields: Any) -> None:
         self._pub.put(AgentReply(proc=self.proc, **fields).to_json())
 
+    def _take(self, payload: bytes) -> None:
+        try:
+            message = WorldMessage.from_json(payload)
+        except TransportError as err:
+            self._bad(str(err))
+            return
+        self._heard = time.monotonic()
+        if message.kind == "finish" and self.local is not None:
+            log.info("agent %s: the world finished the run", self.proc)
+            self._outcome.set()
+            return
+        self._handle(message)
+
     def serve(self, stop: threading.Event) -> None:
-        """Answer the world until it finishes the run (or ``stop`` is set).
+        """Offer the robots until welcomed; return when the world finishes the run (or ``stop`` is set).
 
         Raises:
             TransportError: the world left or stayed silent too long. ConfigError: the run's settings are bad.
         """
-        heard = time.monotonic()
         offered = 0.0
-        left: float | None = None
         while not stop.is_set():
-            if left is not None and time.monotonic() - left > WORLD_GRACE_S:
-                raise TransportError(f"the world of run {self.run!r} left before the run finished")
-            if self.local is None and time.monotonic() - offered >= JOIN_EVERY_S:
-                self._reply(kind="join", robots=tuple(self.robots))
-                offered = time.monotonic()
-            try:
-                event, payload = self._events.get(timeout=0.1)
-            except queue.Empty:
-                if time.monotonic() - heard > self.idle_timeout_s:
-                    raise TransportError(
-                        f"the world of run {self.run!r} sent nothing for {self.idle_timeout_s:g} s"
-                    ) from None
-                continue
-            if event == "world-left" and self.local is not None:
-                left = time.monotonic()  # its last messages (the finish) may still be on their way
-            elif event == "world-alive":
-                left = None
-            if event != "message":
-                continue
-            try:
-                message = WorldMessage.from_json(payload)
-            except TransportError as err:
-                self._bad(str(err))
-                continue
-            heard = time.monotonic()
-            if message.kind == "finish" and self.local is not None:
-                log.info("agent %s: the world finished the run", self.proc)
+            if self._outcome.wait(0.1):
+                if self._failure is not None:
+                    raise self._failure
                 return
-            self._handle(message)
+            now = time.monotonic()
+            left = self._world_left
+            if left is not None and self.local is not None and now - left > WORLD_GRACE_S:
+                raise TransportError(f"the world of run {self.run!r} left before the run finished")
+            if now - self._heard > self.idle_timeout_s:
+                raise TransportError(f"the world of run {self.run!r} sent nothing for {self.idle_timeout_s:g} s")
+            if self.local is None and now - offered >= JOIN_EVERY_S:
+                self._reply(kind="join", robots=tuple(self.robots))
+                offered = now
 
     def _bad(self, reason: str) -> None:
         self.bad_messages += 1
