@@ -116,6 +116,19 @@ def config_body(result: RunResult, campus: Campus, pool: OperatorPool) -> dict[s
     }
 
 
+def _world_lines(world: dict[str, object]) -> list[str]:
+    """What ``summary.md`` says about agent processes (nothing for a run of agents in process)."""
+    if not world:
+        return []
+    procs = world.get("agent_processes", {})
+    lost = world.get("agents_lost", [])
+    return [
+        f"agent processes: {len(procs) if isinstance(procs, dict) else 0}; actions missing at the step deadline "
+        f"(the robot waited): {world.get('missed_actions', 0)}; processes that left: "
+        f"{', '.join(map(str, lost)) if isinstance(lost, list) and lost else 'none'}",
+    ]
+
+
 def write_summary(result: RunResult, campus: Campus, pool: OperatorPool, out: Path) -> None:
     """Write ``config.json``, ``operators.csv``, ``summary.md`` and the plots for the episodes finished."""
     write_config(out, config_body(result, campus, pool))
@@ -139,6 +152,7 @@ def write_summary(result: RunResult, campus: Campus, pool: OperatorPool, out: Pa
         f"status: {status}",
         f"feedback requests without an answer (timeouts, errors): {timeouts}; robot-steps during an operator "
         f"outage: {outage}",
+        *_world_lines(result.world),
         "",
         "```",
         table,

@@ -309,17 +309,18 @@ class RemoteRobots:
         for a in infos:
             reply = replies.get(self.owner[a])
             got = None if reply is None else reply.starts.get(a)
-            if reply is None or got is None:
+            if got is None:  # its process is gone or late: the row is written all the same, with NaN scores
                 starts[a] = EpisodeStart(UNKNOWN_SCORES, float("nan"), "", tasks[a][0], tasks[a][1])
-                continue
-            scores = PlanScores(got["regret"], got["obstacle"], got["all_states"], got["visited"])
-            starts[a] = EpisodeStart(
-                scores, got["expected_cost"], got["features"], tasks[a][0], tasks[a][1], got["task_regret"]
-            )
-            rows = {(r, b): (x, y, z) for r, b, x, y, z in reply.baselines if r == a}
+            else:
+                scores = PlanScores(got["regret"], got["obstacle"], got["all_states"], got["visited"])
+                starts[a] = EpisodeStart(
+                    scores, got["expected_cost"], got["features"], tasks[a][0], tasks[a][1], got["task_regret"]
+                )
+            rows = {} if reply is None else {(r, b): (x, y, z) for r, b, x, y, z in reply.baselines if r == a}
             for baseline in BASELINES:
-                if (a, baseline) in rows:
-                    baselines.append(baseline_row(episode, a, baseline, PlanScores(*rows[(a, baseline)], float("nan"))))
+                scored = rows.get((a, baseline))
+                score = UNKNOWN_SCORES if scored is None else PlanScores(*scored, float("nan"))
+                baselines.append(baseline_row(episode, a, baseline, score))
         return starts, baselines
 
     def act(self, live: Sequence[str]) -> dict[str, int]:

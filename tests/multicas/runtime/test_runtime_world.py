@@ -87,6 +87,7 @@ def test_a_killed_agent_process_is_named_and_the_run_finishes_without_it(tmp_pat
     assert world["agents_lost"] == ["robot_1"]
     assert world["missed_by_robot"]["robot_1"] > 0
     assert json.loads((tmp_path / "run" / "config.json").read_text())["status"] == "complete"
+    assert "processes that left: robot_1" in (tmp_path / "run" / "summary.md").read_text()
 
 
 @pytest.mark.parametrize(
