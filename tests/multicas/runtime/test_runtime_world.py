@@ -67,6 +67,28 @@ def test_two_robots_in_one_agent_process_learn_exactly_as_in_process(tmp_path: P
     assert set(LEARNING) <= set(header)
 
 
+def test_feature_updates_reach_the_agent_processes_as_they_reach_agents_in_process(tmp_path: Path) -> None:
+    """Eight robots of the paper's pool find a feature within a few episodes (shared discovery as a process)."""
+    path = tmp_path / "topology.toml"
+    settings = (
+        'campus = "small"\npool = "paper"\nrobots = 8\nepisodes = 4\nprofile = "counts"\nseed = 1\nmax_cycles = 60'
+    )
+    text = f'[run]\n{settings}\nout = "{tmp_path / "run"}"\nrun_id = "found"\n[agents]\nprocesses = 2\n'
+    path.write_text(text, encoding="utf-8")
+    job = Launch(load_topology(path))
+    try:
+        job.start()
+        assert job.supervise() == 0
+    finally:
+        job.stop()
+    config = RunConfig(campus="small", pool="paper", robots=8, episodes=4, profile="counts", seed=1, max_cycles=60)
+    run(dataclasses.replace(config, transport="memory", out=str(tmp_path / "memory")), progress=False)
+    found = (tmp_path / "memory" / "discoveries.csv").read_text().splitlines()
+    assert len(found) > 1  # a feature was accepted, and every robot adopted it for the next episode
+    for name in ("metrics.csv", "discoveries.csv", "baselines.csv"):
+        assert (tmp_path / "run" / name).read_text() == (tmp_path / "memory" / name).read_text(), name
+
+
 def test_a_killed_agent_process_is_named_and_the_run_finishes_without_it(tmp_path: Path, capsys) -> None:
     episodes = 8
     job = Launch(topology(tmp_path, episodes=episodes, processes=2, deadline=0.5))
