@@ -1,0 +1,105 @@
+"""An agent process's side of the world protocol over real sessions: garbage never kills it, bad settings
+and a world that leaves end it with one line, and it always offers its robots until welcomed."""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+from collections.abc import Iterator
+
+import pytest
+import zenoh
+
+from multicas.errors import ConfigError, TransportError
+from multicas.runtime import RunConfig
+from multicas.runtime.agent_process import AgentProcess, parse_robots
+from multicas.runtime.world_messages import AgentReply, WorldMessage
+from multicas.transport import peer_pair
+from multicas.transport.config import wait_until
+
+pytestmark = pytest.mark.zenoh
+RUN = "agentproc"
+STEP = f"multicas/{RUN}/world/step"
+
+
+@pytest.fixture
+def agent() -> Iterator[tuple[zenoh.Session, AgentProcess, list[AgentReply], dict[str, BaseException | None]]]:
+    with peer_pair() as (world, session):
+        replies: list[AgentReply] = []
+        world.declare_subscriber(
+            f"multicas/{RUN}/world/action/*", lambda s: replies.append(AgentReply.from_json(s.payload.to_bytes()))
+        )
+        process = AgentProcess(session, RUN, ["robot_0"], idle_timeout_s=60.0)
+        stop = threading.Event()
+        outcome: dict[str, BaseException | None] = {"error": None}
+
+        def serve() -> None:
+            try:
+                process.serve(stop)
+            except (ConfigError, TransportError) as err:
+                outcome["error"] = err
+
+        thread = threading.Thread(target=serve)
+        thread.start()
+        try:
+            yield world, process, replies, outcome
+        finally:
+            stop.set()
+            thread.join(10.0)
+            process.close()
+
+
+def welcome(config: dict[str, object]) -> bytes:
+    return WorldMessage(kind="welcome", round=1, run=RUN, config=config, procs={"robot_0": ("robot_0",)}).to_json()
+
+
+def test_it_offers_its_robots_and_counts_garbage_without_dying(agent) -> None:
+    world, process, replies, outcome = agent
+    assert wait_until(lambda: any(r.kind == "join" and r.robots == ("robot_0",) for r in replies), 10.0)
+    for payload in (b"\xff", b"{}", b"[]", b'{"schema":1,"type":"world_step","kind":"step"}', b"x" * 100_000):
+        world.put(STEP, payload)
+    assert wait_until(lambda: process.bad_messages == 5, 10.0)
+    assert outcome["error"] is None
+    assert wait_until(lambda: sum(r.kind == "join" for r in replies) >= 3, 10.0)  # still offering
+
+
+def test_bad_run_settings_end_it_with_one_line(agent) -> None:
+    world, _, replies, outcome = agent
+    assert wait_until(lambda: bool(replies), 10.0)
+    for _ in range(20):
+        world.put(STEP, welcome({"campus": "no-such-campus", "robots": 1}))
+        if wait_until(lambda: outcome["error"] is not None, 0.5):
+            break
+    assert isinstance(outcome["error"], ConfigError)
+    assert "the run's settings from the world" in str(outcome["error"])
+    assert "\n" not in str(outcome["error"])
+
+
+def test_a_world_that_leaves_before_the_finish_ends_it(agent) -> None:
+    world, _, replies, outcome = agent
+    token = world.liveliness().declare_token(f"multicas/{RUN}/world/alive")
+    config = dataclasses.asdict(RunConfig(campus="small", robots=1, profile="counts"))
+    for _ in range(120):  # the world welcomes again while the process is not ready (as RemoteRobots does)
+        world.put(STEP, welcome(config))
+        if wait_until(lambda: any(r.kind == "ready" for r in replies), 0.5):
+            break
+    assert any(r.kind == "ready" for r in replies)
+    token.undeclare()
+    assert wait_until(lambda: outcome["error"] is not None, 10.0)
+    assert "left before the run finished" in str(outcome["error"])
+
+
+@pytest.mark.parametrize(
+    ("robot", "robots", "expected"),
+    [("robot_3", None, ["robot_3"]), (None, "robot_0, robot_12", ["robot_0", "robot_12"])],
+)
+def test_robots_are_parsed(robot, robots, expected) -> None:
+    assert parse_robots(robot, robots) == expected
+
+
+@pytest.mark.parametrize(
+    ("robot", "robots"), [(None, None), ("robot_0", "robot_1"), ("robot_01", None), (None, "robot_1,,robot_2")]
+)
+def test_bad_robots_are_refused(robot, robots) -> None:
+    with pytest.raises(ConfigError):
+        parse_robots(robot, robots)
