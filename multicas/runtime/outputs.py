@@ -91,6 +91,8 @@ class RunResult:
     #: "complete", or why the run stopped early (its outputs hold every episode it finished).
     status: str = "complete"
     episodes_done: int = 0
+    #: With agent processes: missed actions (the robot waited) per robot, and the agent processes that left.
+    world: dict[str, object] = field(default_factory=dict)
 
 
 def discovery_row(episode: int, scope: str, result: DiscoveryResult) -> MetricsRow:
@@ -110,7 +112,21 @@ def config_body(result: RunResult, campus: Campus, pool: OperatorPool) -> dict[s
         "wall_s": round(result.wall_s, 3),
         "status": result.status,
         "episodes_done": result.episodes_done,
+        **({"world": result.world} if result.world else {}),
     }
+
+
+def _world_lines(world: dict[str, object]) -> list[str]:
+    """What ``summary.md`` says about agent processes (nothing for a run of agents in process)."""
+    if not world:
+        return []
+    procs = world.get("agent_processes", {})
+    lost = world.get("agents_lost", [])
+    return [
+        f"agent processes: {len(procs) if isinstance(procs, dict) else 0}; actions missing at the step deadline "
+        f"(the robot waited): {world.get('missed_actions', 0)}; processes that left: "
+        f"{', '.join(map(str, lost)) if isinstance(lost, list) and lost else 'none'}",
+    ]
 
 
 def write_summary(result: RunResult, campus: Campus, pool: OperatorPool, out: Path) -> None:
@@ -136,6 +152,7 @@ def write_summary(result: RunResult, campus: Campus, pool: OperatorPool, out: Pa
         f"status: {status}",
         f"feedback requests without an answer (timeouts, errors): {timeouts}; robot-steps during an operator "
         f"outage: {outage}",
+        *_world_lines(result.world),
         "",
         "```",
         table,
