@@ -181,7 +181,8 @@ def test_a_cut_link_to_the_operators_is_reported_and_the_run_ends_non_zero(
         _stop(proc, pieces)
     lines = stderr.strip().splitlines()
     assert proc.returncode == 1, stderr
-    assert len(lines) == 1, stderr
-    assert "operator" in lines[0]
-    assert "went away" in lines[0]
+    # The error is the last line; the operators' tokens may expire one by one, each then logged first.
+    assert lines[-1].startswith("multicas: error: every operator"), stderr
+    assert "went away" in lines[-1]
+    assert all("WARNING operator(s)" in line and "went away" in line for line in lines[:-1]), stderr
     assert 2 <= _episodes_written(out) < 400  # the finished episodes are kept
