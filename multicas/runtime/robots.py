@@ -24,7 +24,7 @@ from multicas.profiles import make_profile_factory
 from multicas.runtime.config import RunConfig
 from multicas.runtime.evaluation import BASELINES, Evaluator, PlanScores
 from multicas.runtime.outputs import MetricsRow
-from multicas.types import ResetInfo, StepInfo
+from multicas.types import Pose, ResetInfo, StepInfo
 from operators.pool import OperatorPool
 
 #: What a robot's start of an episode reports when the robot could not say (its process is gone).
@@ -208,7 +208,7 @@ class LocalRobots:
         self.evaluator = evaluator
         self.fleet = fleet
         self.feed_fleet = feed_fleet
-        self.poses: dict[str, object] = {}
+        self.poses: dict[str, Pose] = {}
 
     def begin(
         self,
@@ -247,7 +247,7 @@ class LocalRobots:
 
     def act(self, live: Sequence[str]) -> dict[str, int]:
         """The action each agent in ``live`` picks at its pose."""
-        return {a: self.agents[a].act(self.poses[a]) for a in live}  # type: ignore[arg-type]
+        return {a: self.agents[a].act(self.poses[a]) for a in live}
 
     def observe_one(self, name: str, info: StepInfo, reward: float) -> FeedbackRecord | None:
         """One agent takes in its step's outcome; returns its record, if any."""

@@ -1,7 +1,9 @@
 """Feedback records and a stand-in for Algorithm 1, shared by the tests of the discovery service, its memory twin,
-its CLI and the record encoders."""
+its CLI and the record encoders; and how far a run in another process has got."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 from multicas.discovery.messages import FeatureUpdate
 from multicas.feedback import FeedbackRecord
@@ -48,3 +50,9 @@ class Algorithm:
         return FeatureUpdate(
             version=self.version, active={"door": ("region", "size")}, episode=episode, added=("size",)
         )
+
+
+def episodes_written(out: Path, robots: int = 2) -> int:
+    """Episodes a run of ``robots`` robots has written to ``out/metrics.csv`` so far (one row per robot)."""
+    path = out / "metrics.csv"
+    return max(len(path.read_text(encoding="utf-8").splitlines()) - 1, 0) // robots if path.is_file() else 0

@@ -12,7 +12,7 @@ import threading
 from pathlib import Path
 
 import pytest
-from service_helpers import DOOR
+from service_helpers import DOOR, episodes_written
 
 from multicas.discovery.client import DiscoveryClient
 from multicas.discovery.service import DiscoveryService
@@ -157,11 +157,6 @@ def _run_cli(out: Path, endpoint: str, run: str, episodes: int, credentials: Pat
     )
 
 
-def _episodes_written(out: Path) -> int:
-    path = out / "metrics.csv"
-    return max(len(path.read_text(encoding="utf-8").splitlines()) - 1, 0) // 2 if path.is_file() else 0
-
-
 def operators_args(run: str, credentials: Path, *extra: str) -> list[str]:
     args = ["-m", "operators.service", "--pool", "default", "--campus", "small", "--run", run, "--seed", "1", *extra]
     return [*args, "--credentials", str(credentials)]
@@ -175,7 +170,7 @@ def test_a_run_whose_operators_die_stops_with_one_line_and_keeps_its_episodes(
     operators = ServiceProcess([*operators_args(run, credentials), "--listen", endpoint])
     try:
         proc = _run_cli(out, endpoint, run, episodes=200, credentials=credentials)
-        assert wait_until(lambda: _episodes_written(out) >= 2 or proc.poll() is not None, 120.0)
+        assert wait_until(lambda: episodes_written(out) >= 2 or proc.poll() is not None, 120.0)
         operators.kill()
         _, stderr = proc.communicate(timeout=120)
     finally:
@@ -188,7 +183,7 @@ def test_a_run_whose_operators_die_stops_with_one_line_and_keeps_its_episodes(
     done = json.loads((out / "config.json").read_text(encoding="utf-8"))
     assert done["status"].startswith("OperatorOutage")
     assert 2 <= done["episodes_done"] < 200
-    assert _episodes_written(out) == done["episodes_done"]
+    assert episodes_written(out) == done["episodes_done"]
     assert "stopped after" in (out / "summary.md").read_text(encoding="utf-8")
 
 
@@ -209,7 +204,7 @@ def test_a_run_carries_on_when_one_of_its_operators_dies(tmp_path: Path, credent
         )
         try:
             proc = _run_cli(out, router_endpoint, run, episodes=8, credentials=credentials)
-            assert wait_until(lambda: _episodes_written(out) >= 2 or proc.poll() is not None, 120.0)
+            assert wait_until(lambda: episodes_written(out) >= 2 or proc.poll() is not None, 120.0)
             lone.kill()
             _, stderr = proc.communicate(timeout=300)
         finally:

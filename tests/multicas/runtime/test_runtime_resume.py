@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from service_helpers import episodes_written
 
 from multicas.errors import ConfigError, RunInterrupted
 from multicas.runtime import RunConfig, run
@@ -134,11 +135,6 @@ def _cli(out: Path, *extra: str) -> subprocess.Popen[str]:
     )
 
 
-def _episodes(out: Path) -> int:
-    path = out / "metrics.csv"
-    return (len(path.read_text(encoding="utf-8").splitlines()) - 1) // 2 if path.is_file() else 0
-
-
 @pytest.mark.zenoh
 @pytest.mark.parametrize(("signum", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143), (signal.SIGKILL, -9)])
 def test_signals_to_the_cli_stop_it_and_resume_gives_the_uninterrupted_outputs(
@@ -146,7 +142,7 @@ def test_signals_to_the_cli_stop_it_and_resume_gives_the_uninterrupted_outputs(
 ) -> None:
     out = tmp_path / "run"
     proc = _cli(out)
-    assert wait_until(lambda: _episodes(out) >= 3 or proc.poll() is not None, 120.0)
+    assert wait_until(lambda: episodes_written(out) >= 3 or proc.poll() is not None, 120.0)
     proc.send_signal(signum)
     _, stderr = proc.communicate(timeout=120)
     assert proc.returncode == code, stderr
@@ -156,7 +152,7 @@ def test_signals_to_the_cli_stop_it_and_resume_gives_the_uninterrupted_outputs(
         assert f"interrupted by {signal.Signals(signum).name}" in lines[0]
         assert "continue with --resume" in lines[0]
         assert "Traceback" not in stderr
-    assert 3 <= _episodes(out) < 30
+    assert 3 <= episodes_written(out) < 30
     resumed = _cli(out, "--resume")
     _, stderr = resumed.communicate(timeout=300)
     assert resumed.returncode == 0, stderr

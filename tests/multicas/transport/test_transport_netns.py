@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+from service_helpers import episodes_written
 
 from multicas.transport import free_port
 from multicas.transport.config import wait_until
@@ -142,11 +143,6 @@ def _stop(proc: subprocess.Popen[str], pieces: list[ServiceProcess]) -> None:
         piece.stop()
 
 
-def _episodes_written(out: Path) -> int:
-    path = out / "metrics.csv"
-    return max(len(path.read_text(encoding="utf-8").splitlines()) - 1, 0) // 2 if path.is_file() else 0
-
-
 def test_pieces_in_separate_namespaces_run_over_the_links(network: Network, tmp_path: Path, credentials: Path) -> None:
     run, out = "netns", tmp_path / "run"
     pieces = _start_services(network, tmp_path, run, credentials)
@@ -174,7 +170,7 @@ def test_a_cut_link_to_the_operators_is_reported_and_the_run_ends_non_zero(
     pieces = _start_services(network, tmp_path, run, credentials)
     proc = _run(network, out, run, credentials, episodes=400)
     try:
-        assert wait_until(lambda: _episodes_written(out) >= 2 or proc.poll() is not None, 180.0)
+        assert wait_until(lambda: episodes_written(out) >= 2 or proc.poll() is not None, 180.0)
         network.cut("operators")
         _, stderr = proc.communicate(timeout=180)
     finally:
@@ -185,4 +181,4 @@ def test_a_cut_link_to_the_operators_is_reported_and_the_run_ends_non_zero(
     assert lines[-1].startswith("multicas: error: every operator"), stderr
     assert "went away" in lines[-1]
     assert all("WARNING operator(s)" in line and "went away" in line for line in lines[:-1]), stderr
-    assert 2 <= _episodes_written(out) < 400  # the finished episodes are kept
+    assert 2 <= episodes_written(out) < 400  # the finished episodes are kept
