@@ -220,7 +220,7 @@ class AgentProcess:
         records = []
         for a in own:
             info, reward = decode_step(message.robots[a], f"step of {a}", getattr(local.agents[a], "globals", {}))
-            record = local.observe_one(a, info, reward)  # type: ignore[arg-type]
+            record = local.observe_one(a, info, reward)
             if record is not None:
                 records.append(record)
         actions = local.act([a for a in message.live if a in local.agents])

@@ -326,5 +326,7 @@ def start_fields(start: EpisodeStart) -> dict[str, object]:
 
 def baseline_fields(row: MetricsRow) -> tuple[str, str, float, float, float]:
     """A ``baselines.csv`` row as an agent process reports it: (robot, baseline, regret, obstacle, all)."""
-    numbers = (row["policy_regret"], row["level_optimality_obstacle"], row["level_optimality_all"])
-    return (str(row["robot"]), str(row["baseline"]), *(float(str(x)) for x in numbers))  # type: ignore[return-value]
+    regret, obstacle, all_states = (
+        float(str(row[k])) for k in ("policy_regret", "level_optimality_obstacle", "level_optimality_all")
+    )
+    return str(row["robot"]), str(row["baseline"]), regret, obstacle, all_states

@@ -21,12 +21,12 @@ import json
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, TypeVar
+from typing import Any, TypeVar, cast
 
 from multicas.errors import TransportError
 from multicas.feedback import KIND_OF_ACTION, FeedbackRecord
 from multicas.messages import SCHEMA_VERSION, decode_record, encode_message, encode_record, message_field
-from multicas.types import ACTIONS, N_ACTIONS, N_LEVELS, AnswerStatus, Signal
+from multicas.types import ACTIONS, N_ACTIONS, N_LEVELS, AnswerStatus, Signal, StepInfo
 from multicas.validation import MAX_COUNTER, RecordRules, is_clean, text_map, validate_id
 
 WORLD_KIND = "world_step"
@@ -172,8 +172,8 @@ class AgentReply:
         for row in message_field(data, kind, "baselines", list):
             if not isinstance(row, list) or len(row) != 5 or not all(isinstance(x, str) for x in row[:2]):
                 raise TransportError(f"{kind}: a baseline is [robot, baseline, regret, obstacle, all_states]")
-            values = [_number(x, f"{kind}: baselines") for x in row[2:]]
-            baselines.append((_id(row[0], "robot"), _id(row[1], "baseline"), *values))
+            regret, obstacle, all_states = (_number(x, f"{kind}: baselines") for x in row[2:])
+            baselines.append((_id(row[0], "robot"), _id(row[1], "baseline"), regret, obstacle, all_states))
         return cls(
             kind=_choice(message_field(data, kind, "kind", str), REPLY_KINDS, f"{kind}: kind"),
             proc=_id(message_field(data, kind, "proc", str), "proc"),
@@ -182,7 +182,7 @@ class AgentReply:
             actions=actions,
             records=_records(message_field(data, kind, "records", list), rules),
             starts=starts,
-            baselines=tuple(baselines),  # type: ignore[arg-type]
+            baselines=tuple(baselines),
         )
 
 
@@ -236,13 +236,13 @@ def _decode_reset(data: Mapping[str, Any], where: str) -> dict[str, Any]:
 
 def decode_step(
     data: Mapping[str, Any], where: str, globals_: Mapping[str, str] | None = None
-) -> tuple[dict[str, Any], float]:
+) -> tuple[StepInfo, float]:
     """A step observation as the agent's StepInfo (with the episode's ``globals_``) and the reward;
     TransportError with the reason."""
     return _total(where, lambda: _decode_step(data, where, globals_ or {}))
 
 
-def _decode_step(data: Mapping[str, Any], where: str, globals_: Mapping[str, str]) -> tuple[dict[str, Any], float]:
+def _decode_step(data: Mapping[str, Any], where: str, globals_: Mapping[str, str]) -> tuple[StepInfo, float]:
     status, signal, operator, action = (data.get(k) for k in ("status", "signal", "operator", "action"))
     if status is not None and status not in _STATUSES:
         raise TransportError(f"{where}: unknown status {status!r}")
@@ -273,7 +273,8 @@ def _decode_step(data: Mapping[str, Any], where: str, globals_: Mapping[str, str
         "executed": ints["executed"],
         **flags,
     }
-    return info, _number(data.get("reward"), f"{where}: reward")
+    # Every key of StepInfo is set above (with its value checked), plus the step's `executed` count.
+    return cast(StepInfo, info), _number(data.get("reward"), f"{where}: reward")
 
 
 def _total(kind: str, decode: Callable[[], T]) -> T:
