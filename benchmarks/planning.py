@@ -26,6 +26,10 @@ sees.
   must be <= 1e-6.
 * ``replan_ms``: after the feedback of a few obstacle states changes: build_cas + warm-started plan
   (over several changes); target <= 10 ms.
+* ``solver_ratio_cold`` / ``solver_ratio_replan``: the solve alone (on a prepared grid) by the
+  default solver (compiled Gauss-Seidel sweeps with exact policy evaluation, :mod:`multicas._sweeps`)
+  against the synchronous numpy sweeps it replaced (``method="jacobi"``; ``jacobi_*``), on the same
+  models in this process, interleaved: from scratch, and warm-started after a feedback change.
 
 The feedback profile is a CountsProfile fitted on synthetic, seeded feedback (no operator rules are
 read). Usage: ``python benchmarks/planning.py [--runs 15] [--seed 0]``. The last line is one JSON object.
@@ -49,6 +53,7 @@ from multicas.campus import Campus, load_campus
 from multicas.cas import CASModel, Plan, build_cas, plan
 from multicas.domain import DomainModel, build_domain
 from multicas.feedback import CountsProfile, FeedbackLog, FeedbackProfile, FeedbackRecord, feedback_array
+from multicas.planning import solve_prepared
 from multicas.types import N_ACTIONS, N_LEVELS, OBSTACLE_ACTION
 
 TARGET_BUILD_SOLVE_MS = 50.0
@@ -233,6 +238,28 @@ def measure(name: str, runs: int, dense_runs: int, seed: int) -> dict[str, float
         replan_sweeps.append(result.solution.iterations)
     cold = plan(build_cas(built.domain, feedback, built.allowed, goals, start_state))
     warm_diff = float(np.max(np.abs(cold.values - result.values)))
+    # The solve alone, by the compiled solver and by the synchronous numpy sweeps it replaced, on the same
+    # models (interleaved): from scratch, and warm-started after a feedback change.
+    solve_times: dict[str, list[float]] = {"new-cold": [], "jacobi-cold": [], "new-warm": [], "jacobi-warm": []}
+    for _ in range(runs):
+        cold_ssp = build_cas(built.domain, built.feedback, built.allowed, goals, start_state)
+        warm_ssp = build_cas(built.domain, changed_feedback(built, rng), built.allowed, goals, start_state)
+        cold_grid, warm_grid = cold_ssp._prepared(), warm_ssp._prepared()
+        assert cold_grid is not None
+        assert warm_grid is not None
+        for method, key in (("gauss-seidel", "new"), ("jacobi", "jacobi")):
+            t0 = time.perf_counter()
+            got = solve_prepared(cold_grid, method=method)
+            solve_times[f"{key}-cold"].append((time.perf_counter() - t0) * 1e3)
+            t0 = time.perf_counter()
+            got_warm = solve_prepared(warm_grid, warm_start=built.plan.values, method=method)
+            solve_times[f"{key}-warm"].append((time.perf_counter() - t0) * 1e3)
+            if method == "jacobi":
+                jacobi, jacobi_warm = got, got_warm
+            else:
+                new_warm = got_warm
+    solve_ms = {key: statistics.median(times) for key, times in solve_times.items()}
+    jacobi_diff = float(np.max(np.abs(jacobi.values - sparse)))
 
     return {
         "campus": name,
@@ -264,6 +291,16 @@ def measure(name: str, runs: int, dense_runs: int, seed: int) -> dict[str, float
         "replan_cold_sweeps": cold.solution.iterations,
         "warm_vs_cold_max_abs_diff": warm_diff,
         "v_start": float(sparse[start_state]),
+        "solve_ms": round(solve_ms["new-cold"], 3),
+        "solve_replan_ms": round(solve_ms["new-warm"], 3),
+        "solve_replan_sweeps": new_warm.iterations,
+        "jacobi_solve_ms": round(solve_ms["jacobi-cold"], 3),
+        "jacobi_solve_replan_ms": round(solve_ms["jacobi-warm"], 3),
+        "jacobi_sweeps": jacobi.iterations,
+        "jacobi_replan_sweeps": jacobi_warm.iterations,
+        "solver_ratio_cold": round(solve_ms["jacobi-cold"] / solve_ms["new-cold"], 1),
+        "solver_ratio_replan": round(solve_ms["jacobi-warm"] / solve_ms["new-warm"], 1),
+        "jacobi_max_abs_diff": jacobi_diff,
     }
 
 
@@ -288,7 +325,12 @@ def main() -> None:
             f"(min {r['dense_baseline_min_ms']}; build {r['dense_build_ms']} ms + {r['dense_sweeps']} sweeps) "
             f"= {r['ratio']}x (min/min {r['ratio_min']}x; cold {r['dense_cold_ms']} ms = {r['ratio_cold']}x; "
             f"end to end {r['ratio_end_to_end']}x); max|dV| {r['max_abs_diff']:.2e}; replan {r['replan_ms']} ms "
-            f"(min {r['replan_min_ms']}; {r['replan_sweeps_median']} sweeps vs {r['replan_cold_sweeps']} cold)"
+            f"(min {r['replan_min_ms']}; {r['replan_sweeps_median']} sweeps vs {r['replan_cold_sweeps']} cold); "
+            f"the solve alone {r['solve_ms']} ms cold ({r['sweeps']} sweeps), {r['solve_replan_ms']} ms replanning "
+            f"({r['solve_replan_sweeps']}) against synchronous numpy sweeps {r['jacobi_solve_ms']} ms "
+            f"({r['jacobi_sweeps']}) and {r['jacobi_solve_replan_ms']} ms ({r['jacobi_replan_sweeps']}): "
+            f"{r['solver_ratio_cold']}x cold, {r['solver_ratio_replan']}x replanning "
+            f"(max|dV| {r['jacobi_max_abs_diff']:.1e})"
         )
     main_result = results[main_campus]
     checks = {

@@ -34,7 +34,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import breadth_first_order
 
 from multicas.domain import DomainModel
-from multicas.planning import PreparedSSP, prepare_rows
+from multicas.grid import PreparedSSP, prepare_rows
 from multicas.ssp import SSP
 from multicas.types import N_ACTIONS, N_LEVELS
 

@@ -34,7 +34,8 @@ import scipy.sparse as sp
 from multicas._cas_fast import FastData, Layout, build_matrix, layout_of, prepare
 from multicas.autonomy import CostModel
 from multicas.domain import DomainModel
-from multicas.planning import DEFAULT_TOLERANCE, PreparedSSP, Solution, solve, solve_prepared
+from multicas.grid import PreparedSSP
+from multicas.planning import DEFAULT_TOLERANCE, Solution, solve, solve_prepared
 from multicas.ssp import SSP
 from multicas.types import N_ACTIONS, N_LEVELS
 
@@ -200,21 +201,34 @@ class Plan:
         return self.solution.q_values.reshape(-1, N_ACTIONS, N_LEVELS)
 
 
-def plan(ssp: SSP, *, warm_start: np.ndarray | None = None, tolerance: float = DEFAULT_TOLERANCE) -> Plan:
+def plan(
+    ssp: SSP,
+    *,
+    warm_start: np.ndarray | None = None,
+    tolerance: float = DEFAULT_TOLERANCE,
+    method: str = "gauss-seidel",
+) -> Plan:
     """Solve a CAS and split its policy into action and level.
 
     A :class:`CASModel` from :func:`build_cas` whose matrix is still the one built is solved on the fast
     path (twin levels left out of the sweeps); any other SSP with ``N_CAS_ACTIONS`` actions (a plain
     :class:`SSP`, a model whose matrix was replaced) by :func:`multicas.planning.solve`. On the same
-    model both give the same values, Q, policy and sweep count.
+    model both give the same values, Q, policy and sweep count. ``method``: see
+    :data:`multicas.planning.SWEEP_METHODS`.
     """
     prepared = ssp._prepared() if isinstance(ssp, CASModel) else None
     if prepared is None:
-        solution = solve(ssp, warm_start=warm_start, tolerance=tolerance)
+        solution = solve(ssp, warm_start=warm_start, tolerance=tolerance, method=method)
     else:
-        solution = solve_prepared(prepared, warm_start=warm_start, tolerance=tolerance)
+        solution = solve_prepared(prepared, warm_start=warm_start, tolerance=tolerance, method=method)
     action, level = np.divmod(solution.policy, N_LEVELS)
     return Plan(solution, action, level)
+
+
+def _level_rows(only: np.ndarray) -> np.ndarray:
+    """The CAS rows of every level of the state-actions marked in ``only``, in row order."""
+    sa = np.flatnonzero(np.asarray(only, dtype=bool).ravel())
+    return (sa[:, None] * N_LEVELS + np.arange(N_LEVELS)[None, :]).ravel()
 
 
 def all_level_q(ssp: SSP, values: np.ndarray, only: np.ndarray | None = None) -> np.ndarray:
@@ -223,29 +237,26 @@ def all_level_q(ssp: SSP, values: np.ndarray, only: np.ndarray | None = None) ->
     ``only``: boolean (n_states, N_ACTIONS): compute the levels of these state-actions only (the same
     numbers), inf elsewhere; None computes every state-action.
     """
+    from multicas._sweeps import read_only, row_q  # numba: imported (and compiled) on first use
+
     n_s = ssp.n_states
+    n_rows = n_s * ssp.n_actions
+    rows = np.arange(n_rows) if only is None else _level_rows(only)
+    matrix = ssp.transitions
+    costs = np.ascontiguousarray(ssp.costs, dtype=float).ravel()
+    values = np.ascontiguousarray(values, dtype=float)
+    got = row_q(
+        read_only(matrix.indptr),
+        read_only(matrix.indices),
+        read_only(matrix.data),
+        read_only(costs),
+        read_only(values),
+        rows,
+        ssp.n_actions,
+    )
     if only is None:
-        rows = None
-        coo = ssp.transitions.tocoo()
-        row_of = coo.row
+        q = got
     else:
-        sa = np.flatnonzero(np.asarray(only, dtype=bool).ravel())
-        rows = (sa[:, None] * N_LEVELS + np.arange(N_LEVELS)[None, :]).ravel()
-        coo = ssp.transitions[rows].tocoo()
-        row_of = rows[coo.row]
-    on_diag = coo.col == row_of // ssp.n_actions
-    p_self = np.bincount(coo.row[on_diag], weights=coo.data[on_diag], minlength=coo.shape[0])
-    off = sp.csr_matrix((coo.data[~on_diag], (coo.row[~on_diag], coo.col[~on_diag])), shape=coo.shape)
-    finite = np.where(np.isfinite(values), values, 0.0)
-    expected = off @ finite
-    dead = (off @ (~np.isfinite(values)).astype(float)) > 0
-    escape = 1.0 - p_self
-    costs = ssp.costs.ravel() if rows is None else ssp.costs.ravel()[rows]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        q = np.where(escape > 1e-12, (costs + expected) / np.where(escape > 1e-12, escape, 1.0), np.inf)
-    q[dead] = np.inf
-    if rows is not None:
-        full = np.full(n_s * ssp.n_actions, np.inf)
-        full[rows] = q
-        q = full
+        q = np.full(n_rows, np.inf)
+        q[rows] = got
     return q.reshape(n_s, N_ACTIONS, N_LEVELS)

@@ -1,19 +1,29 @@
-"""A vectorised value-iteration solver for sparse SSPs, with warm start.
+"""A sparse SSP solver: compiled Gauss-Seidel sweeps with exact policy evaluation, warm-started.
 
-Each sweep is one sparse matrix-vector product over the state-action rows that can matter. Self-loops
-are solved in closed form: an action that stays in ``s`` with probability ``p`` is worth
+Self-loops are solved in closed form: an action that stays in ``s`` with probability ``p`` is worth
 ``(C(s, a) + sum_{s' != s} T(s, a, s') V(s')) / (1 - p)``, which has the same fixed point as the plain
 Bellman backup but converges without the geometric tail a "retry until approved" loop causes.
 States that cannot reach a goal have infinite value.
 
-The solver only carries *useful* rows: a disallowed action or a pure self-loop is worth ``inf`` and is
-left out, and a caller may name *twin* rows (an exact copy of another row of the same state with a
-cost at least as high, so never strictly better; see :mod:`multicas._cas_fast`), which are left
-out of the sweeps and get their Q once at the end. The useful rows are laid out slot-major on a grid
-of ``n_slots x n_states`` rows (row ``slot * n_states + s``; slots a state does not use are empty with
-cost ``inf``), so the min over a state's rows is an element-wise minimum of contiguous blocks. Every
-kept row is computed with exactly the same floating-point operations as a full sweep would, so the
-values, sweep counts and Q are the same bit for bit, only cheaper.
+The rows are prepared on a grid (:mod:`multicas.grid`: useful rows only, slot-major, self-loops
+divided out).
+
+Two ways to sweep the grid (:data:`SWEEP_METHODS`):
+
+* ``gauss-seidel`` (the default; :mod:`multicas._sweeps`, compiled with numba): in-place sweeps in
+  breadth-first order from the goals, and after each sweep the exact value of the greedy policy it found
+  (modified policy iteration; each strongly connected component of the policy graph solved once its exits
+  are known). A campus plan is a hundred states long and passes through loops of stochastic states (retry
+  at a door, wait at a crosswalk): synchronous sweeps need a path's length of sweeps to move values from
+  the goal to the start and then a geometric tail through the loops, about 90 sweeps on the large
+  campus; this needs about 6. It starts from the exact values of a proper policy (never from an
+  underestimate, which climbs by a loop's cost per sweep), so every later value is an upper bound.
+* ``jacobi``: synchronous numpy sweeps (one sparse product per sweep), kept as the reference: every kept
+  row is computed with exactly the operations of a full sweep over every row, so its values, sweep
+  counts and Q equal those of a plain value iteration bit for bit (tested).
+
+Both stop when no value changes by more than the tolerance in one sweep, and reach the same fixed point
+(to the tolerance); ties between equally good actions may be broken differently.
 """
 
 from __future__ import annotations
@@ -26,11 +36,10 @@ import numpy as np
 import scipy.sparse as sp
 
 from multicas.errors import PlanningError
-from multicas.ssp import SSP
+from multicas.grid import PreparedSSP, prepare
+from multicas.ssp import SSP, policy_values
 
 DEFAULT_TOLERANCE = 1e-10
-#: An action whose probability of leaving its state is at most this is treated as a pure self-loop (inf).
-ESCAPE_EPSILON = 1e-12
 
 
 @dataclass(frozen=True, slots=True)
@@ -50,254 +59,6 @@ class Solution:
     policy: np.ndarray
     iterations: int
     residual: float
-
-
-@dataclass(frozen=True, slots=True, eq=False)
-class PreparedSSP:
-    """An SSP ready for sweeps (see the module docstring); build it with :func:`prepare_rows`.
-
-    Attributes:
-        n_states: number of states.
-        n_actions: number of actions.
-        grid: ``T(s, a, s') / (1 - p_self)`` for ``s' != s`` of the useful rows, on the slot-major grid.
-        grid_cost: ``C(s, a) / (1 - p_self)`` per grid row, ``inf`` on empty slots.
-        n_slots: number of grid slots (at least 1).
-        kept_rows: the original row numbers (``s * n_actions + a``) on the grid.
-        kept_positions: their grid rows.
-        block: rows come in blocks of this many consecutive rows; a twin copies the last row of its block.
-        twins: boolean per row, the twins left out of the sweeps (None: no twins).
-        last_position: per block, the grid row of its last row (-1 if not on the grid).
-        last_inverse: per block, ``1 / (1 - p_self)`` of its last row (1 if not on the grid).
-        costs: C per row (the twins' Q needs their own cost).
-        goals: goal state numbers (value 0).
-        dead: state numbers that cannot reach a goal (value inf).
-    """
-
-    n_states: int
-    n_actions: int
-    grid: sp.csr_matrix
-    grid_cost: np.ndarray
-    n_slots: int
-    kept_rows: np.ndarray
-    kept_positions: np.ndarray
-    block: int
-    twins: np.ndarray | None
-    last_position: np.ndarray | None
-    last_inverse: np.ndarray | None
-    costs: np.ndarray
-    goals: np.ndarray
-    dead: np.ndarray
-
-
-@dataclass(frozen=True, slots=True, eq=False)
-class _GridShape:
-    """Where the kept rows and their nonzero entries go on the grid (no probabilities; read-only)."""
-
-    kept_rows: np.ndarray
-    entries: np.ndarray  # flat index into ``data`` of every entry of the kept rows, in row order
-    nonzero: np.ndarray  # which of them are nonzero (the grid holds only those)
-    row_of: np.ndarray  # the kept row (0..) of each nonzero entry
-    target: np.ndarray  # its place in the grid's data
-    columns: np.ndarray  # the grid's CSR indices
-    indptr: np.ndarray  # the grid's CSR row pointers
-    n_slots: int
-    positions: np.ndarray  # the grid row of each kept row
-    last: np.ndarray  # which kept rows are the last row of their block
-    last_blocks: np.ndarray  # their blocks
-    last_positions: np.ndarray  # per block: the grid row of its last row, -1 if not kept
-
-
-def _grid_shape(
-    n_states: int,
-    n_actions: int,
-    block: int,
-    kept_rows: np.ndarray,
-    starts: np.ndarray,
-    lengths: np.ndarray,
-    columns: np.ndarray,
-    stride: int,
-    flat: np.ndarray,
-) -> _GridShape:
-    kept_states = kept_rows // n_actions
-    per_state = np.bincount(kept_states, minlength=n_states)
-    n_slots = max(int(per_state.max(initial=0)), 1)
-    first = np.cumsum(per_state) - per_state
-    positions = (np.arange(kept_rows.size) - first[kept_states]) * n_states + kept_states
-    # Every entry of the kept rows, grouped by row in kept order; the grid keeps the nonzero ones.
-    kept_block, kept_level = np.divmod(kept_rows, block)
-    kept_lengths = lengths[kept_block]
-    ends = np.cumsum(kept_lengths)
-    row_of = np.repeat(np.arange(kept_rows.size), kept_lengths)
-    entry = np.arange(row_of.size) + np.repeat(starts[kept_block] - (ends - kept_lengths), kept_lengths)
-    entries = kept_level[row_of] * stride + entry
-    nonzero = flat[entries] != 0
-    row_of = row_of[nonzero]
-    # Lay the rows out on the grid (slot-major): each row's entries go, in order, to its grid row.
-    counts = np.bincount(row_of, minlength=kept_rows.size)
-    grid_lengths = np.zeros(n_slots * n_states, dtype=np.int64)
-    grid_lengths[positions] = counts
-    indptr = np.zeros(n_slots * n_states + 1, dtype=np.int64)
-    np.cumsum(grid_lengths, out=indptr[1:])
-    target = (indptr[positions] - (np.cumsum(counts) - counts))[row_of] + np.arange(row_of.size)
-    index_type = np.int32 if max(row_of.size, n_states) < np.iinfo(np.int32).max else np.int64
-    grid_columns = np.empty(row_of.size, dtype=index_type)
-    grid_columns[target] = columns[entry[nonzero]]
-    last = kept_level == block - 1
-    last_positions = np.full(n_states * n_actions // block, -1, dtype=index_type)
-    last_positions[kept_block[last]] = positions[last]
-    shape = _GridShape(
-        kept_rows=kept_rows,
-        entries=entries,
-        nonzero=nonzero,
-        row_of=row_of,
-        target=target,
-        columns=grid_columns,
-        indptr=indptr.astype(index_type),
-        n_slots=n_slots,
-        positions=positions,
-        last=last,
-        last_blocks=kept_block[last],
-        last_positions=last_positions,
-    )
-    for name in (
-        "kept_rows",
-        "entries",
-        "nonzero",
-        "row_of",
-        "target",
-        "columns",
-        "indptr",
-        "positions",
-        "last",
-        "last_blocks",
-        "last_positions",
-    ):
-        getattr(shape, name).flags.writeable = False
-    return shape
-
-
-def prepare_rows(
-    *,
-    n_states: int,
-    n_actions: int,
-    starts: np.ndarray,
-    lengths: np.ndarray,
-    columns: np.ndarray,
-    data: np.ndarray,
-    p_self: np.ndarray | Callable[[np.ndarray], np.ndarray],
-    allowed: np.ndarray,
-    costs: np.ndarray,
-    goals: np.ndarray,
-    dead: np.ndarray,
-    twins: np.ndarray | None = None,
-    cache: dict[str, _GridShape] | None = None,
-) -> PreparedSSP:
-    """Build the sweep grid from the off-diagonal entries of each row (rows ``s * n_actions + a``).
-
-    Rows come in blocks of ``block = data.shape[0]`` consecutive rows (row ``b * block + k``) that
-    share their successors: block ``b``'s off-diagonal successors (``s' != s``) are
-    ``columns[starts[b]:starts[b] + lengths[b]]``, in the order a CSR row holds them (sorted), and row
-    ``b * block + k`` has the probabilities ``data[k, starts[b]:starts[b] + lengths[b]]`` there (zero
-    ones are ignored). So every kept row sums in the same order as a sweep over the full matrix.
-
-    Args:
-        n_states: number of states.
-        n_actions: number of actions (a multiple of the block size).
-        starts: per block, where its successors start.
-        lengths: per block, its number of off-diagonal successors.
-        columns: successor states.
-        data: probabilities, shape ``(block, len(columns))``.
-        p_self: the self-loop probability of each row, or a function giving it for an array of rows.
-        allowed: boolean per row: the policy may use it.
-        costs: C per row.
-        goals: goal states.
-        dead: states that cannot reach a goal.
-        twins: optional boolean per row: the row is an exact copy (same transitions, bit for bit) of
-            the last row of its block, at a cost at least as high, so it is never strictly better. Twins
-            of an allowed last row are left out of the sweeps and get their Q at the end.
-        cache: optional dict in which the grid's shape is kept and reused while the kept rows and
-            their zero entries stay the same (a replan after a feedback change); owned by the caller.
-    """
-    block = data.shape[0]
-    costs = np.asarray(costs, dtype=float)
-    if twins is None:
-        candidates = allowed
-    else:
-        blocks = twins.reshape(-1, block) & allowed.reshape(-1, block) & allowed.reshape(-1, block)[:, -1:]
-        blocks[:, -1] = False
-        twins = blocks.ravel()
-        candidates = allowed & ~twins
-    rows = np.flatnonzero(candidates)
-    escape = 1.0 - (p_self(rows) if callable(p_self) else p_self[rows])
-    finite = escape > ESCAPE_EPSILON
-    kept_rows = rows[finite]
-    inverse = 1.0 / escape[finite]
-    flat = data.ravel()
-    cached = None if cache is None else cache.get("grid")
-    if cached is not None and np.array_equal(cached.kept_rows, kept_rows):
-        values = flat[cached.entries]
-        if not np.array_equal(cached.nonzero, values != 0):
-            cached = None
-    else:
-        cached = None
-    if cached is None:
-        cached = _grid_shape(n_states, n_actions, block, kept_rows, starts, lengths, columns, data.shape[1], flat)
-        values = flat[cached.entries]
-        if cache is not None:
-            cache["grid"] = cached
-    grid_values = np.empty(cached.target.size)
-    grid_values[cached.target] = values[cached.nonzero] * inverse[cached.row_of]
-    n_grid = cached.n_slots * n_states
-    grid = sp.csr_matrix((grid_values, cached.columns, cached.indptr), shape=(n_grid, n_states))
-    grid_cost = np.full(n_grid, np.inf)
-    grid_cost[cached.positions] = costs[kept_rows] * inverse
-    last_inverse = None
-    if twins is not None:
-        last_inverse = np.ones(n_states * n_actions // block)
-        last_inverse[cached.last_blocks] = inverse[cached.last]
-    return PreparedSSP(
-        n_states=n_states,
-        n_actions=n_actions,
-        grid=grid,
-        grid_cost=grid_cost,
-        n_slots=cached.n_slots,
-        kept_rows=kept_rows,
-        kept_positions=cached.positions,
-        block=block,
-        twins=twins,
-        last_position=None if twins is None else cached.last_positions,
-        last_inverse=last_inverse,
-        costs=costs,
-        goals=np.asarray(goals, dtype=np.int64),
-        dead=np.asarray(dead, dtype=np.int64),
-    )
-
-
-def prepare(ssp: SSP) -> PreparedSSP:
-    """The sweep grid of any SSP (no twins)."""
-    n_s, n_a = ssp.n_states, ssp.n_actions
-    matrix = ssp.transitions
-    if not matrix.has_canonical_format:
-        matrix = matrix.copy()
-        matrix.sum_duplicates()
-    entry_rows = np.repeat(np.arange(n_s * n_a), np.diff(matrix.indptr))
-    on = matrix.indices == entry_rows // n_a
-    p_self = np.bincount(entry_rows[on], weights=matrix.data[on], minlength=n_s * n_a)
-    off = ~on
-    lengths = np.bincount(entry_rows[off], minlength=n_s * n_a)
-    return prepare_rows(
-        n_states=n_s,
-        n_actions=n_a,
-        starts=np.cumsum(lengths) - lengths,
-        lengths=lengths,
-        columns=matrix.indices[off],
-        data=matrix.data[off][None, :],
-        p_self=p_self,
-        allowed=np.asarray(ssp.allowed, dtype=bool).ravel(),
-        costs=ssp.costs.ravel(),
-        goals=ssp.goals,
-        dead=np.flatnonzero(~ssp.can_reach_goal()),
-    )
 
 
 def _matvec_into(grid: sp.csr_matrix) -> Callable[[np.ndarray, np.ndarray], None]:
@@ -342,21 +103,124 @@ def _load_csr_matvec() -> Callable[..., None] | None:
 _CSR_MATVEC = _load_csr_matvec()
 
 
+#: Placeholders for :func:`multicas._sweeps.q_table` when a grid has no twin rows.
+_NO_TWINS = np.zeros(0, dtype=bool)
+_NO_BLOCKS = np.zeros(0, dtype=np.int64)
+_NO_INVERSE = np.zeros(0)
+
+#: How :func:`solve_prepared` sweeps: ``gauss-seidel`` (compiled, in place, breadth first from the goals;
+#: the default) or ``jacobi`` (synchronous numpy sweeps, the reference the compiled one is checked against).
+SWEEP_METHODS: tuple[str, ...] = ("gauss-seidel", "jacobi")
+
+
 def solve_prepared(
     prep: PreparedSSP,
     *,
     tolerance: float = DEFAULT_TOLERANCE,
     max_iterations: int = 100_000,
     warm_start: np.ndarray | None = None,
+    method: str = "gauss-seidel",
 ) -> Solution:
     """Value iteration on a prepared SSP; see :func:`solve` for the arguments and errors."""
+    if method not in SWEEP_METHODS:
+        raise PlanningError(f"unknown sweep method {method!r} (allowed: {', '.join(SWEEP_METHODS)})")
+    n_s, dead, goals = prep.n_states, prep.dead, prep.goals
+    if method == "jacobi":
+        values = np.zeros(n_s) if warm_start is None else np.array(warm_start, dtype=float, copy=True)
+        values[~np.isfinite(values)] = 0.0
+    else:  # a non-finite entry is no start there (see _policy_iteration)
+        values = np.full(n_s, np.inf) if warm_start is None else np.array(warm_start, dtype=float, copy=True)
+    values[dead] = np.inf
+    values[goals] = 0.0
+    if method == "jacobi":
+        values, iterations, residual = _jacobi(prep, values, tolerance, max_iterations)
+    else:
+        iterations, residual = _policy_iteration(prep, values, tolerance, max_iterations)
+    from multicas._sweeps import q_table, read_only
+
+    twins, last_position, last_inverse = prep.twins, prep.last_position, prep.last_inverse
+    if twins is None or last_position is None or last_inverse is None:
+        twins, last_position, last_inverse = _NO_TWINS, _NO_BLOCKS, _NO_INVERSE
+    grid = prep.grid
+    q_values, policy = q_table(
+        read_only(grid.indptr),
+        read_only(grid.indices),
+        read_only(grid.data),
+        read_only(prep.grid_cost),
+        values,
+        n_s,
+        prep.n_actions,
+        read_only(prep.kept_rows),
+        read_only(prep.kept_positions),
+        prep.block,
+        read_only(twins),
+        np.array(last_position, dtype=np.int64),  # one compiled version whatever the grid's index type
+        read_only(last_inverse),
+        read_only(prep.costs),
+    )
+    q_values = q_values.reshape(n_s, prep.n_actions)
+    return Solution(values, q_values, policy, iterations, residual)
+
+
+#: Exact policy evaluations per solve at most; the sweeps alone then finish (they always converge).
+MAX_EVALUATIONS = 200
+
+
+def _policy_iteration(
+    prep: PreparedSSP, values: np.ndarray, tolerance: float, max_iterations: int
+) -> tuple[int, float]:
+    """Gauss-Seidel sweeps with exact policy evaluation (modified policy iteration), ``values`` in place.
+
+    ``values`` holds the start (a warm start; a non-finite entry means none). The states
+    :func:`~multicas._sweeps.sweep_setup` finds infinite get inf and the goals 0; a finite state without a
+    finite start starts from the exact value of the setup's proper policy (0 where that is not computed:
+    a component too large). After every sweep that has not converged and found a policy not yet
+    evaluated, that policy is evaluated exactly (:func:`~multicas._components.evaluate`, at most
+    :data:`MAX_EVALUATIONS` times). Returns (sweeps, last residual).
+
+    Raises:
+        PlanningError: if a sweep still changes a value by more than ``tolerance`` after ``max_iterations``.
+    """
+    from multicas._components import evaluate  # numba: imported (and compiled) on first use
+    from multicas._sweeps import read_only, sweep, sweep_setup
+
+    n_s, n_slots, goals = prep.n_states, prep.n_slots, prep.goals
+    indptr, indices = read_only(prep.grid.indptr), read_only(prep.grid.indices)
+    data, cost = read_only(prep.grid.data), read_only(prep.grid_cost)
+    order, finite, first_policy = sweep_setup(indptr, indices, cost, n_s, n_slots, goals, prep.dead)
+    fixed = np.ones(n_s, dtype=bool)
+    fixed[order] = False
+    values[~finite] = np.inf
+    values[goals] = 0.0
+    missing = ~np.isfinite(values[order])
+    evaluated = np.full(n_s, -2, dtype=np.int64)
+    if missing.any():
+        start = values.copy()
+        evaluate(indptr, indices, data, cost, order, fixed, first_policy, start)
+        unset = order[missing]
+        values[unset] = np.where(np.isfinite(start[unset]), start[unset], 0.0)
+        evaluated = first_policy
+    policy = np.full(n_s, -1, dtype=np.int64)
+    evaluations = 0
+    residual = math.inf
+    for iteration in range(1, max_iterations + 1):
+        residual = sweep(indptr, indices, data, cost, n_s, n_slots, order, values, policy)
+        if residual <= tolerance:
+            return iteration, residual
+        if evaluations < MAX_EVALUATIONS and not np.array_equal(policy, evaluated):
+            evaluate(indptr, indices, data, cost, order, fixed, policy, values)
+            evaluated = policy.copy()
+            evaluations += 1
+    raise PlanningError(f"value iteration did not converge in {max_iterations} sweeps (residual {residual:.3g})")
+
+
+def _jacobi(
+    prep: PreparedSSP, values: np.ndarray, tolerance: float, max_iterations: int
+) -> tuple[np.ndarray, int, float]:
+    """Synchronous sweeps (every state from the previous sweep's values): (values, sweeps, residual)."""
     n_s, n_slots = prep.n_states, prep.n_slots
     grid_cost, dead, goals = prep.grid_cost, prep.dead, prep.goals
     product = _matvec_into(prep.grid)
-    values = np.zeros(n_s) if warm_start is None else np.array(warm_start, dtype=float, copy=True)
-    values[~np.isfinite(values)] = 0.0
-    values[dead] = np.inf
-    values[goals] = 0.0
     q = np.empty(n_slots * n_s)
     slots = q.reshape(n_slots, n_s)
     new = np.empty(n_s)
@@ -380,37 +244,8 @@ def solve_prepared(
                 residual = 0.0
             values, new = new, values
             if residual <= tolerance:
-                break
-        else:
-            raise PlanningError(
-                f"value iteration did not converge in {max_iterations} sweeps (residual {residual:.3g})"
-            )
-        product(values, q)
-        q_values = _q_values(prep, q)
-    q_values = q_values.reshape(n_s, prep.n_actions)
-    q_values[np.isnan(q_values)] = np.inf
-    policy = np.argmin(q_values, axis=1)
-    return Solution(values, q_values, policy, iterations, residual)
-
-
-def _q_values(prep: PreparedSSP, expected: np.ndarray) -> np.ndarray:
-    """Q of every row from the grid's expected successor values (inf for rows neither kept nor twins)."""
-    n_rows = prep.n_states * prep.n_actions
-    if prep.twins is None or prep.last_position is None or prep.last_inverse is None:
-        q = np.full(n_rows, np.inf)
-    else:
-        # A twin's transitions are its block's last row's: the same sum, plus its own pre-divided cost.
-        last = np.where(prep.last_position >= 0, expected[prep.last_position], np.inf)
-        q = np.empty(n_rows)
-        blocks = q.reshape(-1, prep.block)
-        costs = prep.costs.reshape(-1, prep.block)
-        for k in range(prep.block - 1):  # column by column: much faster than broadcasting a short axis
-            np.multiply(costs[:, k], prep.last_inverse, out=blocks[:, k])
-            blocks[:, k] += last
-        blocks[:, -1] = np.inf
-        np.putmask(q, ~prep.twins, np.inf)
-    q[prep.kept_rows] = expected[prep.kept_positions] + prep.grid_cost[prep.kept_positions]
-    return q
+                return values, iterations, residual
+    raise PlanningError(f"value iteration did not converge in {max_iterations} sweeps (residual {residual:.3g})")
 
 
 def solve(
@@ -419,6 +254,7 @@ def solve(
     tolerance: float = DEFAULT_TOLERANCE,
     max_iterations: int = 100_000,
     warm_start: np.ndarray | None = None,
+    method: str = "gauss-seidel",
 ) -> Solution:
     """Solve ``ssp`` by value iteration to a max-norm residual below ``tolerance``.
 
@@ -427,8 +263,36 @@ def solve(
         tolerance: stop when no value changes by more than this in one sweep.
         max_iterations: give up after this many sweeps.
         warm_start: initial values (e.g. the previous solution's); zeros by default.
+        method: one of :data:`SWEEP_METHODS`.
 
     Raises:
         PlanningError: if the residual is still above ``tolerance`` after ``max_iterations`` sweeps.
     """
-    return solve_prepared(prepare(ssp), tolerance=tolerance, max_iterations=max_iterations, warm_start=warm_start)
+    return solve_prepared(
+        prepare(ssp), tolerance=tolerance, max_iterations=max_iterations, warm_start=warm_start, method=method
+    )
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) every compiled kernel (the solver's, the exact policy values',
+    the Q of given rows), on a three-state SSP.
+
+    The first solve in a fresh environment compiles for about 10 s; a process that must answer in time
+    from its first step (a robot's agent process) calls this before it reports ready, and ``multicas
+    launch`` calls it once before starting them, so that they all load the cache instead of compiling at
+    once. The dtypes are those of every CAS grid of campus size (int32 indices, int64 states).
+    """
+    t = np.zeros((3, 2, 3))
+    t[0, :, 0] = 1.0
+    t[1, 0, 0] = 0.5
+    t[1, 0, 2] = 0.5
+    t[1, 1, 0] = 1.0
+    t[2, :, 1] = 1.0
+    ssp = SSP(sp.csr_matrix(t.reshape(6, 3)), np.array([[0.0, 0.0], [1.0, 3.0], [1.0, 1.0]]), np.array([0]), 2)
+    solution = solve(ssp)
+    policy_values(ssp, solution.policy)
+    from multicas._sweeps import read_only, row_q
+
+    matrix, costs, values = ssp.transitions, ssp.costs.ravel(), solution.values
+    ro = read_only
+    row_q(ro(matrix.indptr), ro(matrix.indices), ro(matrix.data), ro(costs), ro(values), np.arange(6), 2)

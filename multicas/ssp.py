@@ -142,6 +142,9 @@ def policy_values(
     rows = np.arange(n_s) * n_a + policy
     goal = np.zeros(n_s, dtype=bool)
     goal[ssp.goals] = True
+    fast = _compiled_values(ssp, rows, policy, goal, extra_costs, only_from)
+    if fast is not None:
+        return fast
     # Every state, or the states reachable from only_from under the policy (a closed system).
     if only_from is None:
         sub = np.arange(n_s)
@@ -160,6 +163,32 @@ def policy_values(
     values = np.full(n_s, np.nan)
     values[sub] = _solve_policy(moves, costs, goal[sub])
     return values
+
+
+def _compiled_values(
+    ssp: SSP,
+    rows: np.ndarray,
+    policy: np.ndarray,
+    goal: np.ndarray,
+    extra_costs: np.ndarray | None,
+    only_from: np.ndarray | None,
+) -> np.ndarray | None:
+    """:func:`policy_values` by :func:`multicas._components.policy_evaluation` (one strongly connected component
+    of the policy graph at a time), or None if a component is too large for it (then a sparse solve)."""
+    from multicas._components import policy_evaluation  # numba: imported (and compiled) on first use
+    from multicas._sweeps import read_only
+
+    n_s = ssp.n_states
+    costs = ssp.costs[np.arange(n_s), policy].astype(float)
+    if extra_costs is not None:
+        costs = costs + np.asarray(extra_costs, dtype=float)
+    costs[goal] = 0.0
+    roots = np.arange(n_s) if only_from is None else np.array(only_from, dtype=np.int64).ravel()
+    matrix = ssp.transitions
+    values, complete = policy_evaluation(
+        read_only(matrix.indptr), read_only(matrix.indices), read_only(matrix.data), rows, costs, goal, roots
+    )
+    return values if complete else None
 
 
 def _closure(transitions: sp.csr_matrix, rows: np.ndarray, goal: np.ndarray, starts: np.ndarray) -> np.ndarray:

@@ -30,6 +30,7 @@ import zenoh
 from multicas.campus import load_campus
 from multicas.errors import ConfigError, MulticasError, TransportError
 from multicas.feedback import FeedbackRecord
+from multicas.planning import warm_up
 from multicas.runtime.config import RunConfig
 from multicas.runtime.robots import LocalRobots, baseline_fields, build_local, start_fields
 from multicas.runtime.world_messages import AgentReply, WorldMessage, decode_reset, decode_step
@@ -260,6 +261,7 @@ def agent_main(argv: Sequence[str] | None = None, *, stop: threading.Event | Non
         role = robots[0] if len(robots) == 1 else "agents"
         auth = auth_from_args(args, run=run, role=role, what=f"multicas agent {robots[0]}")
         config = TransportConfig(mode="client", connect=(args.connect,), auth=auth)
+        warm_up()  # the planner's kernels, compiled or loaded before the world may wait on this process
         with open_session(config) as session:
             process = AgentProcess(session, run, robots, args.idle_timeout)
             try:

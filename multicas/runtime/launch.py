@@ -53,6 +53,7 @@ from types import FrameType
 from typing import Any
 
 from multicas.errors import ConfigError, MulticasError, TransportError
+from multicas.planning import warm_up
 from multicas.runtime.config import RunConfig
 from multicas.runtime.folder import LAUNCH_FILES
 from multicas.transport.config import free_port, loopback_endpoint, parse_endpoint
@@ -249,6 +250,7 @@ class Launch:
             args += ["--profile", config.profile, "--operator-model", config.operator_model, "--connect", router]
             services["discovery"] = args
             run_flags += ["--discovery-at", router]
+        warm_up()  # compile the planner once here, so that the agent processes all load it from the cache
         self._start(services)
         argv = [sys.executable, "-m", "multicas.cli", "world", *_flags(asdict(config)), *run_flags]
         log.info("starting the world: %s", " ".join(argv[3:]))

@@ -13,7 +13,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from multicas.autonomy import CostModel
-from multicas.cas import N_CAS_ACTIONS, Plan
+from multicas.cas import N_CAS_ACTIONS, Plan, plan
 from multicas.domain import DomainModel
 from multicas.errors import PlanningError
 from multicas.ssp import SSP
@@ -93,3 +93,44 @@ def assert_same_plan(result: object, reference: tuple) -> None:
     np.testing.assert_array_equal(result.solution.policy, policy)
     np.testing.assert_array_equal(result.action * N_LEVELS + result.level, policy)
     assert (result.solution.iterations, result.solution.residual) == (sweeps, residual)
+
+
+def assert_equivalent_plan(result: object, reference: tuple, tolerance: float = 1e-7) -> None:
+    """``result`` reaches ``reference``'s fixed point: the same infinite values, values and Q within
+    ``tolerance``, and a policy that is greedy for the reference's Q (up to ``tolerance``). Sweep counts
+    differ by design (Gauss-Seidel with exact policy evaluation against synchronous sweeps)."""
+    values, q, _policy, _sweeps, _residual = reference
+    assert isinstance(result, Plan)
+    np.testing.assert_array_equal(np.isfinite(result.values), np.isfinite(values))
+    np.testing.assert_allclose(result.values, values, rtol=0, atol=tolerance)
+    np.testing.assert_array_equal(np.isfinite(result.solution.q_values), np.isfinite(q))
+    np.testing.assert_allclose(result.solution.q_values, q, rtol=0, atol=tolerance)
+    n = len(values)
+    chosen = q[np.arange(n), result.solution.policy]
+    best = q.min(axis=1)
+    assert np.all((chosen <= best + tolerance) | ~np.isfinite(best))
+    np.testing.assert_array_equal(result.action * N_LEVELS + result.level, result.solution.policy)
+
+
+def assert_plans_match(model: SSP, reference_ssp: SSP, warm_start: np.ndarray | None = None) -> None:
+    """Plan ``model`` both ways against :func:`reference_solve` on ``reference_ssp``: the synchronous
+    (``jacobi``) sweeps equal it bit for bit, the default solver reaches the same fixed point."""
+    reference = reference_solve(reference_ssp, warm_start)
+    assert_same_plan(plan(model, warm_start=warm_start, method="jacobi"), reference)
+    assert_equivalent_plan(plan(model, warm_start=warm_start), reference)
+
+
+def reference_level_q(ssp: SSP, values: np.ndarray) -> np.ndarray:
+    """Q of every row given V, with sparse products (the implementation the compiled one replaced):
+    ``(C + sum_{s' != s} T V) / (1 - p_self)``, inf for a row that never leaves or may reach an inf value."""
+    coo = ssp.transitions.tocoo()
+    on_diag = coo.col == coo.row // ssp.n_actions
+    p_self = np.bincount(coo.row[on_diag], weights=coo.data[on_diag], minlength=coo.shape[0])
+    off = sp.csr_matrix((coo.data[~on_diag], (coo.row[~on_diag], coo.col[~on_diag])), shape=coo.shape)
+    expected = off @ np.where(np.isfinite(values), values, 0.0)
+    dead = (off @ (~np.isfinite(values)).astype(float)) > 0
+    escape = 1.0 - p_self
+    with np.errstate(divide="ignore", invalid="ignore"):
+        q = np.where(escape > 1e-12, (ssp.costs.ravel() + expected) / np.where(escape > 1e-12, escape, 1.0), np.inf)
+    q[dead] = np.inf
+    return q.reshape(ssp.n_states, N_ACTIONS, N_LEVELS)

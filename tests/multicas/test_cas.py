@@ -9,7 +9,13 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from reference_solver import assert_same_plan, reference_build, reference_solve
+from reference_solver import (
+    assert_equivalent_plan,
+    assert_same_plan,
+    reference_build,
+    reference_level_q,
+    reference_solve,
+)
 
 from multicas import cas as cas_module
 from multicas.autonomy import CostModel, initial_allowed_levels, level_mask
@@ -169,6 +175,7 @@ def test_policy_never_picks_a_level_outside_kappa(tiny_campus: Campus, seed: int
     # all_level_q agrees with the solver's Q wherever the level is allowed.
     q_all = all_level_q(ssp, result.values)
     np.testing.assert_allclose(q_all[live][mask[live]], result.q[live][mask[live]], rtol=1e-9)
+    np.testing.assert_array_equal(q_all, reference_level_q(ssp, result.values))  # the same operations
     # ... and computed for some state-actions only, it gives their very numbers (inf elsewhere).
     q_some = all_level_q(ssp, result.values, only=domain.flagged)
     np.testing.assert_array_equal(q_some[domain.flagged], q_all[domain.flagged])
@@ -199,7 +206,8 @@ def test_the_model_owns_its_matrix_and_plans_generically_once_it_is_replaced(
     fast = plan(model)
     assert generic == []
     reference = reference_solve(SSP(*reference_build(domain, feedback), goals, start, model.allowed.copy()))
-    assert_same_plan(fast, reference)
+    assert_equivalent_plan(fast, reference)
+    assert_same_plan(plan(model, method="jacobi"), reference)
     # The matrix cannot be edited in place (so the fast path's data cannot silently describe another matrix).
     matrix = model.transitions
     for array in (matrix.data, matrix.indices, matrix.indptr):
@@ -210,11 +218,11 @@ def test_the_model_owns_its_matrix_and_plans_generically_once_it_is_replaced(
     with pytest.raises(ValueError, match="read-only"):
         matrix[0, matrix.indices[0]] = 0.5  # an existing entry: scipy writes into the data array
     assert model.has_built_matrix()
-    assert_same_plan(plan(model), reference)
+    assert_equivalent_plan(plan(model), reference)
     assert generic == []
     # A plain SSP with the same matrix is planned by the generic solver, with the same result.
     plain = SSP(matrix, model.costs, goals, start, model.allowed)
-    assert_same_plan(plan(plain), reference)
+    assert_same_plan(plan(plain, method="jacobi"), reference)
     assert generic == [plain]
     # Replacing one of the matrix's arrays (here by an edited copy of the data) is followed by the generic
     # solver: halving the probabilities of the start's chosen row makes that row, and so the start, cheaper.
@@ -224,7 +232,7 @@ def test_the_model_owns_its_matrix_and_plans_generically_once_it_is_replaced(
     matrix.data = edited
     assert not model.has_built_matrix()
     replanned = plan(model)
-    assert_same_plan(replanned, reference_solve(SSP(matrix.copy(), model.costs, goals, start, model.allowed)))
+    assert_equivalent_plan(replanned, reference_solve(SSP(matrix.copy(), model.costs, goals, start, model.allowed)))
     assert replanned.values[start] < fast.values[start]
     assert generic == [plain, model]
 

@@ -11,12 +11,12 @@ from collections.abc import Callable
 
 import numpy as np
 import pytest
-from reference_solver import assert_same_plan, reference_build, reference_solve
+from reference_solver import assert_plans_match, reference_build, reference_level_q
 
 from multicas import _cas_fast
 from multicas.autonomy import CostModel, initial_allowed_levels, level_mask
 from multicas.campus import Campus, load_campus
-from multicas.cas import N_CAS_ACTIONS, build_cas, no_feedback, plan
+from multicas.cas import N_CAS_ACTIONS, all_level_q, build_cas, no_feedback, plan
 from multicas.domain import DomainModel, build_domain
 from multicas.ssp import SSP
 from multicas.types import N_LEVELS
@@ -62,16 +62,16 @@ def test_fast_build_and_plan_equal_the_reference_bit_for_bit(name: str) -> None:
             np.testing.assert_array_equal(getattr(ssp.transitions, part), getattr(matrix, part))
         np.testing.assert_array_equal(ssp.costs, cost)
         reference = SSP(matrix, cost, goals, start, allowed.reshape(domain.n_states, N_CAS_ACTIONS).copy())
-        assert_same_plan(plan(ssp), reference_solve(reference))
+        assert_plans_match(ssp, reference)
         if previous is not None:  # warm start, as a replan does
-            assert_same_plan(plan(ssp, warm_start=previous), reference_solve(reference, previous))
+            assert_plans_match(ssp, reference, previous)
         previous = plan(ssp).values
         # A replan that changes a few feedback values only reuses the cached pattern and grid shape.
         obstacles = rng.choice(domain.obstacle_states, 5, replace=False)
         feedback[obstacles, domain.obstacle_action[obstacles]] = rng.uniform(0.05, 0.99, (5, 2))
         ssp = build_cas(domain, feedback, allowed, goals, start, model)
         reference = SSP(*reference_build(domain, feedback, model), goals, start, ssp.allowed.copy())
-        assert_same_plan(plan(ssp, warm_start=previous), reference_solve(reference, previous))
+        assert_plans_match(ssp, reference, previous)
 
 
 def test_fast_path_keeps_dead_ends_infinite(line_campus: Callable[[str], Campus]) -> None:
@@ -85,14 +85,19 @@ def test_fast_path_keeps_dead_ends_infinite(line_campus: Callable[[str], Campus]
     ssp = build_cas(domain, feedback, allowed, goals, domain.cell_state(0, 2))
     result = plan(ssp)
     reference = SSP(*reference_build(domain, feedback), goals, ssp.start, ssp.allowed.copy())
-    assert_same_plan(result, reference_solve(reference))
+    assert_plans_match(ssp, reference)
     assert np.isinf(result.values[domain.cell_state(0, 0)])
     assert np.isfinite(result.values[domain.cell_state(0, 2)])
+    # The Q of every level (into the dead end too) is the sparse formula's, bit for bit.
+    q = all_level_q(ssp, result.values)
+    np.testing.assert_array_equal(q, reference_level_q(ssp, result.values))
+    assert np.isinf(q).any()
+    assert np.isfinite(q).any()
     # Allowing level 0 again makes every state live: the cached dead-end set must not be reused.
     allowed[domain.flagged, 0] = True
     ssp = build_cas(domain, feedback, allowed, goals, ssp.start)
     reference = SSP(*reference_build(domain, feedback), goals, ssp.start, ssp.allowed.copy())
-    assert_same_plan(plan(ssp), reference_solve(reference))
+    assert_plans_match(ssp, reference)
     assert np.isfinite(plan(ssp).values).all()
 
 
@@ -110,10 +115,10 @@ def test_fast_path_follows_changes_to_the_ssp_and_falls_back_for_unusual_domains
     ssp.allowed[states[:20], actions[:20] * N_LEVELS + 0] = False
     ssp.costs[:, 3::N_LEVELS] += 0.5
     reference = SSP(ssp.transitions.copy(), ssp.costs.copy(), goals, start, ssp.allowed.copy())
-    assert_same_plan(plan(ssp), reference_solve(reference))
+    assert_plans_match(ssp, reference)
     # A replaced matrix is planned by the generic solver.
     ssp.transitions = reference.transitions.copy()
-    assert_same_plan(plan(ssp), reference_solve(reference))
+    assert_plans_match(ssp, reference)
     # A domain whose tau is not a subset of T has no cached pattern: the generic build is used.
     odd_tau = domain.human_transitions.copy()
     assert odd_tau.indptr[1] == 1  # state 0, north: one successor
@@ -126,4 +131,4 @@ def test_fast_path_follows_changes_to_the_ssp_and_falls_back_for_unusual_domains
     matrix, cost = reference_build(odd, feedback)
     for part in ("indptr", "indices", "data"):
         np.testing.assert_array_equal(getattr(ssp.transitions, part), getattr(matrix, part))
-    assert_same_plan(plan(ssp), reference_solve(SSP(matrix, cost, goals, start, ssp.allowed.copy())))
+    assert_plans_match(ssp, SSP(matrix, cost, goals, start, ssp.allowed.copy()))

@@ -142,7 +142,7 @@ def test_competence_uses_the_same_solution_as_the_reference(reference_truth: tup
     reference = SSP(matrix, cost, goals, int(goals[0]), allowed.reshape(complete.n_states, N_CAS_ACTIONS).copy())
     values = reference_solve(reference)[0]
     expected = np.where(allowed, all_level_q(reference, values), np.inf)
-    np.testing.assert_array_equal(truth.q, expected)
+    np.testing.assert_allclose(truth.q, expected, rtol=0, atol=1e-7)  # the same fixed point (see test_planning)
 
 
 def _plan_with(domain: DomainModel, feedback: np.ndarray, kappa: np.ndarray, goals: np.ndarray):

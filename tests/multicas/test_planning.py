@@ -15,7 +15,7 @@ from multicas.cas import build_cas
 from multicas.domain import build_domain
 from multicas.errors import ModelError, PlanningError
 from multicas.feedback import feedback_array
-from multicas.planning import solve
+from multicas.planning import SWEEP_METHODS, solve
 from multicas.ssp import SSP
 
 
@@ -108,9 +108,10 @@ def test_closed_form_self_loop_converges_in_few_sweeps() -> None:
     assert sol.iterations < 34
 
 
-def test_planning_error_when_max_iterations_is_too_small() -> None:
+@pytest.mark.parametrize("method", SWEEP_METHODS)
+def test_planning_error_when_max_iterations_is_too_small(method: str) -> None:
     with pytest.raises(PlanningError, match=r"did not converge in 1 sweeps \(residual"):
-        solve(branch_ssp(1.5), max_iterations=1)
+        solve(branch_ssp(2.0), max_iterations=1, method=method)
 
 
 def test_dead_end_states_get_infinite_value() -> None:
@@ -220,19 +221,78 @@ def with_dead_ends(ssp: SSP, n_dead: int) -> SSP:
 @settings(max_examples=80, deadline=None)
 @given(proper_ssps(), st.integers(0, 2), st.integers(0, 2**32 - 1))
 def test_solver_equals_the_full_sweep_reference_bit_for_bit(ssp: SSP, n_dead: int, seed: int) -> None:
-    """Leaving inf rows out of the sweeps changes nothing: values, Q, policy, sweeps and residual are equal."""
+    """Synchronous sweeps on the grid (``jacobi``) change nothing against sweeping every row: values, Q,
+    policy, sweeps and residual are equal; the default solver reaches the same fixed point."""
     if n_dead:
         ssp = with_dead_ends(ssp, n_dead)
     rng = np.random.default_rng(seed)
     for warm in (None, rng.uniform(0.0, 30.0, ssp.n_states)):
-        sol = solve(ssp, warm_start=warm)
+        sol = solve(ssp, warm_start=warm, method="jacobi")
         values, q, policy, sweeps, residual = reference_solve(ssp, warm)
         np.testing.assert_array_equal(sol.values, values)
         np.testing.assert_array_equal(sol.q_values, q)
         np.testing.assert_array_equal(sol.policy, policy)
         assert (sol.iterations, sol.residual) == (sweeps, residual)
+        fast = solve(ssp, warm_start=warm)
+        np.testing.assert_array_equal(np.isfinite(fast.values), np.isfinite(values))
+        np.testing.assert_allclose(fast.values, values, rtol=0, atol=1e-8)
+        np.testing.assert_allclose(fast.q_values, q, rtol=0, atol=1e-8)
+        assert np.all(q[np.arange(ssp.n_states), fast.policy] <= q.min(axis=1) + 1e-8)
+        assert fast.iterations <= sweeps
     if sweeps > 1:  # the same sweep count decides when PlanningError is raised
         with pytest.raises(PlanningError):
-            solve(ssp, warm_start=warm, max_iterations=sweeps - 1)
+            solve(ssp, warm_start=warm, max_iterations=sweeps - 1, method="jacobi")
         with pytest.raises(PlanningError):
             reference_solve(ssp, warm, max_iterations=sweeps - 1)
+
+
+def test_an_unknown_sweep_method_is_refused() -> None:
+    with pytest.raises(PlanningError, match="unknown sweep method 'newton'"):
+        solve(branch_ssp(1.5), method="newton")
+
+
+def test_policy_evaluation_solves_a_loop_between_states_in_one_sweep() -> None:
+    """A retry loop through another state (2 -> 1 -> 2 with probability .2) is a geometric tail for plain
+    sweeps, about 15 of them to 1e-10 here; the exact evaluation of the loop ends it after one sweep."""
+    ssp = branch_ssp(2.0)  # safe is optimal at state 0: the first policy (risky, nearest the goal) is not
+    jacobi = solve(ssp, method="jacobi")
+    fast = solve(ssp)
+    assert jacobi.iterations >= 10
+    assert fast.iterations == 2  # one sweep that finds the better action, one that confirms it
+    np.testing.assert_allclose(fast.values, [3.5, 2.5, 1.5, 0.0], rtol=0, atol=1e-12)
+
+
+def test_states_that_risk_a_dead_end_under_every_policy_are_infinite_from_any_start() -> None:
+    """0 -> {goal 1, dead 2} is infinite although the goal is reachable from it; 3 -> {0, goal 1}: also
+    infinite; 4 -> 5 and 5 -> {4, goal}: finite through a loop, V(5) = 1 + V(4) / 2 = 3, V(4) = 4."""
+    t = np.zeros((6, 6))
+    t[0, [1, 2]] = 0.5
+    t[1, 1] = t[2, 2] = 1.0
+    t[3, [0, 1]] = 0.5
+    t[4, 5] = 1.0
+    t[5, [4, 1]] = [0.5, 0.5]
+    ssp = SSP(sp.csr_matrix(t), np.ones((6, 1)), goals=np.array([1]), start=5)
+    for warm in (None, np.zeros(6), np.full(6, 7.0)):
+        sol = solve(ssp, warm_start=warm)
+        assert sol.values.tolist() == [np.inf, 0.0, np.inf, np.inf, 4.0, 3.0]
+
+
+@pytest.mark.parametrize("n", [30, 300])
+def test_a_random_walk_larger_than_an_exact_component_reaches_the_same_fixed_point(n: int) -> None:
+    """A walk on a line that steps towards the goal w.p. .6 and back w.p. .4 is one strongly connected
+    component of n states: beyond MAX_EXACT_COMPONENT it is left to the sweeps, below it solved exactly."""
+    t = np.zeros((n, 2, n))
+    for s in range(1, n):
+        t[s, 0, s - 1] = 0.6
+        t[s, 0, min(s + 1, n - 1)] += 0.4
+        t[s, 1, s - 1] = 1.0  # a sure step that costs more
+    t[0, :, 0] = 1.0
+    costs = np.column_stack([np.ones(n), np.full(n, 5.5)])  # the walk (5 per step on average) is optimal
+    costs[0] = 0.0
+    ssp = SSP(sp.csr_matrix(t.reshape(2 * n, n)), costs, goals=np.array([0]), start=n - 1)
+    ssp.validate()
+    reference = solve(ssp, method="jacobi")
+    fast = solve(ssp)
+    np.testing.assert_allclose(fast.values, reference.values, rtol=0, atol=1e-8)
+    np.testing.assert_array_equal(fast.policy, reference.policy)
+    assert fast.iterations < reference.iterations

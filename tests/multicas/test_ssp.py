@@ -5,6 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import scipy.sparse as sp
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from multicas.errors import ModelError
 from multicas.ssp import SSP, policy_values
@@ -137,3 +139,72 @@ def test_policy_values_from_some_states_match_the_full_solve_on_what_they_reach(
         assert reached[start]
         assert reached.sum() < domain.n_states
         np.testing.assert_allclose(some[reached], full[reached], rtol=1e-10)
+
+
+def dense_policy_values(t: np.ndarray, costs: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    """The reference: V of the policy with transitions ``t`` (n x n) by one dense solve, inf where the
+    policy may reach a state from which it never arrives."""
+    n = len(costs)
+    p = np.where(goal[:, None], 0.0, t)
+    edges = p > 0
+    reach = edges | np.eye(n, dtype=bool)
+    for _ in range(int(np.ceil(np.log2(n))) + 1):  # transitive closure by squaring
+        reach = reach | ((reach.astype(int) @ reach.astype(int)) > 0)
+    arrives = reach[:, goal].any(axis=1)
+    stuck = reach[:, ~arrives].any(axis=1)
+    values = np.full(n, np.inf)
+    values[goal] = 0.0
+    live = ~goal & ~stuck
+    if live.any():
+        sub = p[np.ix_(live, live)]
+        values[live] = np.linalg.solve(np.eye(live.sum()) - sub, costs[live])
+    return values
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(2, 9), st.integers(0, 2**32 - 1), st.floats(0.0, 0.9))
+def test_policy_values_equal_a_dense_solve_with_loops_and_dead_ends(n: int, seed: int, closed: float) -> None:
+    """Random policies on random SSPs: self-loops, loops through several states, states that never arrive."""
+    rng = np.random.default_rng(seed)
+    t = np.zeros((n, n))
+    for s in range(n):
+        support = rng.choice(n, size=int(rng.integers(1, min(n, 3) + 1)), replace=False)
+        t[s, support] = rng.uniform(0.1, 1.0, support.size)
+        t[s] /= t[s].sum()
+    goal = np.zeros(n, dtype=bool)
+    goal[0] = True
+    t[0] = 0.0
+    t[0, 0] = 1.0
+    if rng.random() < closed:  # a state that only loops on itself: it and whatever may reach it never arrive
+        trap = int(rng.integers(1, n))
+        t[trap] = 0.0
+        t[trap, trap] = 1.0
+    costs = rng.uniform(0.5, 3.0, n)
+    ssp = SSP(sp.csr_matrix(t), costs[:, None], goals=np.array([0]), start=n - 1)
+    expected = dense_policy_values(t, costs, goal)
+    got = policy_values(ssp, np.zeros(n, dtype=np.int64))
+    np.testing.assert_array_equal(np.isinf(got), np.isinf(expected))
+    np.testing.assert_allclose(got, expected, rtol=1e-9, atol=1e-9)
+    start = int(rng.integers(0, n))
+    some = policy_values(ssp, np.zeros(n, dtype=np.int64), only_from=np.array([start]))
+    reached = ~np.isnan(some)
+    assert reached[start]
+    np.testing.assert_allclose(some[reached], expected[reached], rtol=1e-9, atol=1e-9)
+
+
+def test_policy_values_of_a_loop_too_large_for_one_exact_block_fall_back_to_a_sparse_solve() -> None:
+    """A 400-state walk (.6 towards the goal, .4 back) is one component beyond the compiled solver's size."""
+    n = 400
+    t = np.zeros((n, n))
+    for s in range(1, n):
+        t[s, s - 1] = 0.6
+        t[s, min(s + 1, n - 1)] += 0.4
+    t[0, 0] = 1.0
+    costs = np.ones(n)
+    costs[0] = 0.0
+    ssp = SSP(sp.csr_matrix(t), costs[:, None], goals=np.array([0]), start=n - 1)
+    goal = np.zeros(n, dtype=bool)
+    goal[0] = True
+    np.testing.assert_allclose(
+        policy_values(ssp, np.zeros(n, dtype=np.int64)), dense_policy_values(t, costs, goal), rtol=1e-9
+    )
