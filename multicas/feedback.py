@@ -16,7 +16,7 @@ from __future__ import annotations
 import json
 import uuid
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -24,7 +24,7 @@ import numpy as np
 from multicas.campus import Campus
 from multicas.domain import DomainModel
 from multicas.errors import ConfigError, NotFittedError
-from multicas.types import ACTION_INDEX, OBSTACLE_ACTION, Signal
+from multicas.types import ACTION_INDEX, OBSTACLE_ACTION, Signal, shallow_fields
 
 KIND_OF_ACTION: dict[str, str] = {action: kind for kind, action in OBSTACLE_ACTION.items()}
 
@@ -60,7 +60,7 @@ class FeedbackRecord:
 
     def to_dict(self) -> dict[str, object]:
         """A JSON-ready dict."""
-        out = asdict(self)
+        out = shallow_fields(self)
         out["features"] = dict(self.features)
         return out
 

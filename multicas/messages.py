@@ -12,12 +12,12 @@ from __future__ import annotations
 import dataclasses
 import json
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
 from multicas.errors import TransportError
 from multicas.feedback import FeedbackRecord
-from multicas.types import ACTIONS, AnswerStatus, Signal
+from multicas.types import ACTIONS, AnswerStatus, Signal, shallow_fields
 from multicas.validation import (
     MAX_COUNTER,
     MAX_FEATURES,
@@ -148,7 +148,7 @@ class FeedbackQuery:
 
     def to_json(self) -> bytes:
         """Encode as JSON bytes."""
-        body = asdict(self)
+        body = shallow_fields(self)
         body["features"] = dict(self.features)
         return encode_message(self.KIND, body)
 
@@ -193,7 +193,7 @@ class FeedbackAnswer:
 
     def to_json(self) -> bytes:
         """Encode as JSON bytes."""
-        return encode_message(self.KIND, asdict(self))
+        return encode_message(self.KIND, shallow_fields(self))
 
     @classmethod
     def from_json(cls, payload: bytes | str) -> FeedbackAnswer:

@@ -3,8 +3,9 @@ the typed step and reset infos of the campus environment (the env fills them, th
 
 from __future__ import annotations
 
+import dataclasses
 from enum import IntEnum, StrEnum
-from typing import TypedDict
+from typing import Any, TypedDict
 
 
 class Level(IntEnum):
@@ -124,3 +125,9 @@ class ResetInfo(TypedDict):
     start: tuple[int, int]
     goal: tuple[int, int]
     episode: int
+
+
+def shallow_fields(obj: Any) -> dict[str, Any]:
+    """A dataclass instance's fields as a dict, values as they are: ``dataclasses.asdict`` deep-copies every
+    value, which made it a tenth of a fleet run's time on the feedback hot path (a query per answer)."""
+    return {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)}
