@@ -131,13 +131,48 @@ class FeedbackTable:
         )
 
 
+class _Columns:
+    """One action's records as growing columns (capacity doubles), each record coded once as it arrives."""
+
+    __slots__ = ("codes", "episode", "level", "n", "operator", "robot", "yes")
+
+    def __init__(self, n_features: int) -> None:
+        self.n = 0
+        self.codes = np.empty((16, n_features), dtype=np.int16)
+        self.level = np.empty(16, dtype=np.int8)
+        self.yes = np.empty(16, dtype=bool)
+        self.robot = np.empty(16, dtype=object)
+        self.operator = np.empty(16, dtype=object)
+        self.episode = np.empty(16, dtype=np.int64)
+
+    def append(self, codes: list[int], record: FeedbackRecord) -> None:
+        if self.n == self.level.size:
+            for name in ("codes", "level", "yes", "robot", "operator", "episode"):
+                old = getattr(self, name)
+                grown = np.empty((2 * old.shape[0], *old.shape[1:]), dtype=old.dtype)
+                grown[: self.n] = old[: self.n]
+                setattr(self, name, grown)
+        i = self.n
+        self.codes[i] = codes
+        self.level[i] = record.level
+        self.yes[i] = record.yes
+        self.robot[i] = record.robot
+        self.operator[i] = record.operator
+        self.episode[i] = record.episode
+        self.n += 1
+
+
 @dataclass(eq=False)
 class FeedbackLog:
-    """All feedback records a learner has seen, idempotent by record id, with cached columnar tables."""
+    """All feedback records a learner has seen, idempotent by record id, with cached columnar tables.
+
+    Each record is coded into its action's columns once, as it arrives, so a table after new records is a
+    copy of the columns (not a pass over every record in Python).
+    """
 
     campus: Campus
     _records: dict[str, FeedbackRecord] = field(default_factory=dict)
-    _by_action: dict[str, list[FeedbackRecord]] = field(default_factory=dict)
+    _columns: dict[str, _Columns] = field(default_factory=dict)
     _tables: dict[str, FeedbackTable] = field(default_factory=dict)
     _value_codes: dict[str, dict[str, dict[str, int]]] = field(default_factory=dict)
 
@@ -150,8 +185,11 @@ class FeedbackLog:
             return False
         if record.action not in KIND_OF_ACTION:
             raise ConfigError(f"feedback record {record.record_id}: {record.action!r} is not an obstacle action")
+        columns = self.columns(record.action)
+        lookup = self._lookup(record.action)
+        codes = [lookup[f].get(record.features.get(f, ""), -1) for f in columns]
         self._records[record.record_id] = record
-        self._by_action.setdefault(record.action, []).append(record)
+        self._columns.setdefault(record.action, _Columns(len(columns))).append(codes, record)
         self._tables.pop(record.action, None)
         return True
 
@@ -167,6 +205,16 @@ class FeedbackLog:
         """The complete feature names for ``action``."""
         return self.campus.kind_features(KIND_OF_ACTION[action])
 
+    def _lookup(self, action: str) -> dict[str, dict[str, int]]:
+        """Feature -> value -> code, for ``action``'s features."""
+        lookup = self._value_codes.get(action)
+        if lookup is None:
+            kind = KIND_OF_ACTION[action]
+            values = {f: self.campus.feature_values(kind, f) for f in self.columns(action)}
+            lookup = {f: {v: i for i, v in enumerate(vs)} for f, vs in values.items()}
+            self._value_codes[action] = lookup
+        return lookup
+
     def table(self, action: str) -> FeedbackTable:
         """The columnar table of ``action`` (rebuilt only when new records arrived)."""
         cached = self._tables.get(action)
@@ -174,24 +222,19 @@ class FeedbackLog:
             return cached
         kind = KIND_OF_ACTION[action]
         columns = self.columns(action)
-        values = [self.campus.feature_values(kind, f) for f in columns]
-        lookup = self._value_codes.setdefault(
-            action, {f: {v: i for i, v in enumerate(vs)} for f, vs in zip(columns, values, strict=True)}
-        )
-        rows = self._by_action.get(action, [])
-        codes = np.array(
-            [[lookup[f].get(r.features.get(f, ""), -1) for f in columns] for r in rows], dtype=np.int16
-        ).reshape(len(rows), len(columns))
+        cardinality = tuple(len(self.campus.feature_values(kind, f)) for f in columns)
+        got = self._columns.get(action) or _Columns(len(columns))
+        n = got.n
         table = FeedbackTable(
             action=action,
             columns=columns,
-            cardinality=tuple(len(v) for v in values),
-            codes=codes,
-            level=np.array([r.level for r in rows], dtype=np.int8),
-            yes=np.array([r.yes for r in rows], dtype=bool),
-            robot=np.array([r.robot for r in rows], dtype=object),
-            operator=np.array([r.operator for r in rows], dtype=object),
-            episode=np.array([r.episode for r in rows], dtype=np.int64),
+            cardinality=cardinality,
+            codes=got.codes[:n].copy(),
+            level=got.level[:n].copy(),
+            yes=got.yes[:n].copy(),
+            robot=got.robot[:n].copy(),
+            operator=got.operator[:n].copy(),
+            episode=got.episode[:n].copy(),
         )
         self._tables[action] = table
         return table
