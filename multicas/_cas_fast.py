@@ -86,7 +86,7 @@ class Layout:
     reverse_entry: np.ndarray  # off-diagonal entry number
     reverse_source: np.ndarray  # its state
     patterns: dict[str, _Pattern] = field(default_factory=dict)  # the last build's pattern (see _pattern)
-    # The last plan's grid shape (see prepare_rows) and dead states (key: goals and edges).
+    # The last plan's dead states (key: goals and edges; see _dead_states).
     grids: dict[str, Any] = field(default_factory=dict)
 
 
@@ -334,28 +334,23 @@ def prepare(built: FastData, model: SSP) -> PreparedSSP | None:
         lengths=layout.off_lengths,
         columns=layout.off_columns,
         data=built.off_data,
-        p_self=lambda rows: _self_loops(layout, built, rows),
+        p_self=_self_loops(layout, built),
         allowed=allowed.ravel(),
         costs=model.costs.ravel(),
         goals=model.goals,
         dead=_dead_states(layout, built, allowed, model.goals),
         twins=twins.ravel(),
-        cache=layout.grids,
     )
 
 
-def _self_loops(layout: Layout, built: FastData, rows: np.ndarray) -> np.ndarray:
-    """The self-loop probability of the CAS rows ``rows``."""
-    sa, level = np.divmod(rows, N_LEVELS)
-    out = layout.t_positive[layout.self_entry[sa]]  # most rows that are not twins are level 3
-    other = np.flatnonzero(level != N_LEVELS - 1)
-    sa, level = sa[other], level[other]
-    at = level == 0
-    out[other[at]] = layout.tau_positive[layout.self_entry[sa[at]]]
-    for lvl, per_sa in ((1, built.self_level1), (2, built.self_level2)):
-        at = level == lvl
-        out[other[at]] = per_sa[sa[at]]
-    return out
+def _self_loops(layout: Layout, built: FastData) -> np.ndarray:
+    """The self-loop probability of every CAS row (row ``sa * N_LEVELS + level``)."""
+    out = np.empty((layout.self_entry.size, N_LEVELS))
+    out[:, 0] = layout.tau_positive[layout.self_entry]
+    out[:, 1] = built.self_level1
+    out[:, 2] = built.self_level2
+    out[:, 3] = layout.t_positive[layout.self_entry]
+    return out.ravel()
 
 
 def _dead_states(layout: Layout, built: FastData, allowed: np.ndarray, goals: np.ndarray) -> np.ndarray:

@@ -3,11 +3,13 @@
 A campus CAS has a few thousand states, but a plan is a hundred of them long: synchronous numpy sweeps
 move values one state per sweep and each pays a dozen calls' overhead on small arrays. Here:
 
+* :func:`build_grid` lays the useful rows out on the grid (two passes over the rows);
 * :func:`sweep_setup` finds the states of finite value, a proper first policy and the sweep order
   (breadth first from the goals);
 * :func:`sweep` updates every state in place, in that order (Gauss-Seidel), and records the greedy row;
   between sweeps the planner evaluates that policy exactly (:func:`multicas._components.evaluate`);
-* :func:`q_table` computes every row's Q and the greedy action once the values have converged.
+* :func:`q_table` computes every row's Q and the greedy action once the values have converged;
+  :func:`row_q` the Q of given rows of a plain CSR matrix (the kappa update's levels).
 
 Every kernel takes the planner's slot-major grid (:mod:`multicas.grid`: row ``slot * n_states + s``,
 successor probabilities already divided by ``1 - p_self``, ``inf`` cost on empty slots) as raw CSR
@@ -264,3 +266,95 @@ def row_q(
         escape = 1.0 - stay
         out[i] = INF if dead or escape <= 1e-12 else (costs[r] + acc) / escape
     return out
+
+
+@numba.njit(cache=True, nogil=True)
+def build_grid(
+    n_states: int,
+    n_actions: int,
+    starts: np.ndarray,
+    lengths: np.ndarray,
+    columns: np.ndarray,
+    data: np.ndarray,
+    p_self: np.ndarray,
+    candidates: np.ndarray,
+    costs: np.ndarray,
+    epsilon: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The sweep grid of :func:`multicas.grid.prepare_rows`, in two passes over the candidate rows.
+
+    Returns (indptr, indices, values, grid_cost, n_slots, kept_rows, kept_positions, last_position,
+    last_inverse): a candidate row that leaves its state (``1 - p_self > epsilon``) is kept, at slot = its
+    rank among its state's kept rows; its nonzero off-diagonal entries, in order, divided by
+    ``1 - p_self``, and its cost likewise. ``last_position`` / ``last_inverse``: per block of ``data.shape[0]``
+    rows, the grid row and ``1 / (1 - p_self)`` of its last row (-1 and 1 if that row is not kept).
+    """
+    block = data.shape[0]
+    n_rows = n_states * n_actions
+    kept_rows = np.empty(n_rows, dtype=np.int64)
+    kept_positions = np.empty(n_rows, dtype=np.int64)
+    inverse = np.empty(n_rows)
+    slot_count = np.zeros(n_states, dtype=np.int64)
+    n_kept = 0
+    for r in range(n_rows):
+        if not candidates[r]:
+            continue
+        escape = 1.0 - p_self[r]
+        if escape > epsilon:
+            s = r // n_actions
+            kept_rows[n_kept] = r
+            kept_positions[n_kept] = slot_count[s]  # the slot for now; the grid row once n_slots is known
+            inverse[n_kept] = 1.0 / escape
+            slot_count[s] += 1
+            n_kept += 1
+    n_slots = 1
+    for s in range(n_states):
+        if slot_count[s] > n_slots:
+            n_slots = slot_count[s]
+    n_grid = n_slots * n_states
+    row_length = np.zeros(n_grid, dtype=np.int64)
+    for i in range(n_kept):
+        r = kept_rows[i]
+        position = kept_positions[i] * n_states + r // n_actions
+        kept_positions[i] = position
+        b, k = r // block, r % block
+        count = 0
+        for j in range(starts[b], starts[b] + lengths[b]):
+            if data[k, j] != 0.0:
+                count += 1
+        row_length[position] = count
+    indptr = np.zeros(n_grid + 1, dtype=np.int64)
+    for g in range(n_grid):
+        indptr[g + 1] = indptr[g] + row_length[g]
+    indices = np.empty(indptr[n_grid], dtype=np.int64)
+    values = np.empty(indptr[n_grid])
+    grid_cost = np.empty(n_grid)
+    grid_cost[:] = INF
+    n_blocks = n_rows // block
+    last_position = filled(n_blocks, -1)
+    last_inverse = np.ones(n_blocks)
+    for i in range(n_kept):
+        r = kept_rows[i]
+        position = kept_positions[i]
+        b, k = r // block, r % block
+        at = indptr[position]
+        for j in range(starts[b], starts[b] + lengths[b]):
+            if data[k, j] != 0.0:
+                indices[at] = columns[j]
+                values[at] = data[k, j] * inverse[i]
+                at += 1
+        grid_cost[position] = costs[r] * inverse[i]
+        if k == block - 1:
+            last_position[b] = position
+            last_inverse[b] = inverse[i]
+    return (
+        indptr,
+        indices,
+        values,
+        grid_cost,
+        n_slots,
+        kept_rows[:n_kept].copy(),
+        kept_positions[:n_kept].copy(),
+        last_position,
+        last_inverse,
+    )

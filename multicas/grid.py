@@ -12,19 +12,13 @@ are divided out: a row that stays with probability ``p`` has ``T / (1 - p)`` off
 
 from __future__ import annotations
 
-import hashlib
-from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
 
 from multicas.ssp import SSP
-
-#: Grid shapes kept per cache (a fleet's robots share a domain, each with its own kappa and bans).
-GRID_SHAPES = 16
 
 #: An action whose probability of leaving its state is at most this is treated as a pure self-loop (inf).
 ESCAPE_EPSILON = 1e-12
@@ -67,93 +61,6 @@ class PreparedSSP:
     dead: np.ndarray
 
 
-@dataclass(frozen=True, slots=True, eq=False)
-class _GridShape:
-    """Where the kept rows and their nonzero entries go on the grid (no probabilities; read-only)."""
-
-    kept_rows: np.ndarray
-    entries: np.ndarray  # flat index into ``data`` of every entry of the kept rows, in row order
-    nonzero: np.ndarray  # which of them are nonzero (the grid holds only those)
-    row_of: np.ndarray  # the kept row (0..) of each nonzero entry
-    target: np.ndarray  # its place in the grid's data
-    columns: np.ndarray  # the grid's CSR indices
-    indptr: np.ndarray  # the grid's CSR row pointers
-    n_slots: int
-    positions: np.ndarray  # the grid row of each kept row
-    last: np.ndarray  # which kept rows are the last row of their block
-    last_blocks: np.ndarray  # their blocks
-    last_positions: np.ndarray  # per block: the grid row of its last row, -1 if not kept
-
-
-def _grid_shape(
-    n_states: int,
-    n_actions: int,
-    block: int,
-    kept_rows: np.ndarray,
-    starts: np.ndarray,
-    lengths: np.ndarray,
-    columns: np.ndarray,
-    stride: int,
-    flat: np.ndarray,
-) -> _GridShape:
-    kept_states = kept_rows // n_actions
-    per_state = np.bincount(kept_states, minlength=n_states)
-    n_slots = max(int(per_state.max(initial=0)), 1)
-    first = np.cumsum(per_state) - per_state
-    positions = (np.arange(kept_rows.size) - first[kept_states]) * n_states + kept_states
-    # Every entry of the kept rows, grouped by row in kept order; the grid keeps the nonzero ones.
-    kept_block, kept_level = np.divmod(kept_rows, block)
-    kept_lengths = lengths[kept_block]
-    ends = np.cumsum(kept_lengths)
-    row_of = np.repeat(np.arange(kept_rows.size), kept_lengths)
-    entry = np.arange(row_of.size) + np.repeat(starts[kept_block] - (ends - kept_lengths), kept_lengths)
-    entries = kept_level[row_of] * stride + entry
-    nonzero = flat[entries] != 0
-    row_of = row_of[nonzero]
-    # Lay the rows out on the grid (slot-major): each row's entries go, in order, to its grid row.
-    counts = np.bincount(row_of, minlength=kept_rows.size)
-    grid_lengths = np.zeros(n_slots * n_states, dtype=np.int64)
-    grid_lengths[positions] = counts
-    indptr = np.zeros(n_slots * n_states + 1, dtype=np.int64)
-    np.cumsum(grid_lengths, out=indptr[1:])
-    target = (indptr[positions] - (np.cumsum(counts) - counts))[row_of] + np.arange(row_of.size)
-    index_type = np.int32 if max(row_of.size, n_states) < np.iinfo(np.int32).max else np.int64
-    grid_columns = np.empty(row_of.size, dtype=index_type)
-    grid_columns[target] = columns[entry[nonzero]]
-    last = kept_level == block - 1
-    last_positions = np.full(n_states * n_actions // block, -1, dtype=index_type)
-    last_positions[kept_block[last]] = positions[last]
-    shape = _GridShape(
-        kept_rows=kept_rows,
-        entries=entries,
-        nonzero=nonzero,
-        row_of=row_of,
-        target=target,
-        columns=grid_columns,
-        indptr=indptr.astype(index_type),
-        n_slots=n_slots,
-        positions=positions,
-        last=last,
-        last_blocks=kept_block[last],
-        last_positions=last_positions,
-    )
-    for name in (
-        "kept_rows",
-        "entries",
-        "nonzero",
-        "row_of",
-        "target",
-        "columns",
-        "indptr",
-        "positions",
-        "last",
-        "last_blocks",
-        "last_positions",
-    ):
-        getattr(shape, name).flags.writeable = False
-    return shape
-
-
 def prepare_rows(
     *,
     n_states: int,
@@ -168,7 +75,6 @@ def prepare_rows(
     goals: np.ndarray,
     dead: np.ndarray,
     twins: np.ndarray | None = None,
-    cache: dict[str, Any] | None = None,
 ) -> PreparedSSP:
     """Build the sweep grid from the off-diagonal entries of each row (rows ``s * n_actions + a``).
 
@@ -193,9 +99,6 @@ def prepare_rows(
         twins: optional boolean per row: the row is an exact copy (same transitions, bit for bit) of
             the last row of its block, at a cost at least as high, so it is never strictly better. Twins
             of an allowed last row are left out of the sweeps and get their Q at the end.
-        cache: optional dict in which the shapes of the last :data:`GRID_SHAPES` grids are kept (by their
-            kept rows) and reused while the kept rows and their zero entries are the same (a replan after a
-            feedback change, or another robot's plan with the same kappa); owned by the caller.
     """
     block = data.shape[0]
     costs = np.asarray(costs, dtype=float)
@@ -206,55 +109,37 @@ def prepare_rows(
         blocks[:, -1] = False
         twins = blocks.ravel()
         candidates = allowed & ~twins
-    rows = np.flatnonzero(candidates)
-    escape = 1.0 - (p_self(rows) if callable(p_self) else p_self[rows])
-    finite = escape > ESCAPE_EPSILON
-    kept_rows = rows[finite]
-    inverse = 1.0 / escape[finite]
-    flat = data.ravel()
-    shapes: OrderedDict[bytes, _GridShape] | None = None
-    key = b""
-    cached = None
-    if cache is not None:
-        shapes = cache.setdefault("grids", OrderedDict())
-        key = hashlib.blake2b(kept_rows.tobytes(), digest_size=16).digest()
-        cached = shapes.get(key)
-    if cached is not None and np.array_equal(cached.kept_rows, kept_rows):
-        values = flat[cached.entries]
-        if not np.array_equal(cached.nonzero, values != 0):
-            cached = None
-    else:
-        cached = None
-    if cached is None:
-        cached = _grid_shape(n_states, n_actions, block, kept_rows, starts, lengths, columns, data.shape[1], flat)
-        values = flat[cached.entries]
-    if shapes is not None:
-        shapes[key] = cached
-        shapes.move_to_end(key)
-        while len(shapes) > GRID_SHAPES:
-            shapes.popitem(last=False)
-    grid_values = np.empty(cached.target.size)
-    grid_values[cached.target] = values[cached.nonzero] * inverse[cached.row_of]
-    n_grid = cached.n_slots * n_states
-    grid = sp.csr_matrix((grid_values, cached.columns, cached.indptr), shape=(n_grid, n_states))
-    grid_cost = np.full(n_grid, np.inf)
-    grid_cost[cached.positions] = costs[kept_rows] * inverse
-    last_inverse = None
-    if twins is not None:
-        last_inverse = np.ones(n_states * n_actions // block)
-        last_inverse[cached.last_blocks] = inverse[cached.last]
+    from multicas._sweeps import build_grid, read_only  # numba: imported (and compiled) on first use
+
+    n_rows = n_states * n_actions
+    p_all = np.asarray(p_self(np.arange(n_rows)) if callable(p_self) else p_self, dtype=float)
+    ro = read_only
+    built = build_grid(
+        n_states,
+        n_actions,
+        ro(np.asarray(starts, dtype=np.int64)),
+        ro(np.asarray(lengths, dtype=np.int64)),
+        ro(np.asarray(columns, dtype=np.int64)),
+        ro(np.ascontiguousarray(data, dtype=float)),
+        ro(p_all),
+        ro(np.ascontiguousarray(candidates, dtype=bool)),
+        ro(costs),
+        ESCAPE_EPSILON,
+    )
+    indptr, indices, values, grid_cost, n_slots, kept_rows, kept_positions, last_position, last_inverse = built
+    grid = sp.csr_matrix((values, indices, indptr), shape=(n_slots * n_states, n_states))
     return PreparedSSP(
         n_states=n_states,
         n_actions=n_actions,
         grid=grid,
         grid_cost=grid_cost,
-        n_slots=cached.n_slots,
+        n_slots=int(n_slots),
         kept_rows=kept_rows,
-        kept_positions=cached.positions,
+        kept_positions=kept_positions,
         block=block,
         twins=twins,
-        last_position=None if twins is None else cached.last_positions,
-        last_inverse=last_inverse,
+        last_position=None if twins is None else last_position,
+        last_inverse=None if twins is None else last_inverse,
         costs=costs,
         goals=np.asarray(goals, dtype=np.int64),
         dead=np.asarray(dead, dtype=np.int64),
