@@ -33,6 +33,26 @@ def filled(n: int, value: int) -> np.ndarray:
     return out
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _push(
+    v: int,
+    counter: int,
+    top: int,
+    depth: int,
+    index_of: np.ndarray,
+    low: np.ndarray,
+    stack: np.ndarray,
+    on_stack: np.ndarray,
+    call_node: np.ndarray,
+) -> tuple[int, int, int]:
+    """Tarjan's visit of ``v``: number it, stack it, and enter it (the caller sets its first edge)."""
+    index_of[v] = low[v] = counter
+    stack[top] = v
+    on_stack[v] = True
+    call_node[depth] = v
+    return counter + 1, top + 1, depth + 1
+
+
 @numba.njit(cache=True, nogil=True)
 def components(
     indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, rows: np.ndarray, skip: np.ndarray, roots: np.ndarray
@@ -57,14 +77,8 @@ def components(
     for root in roots:
         if index_of[root] >= 0 or skip[root]:
             continue
-        index_of[root] = low[root] = counter
-        counter += 1
-        stack[top] = root
-        top += 1
-        on_stack[root] = True
-        call_node[depth] = root
-        call_edge[depth] = indptr[rows[root]] if rows[root] >= 0 else 0
-        depth += 1
+        counter, top, depth = _push(root, counter, top, depth, index_of, low, stack, on_stack, call_node)
+        call_edge[depth - 1] = indptr[rows[root]] if rows[root] >= 0 else 0
         while depth > 0:
             v = call_node[depth - 1]
             r = rows[v]
@@ -75,14 +89,8 @@ def components(
                 if w == v or skip[w] or data[e] <= 0.0:
                     continue
                 if index_of[w] < 0:
-                    index_of[w] = low[w] = counter
-                    counter += 1
-                    stack[top] = w
-                    top += 1
-                    on_stack[w] = True
-                    call_node[depth] = w
-                    call_edge[depth] = indptr[rows[w]] if rows[w] >= 0 else 0
-                    depth += 1
+                    counter, top, depth = _push(w, counter, top, depth, index_of, low, stack, on_stack, call_node)
+                    call_edge[depth - 1] = indptr[rows[w]] if rows[w] >= 0 else 0
                 elif on_stack[w] and index_of[w] < low[v]:
                     low[v] = index_of[w]
                 continue
