@@ -31,8 +31,8 @@ from multicas._components import INF, filled
 
 def read_only(array: np.ndarray) -> np.ndarray:
     """A read-only view of ``array``. Numba compiles a kernel once per argument type and read-only is part
-    of the type (the grids of a cached shape are read-only, others not): the callers pass every shared
-    input through this, so each kernel is compiled once."""
+    of the type (whether an array is writable depends on where it came from: a cached domain array is
+    not, a fresh one is): the callers pass every shared input through this, so each kernel compiles once."""
     view = array.view()
     view.flags.writeable = False
     return view
