@@ -187,7 +187,9 @@ def _policy_iteration(
     n_s, n_slots, goals = prep.n_states, prep.n_slots, prep.goals
     indptr, indices = read_only(prep.grid.indptr), read_only(prep.grid.indices)
     data, cost = read_only(prep.grid.data), read_only(prep.grid_cost)
-    order, finite, first_policy = sweep_setup(indptr, indices, cost, n_s, n_slots, goals, prep.dead)
+    order, finite, first_policy = sweep_setup(
+        indptr, indices, cost, n_s, n_slots, read_only(goals), read_only(prep.dead)
+    )
     fixed = np.ones(n_s, dtype=bool)
     fixed[order] = False
     values[~finite] = np.inf

@@ -296,3 +296,29 @@ def test_a_random_walk_larger_than_an_exact_component_reaches_the_same_fixed_poi
     np.testing.assert_allclose(fast.values, reference.values, rtol=0, atol=1e-8)
     np.testing.assert_array_equal(fast.policy, reference.policy)
     assert fast.iterations < reference.iterations
+
+
+def test_warm_up_compiles_every_version_a_campus_plan_uses(reference_campus: Campus) -> None:
+    """After warm_up, planning a campus CAS, its kappa update's Q and the truth-side policy value compile
+    nothing new: an agent process that warms up never compiles behind the world's step deadline."""
+    from multicas import _components, _sweeps
+    from multicas.cas import all_level_q, plan
+    from multicas.planning import warm_up
+    from multicas.ssp import policy_values
+
+    warm_up()
+    kernels = [_sweeps.build_grid, _sweeps.sweep_setup, _sweeps.sweep, _sweeps.q_table, _sweeps.row_q]
+    kernels += [_components.evaluate, _components.policy_evaluation]
+    before = [len(k.signatures) for k in kernels]
+    assert min(before) >= 1
+    domain = build_domain(reference_campus)
+    allowed = level_mask(initial_allowed_levels(domain.flagged))
+    goals = domain.goal_states(*reference_campus.offices["t"])
+    model = build_cas(
+        domain, feedback_array(domain, {}), allowed, goals, domain.cell_state(*reference_campus.offices["b"])
+    )
+    result = plan(model)
+    plan(model, warm_start=result.values)
+    all_level_q(model, result.values, only=domain.flagged)
+    policy_values(model, result.solution.policy, only_from=np.array([model.start]))
+    assert [len(k.signatures) for k in kernels] == before
