@@ -338,7 +338,7 @@ def prepare(built: FastData, model: SSP) -> PreparedSSP | None:
         allowed=allowed.ravel(),
         costs=model.costs.ravel(),
         goals=model.goals,
-        dead=_dead_states(layout, built, allowed, model.goals),
+        find_dead=lambda: _dead_states(layout, built, allowed, model.goals),
         twins=twins.ravel(),
     )
 

@@ -46,7 +46,6 @@ def sweep_setup(
     n_states: int,
     n_slots: int,
     goals: np.ndarray,
-    dead: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """What the sweeps need before they start: (order, finite, first_policy).
 
@@ -79,8 +78,7 @@ def sweep_setup(
                 source[fill[t]] = r
                 source_state[fill[t]] = state
                 fill[t] += 1
-    alive = np.ones(n_states, dtype=np.bool_)
-    alive[dead] = False
+    alive = np.ones(n_states, dtype=np.bool_)  # the first search drops the states that never reach a goal
     is_goal = np.zeros(n_states, dtype=np.bool_)
     is_goal[goals] = True
     alive[goals] = True

@@ -13,7 +13,7 @@ are divided out: a row that stays with probability ``p`` has ``T / (1 - p)`` off
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
@@ -42,7 +42,7 @@ class PreparedSSP:
         last_inverse: per block, ``1 / (1 - p_self)`` of its last row (1 if not on the grid).
         costs: C per row (the twins' Q needs their own cost).
         goals: goal state numbers (value 0).
-        dead: state numbers that cannot reach a goal (value inf).
+        find_dead: gives the state numbers that cannot reach a goal (value inf); see :meth:`dead`.
     """
 
     n_states: int
@@ -58,7 +58,16 @@ class PreparedSSP:
     last_inverse: np.ndarray | None
     costs: np.ndarray
     goals: np.ndarray
-    dead: np.ndarray
+    find_dead: Callable[[], np.ndarray]
+    _dead: np.ndarray | None = field(default=None, init=False, repr=False)
+
+    def dead(self) -> np.ndarray:
+        """The states that cannot reach a goal, found on first use: the synchronous sweeps need them up front,
+        the default solver's setup finds every infinite state itself (a superset) and never asks."""
+        if self._dead is None:
+            object.__setattr__(self, "_dead", np.asarray(self.find_dead(), dtype=np.int64))
+        assert self._dead is not None
+        return self._dead
 
 
 def prepare_rows(
@@ -73,7 +82,7 @@ def prepare_rows(
     allowed: np.ndarray,
     costs: np.ndarray,
     goals: np.ndarray,
-    dead: np.ndarray,
+    find_dead: Callable[[], np.ndarray],
     twins: np.ndarray | None = None,
 ) -> PreparedSSP:
     """Build the sweep grid from the off-diagonal entries of each row (rows ``s * n_actions + a``).
@@ -95,7 +104,7 @@ def prepare_rows(
         allowed: boolean per row: the policy may use it.
         costs: C per row.
         goals: goal states.
-        dead: states that cannot reach a goal.
+        find_dead: gives the states that cannot reach a goal (called only if a solver needs them).
         twins: optional boolean per row: the row is an exact copy (same transitions, bit for bit) of
             the last row of its block, at a cost at least as high, so it is never strictly better. Twins
             of an allowed last row are left out of the sweeps and get their Q at the end.
@@ -142,7 +151,7 @@ def prepare_rows(
         last_inverse=None if twins is None else last_inverse,
         costs=costs,
         goals=np.asarray(goals, dtype=np.int64),
-        dead=np.asarray(dead, dtype=np.int64),
+        find_dead=find_dead,
     )
 
 
@@ -169,5 +178,5 @@ def prepare(ssp: SSP) -> PreparedSSP:
         allowed=np.asarray(ssp.allowed, dtype=bool).ravel(),
         costs=ssp.costs.ravel(),
         goals=ssp.goals,
-        dead=np.flatnonzero(~ssp.can_reach_goal()),
+        find_dead=lambda: np.flatnonzero(~ssp.can_reach_goal()),
     )

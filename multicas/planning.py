@@ -124,17 +124,15 @@ def solve_prepared(
     """Value iteration on a prepared SSP; see :func:`solve` for the arguments and errors."""
     if method not in SWEEP_METHODS:
         raise PlanningError(f"unknown sweep method {method!r} (allowed: {', '.join(SWEEP_METHODS)})")
-    n_s, dead, goals = prep.n_states, prep.dead, prep.goals
+    n_s = prep.n_states
     if method == "jacobi":
         values = np.zeros(n_s) if warm_start is None else np.array(warm_start, dtype=float, copy=True)
         values[~np.isfinite(values)] = 0.0
+        values[prep.dead()] = np.inf
+        values[prep.goals] = 0.0
+        values, iterations, residual = _jacobi(prep, values, tolerance, max_iterations)
     else:  # a non-finite entry is no start there (see _policy_iteration)
         values = np.full(n_s, np.inf) if warm_start is None else np.array(warm_start, dtype=float, copy=True)
-    values[dead] = np.inf
-    values[goals] = 0.0
-    if method == "jacobi":
-        values, iterations, residual = _jacobi(prep, values, tolerance, max_iterations)
-    else:
         iterations, residual = _policy_iteration(prep, values, tolerance, max_iterations)
     from multicas._sweeps import q_table, read_only
 
@@ -187,9 +185,8 @@ def _policy_iteration(
     n_s, n_slots, goals = prep.n_states, prep.n_slots, prep.goals
     indptr, indices = read_only(prep.grid.indptr), read_only(prep.grid.indices)
     data, cost = read_only(prep.grid.data), read_only(prep.grid_cost)
-    order, finite, first_policy = sweep_setup(
-        indptr, indices, cost, n_s, n_slots, read_only(goals), read_only(prep.dead)
-    )
+    # The setup finds every infinite state itself (a superset of PreparedSSP.dead, which is never computed here).
+    order, finite, first_policy = sweep_setup(indptr, indices, cost, n_s, n_slots, read_only(goals))
     fixed = np.ones(n_s, dtype=bool)
     fixed[order] = False
     values[~finite] = np.inf
@@ -221,7 +218,7 @@ def _jacobi(
 ) -> tuple[np.ndarray, int, float]:
     """Synchronous sweeps (every state from the previous sweep's values): (values, sweeps, residual)."""
     n_s, n_slots = prep.n_states, prep.n_slots
-    grid_cost, dead, goals = prep.grid_cost, prep.dead, prep.goals
+    grid_cost, dead, goals = prep.grid_cost, prep.dead(), prep.goals
     product = _matvec_into(prep.grid)
     q = np.empty(n_slots * n_s)
     slots = q.reshape(n_slots, n_s)
