@@ -9,7 +9,6 @@ count; they never crash on it.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -217,21 +216,16 @@ class FeedbackAnswer:
 # -- the feedback record (the agents publish it, the discovery service stores it) -------------------
 
 RECORD_KIND = "feedback_record"
-_RECORD_FIELDS = tuple(f.name for f in dataclasses.fields(FeedbackRecord))
 _INT_FIELDS = ("episode", "step", "level")
 
 
 def encode_record(record: FeedbackRecord) -> bytes:
     """A feedback record as JSON bytes: ``schema``, ``type``, then the record's fields in declaration order.
 
-    Built field by field rather than with ``dataclasses.asdict`` (which deep-copies): this is on the
-    robots' hot path, about 5x faster.
+    From its shallow field dict (:meth:`FeedbackRecord.to_dict`), not ``dataclasses.asdict`` (which
+    deep-copies): this is on the robots' hot path, about 5x faster.
     """
-    body: dict[str, object] = {"schema": SCHEMA_VERSION, "type": RECORD_KIND}
-    for name in _RECORD_FIELDS:
-        body[name] = getattr(record, name)
-    body["features"] = dict(record.features)
-    return json.dumps(body, separators=(",", ":")).encode("utf-8")
+    return encode_message(RECORD_KIND, record.to_dict())
 
 
 def decode_record(payload: bytes | str, rules: RecordRules | None = None) -> FeedbackRecord:
