@@ -78,7 +78,7 @@ def prepare_rows(
     lengths: np.ndarray,
     columns: np.ndarray,
     data: np.ndarray,
-    p_self: np.ndarray | Callable[[np.ndarray], np.ndarray],
+    p_self: np.ndarray,
     allowed: np.ndarray,
     costs: np.ndarray,
     goals: np.ndarray,
@@ -100,7 +100,7 @@ def prepare_rows(
         lengths: per block, its number of off-diagonal successors.
         columns: successor states.
         data: probabilities, shape ``(block, len(columns))``.
-        p_self: the self-loop probability of each row, or a function giving it for an array of rows.
+        p_self: the self-loop probability of each row.
         allowed: boolean per row: the policy may use it.
         costs: C per row.
         goals: goal states.
@@ -120,8 +120,7 @@ def prepare_rows(
         candidates = allowed & ~twins
     from multicas._sweeps import build_grid, read_only  # numba: imported (and compiled) on first use
 
-    n_rows = n_states * n_actions
-    p_all = np.asarray(p_self(np.arange(n_rows)) if callable(p_self) else p_self, dtype=float)
+    p_all = np.asarray(p_self, dtype=float)
     ro = read_only
     built = build_grid(
         n_states,
