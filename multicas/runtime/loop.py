@@ -251,8 +251,8 @@ def run(
                 state.authority = wiring.authority.snapshot()
                 writer.write(ResumePoint(episode, state))
             metrics = produced[0]
-            mean_regret = float(np.nanmean([m["policy_regret"] for m in metrics]))
-            mean_lo = float(np.nanmean([m["level_optimality_obstacle"] for m in metrics]))
+            mean_regret = float(np.nanmean(np.array([m["policy_regret"] for m in metrics], dtype=float)))
+            mean_lo = float(np.nanmean(np.array([m["level_optimality_obstacle"] for m in metrics], dtype=float)))
             bar.update(episode + 1, f"regret {mean_regret:.3f} LO obstacle {mean_lo:.3f}")
         result.status = "complete"
         return result
