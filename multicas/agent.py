@@ -180,7 +180,7 @@ class CASAgent:
         belief = feedback_belief(self.domain, self.profiles, self._counts, self.settings.explore)
         planning = belief.for_planning(self.settings.explore)
         if shared:
-            for array in (belief.mean, belief.lower, belief.upper, belief.answers, planning):
+            for array in (belief.mean, belief.lower, belief.upper, belief.answers, belief.hopeful, planning):
                 array.flags.writeable = False
         return belief, planning
 
@@ -266,8 +266,25 @@ class CASAgent:
             raise ConfigError(f"{self.name}: act() called before begin_episode()")
         s = self.state_of(pose, self.globals)
         a, lvl = int(self.current_plan.action[s]), int(self.current_plan.level[s])
+        if self.learning and self.settings.explore.mode == "directed":
+            a, lvl = self._directed(s, a, lvl)
         self._last = (s, a, lvl)
         return a * N_LEVELS + lvl
+
+    def _directed(self, s: int, a: int, lvl: int) -> tuple[int, int]:
+        """Directed asking (:mod:`multicas.exploration`): the question to ask at ``s`` instead of ``(a, lvl)``."""
+        o = int(self.domain.obstacle_action[s])
+        if o < 0 or (o == a and lvl > 0):
+            return a, lvl
+        explore = self.settings.explore
+        if self.belief.answers[s, o, 0] >= explore.until:
+            return a, lvl
+        assert self.current_plan is not None
+        ask = float(self.current_plan.q[s, o, 1])  # inf at kappa 0 or after a refusal this episode
+        margin = self.settings.costs.human_cost[1] if explore.ask_margin is None else explore.ask_margin
+        if ask <= float(self.current_plan.values[s]) + margin:
+            return o, 1
+        return a, lvl
 
     def observe(self, info: StepInfo, reward: float) -> FeedbackRecord | None:
         """Take in the outcome of the last action; returns the feedback record it produced, if any."""

@@ -74,8 +74,8 @@ def _add_run_arguments(p: argparse.ArgumentParser, *, world: bool = False) -> No
     add("--transport", "zenoh = real sessions on 127.0.0.1; memory = in process", choices=TRANSPORTS)
     add(
         "--explore",
-        "keep asking where answers are scarce: optimistic, credible-bound gates only, or off "
-        "(the paper's point estimates)",
+        "keep asking where answers are scarce: directed (optimistic, and ask at a scarce obstacle the plan "
+        "would pass by), optimistic, credible-bound gates only, or off (the paper's point estimates)",
         choices=EXPLORE_MODES,
     )
     add("--learner", "cas learns; level0, initial and oracle are the never-learning baselines", choices=LEARNERS)

@@ -21,6 +21,20 @@ The remedy here is Bayesian and has one knob for confidence and one for effort:
   face of uncertainty with a hard cap: at most ``until`` answers per context are bought by exploration,
   which bounds what exploration costs the humans (the signals are reported with every result).
 
+* **Directed asking** (mode ``directed``, the default). Optimism changes what a question looks like, but
+  not whether the robot ever faces one: at a crosswalk in light traffic, waiting for an empty street is
+  about as cheap as asking to cross, so a robot that plans optimistically still waits, and the contexts
+  it waits in never get the answers that would show which of them the human approves (or the ``m``
+  answers that would show a missing feature behind their mixed answers). So, on top of ``optimistic``:
+  when the robot stands at an obstacle whose context has fewer than ``until`` answers at level 1, level 1
+  is allowed and not refused there this episode, and asking costs at most ``ask_margin`` more than the
+  plan's best action (Q under the optimistic lambda; the default margin is the price of one question,
+  rho at level 1), it asks at level 1 instead of what the plan picked. An approval lets it act (the
+  obstacle action was nearly as good anyway); a refusal bans the question for the episode, so it is asked
+  once per visit, and at most ``until`` times per context: the same hard cap on what exploration costs the
+  humans. The obstacle actions the plan would never consider (far costlier than its choice, or at kappa
+  0) are never asked about.
+
 The bounds come from a Beta posterior per context and level: mean = the profile's estimate (GA2M or
 counts), strength = the answers seen in that context at that level plus the counts prior. With mode
 ``off`` the robot plans and gates on the estimate alone, as in the paper.
@@ -39,7 +53,7 @@ from multicas.errors import ConfigError
 from multicas.feedback import KIND_OF_ACTION, CountsProfile, FeedbackProfile, feedback_array, state_codes
 from multicas.types import ACTION_INDEX
 
-EXPLORE_MODES: tuple[str, ...] = ("off", "bounds", "optimistic")
+EXPLORE_MODES: tuple[str, ...] = ("off", "bounds", "optimistic", "directed")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -47,8 +61,9 @@ class ExploreSettings:
     """How a robot explores (see the module docstring).
 
     Attributes:
-        mode: ``off`` (the paper: point estimates), ``bounds`` (credible-bound gates) or ``optimistic``
-            (credible-bound gates, and the upper bound for planning while a context has few answers).
+        mode: ``off`` (the paper: point estimates), ``bounds`` (credible-bound gates), ``optimistic``
+            (credible-bound gates, and the upper bound for planning while a context has few answers) or
+            ``directed`` (``optimistic``, and asking at an obstacle whose context has few answers).
         credibility: the one-sided credibility of the upper bounds (0.9: the 90% posterior quantile), which
             the lowering gate and optimistic planning read. Lowering to level 0 ends the answers in a
             context for good (the human does the action and says nothing), and a context that mixes
@@ -59,13 +74,17 @@ class ExploreSettings:
             at 0.975: at 0.9 credibility a context needs about 80 answers with two noisy overrides before
             level 3 unlocks, at 0.75 about 40, while a context at 0.9 (where level 3 is forbidden) still
             needs over 80 answers without an override to pass falsely.
-        until: a context with fewer answers than this (levels pooled) is planned optimistically.
+        until: a level of a context with fewer answers than this is planned optimistically (and, with
+            ``directed``, a context with fewer level-1 answers is asked about).
+        ask_margin: ``directed``: how much more than the plan's best action a question may cost, in cost
+            units; None = rho at level 1 (the price of one question).
     """
 
-    mode: str = "optimistic"
+    mode: str = "directed"
     credibility: float = 0.9
     raise_credibility: float = 0.75
     until: int = 30
+    ask_margin: float | None = None
 
     def __post_init__(self) -> None:
         if self.mode not in EXPLORE_MODES:
@@ -75,6 +94,8 @@ class ExploreSettings:
                 raise ConfigError(f"explore {name} must lie in [0.5, 1), got {getattr(self, name)!r}")
         if isinstance(self.until, bool) or not isinstance(self.until, int) or self.until < 0:
             raise ConfigError(f"explore until must be an integer >= 0, got {self.until!r}")
+        if self.ask_margin is not None and not self.ask_margin >= 0:
+            raise ConfigError(f"explore ask_margin must be >= 0, got {self.ask_margin!r}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -87,20 +108,32 @@ class FeedbackBelief:
     Attributes:
         mean: the profile's estimate.
         lower, upper: the one-sided credible bounds around it (at ``raise_credibility`` and ``credibility``).
-        answers: answers seen on each state's context, levels pooled, shape (n_states, N_ACTIONS).
+        hopeful: what optimism plans with while answers are scarce: the upper credible bound (at
+            ``credibility``) of the context's own answers (the counts posterior), not of the profile's
+            estimate. A GA2M that extrapolates 0.03 to a context asked twice is a Beta with its mass
+            piled at 0 even at strength 4 (upper bound 0.1), so optimism about it vanished before the
+            context had the answers to show that it differs (a crosswalk in light traffic with high
+            visibility, where the other light-traffic answers were refusals).
+        answers: answers seen on each state's context at each level (slot 0: level 1, slot 1: level 2),
+            shape (n_states, N_ACTIONS, 2).
     """
 
     mean: np.ndarray
     lower: np.ndarray
     upper: np.ndarray
     answers: np.ndarray
+    hopeful: np.ndarray
 
     def for_planning(self, settings: ExploreSettings) -> np.ndarray:
-        """What the planner uses: the estimate, or (``optimistic``) the upper bound where answers are scarce."""
-        if settings.mode != "optimistic":
+        """What the planner uses: the estimate, or (``optimistic``) the upper bound where answers are scarce.
+
+        Scarcity is per level: a context asked 200 times at level 1 and 7 times at level 2 is still
+        optimistic about level 2, or the robot would keep asking at level 1 (cheaper on the estimate of 7
+        noisy answers) and never gather the level-2 answers that raising to level 3 needs.
+        """
+        if settings.mode not in ("optimistic", "directed"):
             return self.mean
-        scarce = (self.answers < settings.until)[..., None]
-        return np.where(scarce, self.upper, self.mean)
+        return np.where(self.answers < settings.until, np.maximum(self.hopeful, self.mean), self.mean)
 
     def for_gates(self, settings: ExploreSettings) -> np.ndarray:
         """What the kappa gates compare: slot 0 for lowering to level 0, slot 1 for raising to level 3.
@@ -133,8 +166,8 @@ def feedback_belief(
     rows and features as the profile; an action without one has seen no answer (strength = the prior).
     """
     mean = feedback_array(domain, profiles)
-    lower, upper = mean.copy(), mean.copy()
-    answers = np.zeros(mean.shape[:2])
+    lower, upper, hopeful = mean.copy(), mean.copy(), mean.copy()
+    answers = np.zeros(mean.shape)
     for action, kind in KIND_OF_ACTION.items():
         a = ACTION_INDEX[action]
         states = np.flatnonzero(domain.obstacle_action == a)
@@ -144,15 +177,15 @@ def feedback_belief(
         prior = CountsProfile().prior_strength if counted is None else counted.prior_strength
         for slot, level in ((0, 1), (1, 2)):
             if counted is None:
-                seen = np.zeros(states.size)
+                seen, centre = np.zeros(states.size), np.full(states.size, 0.5)
             else:
                 codes = state_codes(domain, counted.features, states, kind)
-                seen = counted.level_counts(codes, np.full(states.size, level))
+                levels = np.full(states.size, level)
+                seen, centre = counted.level_counts(codes, levels), counted.predict_yes(codes, levels)
+            answers[states, a, slot] = seen
             low, high = _beta_bounds(
                 mean[states, a, slot], seen + prior, settings.raise_credibility, settings.credibility
             )
             lower[states, a, slot], upper[states, a, slot] = low, high
-        if counted is not None:
-            codes = state_codes(domain, counted.features, states, kind)
-            answers[states, a] = counted.context_counts(codes)
-    return FeedbackBelief(mean=mean, lower=lower, upper=upper, answers=answers)
+            hopeful[states, a, slot] = _beta_bounds(centre, seen + prior, settings.credibility, settings.credibility)[1]
+    return FeedbackBelief(mean=mean, lower=lower, upper=upper, answers=answers, hopeful=hopeful)

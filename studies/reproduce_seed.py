@@ -60,7 +60,7 @@ class Args:
     fixed_episodes: int = arg(150, "episodes of the fixed-task experiment")
     campuses: str = arg("reference,large", "comma-separated campuses")
     profile: str = arg("ga2m", "feedback profile: ga2m (the paper's) or counts")
-    explore: str = arg("optimistic", "exploration of the learning CAS: optimistic, bounds or off (the paper)")
+    explore: str = arg("directed", "exploration of the learning CAS: directed, optimistic, bounds or off (the paper)")
     checkpoint_every: int = arg(50, "random tasks: score the mean regret over every task every N episodes")
     jobs: int = arg(2, "worker processes")
     executor: str = arg("", "where trials run: empty = --jobs local processes; dask://HOST:PORT = a Dask cluster")

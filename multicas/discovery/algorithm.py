@@ -23,7 +23,11 @@ context are ordered by :func:`~multicas.discovery.scoring.loo_accuracy`, the lea
 of the action's training rows given the active features, then by fewer values, then by the pass's seeded
 draw. In step 5 (and when parsimony compares a pair with its features), candidates with equal validation
 accuracy are ordered by their accuracy on all of the action's validation rows, then by the same
-leave-one-out accuracy, then by fewer values, then by the same draw.
+leave-one-out accuracy, then by fewer values, then by the same draw. One row must not decide between a
+cause and a proxy: a step-3 leader that ties a rival (neither containing the other) on the sampled
+context must beat it significantly on the action's other rows, or the pass waits for more answers
+(:func:`~multicas.discovery.checks.undecided_tie`, ``tie_patience``); a rival beaten that way is ranked
+last in step 5.
 
 Nothing here names a campus feature: candidates, contexts and refinements are read off the campus's
 feature spaces, so any campus file (and any global feature) works. Deviations from the reference implementation
@@ -42,7 +46,15 @@ import numpy as np
 
 from multicas.campus import GLOBAL, Campus
 from multicas.discovery import ties
-from multicas.discovery.checks import _tables, correct, indiscriminate_states, newly_indiscriminate, sign_test, split
+from multicas.discovery.checks import (
+    _tables,
+    correct,
+    indiscriminate_states,
+    newly_indiscriminate,
+    sign_test,
+    split,
+    undecided_tie,
+)
 from multicas.discovery.scoring import (
     _ordered,
     active_features,
@@ -104,6 +116,8 @@ class Evaluated:
         explains: :func:`~multicas.discovery.scoring.loo_accuracy` on the action's training rows.
         values: its number of values (the product of its features' cardinalities).
         priority: the pass's seeded draw for it.
+        proxy: it tied the step-3 leader on the sampled context and lost to it significantly on the
+            action's other rows (:func:`multicas.discovery.checks.undecided_tie`); step 5 ranks it last.
         profile: the profile trained on active + candidate.
         right: per validation row, whether ``profile`` predicts the row's answer.
     """
@@ -117,13 +131,15 @@ class Evaluated:
     priority: float
     profile: FeedbackProfile
     right: np.ndarray
+    proxy: bool = False
 
 
 def validation_order(evaluated: Sequence[Evaluated]) -> list[int]:
-    """Indices into ``evaluated``, best first (the rule of :mod:`multicas.discovery.ties`): validation
-    accuracy, accuracy on all of the action's validation rows, leave-one-out accuracy on the training rows,
-    fewer values, the seeded draw."""
+    """Indices into ``evaluated``, best first (the rule of :mod:`multicas.discovery.ties`): proxies of the
+    step-3 leader last, then validation accuracy, accuracy on all of the action's validation rows,
+    leave-one-out accuracy on the training rows, fewer values, the seeded draw."""
     keys: list[ties.Key] = [
+        [0.0 if e.proxy else 1.0 for e in evaluated],
         [e.accuracy for e in evaluated],
         [e.accuracy_all for e in evaluated],
         [e.explains for e in evaluated],
@@ -285,6 +301,9 @@ def discover(
     where = replace(where, candidates=tuple(ranked))
     if not top:
         return replace(where, reason="no candidate correlates with the feedback here")
+    undecided, proxies = undecided_tie(table, train, feats, ranked, len(ctx) + len(val_ctx), settings)
+    if undecided is not None:
+        return replace(where, reason=undecided)
     train_table = table.subset(train)
     scores = dict(ranked)
     first = profile_factory if screen is None else screen
@@ -304,6 +323,7 @@ def discover(
             priority=float(ties.priorities([d], drawn)[0]),
             profile=prof,
             right=right,
+            proxy=d in proxies,
         )
 
     evaluated = [evaluate(d) for d, _ in top]

@@ -9,12 +9,18 @@ improvement" each of those ``b + c`` rows is as likely to go either way, so the 
 (``b = c + 1``) has p = 1/2 exactly.
 
 Credible ambiguity (:func:`credibly_ambiguous`): with ``n`` answers at a level of a context, ``y`` of
-them yes, the posterior of P(yes) under a Beta(a, a) prior is Beta(a + y, a + n - y). The context is
-credibly ambiguous at that level when this posterior puts at least ``1 - delta`` of its mass on
-``[delta, 1 - delta]``, the band where Definition 1 calls a state indiscriminate. The prior alone (no
-answers) puts ``1 - 2 delta`` there, less than ``1 - delta``, so an unseen context is never credibly
-ambiguous; under the uniform prior (a = 1) a single answer is not either, while two answers that
-disagree are (Beta(2, 2) puts 0.944 on [0.1, 0.9]).
+them yes, two hypotheses are compared. *Consistent*: P(yes) lies outside the band ``[delta, 1 - delta]``
+(a human who answers by the context's features, up to noise of less than ``delta``); *ambiguous*: it lies
+in the band, where Definition 1 calls a state indiscriminate. Each spreads P(yes) uniformly over its
+region, so its likelihood is the binomial's average over the region, a difference of regularized
+incomplete beta functions of Beta(y + 1, n - y + 1). The context is credibly ambiguous at that level when
+the posterior probability of *ambiguous* is at least ``1 - delta`` (prior odds ``ambiguity_odds``, 1 by
+default). No answers leave the prior (1/2), so an unseen context is never credibly ambiguous. A single
+disagreement is not enough on few answers: 1 yes in 2 gives 0.81, 1 yes in 4 gives 0.74 (a 5%-noise
+operator gives one stray answer in a handful often, and a discriminator that splits a consistent context
+puts such a stray in a small piece by chance), while 2 yes in 4 gives 0.94 and 3 in 10 gives 0.93 (2 in 10 gives 0.72).
+A single posterior Beta(a + y, a + n - y) put 0.944 of its mass on the band after 1 yes in 2, so every
+stray answer in a small refined context blocked a discriminator (door size, crosswalk visibility).
 """
 
 from __future__ import annotations
@@ -28,8 +34,9 @@ import numpy as np
 from scipy.special import betainc
 
 from multicas.campus import Campus
-from multicas.discovery.scoring import _ordered, active_features, context_keys
-from multicas.discovery.types import DiscoverySettings
+from multicas.discovery import ties
+from multicas.discovery.scoring import _ordered, active_features, context_keys, loo_correct
+from multicas.discovery.types import Candidate, DiscoverySettings
 from multicas.domain import DomainModel
 from multicas.errors import ConfigError
 from multicas.feedback import (
@@ -81,18 +88,21 @@ def level_counts(table: FeedbackTable, features: Sequence[str], query: np.ndarra
     return out
 
 
-def credibly_ambiguous(counts: np.ndarray, delta: float, prior: float = 1.0) -> np.ndarray:
+def credibly_ambiguous(counts: np.ndarray, delta: float, odds: float = 1.0) -> np.ndarray:
     """Whether each context is credibly ambiguous at level 1 or level 2 (see the module docstring).
 
     Args:
         counts: ``(n, 2, 2)`` answers and yes answers per level, as :func:`level_counts` returns them.
         delta: the band ``[delta, 1 - delta]`` and the credibility ``1 - delta``.
-        prior: the Beta(prior, prior) prior's pseudo-answers per outcome (1 = uniform).
+        odds: the prior odds of *ambiguous* against *consistent*.
     """
-    a = prior + counts[:, :, 1]
-    b = prior + counts[:, :, 0] - counts[:, :, 1]
-    mass = betainc(a, b, 1.0 - delta) - betainc(a, b, delta)
-    return np.asarray((mass >= 1.0 - delta - 1e-12).any(axis=1), dtype=bool)
+    a = counts[:, :, 1] + 1.0
+    b = counts[:, :, 0] - counts[:, :, 1] + 1.0
+    low, high = betainc(a, b, delta), betainc(a, b, 1.0 - delta)
+    ambiguous = odds * (high - low) / (1.0 - 2.0 * delta)
+    consistent = (low + (1.0 - high)) / (2.0 * delta)
+    posterior = ambiguous / (ambiguous + consistent)
+    return np.asarray((posterior >= 1.0 - delta - 1e-12).any(axis=1), dtype=bool)
 
 
 def _tables(source: FeedbackLog | Mapping[str, FeedbackTable]) -> dict[str, FeedbackTable]:
@@ -243,7 +253,7 @@ def _unsettled(
     p2 = profile.predict_yes(profile_codes, 2 * ones)
     visited = counts[:, :, 0].sum(axis=1) >= settings.m
     definition = visited & _indiscriminate(p1, p2, settings.delta)
-    return definition | credibly_ambiguous(counts, settings.delta, settings.ambiguity_prior)
+    return definition | credibly_ambiguous(counts, settings.delta, settings.ambiguity_odds)
 
 
 def newly_indiscriminate(
@@ -258,7 +268,7 @@ def newly_indiscriminate(
     A context is *unsettled* when it is indiscriminate in the sense of Definition 1 with the visit
     requirement (at least ``m`` rows of ``table``, levels pooled, and the profile predicts no answer with
     probability above ``1 - delta`` at level 1 or level 2), or when its rows, however few, are credibly
-    ambiguous (:func:`credibly_ambiguous` with ``delta`` and ``ambiguity_prior``). A state of ``table``'s
+    ambiguous (:func:`credibly_ambiguous` with ``delta`` and ``ambiguity_odds``). A state of ``table``'s
     action is *previously discriminate* when its context (the domain's active features) is not unsettled
     under ``current``: a state with few or no rows counts as discriminate unless its rows credibly show
     ambiguity. The discriminator is ``new.features`` minus the active features. It breaks such a state
@@ -293,3 +303,49 @@ def newly_indiscriminate(
     codes_new = _codes(campus, kind, finer, refined)
     bad = _unsettled(table, new, finer, codes_new, _codes(campus, kind, new.features, refined), settings)
     return np.unique(states[np.asarray(owners, dtype=np.int64)[bad]])
+
+
+# -- step 3: a tie the data cannot break yet -------------------------------------------------------
+
+
+def undecided_tie(
+    table: FeedbackTable,
+    train: np.ndarray,
+    features: Sequence[str],
+    ranked: Sequence[tuple[Candidate, float]],
+    context_rows: int,
+    settings: DiscoverySettings,
+) -> tuple[str | None, set[Candidate]]:
+    """Why the pass must wait for more answers (or None), and the rivals the leader beat significantly.
+
+    See ``tie_patience`` in :class:`DiscoverySettings`.
+
+    The leader ties a rival on the sampled context; the action's training rows that one of them predicts
+    right held out and the other does not are the evidence between them. The pass waits while that
+    evidence is not significant and fewer than ``m`` rows tell them apart, up to ``tie_patience * m`` rows
+    of the sampled context. A rival the leader beats significantly there is a proxy of it: step 5 ranks
+    it last, so that one validation row cannot put it back in front (with ``try_all`` it is still tried
+    if every other candidate fails a check). Rivals that contain the leader
+    or that it contains are the parsimony rule's.
+    """
+    best, score = ranked[0]
+    rivals = [
+        d for d, s in ranked[1:] if s >= score - ties.TIE_TOLERANCE and not (set(d) <= set(best) or set(best) <= set(d))
+    ]
+    if not rivals:
+        return None, set()
+    right = loo_correct(table, train, [best, *rivals], features)
+    patient = context_rows < settings.tie_patience * settings.m
+    proxies: set[Candidate] = set()
+    for rival, rival_right in zip(rivals, right[1:], strict=True):
+        b, c, p = sign_test(right[0], rival_right)
+        if p <= settings.level:
+            proxies.add(rival)
+        elif patient and b + c < settings.m:
+            return (
+                f"{'+'.join(best)} and {'+'.join(rival)} discriminate the sampled context equally and the "
+                f"action's other rows do not tell them apart yet ({b} rows for the first, {c} for the second, "
+                f"p = {p:.3g} > {settings.level}; {context_rows} context rows, deciding by the tie rule from "
+                f"{math.ceil(settings.tie_patience * settings.m)})"
+            ), set()
+    return None, proxies

@@ -117,33 +117,53 @@ def context_keys(codes: np.ndarray, cardinality: Sequence[int]) -> np.ndarray:
     return key
 
 
-def loo_accuracy(
+def loo_correct(
     table: FeedbackTable, rows: np.ndarray, candidates: Sequence[Candidate], features: Sequence[str]
 ) -> np.ndarray:
-    """How well each candidate, given ``features``, predicts the answers of the selected rows, each held out.
+    """Per candidate and selected row, whether the row's answer is predicted right with the row held out.
 
     The rows are grouped into cells by their values of ``features`` (the active features), of the
-    candidate and their level; every row is predicted by the majority answer of the OTHER rows of its cell
-    (yes on a tie or an otherwise empty cell, as a counts profile's P(yes) >= 0.5 does). The result is the
-    share of rows predicted right: a leave-one-out accuracy, so a candidate gains nothing by isolating single
-    noisy rows, as a finer partition would on the discrimination score. No rows gives 0.
+    candidate and their level; every row is predicted by the majority answer of the OTHER rows of its cell.
+    Where those are tied or there are none, it backs off to the other rows of its cell without the
+    candidate (the active context and level), and to yes where those tie too (as a counts profile's
+    P(yes) >= 0.5 does). So a candidate is judged where its refinement has data: a finer partition is
+    not blamed for the default answer of a cell emptied by holding its only row out, which made a
+    candidate with fewer values look better on sparse contexts whatever the answers said. Shape
+    ``(len(candidates), len(rows))``.
     """
     rows = np.asarray(rows, dtype=np.int64)
-    out = np.zeros(len(candidates))
+    out = np.zeros((len(candidates), rows.size), dtype=bool)
     if rows.size == 0:
         return out
     yes = table.yes[rows]
     level = table.level[rows].astype(np.int64)
-    for c, names in enumerate(candidates):
-        idx = table.column_indices(_ordered(table.columns, (*features, *names)))
+
+    def others(columns: Sequence[str]) -> np.ndarray:
+        """Per row: yes minus no answers among the other rows of its cell over ``columns`` and level."""
+        idx = table.column_indices(_ordered(table.columns, columns))
         keys = context_keys(table.codes[rows][:, idx], [table.cardinality[i] for i in idx]) * 3 + level
         _, inverse = np.unique(keys, return_inverse=True)
         n_yes = np.bincount(inverse, weights=yes.astype(float))
         n_all = np.bincount(inverse).astype(float)
-        others_yes = n_yes[inverse] - yes
-        others_no = n_all[inverse] - n_yes[inverse] - ~yes
-        out[c] = np.mean((others_yes >= others_no) == yes)
+        return 2.0 * (n_yes[inverse] - yes) - (n_all[inverse] - 1.0)
+
+    parent = others(features)
+    for c, names in enumerate(candidates):
+        margin = others((*features, *names))
+        margin = np.where(margin == 0.0, parent, margin)
+        out[c] = (margin >= 0.0) == yes
     return out
+
+
+def loo_accuracy(
+    table: FeedbackTable, rows: np.ndarray, candidates: Sequence[Candidate], features: Sequence[str]
+) -> np.ndarray:
+    """How well each candidate, given ``features``, predicts the answers of the selected rows, each held out
+    (:func:`loo_correct`): the share of rows predicted right, a leave-one-out accuracy, so a candidate gains
+    nothing by isolating single noisy rows, as a finer partition would on the discrimination score. No
+    rows gives 0."""
+    right = loo_correct(table, rows, candidates, features)
+    return right.mean(axis=1) if right.shape[1] else np.zeros(len(candidates))
 
 
 def rank_candidates(

@@ -51,9 +51,16 @@ class DiscoverySettings:
             that minimum is safe to validate on: the test, not a row count, decides whether it suffices.
         parsimony: "single features are preferred on ties", made precise: a winning pair gives way to one of
             its two features when that feature alone is within ``alpha`` of the pair's validation accuracy.
-        ambiguity_prior: the Beta(a, a) prior (a pseudo-answers per outcome; 1 = uniform, the prior of
-            :class:`~multicas.feedback.CountsProfile` with its default strength) of the posterior with which
-            the "no new indiscriminate states" check judges contexts of any size (see
+        tie_patience: candidates that discriminate the sampled context equally (a proxy that maps one-to-one
+            onto the cause there, as street onto visibility in one region) are told apart by the action's
+            other rows: the rows one of them predicts right held out and the other does not. While the
+            leader's advantage there is not significant (the sign test at ``level``), fewer than ``m`` rows
+            tell them apart and the sampled context has fewer than ``tie_patience * m`` rows, the pass is
+            deferred (rejected as undecided, so it is tried again on more answers) instead of letting one
+            row decide. Otherwise the tie rule of :mod:`multicas.discovery.ties` decides. 0 never defers.
+        ambiguity_odds: the prior odds of *ambiguous* against *consistent* with which the "no new
+            indiscriminate states" check judges contexts of any size (a Bayesian comparison of P(yes) inside
+            and outside the band; see :mod:`multicas.discovery.checks` and
             :func:`multicas.discovery.checks.newly_indiscriminate`).
     """
 
@@ -68,7 +75,8 @@ class DiscoverySettings:
     validate_on: str = "context"
     min_validation_rows: int | None = None
     parsimony: bool = True
-    ambiguity_prior: float = 1.0
+    ambiguity_odds: float = 1.0
+    tie_patience: float = 3.0
 
     def __post_init__(self) -> None:
         for name in ("m", "k"):
@@ -93,8 +101,10 @@ class DiscoverySettings:
             raise ConfigError(f"DiscoverySettings.validate_on: 'context' or 'action', got {self.validate_on!r}")
         if not 0.0 < self.train_fraction < 1.0:
             raise ConfigError(f"DiscoverySettings.train_fraction: must lie in (0, 1), got {self.train_fraction!r}")
-        if not self.ambiguity_prior > 0.0:
-            raise ConfigError(f"DiscoverySettings.ambiguity_prior: must be > 0, got {self.ambiguity_prior!r}")
+        if not self.tie_patience >= 0.0:
+            raise ConfigError(f"DiscoverySettings.tie_patience: must be >= 0, got {self.tie_patience!r}")
+        if not self.ambiguity_odds > 0.0:
+            raise ConfigError(f"DiscoverySettings.ambiguity_odds: must be > 0, got {self.ambiguity_odds!r}")
 
     @property
     def level(self) -> float:

@@ -58,7 +58,7 @@ class RunConfig:
         checkpoint_every: every this many episodes (and at the last) also score every robot's mean regret
             over every task (``policy_regret_tasks``); 0 = never (it costs one plan per office and robot).
         explore: how robots keep asking where answers are scarce (:data:`multicas.exploration.EXPLORE_MODES`;
-            ``off`` is the paper's behaviour).
+            ``directed`` by default, ``off`` is the paper's behaviour).
         operator_model: who answered, in the profiles and in discovery (:mod:`multicas.operator_models`):
             ``pooled`` (ignored), ``per-operator`` or ``mixture`` (latent operator types).
         discovery_at: with transport "zenoh" and shared discovery, use the discovery service a ``multicas
@@ -85,7 +85,7 @@ class RunConfig:
     trials: int = 1
     operators_at: str = ""
     run_id: str = ""
-    explore: str = "optimistic"
+    explore: str = "directed"
     checkpoint_every: int = 0
     learner: str = "cas"
     operator_model: str = DEFAULT_OPERATOR_MODEL

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from multicas.agent import CASAgent
 from multicas.campus import load_campus
+from multicas.exploration import ExploreSettings
 from multicas.feedback import CountsProfile
-from multicas.types import AnswerStatus, CostParts, Pose, StepInfo
+from multicas.types import N_LEVELS, AnswerStatus, CostParts, Pose, StepInfo
 
 
 def _agent() -> CASAgent:
@@ -93,3 +96,43 @@ def test_a_signal_on_a_move_is_counted_but_not_learned_from():
     assert agent.observe(info, -3.0) is None
     assert agent.stats.signals == 1
     assert len(agent.log) == 0
+
+
+def _passed_by(agent: CASAgent) -> tuple[int, int, float]:
+    """An obstacle state where the plan does something else than ask, its obstacle action and what asking
+    there costs more than the plan's choice."""
+    plan = agent.current_plan
+    assert plan is not None
+    for s in agent.domain.obstacle_states:
+        o = int(agent.domain.obstacle_action[s])
+        gap = float(plan.q[s, o, 1] - plan.values[s])
+        if np.isfinite(gap) and gap > 0 and (plan.action[s] != o or plan.level[s] == 0):
+            return int(s), o, gap
+    raise AssertionError("no obstacle state where the plan passes the question by")
+
+
+def test_directed_asking_asks_at_a_scarce_obstacle_the_plan_passes_by():
+    agent = _agent()
+    _start(agent)
+    s, o, gap = _passed_by(agent)
+    plan = agent.current_plan
+    assert plan is not None
+    chosen = (int(plan.action[s]), int(plan.level[s]))
+    assert agent.belief.answers[s, o, 0] == 0  # nothing asked yet: scarce
+    near = replace(agent.settings, explore=ExploreSettings(mode="directed", ask_margin=gap + 0.5))
+    far = replace(agent.settings, explore=ExploreSettings(mode="directed", ask_margin=gap / 2))
+    agent.settings = near
+    assert agent._directed(s, *chosen) == (o, 1)  # worth a question: ask at level 1
+    agent.settings = far
+    assert agent._directed(s, *chosen) == chosen  # too costly a detour: follow the plan
+    agent.settings = replace(near, explore=ExploreSettings(mode="optimistic", ask_margin=gap + 0.5))
+    pose = (*agent.domain.states[s][1:4], agent.domain.states[s][4])
+    assert agent.act(pose) == chosen[0] * N_LEVELS + chosen[1]  # other modes never ask on their own
+    # Once the context has `until` answers at level 1 it is no longer scarce, and a refusal this episode
+    # (a ban: Q inf) ends the questions too.
+    agent.settings = replace(near, explore=ExploreSettings(mode="directed", ask_margin=gap + 0.5, until=0))
+    assert agent._directed(s, *chosen) == chosen
+    agent.settings = near
+    agent._ban[s, o, 1:] = True
+    agent.replan(s)
+    assert agent._directed(s, int(agent.current_plan.action[s]), int(agent.current_plan.level[s]))[0:2] != (o, 1)

@@ -56,7 +56,7 @@ def test_bounds_contain_the_estimate_and_tighten_with_answers(tiny_campus: Campu
         low, mean, high = (belief.lower[door, OPEN, 0], belief.mean[door, OPEN, 0], belief.upper[door, OPEN, 0])
         assert low <= mean <= high
         widths.append(high - low)
-        assert belief.answers[door, OPEN] == n
+        assert belief.answers[door, OPEN].tolist() == [n, 0]  # n at level 1, none at level 2
     assert widths[0] > widths[1] > widths[2]
 
 
@@ -66,6 +66,9 @@ def test_optimism_only_while_answers_are_scarce(tiny_campus: Campus) -> None:
     plenty, _ = _belief(tiny_campus, [False] * 12, settings)
     assert scarce.for_planning(settings)[door, OPEN, 0] == scarce.upper[door, OPEN, 0] > scarce.mean[door, OPEN, 0]
     assert plenty.for_planning(settings)[door, OPEN, 0] == plenty.mean[door, OPEN, 0]
+    # Scarcity is per level: twelve level-1 answers say nothing about overrides at level 2, which stays
+    # optimistic (or a robot asked at level 1 would never try level 2, and never learn it may act alone).
+    assert plenty.for_planning(settings)[door, OPEN, 1] == plenty.upper[door, OPEN, 1] > plenty.mean[door, OPEN, 1]
     off = ExploreSettings(mode="off")
     assert np.array_equal(scarce.for_planning(off), scarce.mean)
     assert np.array_equal(scarce.for_gates(off), scarce.mean)
@@ -160,3 +163,21 @@ def test_a_starving_start_still_leads_to_discovery(seed: int) -> None:
     asked, added = _starving_start("optimistic", seed)
     assert asked > 30
     assert ("mechanism",) in added
+
+
+def test_optimism_reads_the_context_s_own_answers_not_the_model_s_extrapolation(tiny_campus: Campus) -> None:
+    # A profile sure that the door refuses (it learned from forty refusals elsewhere, say) while the context
+    # itself has two answers: optimism must still hope, or the robot never asks there again.
+    domain = build_domain(tiny_campus)
+    features = domain.active["door"]
+    sure = CountsProfile().fit(_log(tiny_campus, [False] * 40).table("open"), features)
+    own = CountsProfile().fit(_log(tiny_campus, [False] * 2).table("open"), features)
+    settings = ExploreSettings(mode="optimistic")
+    belief = feedback_belief(domain, {"open": sure}, {"open": own}, settings)
+    door = next(
+        s for s in domain.obstacle_states if domain.obstacle_action[s] == OPEN and domain.features(s)["region"] == "b1"
+    )
+    assert belief.mean[door, OPEN, 0] < 0.05
+    assert belief.upper[door, OPEN, 0] < 0.2  # the bound around the sure estimate has no hope left
+    assert belief.hopeful[door, OPEN, 0] > 0.5  # two refusals do not rule out approval
+    assert belief.for_planning(settings)[door, OPEN, 0] == belief.hopeful[door, OPEN, 0]

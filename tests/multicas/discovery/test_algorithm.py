@@ -162,6 +162,34 @@ def test_a_proxy_that_fails_in_another_region_loses_to_the_cause(tmp_path: Path,
     assert result.features == ("x",)
 
 
+#: The two r2 doors where the proxy y differs from the cause x (x on / y off, x off / y on).
+R2_DISAGREE = ((1, 1 + 2 * 11), (1, 1 + 2 * 12))
+
+
+def test_a_tie_the_other_contexts_cannot_break_yet_waits_for_answers(tmp_path: Path) -> None:
+    campus = campus_from_text(tmp_path, proxy_campus_text(True), "proxy.toml")
+    human = lambda features, level, rng: features["x"] == "on"  # noqa: E731
+    domain = build_domain(campus)
+    # No answers yet where x and y disagree: nothing tells the cause from the proxy, so no row may decide.
+    log = FeedbackLog(campus)
+    log.extend(door_records(campus, human, 200, np.random.default_rng(1), dict.fromkeys(R2_DISAGREE, 0.0)))
+    waiting = discover(log, domain, counts, np.random.default_rng(2), DiscoverySettings())
+    assert not waiting.accepted
+    assert "do not tell them apart yet" in waiting.reason
+    # Answers at the door where they disagree decide it for the cause.
+    log = FeedbackLog(campus)
+    log.extend(door_records(campus, human, 200, np.random.default_rng(1), {R2_DISAGREE[1]: 3.0}))
+    decided = discover(log, domain, counts, np.random.default_rng(2), DiscoverySettings())
+    assert decided.accepted, decided.reason
+    assert decided.features == ("x",)
+    # Patience is bounded: past tie_patience * m context rows the tie rule decides without them.
+    log = FeedbackLog(campus)
+    log.extend(door_records(campus, human, 200, np.random.default_rng(1), dict.fromkeys(R2_DISAGREE, 0.0)))
+    impatient = discover(log, domain, counts, np.random.default_rng(2), DiscoverySettings(tie_patience=0.0))
+    assert impatient.accepted, impatient.reason
+    assert set(impatient.features) in ({"x"}, {"y"})
+
+
 def test_fully_duplicated_features_are_chosen_by_the_seeded_draw(tmp_path: Path) -> None:
     def text(order: Sequence[str]) -> str:
         base = proxy_campus_text(True).replace('x = "off"\ny = "on"', 'x = "off"\ny = "off"')

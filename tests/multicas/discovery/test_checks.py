@@ -101,14 +101,20 @@ def test_credible_ambiguity_needs_disagreeing_answers() -> None:
         counts = np.array([[[yes + no, yes], [0, 0]]], dtype=float)
         return bool(credibly_ambiguous(counts, 0.1)[0])
 
-    assert not ambiguous(0, 0)  # the uniform prior puts 0.8 < 0.9 on [0.1, 0.9]
+    assert not ambiguous(0, 0)  # no answers leave the prior odds: 1/2 < 0.9
     assert not ambiguous(1, 0)
     assert not ambiguous(0, 1)
     assert not ambiguous(9, 1)
     assert not ambiguous(40, 1)
-    assert ambiguous(1, 1)
+    # One stray answer among a few is what a 5%-noise operator gives often: not credible ambiguity.
+    assert not ambiguous(1, 1)
+    assert not ambiguous(1, 3)
+    assert not ambiguous(2, 8)
     assert ambiguous(2, 2)
+    assert ambiguous(3, 7)
     assert ambiguous(30, 30)
+    # Stronger prior odds for ambiguity make fewer answers enough.
+    assert bool(credibly_ambiguous(np.array([[[2, 1], [0, 0]]], dtype=float), 0.1, odds=4.0)[0])
     # Level 2 is judged on its own answers.
     level2 = np.array([[[5, 5], [4, 2]]], dtype=float)
     assert credibly_ambiguous(level2, 0.1)[0]

@@ -20,7 +20,7 @@ BAD_SETTINGS: list[dict[str, Any]] = [
     {"significance": 0.5},
     {"significance": 0.0},
     {"min_validation_rows": 0},
-    {"ambiguity_prior": 0.0},
+    {"ambiguity_odds": 0.0},
 ]
 
 

@@ -40,11 +40,13 @@ def test_leave_one_out_accuracy_by_hand() -> None:
     # (r, x, z): every row in region 0, level 1.
     t = table([(0, 0, 0), (0, 0, 1), (0, 0, 0), (0, 1, 1), (0, 1, 1)], [1] * 5, [True, True, False, False, False])
     acc = loo_accuracy(t, np.arange(5), [("x",), ("z",), ("x", "z")], ("r",))
-    # x = 0 holds yes, yes, no: each yes is predicted by (yes, no), a tie, so yes (right); the no by (yes, yes):
-    # wrong. x = 1 holds no, no: both right. z = 0 holds yes, no: each predicted by the other, both wrong;
-    # z = 1 holds yes, no, no: the yes by (no, no) wrong, each no by (yes, no) -> yes, wrong. (x, z): (0, 0)
-    # holds yes, no: both wrong; (0, 1) holds one yes, alone, so predicted yes: right; (1, 1): both right.
-    np.testing.assert_allclose(acc, [4 / 5, 0.0, 3 / 5])
+    # A tie or an empty cell backs off to the region (2 yes, 3 no): there the other four rows of a yes row
+    # say no (wrong), those of a no row tie, so yes (wrong). x = 0 holds yes, yes, no: each yes is predicted
+    # by (yes, no), a tie, so by the region: wrong; the no by (yes, yes): wrong. x = 1 holds no, no: both
+    # right. z = 0 holds yes, no: each predicted by the other, both wrong; z = 1 holds yes, no, no: the yes
+    # by (no, no) wrong, each no by (yes, no), a tie, so by the region: wrong. (x, z): (0, 0) holds yes, no:
+    # both wrong; (0, 1) holds one yes, alone, so the region's no: wrong; (1, 1): both right.
+    np.testing.assert_allclose(acc, [2 / 5, 0.0, 2 / 5])
 
 
 def test_cells_are_split_by_the_active_context_and_the_level() -> None:
@@ -53,10 +55,10 @@ def test_cells_are_split_by_the_active_context_and_the_level() -> None:
     level = [1] * 6 + [1, 1, 2, 2]
     yes = [True] * 3 + [False] * 3 + [False, False, True, True]
     t = table(rows, level, yes)
-    # Region 0: six rows right. Region 1's cells (x by level) hold one row each, predicted yes from an empty
-    # cell: the two level-2 yeses are right, the level-1 noes wrong. Pooling the levels would pair each no
-    # with a yes and get all four wrong (6 / 10).
-    assert loo_accuracy(t, np.arange(len(rows)), [("x",)], ("r",))[0] == pytest.approx(8 / 10)
+    # Region 0: six rows right. Region 1's cells (x by level) hold one row each, so each backs off to its
+    # region and level, whose other row answers the same: all four right. Pooling the levels would pair
+    # each no with a yes and get all four wrong (6 / 10).
+    assert loo_accuracy(t, np.arange(len(rows)), [("x",)], ("r",))[0] == pytest.approx(1.0)
     assert loo_accuracy(t, np.arange(6), [("x",), ("z",)], ("r",)).tolist() == [1.0, 0.0]
     assert loo_accuracy(t, np.arange(0), [("x",)], ("r",)).tolist() == [0.0]
 
