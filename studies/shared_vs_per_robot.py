@@ -55,14 +55,16 @@ class Args:
     discovery: str = arg("shared,per-robot", "discovery modes, comma separated")
     trials: int = arg(10, "independent seeds per condition")
     episodes: int = arg(40, "episodes per run")
-    campus: str = arg("small", "campus of every run")
+    campus: str = arg("reference", "campus of every run (it needs an office per robot)")
     pool: str = arg("paper", "operator pool of every run")
     profile: str = arg("counts", "feedback profile: counts or ga2m")
     lo_level: float = arg(0.6, "a second obstacle level-optimality whose signals are reported")
     jobs: int = arg(2, "worker processes")
     executor: str = arg("", "where trials run: empty = --jobs local processes; dask://HOST:PORT = a Dask cluster")
     out: str = arg("runs/shared-vs-per-robot", "output folder")
-    quick: bool = arg(False, "a version of under a minute for tests: robots 1 and 3, 1 trial, 6 episodes")
+    quick: bool = arg(
+        False, "a version of under a minute for tests: robots 1 and 3, 1 trial, 6 episodes, the small campus"
+    )
     plot: bool = arg(False, "only redraw the figures and the summaries from the CSVs in --out")
 
 
@@ -370,14 +372,27 @@ def nan_mean_rows(series: np.ndarray) -> np.ndarray:
     return np.asarray(mean)
 
 
+def _check(args: Args) -> None:
+    """Raise :class:`ConfigError` for a condition list that cannot run (before any trial does)."""
+    from multicas.campus import load_campus
+
+    largest = max(c[0] for c in conditions(args))
+    offices = len(load_campus(args.campus).offices)
+    if largest > offices:
+        raise ConfigError(
+            f"--robots: {largest} robots but campus {args.campus!r} has only {offices} offices "
+            "(each robot needs its own start office)"
+        )
+
+
 def main(argv: Sequence[str] = ()) -> int:
     """Entry point of ``multicas study shared-vs-per-robot``."""
     args = parse_args(Args, argv, prog="multicas study shared-vs-per-robot", description=__doc__.split("\n\n")[0])
     if args.quick:
-        args = replace(args, robots="1,3", trials=1, episodes=6)
+        args = replace(args, robots="1,3", trials=1, episodes=6, campus="small")
     out = Path(args.out)
     if not args.plot:
-        conditions(args)  # bad lists fail before anything runs
+        _check(args)  # bad lists and a campus too small for the fleet fail before anything runs
         run_study(args)
     plot_study(out)
     print((out / "summary.md").read_text(encoding="utf-8"))

@@ -118,3 +118,12 @@ def test_the_same_summary_with_one_job_two_jobs_or_dask(tmp_path: Path) -> None:
 
 def test_a_bad_list_is_a_usage_error(tmp_path: Path) -> None:
     assert main(["study", "shared-vs-per-robot", "--robots", "1,x", "--out", str(tmp_path)]) == 2
+
+
+def test_a_fleet_larger_than_the_campus_fails_before_any_trial_runs(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "s"
+    assert main(["study", "shared-vs-per-robot", "--campus", "small", "--robots", "1,16", "--out", str(out)]) == 2
+    assert "16 robots but campus 'small' has only 10 offices" in capsys.readouterr().err
+    assert not (out / "raw.csv").exists()
