@@ -156,19 +156,32 @@ class DiscoveryService:
 
     # --- records -------------------------------------------------------------------------------
     def _write_loop(self) -> None:
-        channel = self._subscriber.handler
+        # The channel closes (and the subscriber is undeclared) only when the session closes: then every
+        # buffered sample has been received and there is nothing left to restart for, whichever call of
+        # the loop notices first (a SIGINT closes the session while a batch is being collected).
+        try:
+            channel = self._subscriber.handler
+        except zenoh.ZError:
+            return
         while True:
             try:
                 first = channel.recv()
-            except zenoh.ZError:  # closed by close(), after the buffered samples were drained
+            except zenoh.ZError:
                 return
             batch = [first]
+            closed = False
             while len(batch) < self.batch_size:
-                sample = channel.try_recv()
+                try:
+                    sample = channel.try_recv()
+                except zenoh.ZError:
+                    closed = True
+                    break
                 if sample is None:
                     break
                 batch.append(sample)
             self._store_batch(batch)
+            if closed:
+                return
 
     def _store_batch(self, batch: list[zenoh.Sample]) -> None:
         rows: list[tuple[object, ...]] = []

@@ -212,3 +212,39 @@ def test_records_published_before_the_first_step_are_waited_for(pair, run) -> No
         assert discovery.step(0, expected_records=300, timeout_s=10.0) is None
         sender.join()
         assert store.count() == 300
+
+
+class _ClosingChannel:
+    """A subscriber channel that the session closes while the writer collects a batch (as on SIGINT)."""
+
+    def __init__(self, samples: list[str]) -> None:
+        self.samples = samples
+
+    def recv(self) -> str:
+        if not self.samples:
+            raise zenoh.ZError("channel is empty and closed")
+        return self.samples.pop(0)
+
+    def try_recv(self) -> str:
+        return self.recv()
+
+
+class _Undeclared:
+    @property
+    def handler(self) -> _ClosingChannel:
+        raise zenoh.ZError("Undeclared subscriber")
+
+
+def test_the_writer_ends_quietly_when_the_session_closes_under_it() -> None:
+    # A closed channel or an undeclared subscriber is the end of the records, not a failure to restart
+    # (which logged six errors and "giving up" on every interrupted run's stderr).
+    stored: list[list[str]] = []
+    service = DiscoveryService.__new__(DiscoveryService)
+    service.batch_size = 10
+    service._store_batch = stored.append  # type: ignore[method-assign]
+    service._subscriber = type("Sub", (), {"handler": _ClosingChannel(["a", "b", "c"])})()
+    service._write_loop()
+    assert stored == [["a", "b", "c"]]  # the batch collected before the close is still stored
+    service._subscriber = _Undeclared()
+    service._write_loop()  # returns instead of raising
+    assert stored == [["a", "b", "c"]]
