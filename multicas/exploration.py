@@ -10,16 +10,17 @@ hides a missing feature.
 
 The remedy here is Bayesian and has one knob for confidence and one for effort:
 
-* **Credible-bound gates** (modes ``bounds`` and ``optimistic``). The kappa update moves to level 0 only
+* **Credible-bound gates** (modes ``bounds``, ``optimistic`` and ``directed``). The kappa update moves to level 0 only
   when the *upper* credible bound of P(approve) is at or below the lowering gate, and to level 3 only when
   the *lower* credible bound of P(no override) is at or above the raising gate: the robot stops asking
   only where it is sure, and never acts alone on a lucky streak.
-* **Optimism where answers are scarce** (mode ``optimistic``). While a context has fewer than ``until``
-  answers (Algorithm 1's ``m`` by default), the planner uses the upper credible bound of P(yes) instead of
-  the estimate: asking there looks as good as it plausibly is, so the robot keeps asking until the
-  context holds enough answers to be judged, and then stops being optimistic. This is optimism in the
-  face of uncertainty with a hard cap: at most ``until`` answers per context are bought by exploration,
-  which bounds what exploration costs the humans (the signals are reported with every result).
+* **Optimism where answers are scarce** (mode ``optimistic``). While a level of a context has fewer than
+  ``until`` answers (Algorithm 1's ``m`` by default), the planner uses the upper credible bound of P(yes)
+  from that context's own answers (:attr:`FeedbackBelief.hopeful`) instead of the estimate: asking there
+  looks as good as it plausibly is, so the robot keeps asking until the level holds enough answers to be
+  judged, and then stops being optimistic. This is optimism in the face of uncertainty with a hard cap:
+  at most ``until`` answers per context and level are bought by exploration, which bounds what
+  exploration costs the humans (the signals are reported with every result).
 
 * **Directed asking** (mode ``directed``, the default). Optimism changes what a question looks like, but
   not whether the robot ever faces one: at a crosswalk in light traffic, waiting for an empty street is
@@ -125,7 +126,8 @@ class FeedbackBelief:
     hopeful: np.ndarray
 
     def for_planning(self, settings: ExploreSettings) -> np.ndarray:
-        """What the planner uses: the estimate, or (``optimistic``) the upper bound where answers are scarce.
+        """What the planner uses: the estimate, or (``optimistic``, ``directed``) the hopeful bound where a
+        level's answers are scarce (never below the estimate).
 
         Scarcity is per level: a context asked 200 times at level 1 and 7 times at level 2 is still
         optimistic about level 2, or the robot would keep asking at level 1 (cheaper on the estimate of 7

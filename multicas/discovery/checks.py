@@ -18,8 +18,8 @@ the posterior probability of *ambiguous* is at least ``1 - delta`` (prior odds `
 default). No answers leave the prior (1/2), so an unseen context is never credibly ambiguous. A single
 disagreement is not enough on few answers: 1 yes in 2 gives 0.81, 1 yes in 4 gives 0.74 (a 5%-noise
 operator gives one stray answer in a handful often, and a discriminator that splits a consistent context
-puts such a stray in a small piece by chance), while 2 yes in 4 gives 0.94 and 3 in 10 gives 0.93 (2 in 10 gives 0.72).
-A single posterior Beta(a + y, a + n - y) put 0.944 of its mass on the band after 1 yes in 2, so every
+puts such a stray in a small piece by chance), while 2 yes in 4 gives 0.94 and 3 in 10 gives 0.93 (2 in
+10 gives 0.72). A single posterior Beta(a + y, a + n - y) put 0.944 of its mass on the band after 1 yes in 2, so every
 stray answer in a small refined context blocked a discriminator (door size, crosswalk visibility).
 """
 
@@ -325,8 +325,8 @@ def undecided_tie(
     evidence is not significant and fewer than ``m`` rows tell them apart, up to ``tie_patience * m`` rows
     of the sampled context. A rival the leader beats significantly there is a proxy of it: step 5 ranks
     it last, so that one validation row cannot put it back in front (with ``try_all`` it is still tried
-    if every other candidate fails a check). Rivals that contain the leader
-    or that it contains are the parsimony rule's.
+    if every other candidate fails a check). Rivals that contain the leader or that it contains are the
+    parsimony rule's.
     """
     best, score = ranked[0]
     rivals = [
