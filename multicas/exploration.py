@@ -148,12 +148,16 @@ class FeedbackBelief:
         return np.stack([self.upper[..., 0], self.lower[..., 1]], axis=-1)
 
 
+def _beta_quantile(mean: np.ndarray, strength: np.ndarray, q: float) -> np.ndarray:
+    """The ``q`` quantile of Beta(mean * strength, (1 - mean) * strength)."""
+    m = np.clip(mean, 1e-9, 1.0 - 1e-9)
+    return betaincinv(m * strength, (1.0 - m) * strength, q)
+
+
 def _beta_bounds(mean: np.ndarray, strength: np.ndarray, low: float, high: float) -> tuple[np.ndarray, np.ndarray]:
     """One-sided credible bounds of Beta(mean * strength, (1 - mean) * strength): the lower one at
     credibility ``low``, the upper one at credibility ``high``."""
-    m = np.clip(mean, 1e-9, 1.0 - 1e-9)
-    a, b = m * strength, (1.0 - m) * strength
-    return betaincinv(a, b, 1.0 - low), betaincinv(a, b, high)
+    return _beta_quantile(mean, strength, 1.0 - low), _beta_quantile(mean, strength, high)
 
 
 def feedback_belief(
@@ -177,11 +181,11 @@ def feedback_belief(
             continue
         counted = counts.get(action)
         prior = CountsProfile().prior_strength if counted is None else counted.prior_strength
+        codes = None if counted is None else state_codes(domain, counted.features, states, kind)
         for slot, level in ((0, 1), (1, 2)):
-            if counted is None:
+            if counted is None or codes is None:
                 seen, centre = np.zeros(states.size), np.full(states.size, 0.5)
             else:
-                codes = state_codes(domain, counted.features, states, kind)
                 levels = np.full(states.size, level)
                 seen, centre = counted.level_counts(codes, levels), counted.predict_yes(codes, levels)
             answers[states, a, slot] = seen
@@ -189,5 +193,5 @@ def feedback_belief(
                 mean[states, a, slot], seen + prior, settings.raise_credibility, settings.credibility
             )
             lower[states, a, slot], upper[states, a, slot] = low, high
-            hopeful[states, a, slot] = _beta_bounds(centre, seen + prior, settings.credibility, settings.credibility)[1]
+            hopeful[states, a, slot] = _beta_quantile(centre, seen + prior, settings.credibility)
     return FeedbackBelief(mean=mean, lower=lower, upper=upper, answers=answers, hopeful=hopeful)
