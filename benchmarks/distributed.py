@@ -18,8 +18,11 @@ discovery service's SQLite store, secure vs insecure.
 Part 3, Zenoh alone (``--acl-only``): a bare ``get`` through the router to a queryable, 1000 after a warm-up,
 with no authentication, authentication only, and authentication with the run's access control (p50/p99).
 
-Usage: ``python benchmarks/distributed.py [--episodes 6] [--repeats 2] [--requests 2000] [--records 20000]
-[--agent-processes 16]``.
+Usage: ``python benchmarks/distributed.py [--episodes 6] [--repeats 2] [--warmup 1] [--requests 2000]
+[--records 20000] [--agent-processes 16]``. Before the measured pairs, ``--warmup`` unmeasured one-episode
+launches of each mode warm the caches: in a process that launched nine runs, the first was the slowest of all
+(39.7 world steps/s against 58.9 and 67.0 for the next two of the same mode), and the first measured launch
+used to be a secure one, which biased the ratio against security.
 The last printed line is one JSON object.
 """
 
@@ -223,6 +226,7 @@ def main() -> None:
     parser.add_argument(
         "--agent-processes", type=int, default=ROBOTS, help="agent processes the 16 robots are split across"
     )
+    parser.add_argument("--warmup", type=int, default=1, help="unmeasured launches of each mode before the pairs")
     parser.add_argument("--transport-only", action="store_true", help="skip part 1 (the launched runs)")
     parser.add_argument("--acl-only", action="store_true", help="only part 3 (bare gets: none, auth, auth + ACL)")
     args = parser.parse_args()
@@ -244,6 +248,10 @@ def main() -> None:
         (folder / "pool.toml").write_text(POOL, encoding="utf-8")
         runs: dict[str, list[dict[str, float]]] = {"secure": [], "insecure": []}
         parts: dict[str, list[dict[str, float]]] = {"secure": [], "insecure": []}
+        if not args.transport_only:
+            for n in range(args.warmup):  # the first launch of a process is slow (cold caches): not measured
+                for mode in ("insecure", "secure"):
+                    whole_run(folder, secure=mode == "secure", episodes=1, tag=f"warmup-{mode}-{n}")
         for rep in range(args.repeats):
             for mode in ("secure", "insecure") if rep % 2 == 0 else ("insecure", "secure"):
                 if not args.transport_only:
@@ -282,6 +290,7 @@ def main() -> None:
         for key in keys
         for mode in ("secure", "insecure")
     }
+    listed: dict[str, list[float]] = {}
     if runs["secure"]:
         summary["env_steps_secure_over_insecure"] = round(
             summary["env_steps_per_s_secure"] / summary["env_steps_per_s_insecure"], 3
@@ -289,6 +298,13 @@ def main() -> None:
         summary["world_steps_secure_over_insecure"] = round(
             summary["world_steps_per_s_secure"] / summary["world_steps_per_s_insecure"], 3
         )
+        # Pair by pair (each pair ran back to back, so it shares the machine's state of the moment).
+        pairs = [
+            s["world_steps_per_s"] / i["world_steps_per_s"]
+            for s, i in zip(runs["secure"], runs["insecure"], strict=True)
+        ]
+        listed["world_steps_secure_over_insecure_pairs"] = [round(r, 3) for r in pairs]
+        summary["world_steps_secure_over_insecure_pair_median"] = round(statistics.median(pairs), 3)
     summary["records_secure_over_insecure"] = round(
         summary["records_per_s_secure"] / summary["records_per_s_insecure"], 3
     )
@@ -296,7 +312,7 @@ def main() -> None:
     summary["agent_processes"] = args.agent_processes
     summary["episodes"] = args.episodes
     summary["repeats"] = args.repeats
-    print(json.dumps(summary))
+    print(json.dumps({**summary, **listed}))
 
 
 if __name__ == "__main__":
