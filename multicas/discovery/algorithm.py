@@ -11,10 +11,13 @@ One pass of :func:`discover`:
    (:func:`discrimination_scores`), and keep the top ``k``;
 4. train a profile on active + D for each, and the current profile (active features only) on the SAME
    training rows; compare their accuracies on the validation rows; take the best D*;
-5. accept D* only if it gains at least ``alpha`` accuracy, the gain is significant (McNemar's exact
-   one-sided test on the paired validation rows, :func:`sign_test`, at ``significance``, by default
-   ``delta``), AND it turns no previously discriminate state indiscriminate (:func:`newly_indiscriminate`,
-   which also guards contexts with fewer than ``m`` rows through a Beta posterior on their answers);
+5. accept D* only if it gains at least ``alpha`` accuracy on the validation rows, the gain is significant
+   (McNemar's exact one-sided test, :func:`sign_test`, at ``significance``, by default ``delta``, on the
+   paired validation rows and, with ``evidence="all"`` (the default), on the training rows of the same
+   scope each predicted by leave-one-out counts with and without D, so that every row counts once,
+   predicted without itself), AND it turns no previously discriminate state indiscriminate
+   (:func:`newly_indiscriminate`, which also guards contexts with fewer than ``m`` rows through a Beta
+   posterior on their answers);
    :func:`apply` then adds it to the active features.
 
 Ties (steps 3 and 5, and the parsimony rule) are never decided by the order in which a campus declares
@@ -48,6 +51,7 @@ from multicas.campus import GLOBAL, Campus
 from multicas.discovery import ties
 from multicas.discovery.checks import (
     _tables,
+    binomial_tail,
     correct,
     indiscriminate_states,
     newly_indiscriminate,
@@ -61,6 +65,7 @@ from multicas.discovery.scoring import (
     candidate_sets,
     discrimination_scores,
     loo_accuracy,
+    loo_correct,
     rank_candidates,
 )
 from multicas.discovery.types import Candidate, DiscoveryResult, DiscoverySettings, ProfileFactory
@@ -356,12 +361,21 @@ def discover(
     )
     right_current = correct(current, table, val)
     acc_current = float(np.mean(right_current))
+    # The training rows of the same scope as the validation rows, for the significance test's evidence.
+    loo_rows = ctx if on_context else train
     rejected: list[DiscoveryResult] = []
     for i in order if settings.try_all else order[:1]:
         e = evaluated[i]
         d, name = e.candidate, "+".join(e.candidate)
         gain = e.accuracy - acc_current
         b, c, p = sign_test(e.right, right_current)
+        held_out = 0
+        if settings.evidence == "all":  # the training rows too, each judged by leave-one-out counts
+            loo = loo_correct(table, loo_rows, [d, ()], feats)
+            b_loo, c_loo, _ = sign_test(loo[0], loo[1])
+            b, c, held_out = b + b_loo, c + c_loo, loo_rows.size
+            p = binomial_tail(b, b + c)
+        tested = f"{len(val)} validation rows" + (f" and {held_out} training rows held out" if held_out else "")
         scored = replace(
             where,
             best=d,
@@ -380,7 +394,7 @@ def discover(
             rejected.append(
                 replace(
                     scored,
-                    reason=f"{name}: gain {gain:.3f} not significant ({b} rows better, {c} worse of {len(val)}: "
+                    reason=f"{name}: gain {gain:.3f} not significant ({b} rows better, {c} worse of {tested}: "
                     f"p = {p:.3g} > {settings.level})",
                 )
             )
@@ -400,7 +414,7 @@ def discover(
             scored,
             accepted=True,
             reason=f"{name}: accuracy {acc_current:.3f} -> {e.accuracy:.3f} on {len(val)} validation rows "
-            f"({b} better, {c} worse, p = {p:.3g})",
+            f"({b} better, {c} worse of {tested}, p = {p:.3g})",
             features=d,
             feature_kinds=_feature_kinds(domain.campus, kind, d),
         )

@@ -28,10 +28,10 @@ class DiscoverySettings:
         k: candidates trained and validated per pass (the conference paper used 1, the journal 3).
         alpha: minimum validation-accuracy gain of D* over the current profile.
         significance: the gain must also be significant: D* is accepted only when McNemar's exact
-            one-sided test (a sign test on the validation rows where the two profiles' correctness differs,
-            ``p = P(Binomial(b + c, 1/2) >= b)`` with ``b`` rows only D* gets right and ``c`` rows only the
-            current profile gets right) gives ``p <= significance``. None (the default) uses ``delta``, the
-            algorithm's confidence 1 - delta. Must lie in (0, 0.5): a net gain of one validation row has
+            one-sided test (a sign test on the rows of ``evidence`` where the two profiles' correctness
+            differs, ``p = P(Binomial(b + c, 1/2) >= b)`` with ``b`` rows only D* gets right and ``c`` rows
+            only the current profile gets right) gives ``p <= significance``. None (the default) uses
+            ``delta``, the algorithm's confidence 1 - delta. Must lie in (0, 0.5): a net gain of one row has
             p = 1/2 and is therefore never accepted; at 0.1, at least four rows must improve (and more when
             some get worse).
         train_fraction: share of the action's rows used for training (the rest validates).
@@ -58,6 +58,20 @@ class DiscoverySettings:
             tell them apart and the sampled context has fewer than ``tie_patience * m`` rows, the pass is
             deferred (rejected as undecided, so it is tried again on more answers) instead of letting one
             row decide. Otherwise the tie rule of :mod:`multicas.discovery.ties` decides. 0 never defers.
+        evidence: the rows the significance test counts. "all" (default): the validation rows, judged by the
+            profiles trained on the training rows, AND the training rows of the same scope (the sampled
+            context's with ``validate_on="context"``, else the action's), each judged by a leave-one-out
+            counts profile (:func:`~multicas.discovery.scoring.loo_correct`: the majority answer of the other
+            rows of its cell, with D and without): every row of the scope is predicted once without itself.
+            "holdout": the validation rows only, as the paper validates. A context of 36 answers split
+            75/25 leaves 6 validation rows, on which even a cause is rarely significant (3 better and 1
+            worse: p = 0.31); the pass was then not retried until the action's answers grew by half, and
+            crosswalk visibility went undiscovered in 3 of 10 reference trials. ``alpha`` is still
+            measured on the validation rows, with the trained profiles. The training rows also ranked D
+            (its discrimination score), so their part of the evidence favours the leader; it is never
+            enough alone (``alpha`` needs a validation gain, and the other checks still apply), and on the
+            reproduction's random tasks the distractor trials did not grow (2 and 0 of 10 with
+            "holdout", 1 and 0 with "all").
         ambiguity_odds: the prior odds of *ambiguous* against *consistent* with which the "no new
             indiscriminate states" check judges contexts of any size (a Bayesian comparison of P(yes) inside
             and outside the band; see :mod:`multicas.discovery.checks` and
@@ -77,6 +91,7 @@ class DiscoverySettings:
     parsimony: bool = True
     ambiguity_odds: float = 1.0
     tie_patience: float = 3.0
+    evidence: str = "all"
 
     def __post_init__(self) -> None:
         for name in ("m", "k"):
@@ -97,6 +112,8 @@ class DiscoverySettings:
         rows = self.min_validation_rows
         if rows is not None and (not isinstance(rows, int) or isinstance(rows, bool) or rows < 1):
             raise ConfigError(f"DiscoverySettings.min_validation_rows: expected None or an integer >= 1, got {rows!r}")
+        if self.evidence not in ("all", "holdout"):
+            raise ConfigError(f"DiscoverySettings.evidence: 'all' or 'holdout', got {self.evidence!r}")
         if self.validate_on not in ("context", "action"):
             raise ConfigError(f"DiscoverySettings.validate_on: 'context' or 'action', got {self.validate_on!r}")
         if not 0.0 < self.train_fraction < 1.0:

@@ -233,8 +233,9 @@ z = "a"
 """
 
 
-def rare_value_table(campus: Campus, seed: int, flipped: int) -> FeedbackTable:
-    """80 closed-door rows, z = "a" 55% yes; z = "b" rows are all "no": 3 in training, ``flipped`` in validation.
+def rare_value_table(campus: Campus, seed: int, flipped: int, trained: int = 3) -> FeedbackTable:
+    """80 closed-door rows, z = "a" 55% yes; z = "b" rows are all "no": ``trained`` in training, ``flipped`` in
+    validation.
 
     The current profile predicts yes everywhere, the profile with z predicts no for z = "b" only, so exactly
     ``flipped`` validation rows change (from wrong to right). The split is the one :func:`discover` draws with
@@ -273,13 +274,14 @@ def rare_value_table(campus: Campus, seed: int, flipped: int) -> FeedbackTable:
     rng = np.random.default_rng(seed)
     rng.integers(len(found))
     train, val = split(n, rng, 0.75)
-    return build(train[:3], val[:flipped])
+    return build(train[:trained], val[:flipped])
 
 
 @pytest.mark.parametrize("seed", range(3))
 def test_a_gain_of_one_validation_row_is_not_accepted(tmp_path: Path, seed: int) -> None:
     campus = campus_from_text(tmp_path, ONE_DOOR, "one.toml")
-    settings = DiscoverySettings(alpha=0.05)  # one row of 20 is a gain of 0.05: alpha alone would accept it
+    # One row of 20 is a gain of 0.05: alpha alone would accept it. The test on the validation rows alone:
+    settings = DiscoverySettings(alpha=0.05, evidence="holdout")
     table = rare_value_table(campus, seed, flipped=1)
     result = discover({"open": table}, build_domain(campus), counts, np.random.default_rng(seed), settings)
     assert result.best == ("z",)
@@ -295,3 +297,26 @@ def test_a_gain_of_one_validation_row_is_not_accepted(tmp_path: Path, seed: int)
     assert result.p_value == 0.0625
     assert result.accepted, result.reason
     assert result.features == ("z",)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_the_gain_test_counts_every_row_once_held_out(tmp_path: Path, seed: int) -> None:
+    """``evidence="all"``: the training rows count too, each judged by leave-one-out counts, so the
+    evidence is every row predicted without itself; one row of evidence in all is still not accepted."""
+    campus = campus_from_text(tmp_path, ONE_DOOR, "one.toml")
+    settings = DiscoverySettings(alpha=0.05)
+    assert settings.evidence == "all"
+    # One z = "b" row in training: held out, no other z = "b" row predicts it (it backs off to the context,
+    # as the current profile does), so only the validation row tells the profiles apart.
+    table = rare_value_table(campus, seed, flipped=1, trained=1)
+    result = discover({"open": table}, build_domain(campus), counts, np.random.default_rng(seed), settings)
+    assert result.best == ("z",)
+    assert (result.improved, result.worsened, result.p_value) == (1, 0, 0.5)
+    assert not result.accepted
+    assert "of 20 validation rows and 60 training rows held out" in result.reason
+    # Three training rows and one validation row: four rows, each predicted right without itself only with z.
+    table = rare_value_table(campus, seed, flipped=1, trained=3)
+    result = discover({"open": table}, build_domain(campus), counts, np.random.default_rng(seed), settings)
+    assert (result.improved, result.worsened, result.p_value) == (4, 0, 0.0625)
+    assert result.validation_rows == 20
+    assert result.accepted, result.reason
