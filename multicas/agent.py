@@ -208,6 +208,10 @@ class CASAgent:
         self._goal_values.clear()
         self._fitted_rows.clear()
         self._counts.clear()
+        # A profile on a feature the update dropped (discovery undone) cannot be evaluated on the new states;
+        # until refit (or the fleet) replaces it, that action is at the prior.
+        for action in [a for a, p in self.profiles.items() if not set(p.features) <= set(self.profile_features(a))]:
+            del self.profiles[action]
         self._believe()
         self.refit()
         self.current_plan = None

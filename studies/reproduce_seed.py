@@ -152,13 +152,21 @@ def _last_checkpoint(series: np.ndarray) -> tuple[float, float]:
     return float(np.mean(last)), se
 
 
-def _found(disc: list[dict[str, str]], campus: str, experiment: str, variant: str) -> dict[str, dict[str, set[str]]]:
-    """Per trial: the features each obstacle kind gained."""
-    found: dict[str, dict[str, set[str]]] = defaultdict(lambda: defaultdict(set))
-    for d in disc:
+def _found(
+    disc: list[dict[str, str]], campus: str, experiment: str, variant: str
+) -> tuple[dict[str, dict[str, set[str]]], dict[str, dict[str, set[str]]]]:
+    """Per trial: the features each obstacle kind ever gained, and those it ended with (a later discovery
+    can make an earlier one redundant: its ``removed`` column)."""
+    ever: dict[str, dict[str, set[str]]] = defaultdict(lambda: defaultdict(set))
+    end: dict[str, dict[str, set[str]]] = defaultdict(lambda: defaultdict(set))
+    for d in sorted(disc, key=lambda d: int(d["episode"])):
         if (d["campus"], d["experiment"], d["variant"]) == (campus, experiment, variant):
-            found[d["trial"]][d["obstacle"]].update(d["features"].split("+"))
-    return found
+            added = set(d["features"].split("+"))
+            ever[d["trial"]][d["obstacle"]] |= added
+            kept = end[d["trial"]][d["obstacle"]]
+            kept |= added
+            kept -= set(filter(None, d.get("removed", "").split("+")))
+    return ever, end
 
 
 def summary_rows(raw: list[dict[str, str]], disc: list[dict[str, str]], profile: str) -> list[dict[str, object]]:
@@ -182,10 +190,11 @@ def summary_rows(raw: list[dict[str, str]], disc: list[dict[str, str]], profile:
                     _series(raw, campus, experiment, variant, "signals_cumulative")[:, -1:], tail=1
                 )
                 cost, cost_se = tail_mean(np.abs(_cost_diff(raw, campus, experiment, variant)) / 100.0)
-                trials = _found(disc, campus, experiment, variant)
+                ever, end = _found(disc, campus, experiment, variant)
                 n = lo.shape[0]
-                exact = sum(all(trials[t].get(k, set()) == set(v) for k, v in causal.items()) for t in trials)
-                distractor = sum(any(trials[t].get(k, set()) - set(v) for k, v in causal.items()) for t in trials)
+                exact = sum(all(end[t].get(k, set()) == set(v) for k, v in causal.items()) for t in end)
+                distractor = sum(any(ever[t].get(k, set()) - set(v) for k, v in causal.items()) for t in ever)
+                distractor_end = sum(any(end[t].get(k, set()) - set(v) for k, v in causal.items()) for t in end)
                 rows.append(
                     {
                         "campus": campus,
@@ -208,6 +217,7 @@ def summary_rows(raw: list[dict[str, str]], disc: list[dict[str, str]], profile:
                         "cost_error_end_se": cost_se,
                         "causal_trials": exact if variant == "modified" else 0,
                         "distractor_trials": distractor,
+                        "distractor_trials_end": distractor_end,
                         "causal_set": "; ".join(f"{k}: {'+'.join(sorted(v)) or '-'}" for k, v in causal.items()),
                     }
                 )
@@ -238,11 +248,15 @@ def summary_markdown(rows: list[dict[str, object]]) -> str:
         "obstacle to the human and never learns (level0) scores high on it.",
         "",
         "| campus | experiment | CAS | profile | regret end | regret (all tasks) | LO obstacle end | "
-        "LO all: start -> end | signals | cost error end | exactly causal / distractor (trials) |",
+        "LO all: start -> end | signals | cost error end | exactly causal / distractor ever / at the end (trials) |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        found = f"{r['causal_trials']} / {r['distractor_trials']} of {r['trials']}" if r["cas"] in LEARNING else "-"
+        found = (
+            f"{r['causal_trials']} / {r['distractor_trials']} / {r['distractor_trials_end']} of {r['trials']}"
+            if r["cas"] in LEARNING
+            else "-"
+        )
         lines.append(
             f"| {r['campus']} | {r['experiment']} | {r['cas']} | {r['profile']} "
             f"| {_pm(r['regret_end'], r['regret_end_se'])} "
@@ -295,7 +309,16 @@ def _targets(rows: list[dict[str, object]]) -> str:
                 f"{mod['causal_trials']}/{mod['trials']}",
                 int(str(mod["causal_trials"])) >= 0.9 * int(str(mod["trials"])),
             ),
-            ("no distractor trial", f"{mod['distractor_trials']}/{mod['trials']}", mod["distractor_trials"] == 0),
+            (
+                "no distractor trial (none ever added)",
+                f"{mod['distractor_trials']}/{mod['trials']}",
+                mod["distractor_trials"] == 0,
+            ),
+            (
+                "no trial ends with a distractor",
+                f"{mod['distractor_trials_end']}/{mod['trials']}",
+                mod["distractor_trials_end"] == 0,
+            ),
             ("modified regret_end <= 2%", f"{100 * f(mod, 'regret_end'):.1f}%", f(mod, "regret_end") <= 0.02),
             (
                 "modified regret_end <= 1/5 of standard's",

@@ -423,7 +423,8 @@ def discover(
 
 
 def apply(active: FeatureSet, result: DiscoveryResult, campus: Campus | None = None) -> dict[str, tuple[str, ...]]:
-    """The active features after ``result``: unchanged unless accepted, else with its features added.
+    """The active features after ``result``: unchanged unless accepted, else with its features added (and
+    its ``removed`` ones dropped from its kind).
 
     Kind features go to ``active[kind]``, global ones to ``active["global"]``. With ``campus`` the result
     is validated and put in campus order (:func:`multicas.domain.normalise_features`).
@@ -433,6 +434,8 @@ def apply(active: FeatureSet, result: DiscoveryResult, campus: Campus | None = N
         for name, key in zip(result.features, result.feature_kinds, strict=True):
             if name not in out.get(key, ()):
                 out[key] = (*out.get(key, ()), name)
+        if result.removed and result.kind is not None:
+            out[result.kind] = tuple(f for f in out.get(result.kind, ()) if f not in result.removed)
     if campus is not None:
         out = normalise_features(campus, out)
     return out

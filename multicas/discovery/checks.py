@@ -1,5 +1,7 @@
 """The tests Algorithm 1 makes on feedback: indiscriminate states (step 1), the seeded split (step 2),
-validation accuracy, the significance of a gain and the "no new indiscriminate states" check (steps 4-6).
+validation accuracy, the significance of a gain and the "no new indiscriminate states" check (steps 4-6),
+and the one that undoes a discovery (:func:`redundant_features`: an earlier feature the new one makes
+redundant).
 
 Significance (:func:`sign_test`): a discriminator's gain is measured on the same validation rows as the
 current profile's, so the two are paired. Only the rows where their correctness differs carry evidence:
@@ -349,3 +351,24 @@ def undecided_tie(
                 f"{math.ceil(settings.tie_patience * settings.m)})"
             ), set()
     return None, proxies
+
+
+def redundant_features(table: FeedbackTable, active: Sequence[str], earlier: Sequence[str]) -> tuple[str, ...]:
+    """The features of ``earlier`` (one kind's features that earlier passes added, oldest first) that the
+    rest of ``active`` (that kind's active features, the new discriminator included) makes redundant.
+
+    Each is dropped in turn, oldest first (the order discovery found them in, never a file's), while the
+    action's answers, each held out (:func:`~multicas.discovery.scoring.loo_correct`), are predicted right
+    at least as often without it as with it.
+    """
+    rows = np.arange(len(table))
+    kept = list(active)
+    removed: list[str] = []
+    for name in [f for f in earlier if f in kept]:
+        without = [f for f in kept if f != name]
+        right_with = loo_correct(table, rows, [()], kept)[0]
+        right_without = loo_correct(table, rows, [()], without)[0]
+        lost, won, _ = sign_test(right_with, right_without)
+        if won >= lost:
+            kept, removed = without, [*removed, name]
+    return tuple(removed)

@@ -15,20 +15,21 @@ an accepted feature names whose answers it explains (:attr:`~multicas.discovery.
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import replace
 
 import numpy as np
 
 from multicas.campus import Campus
 from multicas.discovery.algorithm import apply, discover
+from multicas.discovery.checks import redundant_features
 from multicas.discovery.groups import grouped_discover
 from multicas.discovery.messages import FeatureUpdate
 from multicas.discovery.scoring import active_features
 from multicas.discovery.types import DiscoveryResult, DiscoverySettings, ProfileFactory
 from multicas.domain import build_domain, normalise_features
 from multicas.errors import ConfigError
-from multicas.feedback import KIND_OF_ACTION, FeedbackLog, FeedbackProfile, FeedbackRecord
+from multicas.feedback import KIND_OF_ACTION, FeedbackLog, FeedbackProfile, FeedbackRecord, FeedbackTable
 from multicas.mixture import TypeChoice
 from multicas.operator_models import OPERATOR_MODELS
 
@@ -47,6 +48,7 @@ def result_summary(result: DiscoveryResult) -> dict[str, str | int | float]:
         "p_value": round(float(result.p_value), 6),
         "validation_rows": int(result.validation_rows),
         "explains": ";".join(result.explains),
+        "removed": "+".join(result.removed),
     }
 
 
@@ -119,7 +121,15 @@ class DiscoveryEngine:
         self.domain = build_domain(self.campus, self.active)
         self.version += 1
         self.accepted.append((episode, result))
-        log.info("discovery (%s) episode %d: added %s (gain %.3f)", self.scope, episode, result.features, result.gain)
+        dropped = f", dropped {result.removed}" if result.removed else ""
+        log.info(
+            "discovery (%s) episode %d: added %s (gain %.3f)%s",
+            self.scope,
+            episode,
+            result.features,
+            result.gain,
+            dropped,
+        )
         return FeatureUpdate(
             version=self.version,
             active=self.active,
@@ -128,6 +138,26 @@ class DiscoveryEngine:
             added=tuple(result.features),
             result=result_summary(result),
         )
+
+    def _pruned(self, result: DiscoveryResult, tables: Mapping[str, FeedbackTable]) -> DiscoveryResult:
+        """``result`` with the earlier discoveries of its kind that it makes redundant (``settings.prune``)."""
+        kind, action = result.kind, result.action
+        if not self.settings.prune or kind is None or action is None:
+            return result
+        earlier = [
+            name
+            for _, done in self.accepted
+            if done.kind == kind
+            for name, key in zip(done.features, done.feature_kinds, strict=True)
+            if key == kind and name not in result.features
+        ]
+        if not earlier:
+            return result
+        after = apply(self.active, result, self.campus)[kind]
+        removed = redundant_features(tables[action], after, list(dict.fromkeys(earlier)))
+        if removed:
+            log.info("discovery (%s): %s makes %s redundant", self.scope, "+".join(result.features), "+".join(removed))
+        return replace(result, removed=removed)
 
     def _pass(self) -> DiscoveryResult:
         """One pass of Algorithm 1 over the log (within groups of operators unless pooled)."""
@@ -172,6 +202,7 @@ class DiscoveryEngine:
             if result.action is not None and result.evaluated:
                 self._rejected_at[result.action] = len(tables[result.action])
             return result
+        result = self._pruned(result, tables)
         if grouped or result.action is None:
             return result
         everyone = sorted({str(o) for o in tables[result.action].operator})

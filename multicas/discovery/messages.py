@@ -27,6 +27,7 @@ RESULT_FIELDS: dict[str, type] = {
     "p_value": float,
     "validation_rows": int,
     "explains": str,
+    "removed": str,
 }
 STEP_KIND = "discovery_step"
 

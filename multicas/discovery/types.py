@@ -72,6 +72,13 @@ class DiscoverySettings:
             enough alone (``alpha`` needs a validation gain, and the other checks still apply), and on the
             reproduction's random tasks the distractor trials did not grow (2 and 0 of 10 with
             "holdout", 1 and 0 with "all").
+        prune: discovery can be undone: after accepting D, every feature of the same kind that an earlier
+            pass added (never a campus's initial feature, never D itself, never a global feature) is
+            dropped again when the action's answers, each held out, are predicted at least as well
+            without it (:func:`~multicas.discovery.checks.redundant_features`). A proxy that matched
+            the cause in the first region the robots saw (door colour for size in one building) was
+            accepted before the cause could be told apart from it; once the cause is in too, the proxy
+            explains nothing the cause does not, and it goes.
         ambiguity_odds: the prior odds of *ambiguous* against *consistent* with which the "no new
             indiscriminate states" check judges contexts of any size (a Bayesian comparison of P(yes) inside
             and outside the band; see :mod:`multicas.discovery.checks` and
@@ -92,6 +99,7 @@ class DiscoverySettings:
     ambiguity_odds: float = 1.0
     tie_patience: float = 3.0
     evidence: str = "all"
+    prune: bool = True
 
     def __post_init__(self) -> None:
         for name in ("m", "k"):
@@ -161,6 +169,8 @@ class DiscoveryResult:
         broken: the previously discriminate states that ``best`` would make indiscriminate.
         explains: whose answers an accepted discriminator explains: the operators or operator types
             (:mod:`multicas.discovery.groups`), or every operator of the action when discovery pools them.
+        removed: features of the same kind that earlier passes added and that ``features`` makes redundant
+            (:func:`~multicas.discovery.checks.redundant_features`); :func:`apply` drops them.
     """
 
     accepted: bool
@@ -184,3 +194,4 @@ class DiscoveryResult:
     evaluated: tuple[tuple[Candidate, float], ...] = ()
     broken: tuple[StateKey, ...] = ()
     explains: tuple[str, ...] = ()
+    removed: tuple[str, ...] = ()

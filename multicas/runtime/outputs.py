@@ -67,6 +67,7 @@ DISCOVERY_COLUMNS = (
     "p_value",
     "validation_rows",
     "explains",
+    "removed",
 )
 
 MetricsRow = dict[str, object]

@@ -49,6 +49,32 @@ def test_an_older_or_equal_feature_version_is_ignored():
     assert "size" in agent.active["door"]
 
 
+def test_a_feature_update_that_drops_a_discovered_feature_refits_and_keeps_kappa():
+    """Discovery can be undone (a proxy made redundant by the cause): the robot drops the feature, keeps its
+    learned kappa (kind features do not change the states) and refits its profiles without the feature."""
+    agent = _agent()
+    _start(agent)
+    campus = agent.campus
+    door = next(at for at, ob in campus.obstacles.items() if ob.kind == "door")
+    pose = (*door, 1, "closed")
+    features = {**campus.obstacles[door].features, "state": "closed"}
+    agent._last = (agent.state_of(pose, agent.globals), 4, 1)
+    agent.observe(_info(signal="approve", action="open", step=1, features=features, pose=pose), -3.0)
+    agent.refit()
+    grown = {**agent.active, "door": (*agent.active["door"], "color", "size")}
+    assert agent.set_active_features(grown, version=1)
+    assert {"color", "size"} <= set(agent.profiles["open"].features)
+    agent.allowed_levels[agent.domain.obstacle_states[0]] = 7  # something learned
+    kappa = agent.allowed_levels.copy()
+    shrunk = {**grown, "door": tuple(f for f in grown["door"] if f != "color")}
+    assert agent.set_active_features(shrunk, version=2)
+    assert "color" not in agent.active["door"]
+    assert "color" not in agent.profiles["open"].features  # refitted on the remaining features
+    np.testing.assert_array_equal(agent.allowed_levels, kappa)
+    _start(agent)
+    assert np.isfinite(agent.current_plan.values[agent.domain.obstacle_states]).all()
+
+
 def _info(*, signal: str, action: str, step: int, features: dict[str, str], pose: Pose) -> StepInfo:
     """What the env reports after an operator answered ``signal`` at level 1."""
     return StepInfo(

@@ -12,7 +12,16 @@ from campus_files import campus_from_text
 
 import multicas
 from multicas.campus import Campus
-from multicas.discovery import DiscoverySettings, active_features, discover, indiscriminate_states, split
+from multicas.discovery import (
+    DiscoveryResult,
+    DiscoverySettings,
+    active_features,
+    apply,
+    discover,
+    indiscriminate_states,
+    split,
+)
+from multicas.discovery.checks import redundant_features
 from multicas.domain import build_domain, complete_features
 from multicas.feedback import CountsProfile, FeedbackLog, FeedbackProfile, FeedbackRecord, FeedbackTable
 from multicas.ga2m import GA2MProfile
@@ -320,3 +329,36 @@ def test_the_gain_test_counts_every_row_once_held_out(tmp_path: Path, seed: int)
     assert (result.improved, result.worsened, result.p_value) == (4, 0, 0.0625)
     assert result.validation_rows == 20
     assert result.accepted, result.reason
+
+
+# -- discovery can be undone: a proxy goes once the cause is in --------------------------------------
+
+
+def test_a_proxy_accepted_first_is_redundant_once_the_cause_is_in(tmp_path: Path) -> None:
+    campus = campus_from_text(tmp_path, proxy_campus_text(True), "proxy.toml")
+    log = FeedbackLog(campus)
+    human = lambda features, level, rng: features["x"] == "on"  # noqa: E731
+    log.extend(door_records(campus, human, 3000, np.random.default_rng(1), {R2_DISAGREE[1]: 3.0}))
+    table = log.table("open")
+    # y came first (it matched x on the first region), x just now: y explains nothing x does not.
+    assert redundant_features(table, ("region", "x", "y", "state"), ["y"]) == ("y",)
+    # The other way round the cause stays: without x the doors where y differs from it are mispredicted.
+    assert redundant_features(table, ("region", "x", "y", "state"), ["x"]) == ()
+    # A feature the answers need is never dropped, whatever else came later.
+    both = lambda features, level, rng: features["x"] == "on" and features["y"] == "on"  # noqa: E731
+    log = FeedbackLog(campus)
+    log.extend(door_records(campus, both, 3000, np.random.default_rng(1), dict.fromkeys(R2_DISAGREE, 3.0)))
+    assert redundant_features(log.table("open"), ("region", "x", "y", "state"), ["y"]) == ()
+
+
+def test_apply_drops_what_an_accepted_result_makes_redundant(tmp_path: Path) -> None:
+    campus = campus_from_text(tmp_path, proxy_campus_text(True), "proxy.toml")
+    active = {"door": ("region", "y", "state"), "crosswalk": ("region", "traffic"), "global": ()}
+    result = DiscoveryResult(
+        accepted=True, reason="", features=("x",), feature_kinds=("door",), kind="door", removed=("y",)
+    )
+    after = apply(active, result, campus)
+    assert after["door"] == ("region", "x", "state")
+    assert after["crosswalk"] == ("region", "traffic")
+    # A result that is not accepted changes nothing, whatever it names.
+    assert apply(active, DiscoveryResult(accepted=False, reason="", removed=("y",)), campus)["door"] == active["door"]
