@@ -65,7 +65,7 @@ class DiscoverySettings:
             rows of its cell, with D and without): every row of the scope is predicted once without itself.
             "holdout": the validation rows only, as the paper validates. A context of 36 answers split
             75/25 leaves 6 validation rows, on which even a cause is rarely significant (3 better and 1
-            worse: p = 0.31); the pass was then not retried until the action's answers grew by half, and
+            worse: p = 0.31); the pass was then not retried until the action had 10% more answers, and
             crosswalk visibility went undiscovered in 3 of 10 reference trials. ``alpha`` is still
             measured on the validation rows, with the trained profiles. The training rows also ranked D
             (its discrimination score), so their part of the evidence favours the leader; it is never

@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from multicas.cli import main
+from studies.reproduce_seed import _found
 
 
 @pytest.fixture(scope="module")
@@ -75,3 +76,27 @@ def test_plot_only_redraws_from_the_csvs(quick: tuple[Path, str]) -> None:
     assert main(["study", "reproduce-seed", "--plot", "--out", str(out)]) == 0
     assert (out / "competence_small.png").is_file()
     assert json.loads((out / "summary.json").read_text())
+
+
+def test_a_feature_dropped_later_counts_as_a_distractor_ever_but_not_at_the_end() -> None:
+    def row(trial: str, episode: int, features: str, removed: str = "") -> dict[str, str]:
+        return {
+            "campus": "c",
+            "experiment": "random",
+            "variant": "modified",
+            "trial": trial,
+            "episode": str(episode),
+            "obstacle": "door",
+            "features": features,
+            "removed": removed,
+        }
+
+    # Trial 0 took colour with mechanism, then size, which made colour redundant; trial 1 kept colour.
+    disc = [row("0", 115, "size", "color"), row("0", 16, "color+mechanism"), row("1", 20, "color+mechanism")]
+    ever, end = _found(disc, "c", "random", "modified")
+    assert ever["0"]["door"] == {"color", "mechanism", "size"}
+    assert end["0"]["door"] == {"mechanism", "size"}  # in episode order, whatever the rows' order
+    assert end["1"]["door"] == ever["1"]["door"] == {"color", "mechanism"}
+    # Rows written before the column existed have no "removed": nothing is dropped.
+    old = [{k: v for k, v in row("2", 5, "size+mechanism").items() if k != "removed"}]
+    assert _found(old, "c", "random", "modified")[1]["2"]["door"] == {"size", "mechanism"}
