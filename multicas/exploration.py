@@ -74,7 +74,11 @@ class ExploreSettings:
             25% quantile). Raising needs P(no override) >= 0.95 where a consistent human with 5% noise sits
             at 0.975: at 0.9 credibility a context needs about 80 answers with two noisy overrides before
             level 3 unlocks, at 0.75 about 40, while a context at 0.9 (where level 3 is forbidden) still
-            needs over 80 answers without an override to pass falsely.
+            needs over 80 answers without an override to pass falsely. These counts hold for a mean taken
+            from the context's own answers; the mean is the profile's, and a GA2M whose EBM prior sits near
+            its clip (0.98) makes the Beta J-shaped: after 3 approvals its 25% quantile is above 0.999, so a
+            confident profile can unlock level 3 on a short streak (seen in the default run; a stricter
+            bound there cost more than it saved, see the README).
         until: a level of a context with fewer answers than this is planned optimistically (and, with
             ``directed``, a context with fewer level-1 answers is asked about).
         ask_margin: ``directed``: how much more than the plan's best action a question may cost, in cost
