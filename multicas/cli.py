@@ -9,7 +9,6 @@ stop a run after writing the outputs of its finished episodes, with one line and
 from __future__ import annotations
 
 import argparse
-import logging
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -17,7 +16,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from multicas.errors import ConfigError, MulticasError, RunInterrupted, TransportError
-from multicas.transport.process import LOG_LEVELS, OneLineParser, bounded_int
+from multicas.transport.process import LOG_LEVELS, OneLineParser, bounded_int, configure_logging
 
 if TYPE_CHECKING:
     from multicas.runtime import RunConfig
@@ -290,7 +289,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         sub.add_parser(name, help=help_text, add_help=False)
 
     if argv and argv[0] in DELEGATED:
-        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+        configure_logging("INFO", zenoh_errors=False)
         try:
             return _delegate(DELEGATED[argv[0]][0])(argv[1:])
         except MulticasError as err:
@@ -300,17 +299,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         argv = ["run"]
     if argv[0] == "study" and len(argv) > 1 and not argv[1].startswith("-"):
         # Everything after the study's name is the study's own (``multicas study NAME --help`` included).
-        logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+        configure_logging("WARNING", zenoh_errors=False)
         try:
             return _study(argparse.Namespace(name=argv[1]), argv[2:])
         except MulticasError as err:
             sys.stderr.write(f"multicas: error: {err}\n")
             return EXIT_USAGE
     args = parser.parse_args(argv)
-    logging.basicConfig(
-        level=getattr(logging, args.log_level),
-        format="%(asctime)s %(name)s %(levelname)s %(message)s",
-    )
+    configure_logging(args.log_level, zenoh_errors=False)
     try:
         if args.command == "study":
             return _study(args, [])

@@ -27,12 +27,20 @@ from multicas.errors import ConfigError, TransportError
 LOG_LEVELS: tuple[str, ...] = ("DEBUG", "INFO", "WARNING", "ERROR")
 
 
-def configure_logging(level: str = "INFO") -> None:
-    """Configure stderr logging for an entry point (no-op if the application configured it already)."""
+def configure_logging(level: str = "INFO", *, zenoh_errors: bool = True) -> None:
+    """Configure stderr logging for an entry point (no-op if the application configured it already);
+    ``zenoh_errors``: Zenoh logs its own errors on stderr too (the services; ``multicas`` itself reports
+    what failed in its one-line error instead).
+
+    Matplotlib's own warnings (a font it falls back from with a stale font cache, say) say nothing about
+    the run and would come before a command's one-line error, so only its errors are shown.
+    """
     logging.basicConfig(level=getattr(logging, level), format="%(asctime)s %(name)s %(levelname)s %(message)s")
     for name in ("multicas", "operators"):
         logging.getLogger(name).setLevel(getattr(logging, level))
-    zenoh.init_log_from_env_or("error")
+    logging.getLogger("matplotlib").setLevel(max(logging.ERROR, getattr(logging, level)))
+    if zenoh_errors:
+        zenoh.init_log_from_env_or("error")
 
 
 class OneLineParser(argparse.ArgumentParser):

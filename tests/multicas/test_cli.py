@@ -88,3 +88,21 @@ def test_a_broken_campus_file_exits_2_with_one_line(tmp_path, text, expected):
     assert len(lines) == 1, proc.stderr
     assert str(path) in lines[0]
     assert expected in lines[0]
+
+
+def test_matplotlib_warnings_do_not_reach_stderr_but_multicas_warnings_do():
+    # A stale font cache makes matplotlib warn on every plot ("findfont: Font family ... not found"), which
+    # put 21 lines before a command's one-line error; its errors still show.
+    script = (
+        "import logging\n"
+        "from multicas.transport.process import configure_logging\n"
+        "configure_logging('WARNING', zenoh_errors=False)\n"
+        "logging.getLogger('matplotlib.font_manager').warning('findfont: Font family not found')\n"
+        "logging.getLogger('matplotlib').error('a matplotlib error')\n"
+        "logging.getLogger('multicas.runtime').warning('a multicas warning')\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert "findfont" not in proc.stderr
+    assert "a matplotlib error" in proc.stderr
+    assert "a multicas warning" in proc.stderr
