@@ -225,12 +225,12 @@ class CASAgent:
             allowed &= ~self._ban
         return build_cas(self.domain, self.feedback, allowed, self.goals, start, self.settings.costs)
 
-    def plan_for(self, goal: tuple[int, int]) -> Plan:
-        """The plan this robot would start an episode towards ``goal`` with (no bans; nothing is changed)."""
+    def plan_for(self, goal: tuple[int, int], feedback: np.ndarray | None = None) -> Plan:
+        """The plan this robot would start an episode towards ``goal`` with (no bans; nothing is changed);
+        ``feedback``: plan with this lambda instead of the planner's (its estimate ``belief.mean``, say)."""
         goals = self.domain.goal_states(*goal)
-        ssp = build_cas(
-            self.domain, self.feedback, level_mask(self.allowed_levels), goals, int(goals[0]), self.settings.costs
-        )
+        lam = self.feedback if feedback is None else feedback
+        ssp = build_cas(self.domain, lam, level_mask(self.allowed_levels), goals, int(goals[0]), self.settings.costs)
         return plan(ssp, tolerance=self.settings.tolerance)
 
     def replan(self, start: int, *, warm: bool = True) -> Plan:

@@ -39,11 +39,11 @@ def test_every_miss_is_counted_once_with_a_cause() -> None:
     assert scored > 0
     assert 0.0 <= lo_plan <= 1.0
     assert 0.0 <= lo_estimate <= 1.0
-    missed = sum(m.states for rows in misses.values() for m in rows)
+    missed = sum(len(rows) for rows in misses.values())
     assert missed == round((1.0 - lo_plan) * scored)
     assert {m.cause for rows in misses.values() for m in rows} <= {"exploration", "kappa", "estimate"}
     # Exploration misses are exactly where the estimate's plan is right: the estimate scores at least their share.
-    exploration = sum(m.states for rows in misses.values() for m in rows if m.cause == "exploration")
+    exploration = sum(m.cause == "exploration" for rows in misses.values() for m in rows)
     assert lo_estimate >= lo_plan + exploration / scored - 1e-9
     text = lo_failures.report(lo_plan, lo_estimate, misses, scored, top=5)
     assert text.splitlines()[0].startswith("obstacle level-optimality over every goal")

@@ -29,21 +29,20 @@ from dataclasses import dataclass
 import numpy as np
 
 from multicas.agent import CASAgent
-from multicas.autonomy import level_mask
 from multicas.campus import Campus, load_campus
-from multicas.cas import Plan, build_cas, plan
+from multicas.competence import obstacle_level_hits
 from multicas.errors import MulticasError
 from multicas.runtime import RunConfig, RunResult, run
 from multicas.runtime.evaluation import Evaluator
 from multicas.runtime.robots import LocalRobots, build_local
+from multicas.types import N_LEVELS
 from operators.pool import OperatorPool, load_pool
 
 
-@dataclass(slots=True)
+@dataclass(frozen=True, slots=True)
 class Miss:
-    """One robot context where the plan misses chi (at ``states`` of its complete states)."""
+    """One complete obstacle state (and goal) where the robot's plan misses chi."""
 
-    states: int
     chi: tuple[int, ...]
     level: int
     kappa: int
@@ -54,15 +53,6 @@ class Miss:
     cause: str
 
 
-def _plans(agent: CASAgent, goal: tuple[int, int]) -> tuple[Plan, Plan]:
-    """The robot's plan towards ``goal`` and the plan of its estimate alone (same kappa, no bans)."""
-    goals = agent.domain.goal_states(*goal)
-    estimate = build_cas(
-        agent.domain, agent.belief.mean, level_mask(agent.allowed_levels), goals, int(goals[0]), agent.settings.costs
-    )
-    return agent.plan_for(goal), plan(estimate, tolerance=agent.settings.tolerance)
-
-
 def diagnose(
     agent: CASAgent, campus: Campus, pool: OperatorPool
 ) -> tuple[float, float, dict[tuple[str, ...], list[Miss]], int]:
@@ -70,36 +60,34 @@ def diagnose(
     evaluator = Evaluator(campus, pool, agent.settings.costs)
     complete = evaluator.complete
     projection = evaluator.projection(agent.domain)
+    obstacle_actions = complete.obstacle_action[complete.obstacle_states]
+    belief = agent.belief
     hits = {"plan": 0, "estimate": 0}
     scored = 0
     misses: dict[tuple[str, ...], list[Miss]] = defaultdict(list)
     for goal in campus.offices.values():
         truth = evaluator.competence(agent.index, goal)
-        robot_plan, estimate_plan = _plans(agent, goal)
-        states = complete.obstacle_states
-        actions = complete.obstacle_action[states]
-        keep = np.isfinite(truth.q[states, actions, :].min(axis=1)) & complete.heading_occurs[states]
-        states, actions = states[keep], actions[keep]
-        robot = projection[states]
+        robot_plan = agent.plan_for(goal)
         ok = {}
-        for name, chosen in (("plan", robot_plan), ("estimate", estimate_plan)):
-            q = chosen.q[robot, actions, :]
-            ok[name] = truth.level_optimal(states, actions, np.argmin(q, axis=1)) & np.isfinite(q.min(axis=1))
+        for name, chosen in (("plan", robot_plan), ("estimate", agent.plan_for(goal, belief.mean))):
+            states, actions, ok[name] = obstacle_level_hits(
+                truth, projection, chosen, obstacle_actions, complete.heading_occurs
+            )
             hits[name] += int(ok[name].sum())
         scored += states.size
+        robot = projection[states]
         levels = np.argmin(robot_plan.q[robot, actions, :], axis=1)
+        every_level = np.arange(N_LEVELS)
         for i in np.flatnonzero(~ok["plan"]):
             s, a, r = int(states[i]), int(actions[i]), int(robot[i])
-            q = truth.q[s, a]
-            chi = tuple(int(level) for level in np.flatnonzero(np.isfinite(q) & (q <= q.min() + 1e-9)))
+            optimal = truth.level_optimal(np.full(N_LEVELS, s), np.full(N_LEVELS, a), every_level)
+            chi = tuple(int(level) for level in np.flatnonzero(optimal))
             kappa = int(agent.allowed_levels[r, a])
             cause = "exploration" if ok["estimate"][i] else "kappa" if min(chi) > kappa else "estimate"
             features = agent.domain.features(r)
             key = (str(complete.kind(s)), *(f"{k}={v}" for k, v in features.items() if k != "state"))
-            belief = agent.belief
             misses[key].append(
                 Miss(
-                    states=1,
                     chi=chi,
                     level=int(levels[i]),
                     kappa=kappa,
@@ -139,18 +127,18 @@ def report(lo_plan: float, lo_estimate: float, misses: dict[tuple[str, ...], lis
     by_cause: dict[str, int] = defaultdict(int)
     for rows in misses.values():
         for row in rows:
-            by_cause[row.cause] += row.states
+            by_cause[row.cause] += 1
     if scored:
         causes = ", ".join(f"{c} {n / scored:.1%}" for c, n in sorted(by_cause.items()))
         lines.append(f"misses by cause: {causes or 'none'}")
     lines.append("share  context  chi  level  kappa  answers(l1,l2)  estimate  planning  truth  cause")
-    ranked = sorted(misses.items(), key=lambda kv: (-sum(m.states for m in kv[1]), kv[0]))
+    ranked = sorted(misses.items(), key=lambda kv: (-len(kv[1]), kv[0]))
     for key, rows in ranked[:top]:
         first = rows[0]
         causes = "+".join(sorted({m.cause for m in rows}))
         chi = "/".join(str(c) for c in first.chi)
         lines.append(
-            f"{sum(m.states for m in rows) / scored:5.1%}  {' '.join(key)}  {chi}  {first.level}  {first.kappa}  "
+            f"{len(rows) / scored:5.1%}  {' '.join(key)}  {chi}  {first.level}  {first.kappa}  "
             f"{first.answers[0]},{first.answers[1]}  {_pair(first.estimate)}  {_pair(first.planning)}  "
             f"{_pair(first.truth)}  {causes}"
         )
