@@ -1,4 +1,4 @@
-"""Latent operator types by EM, and hierarchical shrinkage toward a pooled estimate (vectorised numpy).
+"""Latent operator types by EM, and hierarchical shrinkage toward a pooled estimate.
 
 The data are *cells*: a cell is one context (a tuple of feature values) at one level; every operator ``o``
 has ``n[o, c]`` answers in cell ``c``, ``y[o, c]`` of them yes (approve at level 1 / no override at level
@@ -21,14 +21,17 @@ has ``n[o, c]`` answers in cell ``c``, ``y[o, c]`` of them yes (approve at level
   operator looks like the pool); operators who disagree make it small; an operator with few answers stays
   near the pool either way.
 
-Every step is a matrix operation on (operators x cells) arrays; 50,000 records aggregate with one
-``bincount`` (``benchmarks/em.py`` measures it).
+The data are (operators x cells) arrays; 50,000 records aggregate with one ``bincount`` (``benchmarks/em.py``
+measures it). The EM iterations are one compiled loop (numba): a run's arrays are small (a few operators,
+tens of cells), where whole-array numpy spent most of a fit calling numpy.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from scipy.special import betaln
 
@@ -179,21 +182,67 @@ def fit_mixture(
 
 
 def _em(n: np.ndarray, y: np.ndarray, r: np.ndarray, prior_mean: np.ndarray, settings: MixtureSettings) -> Mixture:
-    """EM from the memberships ``r`` until the log-likelihood settles."""
+    """EM from the memberships ``r`` until the log-likelihood settles (the loop is :func:`_em_loop`)."""
     strength = settings.prior_strength
-    previous = -np.inf
-    loglik = -np.inf
-    for _ in range(settings.max_iter):
-        theta, weights = _m_step(n, y, r, prior_mean, strength)
-        joint = _log_lik(n, y, theta) + np.log(weights)
-        norm = _logsumexp_rows(joint)
-        r = np.exp(joint - norm[:, None])
-        loglik = float(norm.sum())
-        if loglik - previous < settings.tol * (1.0 + abs(loglik)):
-            break
-        previous = loglik
+    n, y, r, prior_mean = (np.array(a, dtype=np.float64, order="C") for a in (n, y, r, prior_mean))
+    r, loglik = _em_loop(n, y, r, prior_mean, float(strength), int(settings.max_iter), float(settings.tol))
     theta, weights = _m_step(n, y, r, prior_mean, strength)
     return Mixture(membership=r, theta=theta, weights=weights, loglik=loglik)
+
+
+@numba.njit(cache=True, nogil=True)
+def _em_loop(
+    n: np.ndarray, y: np.ndarray, r: np.ndarray, prior_mean: np.ndarray, strength: float, max_iter: int, tol: float
+) -> tuple[np.ndarray, float]:
+    """The EM iterations of :func:`_em` as loops: M-step (:func:`_m_step`), each operator's log-likelihood
+    under each type (:func:`_log_lik`), the posterior memberships; stops as :func:`_em` says. Compiled: the
+    arrays are small (operators x cells, a few types) and the numpy version spent most of its time calling
+    numpy (24 ms per fit, 16 fits per episode in a fleet of agent processes)."""
+    n_ops, n_cells = n.shape
+    k = r.shape[1]
+    log_t = np.empty((k, n_cells))
+    log_f = np.empty((k, n_cells))
+    log_w = np.empty(k)
+    joint = np.empty(k)
+    previous = -np.inf
+    loglik = -np.inf
+    for _ in range(max_iter):
+        for t in range(k):
+            total = 0.0
+            for o in range(n_ops):
+                total += r[o, t]
+            log_w[t] = math.log((total + 1e-3) / (n_ops + 1e-3 * k))
+            for c in range(n_cells):
+                num = 0.0
+                den = 0.0
+                for o in range(n_ops):
+                    num += r[o, t] * y[o, c]
+                    den += r[o, t] * n[o, c]
+                p = (num + strength * prior_mean[c]) / (den + strength)
+                p = min(max(p, _CLIP), 1.0 - _CLIP)
+                log_t[t, c] = math.log(p)
+                log_f[t, c] = math.log1p(-p)
+        loglik = 0.0
+        for o in range(n_ops):
+            top = -np.inf
+            for t in range(k):
+                acc = log_w[t]
+                for c in range(n_cells):
+                    if n[o, c] != 0.0:
+                        acc += y[o, c] * log_t[t, c] + (n[o, c] - y[o, c]) * log_f[t, c]
+                joint[t] = acc
+                top = max(top, acc)
+            norm = 0.0
+            for t in range(k):
+                norm += math.exp(joint[t] - top)
+            norm = top + math.log(norm)
+            for t in range(k):
+                r[o, t] = math.exp(joint[t] - norm)
+            loglik += norm
+        if loglik - previous < tol * (1.0 + abs(loglik)):
+            break
+        previous = loglik
+    return r, loglik
 
 
 def _canonical(mix: Mixture) -> Mixture:

@@ -13,7 +13,7 @@ from multicas.discovery.groups import grouped_discover, operator_groups
 from multicas.domain import build_domain
 from multicas.errors import ConfigError
 from multicas.feedback import CountsProfile
-from multicas.mixture import MixtureSettings, cell_counts, fit_mixture, pooled_rate, select_types
+from multicas.mixture import MixtureSettings, _em, cell_counts, fit_mixture, pooled_rate, select_types
 from multicas.operator_models import OperatorProfile, predict_by_operator, wrap_factory
 
 ACTIVE = ("region", "state")
@@ -129,6 +129,38 @@ def test_select_types_is_deterministic_and_counts_aggregate() -> None:
     one = fit_mixture(n, y, 1, pooled_rate(n, y))
     assert one.k == 1
     np.testing.assert_allclose(one.membership, 1.0)
+
+
+def _em_reference(n: np.ndarray, y: np.ndarray, r: np.ndarray, prior: np.ndarray, settings: MixtureSettings) -> tuple:
+    """EM written with whole-array numpy, as the module docstring states it (the compiled loop must agree)."""
+    s, previous, loglik = settings.prior_strength, -np.inf, -np.inf
+    for _ in range(settings.max_iter):
+        theta = np.clip((r.T @ y + s * prior) / (r.T @ n + s), 1e-6, 1 - 1e-6)
+        weights = (r.sum(axis=0) + 1e-3) / (r.shape[0] + 1e-3 * r.shape[1])
+        joint = y @ np.log(theta).T + (n - y) @ np.log1p(-theta).T + np.log(weights)
+        norm = np.logaddexp.reduce(joint, axis=1)
+        r = np.exp(joint - norm[:, None])
+        loglik = float(norm.sum())
+        if loglik - previous < settings.tol * (1.0 + abs(loglik)):
+            break
+        previous = loglik
+    return r, loglik
+
+
+@pytest.mark.parametrize("k", [1, 2, 3])
+def test_the_compiled_em_loop_agrees_with_whole_array_numpy(k: int) -> None:
+    rng = np.random.default_rng(k)
+    n = rng.integers(0, 6, size=(7, 30)).astype(float)
+    n[rng.random(n.shape) < 0.4] = 0.0  # most operators answer in a few cells only
+    y = np.floor(n * rng.random(n.shape))
+    prior = pooled_rate(n, y)
+    start = rng.dirichlet(np.ones(k), size=7)
+    settings = MixtureSettings()
+    fitted = _em(n, y, start.copy(), prior, settings)
+    membership, loglik = _em_reference(n, y, start.copy(), prior, settings)
+    np.testing.assert_allclose(fitted.membership, membership, rtol=1e-9, atol=1e-12)
+    assert fitted.loglik == pytest.approx(loglik, rel=1e-12)
+    np.testing.assert_allclose(fitted.membership.sum(axis=1), 1.0)
 
 
 def test_bad_settings_and_models_are_config_errors() -> None:
