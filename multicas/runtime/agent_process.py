@@ -84,7 +84,7 @@ class AgentProcess:
             congestion_control=zenoh.CongestionControl.BLOCK,
             reliability=zenoh.Reliability.RELIABLE,
         )
-        self._sub = session.declare_subscriber(f"{prefix}/world/step", self._on_message)
+        self._sub = session.declare_subscriber(f"{prefix}/world/step/{self.proc}", self._on_message)
         liveliness = session.liveliness()
         self._world = liveliness.declare_subscriber(f"{prefix}/world/alive", self._on_world, history=True)
         self._token = liveliness.declare_token(f"{prefix}/agents/{self.proc}/alive")

@@ -1,11 +1,12 @@
 """The world's side of agent processes: the robots of a run driven over Zenoh, with a deadline per step.
 
 :class:`RemoteRobots` is the :class:`~multicas.runtime.robots.Robots` of ``multicas world``. Every step it
-publishes one :class:`~multicas.runtime.world_messages.WorldMessage` carrying every robot's observation and
-waits, until the step deadline at most, for each live agent process's reply. A robot whose action is
-missing at the deadline waits that step (``wait`` alone), which is logged and counted (``config.json``,
-``world.missed_actions``). Agent processes hold liveliness tokens: one that leaves is reported by name
-and its robots wait from then on while the others go on. Every wait has a timeout.
+sends each agent process a :class:`~multicas.runtime.world_messages.WorldMessage` with its robots'
+observations (on ``world/step/{proc}``: a process decodes only its own robots') and waits, until the step
+deadline at most, for each live agent process's reply. A robot whose action is missing at the deadline
+waits that step (``wait`` alone), which is logged and counted (``config.json``, ``world.missed_actions``).
+Agent processes hold liveliness tokens: one that leaves is reported by name and its robots wait from then
+on while the others go on. Every wait has a timeout.
 
 The world forwards each robot's records to the discovery service and, with every message, to every agent
 process (a fleet-wide competence learns from every robot's records, in the run's order). It computes each
@@ -31,7 +32,13 @@ from multicas.feedback import FeedbackRecord
 from multicas.runtime.evaluation import BASELINES, PlanScores
 from multicas.runtime.outputs import MetricsRow
 from multicas.runtime.robots import UNKNOWN_SCORES, EpisodeStart, FeatureTaker, Starts, baseline_row
-from multicas.runtime.world_messages import AgentReply, WorldMessage, reset_observation, step_observation
+from multicas.runtime.world_messages import (
+    AgentReply,
+    WorldMessage,
+    encode_records,
+    reset_observation,
+    step_observation,
+)
 from multicas.types import N_LEVELS, WAIT, AnswerStatus, ResetInfo, StepInfo
 from multicas.validation import RecordRules
 
@@ -111,11 +118,9 @@ class RemoteRobots:
         self._closed = False
         prefix = f"multicas/{run}"
         self._prefix = prefix
-        self._pub = session.declare_publisher(
-            f"{prefix}/world/step",
-            congestion_control=zenoh.CongestionControl.BLOCK,
-            reliability=zenoh.Reliability.RELIABLE,
-        )
+        self._session = session
+        #: One publisher per agent process (``world/step/{proc}``), declared when the process joins.
+        self._pubs: dict[str, zenoh.Publisher] = {}
         self._sub = session.declare_subscriber(f"{prefix}/world/action/*", self._on_reply)
         liveliness = session.liveliness()
         self._token = liveliness.declare_token(f"{prefix}/world/alive")
@@ -186,6 +191,7 @@ class RemoteRobots:
             if kind == "left" and proc in self.procs:
                 for robot in self.procs.pop(proc):
                     self.owner.pop(robot, None)
+                self._pubs.pop(proc).undeclare()
                 self.dead.discard(proc)
                 self.lost.remove(proc)
             if reply is not None and reply.kind == "join":
@@ -193,7 +199,7 @@ class RemoteRobots:
         self._round += 1
         welcome = WorldMessage(kind="welcome", round=self._round, run=self.run, config=self.config, procs=self.procs)
         payload = welcome.to_json()
-        self._pub.put(payload)
+        self._send_all(payload)
         ready: set[str] = set()
         deadline = time.monotonic() + self.start_deadline_s
         resent = time.monotonic()
@@ -208,7 +214,7 @@ class RemoteRobots:
             if reply is not None and reply.kind == "ready" and reply.round == self._round:
                 ready.add(reply.proc)
             elif (event is None or (reply is not None and reply.kind == "join")) and time.monotonic() - resent > 0.2:
-                self._pub.put(payload)  # a process that joined before it was subscribed asks again
+                self._send_all(payload, set(self.procs) - ready)  # one that joined before it subscribed asks again
                 resent = time.monotonic()
         log.info("world: %d agent processes ready: %s", len(self.procs), ", ".join(self.procs))
 
@@ -222,14 +228,37 @@ class RemoteRobots:
         self.procs[proc] = tuple(r for r in self.names if r in robots)
         for robot in robots:
             self.owner[robot] = proc
+        self._pubs[proc] = self._session.declare_publisher(
+            f"{self._prefix}/world/step/{proc}",
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE,
+        )
         log.info("world: agent process %s drives %s", proc, ", ".join(robots))
 
     # ------------------------------------------------------------------ rounds
+    def _send_all(self, payload: bytes, procs: set[str] | None = None) -> None:
+        """The same message to every live process (or to ``procs``)."""
+        for proc, publisher in self._pubs.items():
+            if proc not in self.dead and (procs is None or proc in procs):
+                publisher.put(payload)
+
+    def _send(self, message: WorldMessage) -> None:
+        """``message`` to every live process, each with its own robots' part; a step with nothing for a
+        process (none of its robots, no records) is not sent to it."""
+        texts = encode_records(message.records)
+        for proc, publisher in self._pubs.items():
+            if proc in self.dead:
+                continue
+            part = message.for_robots(self.procs[proc])
+            if message.kind == "step" and not (part.robots or part.live or texts):
+                continue
+            publisher.put(part.to_json(texts))
+
     def _exchange(self, message: WorldMessage, robots: Sequence[str], timeout_s: float) -> dict[str, AgentReply]:
-        """Publish ``message`` and collect the replies of the live processes of ``robots`` until the deadline."""
+        """Send ``message`` and collect the replies of the live processes of ``robots`` until the deadline."""
         expected = {self.owner[r] for r in robots} - self.dead
         begun = time.perf_counter()
-        self._pub.put(message.to_json())
+        self._send(message)
         replies: dict[str, AgentReply] = {}
         deadline = time.monotonic() + timeout_s
         while expected - set(replies) - self.dead:
@@ -383,7 +412,7 @@ class RemoteRobots:
 
     def end_episode(self) -> None:
         """Tell the agent processes the episode is over (they refit and update kappa before the next reset)."""
-        self._pub.put(self._message("end").to_json())
+        self._send_all(self._message("end").to_json())
 
     def takers(self) -> Mapping[str, FeatureTaker]:
         """Stand-ins that send feature updates with the next reset."""
@@ -415,8 +444,10 @@ class RemoteRobots:
             return
         self._closed = True
         try:
-            self._pub.put(self._message("finish").to_json())
-            for entity in (self._alive, self._token, self._sub, self._pub):
+            self._send_all(self._message("finish").to_json())
+            for publisher in self._pubs.values():
+                publisher.undeclare()
+            for entity in (self._alive, self._token, self._sub):
                 entity.undeclare()
         except zenoh.ZError as err:
             log.warning("world: closing its Zenoh entities failed: %s", err)

@@ -1,9 +1,12 @@
 """The messages between ``multicas world`` and ``multicas agent`` processes, with total decoders.
 
-One :class:`WorldMessage` per round on ``multicas/{run}/world/step`` carries every robot's observation,
-keyed by robot; each agent process answers with one :class:`AgentReply` on
-``multicas/{run}/world/action/{proc}`` carrying the actions (and the records, scores, baselines) of all
-its robots. ``round`` numbers every message that expects replies; a reply for another round is stale.
+Each round the world sends every agent process a :class:`WorldMessage` of its own on
+``multicas/{run}/world/step/{proc}``, carrying the observations of that process's robots, keyed by robot
+(and every robot's records, for a fleet-wide competence); each agent process answers with one
+:class:`AgentReply` on ``multicas/{run}/world/action/{proc}`` carrying the actions (and the records,
+scores, baselines) of all its robots. A process thus decodes its own robots' observations only, and an
+agent's identity reads no other robot's observations (the access control says so too). ``round`` numbers
+every message that expects replies; a reply for another round is stale.
 
 Kinds of world message: ``welcome`` (the run's settings and which process drives which robots), ``reset``
 (an execution starts: poses, goals, tasks, feature updates to apply first), ``step`` (the outcome of the
@@ -20,7 +23,7 @@ import functools
 import json
 import math
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, TypeVar, cast
 
 from multicas.errors import TransportError
@@ -67,14 +70,25 @@ class WorldMessage:
     config: Mapping[str, Any] = field(default_factory=dict)
     procs: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
 
-    def to_json(self) -> bytes:
-        """Encode (records as their own JSON text)."""
+    def for_robots(self, robots: Sequence[str]) -> WorldMessage:
+        """The message as the process of ``robots`` gets it: their observations, liveness and updates only."""
+        mine = set(robots)
+        return replace(
+            self,
+            robots={a: o for a, o in self.robots.items() if a in mine},
+            live=tuple(a for a in self.live if a in mine),
+            updates={a: u for a, u in self.updates.items() if a in mine},
+        )
+
+    def to_json(self, record_texts: Sequence[str] | None = None) -> bytes:
+        """Encode; the records as ``record_texts`` if given (:func:`encode_records` of them, encoded once for
+        the messages of every process), else encoded here."""
         body = {
             "kind": self.kind,
             "round": self.round,
             "robots": self.robots,
             "live": list(self.live),
-            "records": [encode_record(r).decode("utf-8") for r in self.records],
+            "records": list(record_texts) if record_texts is not None else encode_records(self.records),
             "episode": self.episode,
             "trial": self.trial,
             "number": self.number,
@@ -184,6 +198,11 @@ class AgentReply:
             starts=starts,
             baselines=tuple(baselines),
         )
+
+
+def encode_records(records: Sequence[FeedbackRecord]) -> list[str]:
+    """The records as a world message carries them (each its own JSON text)."""
+    return [encode_record(r).decode("utf-8") for r in records]
 
 
 def reset_observation(pose: Sequence[Any], globals_: Mapping[str, str], task: tuple[str, str], goal: Any) -> dict:

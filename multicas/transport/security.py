@@ -11,8 +11,8 @@ user           may send (ingress at the listener)
 ``operators``  feedback queryables and replies, operator liveliness tokens, its status
 ``discovery``  subscribe to records, acknowledgements, feature updates, the step queryable, its token
 ``agents``     records of any robot, actions; queries to operators and discovery; acks, features, obs
-``robot_N``    as ``agents`` but for robot ``robot_N`` only (its records, acks, actions, its token)
-``world``      observations (``world/step``), its token; subscribe to actions and agents' liveliness;
+``robot_N``    as ``agents`` but for robot ``robot_N`` only (its records, acks, observations, actions, token)
+``world``      observations (``world/step/*``), its token; subscribe to actions and agents' liveliness;
                the agents' records forwarded to discovery, queries to operators and discovery
 ``router``     its status only
 =============  ==========================================================================================
@@ -252,7 +252,7 @@ def _role_rules(run: str, user: str) -> list[tuple[tuple[str, ...], tuple[str, .
         ]
     if user == "world":
         return [
-            (("put",), ("world/step",)),
+            (("put",), ("world/step/*",)),
             (("liveliness_token",), ("world/alive",)),
             (("declare_subscriber",), ("world/action/*",)),
             (_LIVELINESS_READ, ("agents/*/alive",)),
@@ -273,7 +273,7 @@ def _record_rules(robot: str, *, world: bool) -> list[tuple[tuple[str, ...], tup
     but neither acts nor holds an agent's token."""
     own = () if world else (f"world/action/{robot}",)
     token = () if world else (f"agents/{robot}/alive",)
-    watch = () if world else ("world/step",)
+    watch = () if world else (f"world/step/{robot}",)
     return [
         (("put",), (f"feedback/{robot}", *own)),
         (("liveliness_token",), (*token, "discovery/features/@adv/sub/**")),

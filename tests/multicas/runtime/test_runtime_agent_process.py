@@ -19,7 +19,7 @@ from multicas.transport.config import wait_until
 
 pytestmark = pytest.mark.zenoh
 RUN = "agentproc"
-STEP = f"multicas/{RUN}/world/step"
+STEP = f"multicas/{RUN}/world/step/robot_0"
 
 
 @pytest.fixture

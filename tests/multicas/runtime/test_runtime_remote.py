@@ -9,14 +9,18 @@ from __future__ import annotations
 import threading
 from collections.abc import Callable, Iterator
 
+import numpy as np
 import pytest
 import zenoh
 
 from multicas.campus import Campus, load_campus
+from multicas.domain import build_domain, complete_features
+from multicas.feedback import FeedbackRecord
 from multicas.runtime.remote import WAIT_ACTION, RemoteRobots
 from multicas.runtime.world_messages import AgentReply, WorldMessage
 from multicas.transport import peer_pair
 from multicas.transport.config import wait_until
+from multicas.types import ACTION_INDEX
 
 pytestmark = pytest.mark.zenoh
 RUN = "remote"
@@ -30,8 +34,10 @@ class ScriptedAgent:
         self.session, self.procs = session, procs
         self.answer: Callable[[str, WorldMessage], list[bytes]] = self.in_time
         self.seen: list[WorldMessage] = []
+        #: (the process whose key a message came on, the message)
+        self.received: list[tuple[str, WorldMessage]] = []
         self.tokens = {p: session.liveliness().declare_token(f"multicas/{RUN}/agents/{p}/alive") for p in procs}
-        self.sub = session.declare_subscriber(f"multicas/{RUN}/world/step", self._on)
+        self.sub = session.declare_subscriber(f"multicas/{RUN}/world/step/*", self._on)
 
     def put(self, proc: str, payload: bytes) -> None:
         self.session.put(f"multicas/{RUN}/world/action/{proc}", payload)
@@ -42,8 +48,10 @@ class ScriptedAgent:
 
     def _on(self, sample: zenoh.Sample) -> None:
         message = WorldMessage.from_json(sample.payload.to_bytes())
+        proc = str(sample.key_expr).rsplit("/", 1)[-1]  # each process gets its own messages
         self.seen.append(message)
-        for proc in self.procs:
+        self.received.append((proc, message))
+        if proc in self.procs:
             if message.kind == "welcome":
                 self.put(proc, AgentReply(kind="ready", proc=proc, round=message.round).to_json())
             elif message.kind in ("reset", "step"):
@@ -110,6 +118,36 @@ def test_every_robot_acts_when_its_process_answers_in_time(pair, small: Campus) 
     finally:
         robots.close()
     assert wait_until(lambda: agent.seen[-1].kind == "finish", 5.0)
+
+
+def test_each_process_gets_its_own_robots_observations_and_every_record(pair, small: Campus) -> None:
+    robots, agent = connected(pair, small, {"robot_0": ["robot_0"], "robot_1": ["robot_1"]})
+    domain = build_domain(small, complete_features(small))
+    door = int(np.flatnonzero(domain.obstacle_action == ACTION_INDEX["open"])[0])
+    record = FeedbackRecord(
+        record_id=FeedbackRecord.new_id(RUN, "robot_0", 0, 1), robot="robot_0", operator="op_paper", episode=0,
+        step=1, action="open", level=1, signal="approve", features=domain.features(door), run=RUN,
+    )  # fmt: skip
+    try:
+        start(robots)
+        in_time = agent.answer
+        agent.answer = lambda proc, m: [
+            AgentReply(kind="act", proc=proc, round=m.round, actions={proc: 23},
+                       records=(record,) if proc == "robot_0" else ()).to_json()
+        ]  # fmt: skip
+        robots.act(NAMES)
+        agent.answer = in_time
+        assert robots.observe({}, {}, {}) == [record]  # robot_0's record, for discovery and the fleet
+        robots.act(NAMES)
+        steps = [(p, m) for p, m in agent.received if m.kind in ("reset", "step")]
+        assert {p for p, _ in steps} == {"robot_0", "robot_1"}
+        for proc, message in steps:
+            assert set(message.robots) <= {proc}, (proc, message.robots)
+            assert set(message.live) == {proc}
+        assert sorted(p for p, m in steps if m.records == (record,)) == ["robot_0", "robot_1"]
+    finally:
+        robots.close()
+    assert wait_until(lambda: {p for p, m in agent.received if m.kind == "finish"} == set(NAMES), 5.0)
 
 
 def test_a_missing_action_at_the_deadline_makes_the_robot_wait_and_is_counted(pair, small: Campus) -> None:

@@ -252,7 +252,7 @@ def test_the_access_control_denies_by_default_and_lets_each_role_do_only_its_par
     assert allowed("robot_0", "put") == {f"multicas/{RUN}/feedback/robot_0", f"multicas/{RUN}/world/action/robot_0"}
     assert not any(k.startswith(f"multicas/{RUN}/feedback") for k in allowed("agents", "declare_subscriber"))
     # The world publishes the observations and forwards the agents' records; it never acts for a robot.
-    assert allowed("world", "put") == {f"multicas/{RUN}/world/step", f"multicas/{RUN}/feedback/*"}
+    assert allowed("world", "put") == {f"multicas/{RUN}/world/step/*", f"multicas/{RUN}/feedback/*"}
     assert not any("world/step" in k for u in ("agents", "robot_0", "operators") for k in allowed(u, "put"))
     assert allowed("stranger", "query") == set()
 

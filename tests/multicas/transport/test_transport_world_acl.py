@@ -1,5 +1,6 @@
 """Access control of the world protocol over a real router: only the world publishes observations, only a
-robot's own identity (or ``agents``) acts for it, only the world holds the world's liveliness token."""
+robot's own identity (or ``agents``) acts for it and reads its observations, only the world holds the world's
+liveliness token."""
 
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ from multicas.transport.security import Credentials, load_credentials
 
 pytestmark = pytest.mark.zenoh
 RUN = "wacl"
-STEP = f"multicas/{RUN}/world/step"
+STEP = f"multicas/{RUN}/world/step/robot_1"
 SETTLE_S = 1.0
 
 
@@ -47,6 +48,22 @@ def test_only_the_world_publishes_observations(router, rogue: str) -> None:
         assert seen == []
         world.put(STEP, b"observation")  # the world's own goes through
         assert wait_until(lambda: seen == [b"observation"], 5.0)
+
+
+@pytest.mark.parametrize(("reader", "delivered"), [
+    ("robot_1", True), ("agents", True), ("robot_0", False), ("operators", False), ("discovery", False),
+])  # fmt: skip
+def test_a_robot_reads_only_its_own_observations(router, reader: str, delivered: bool) -> None:
+    seen: list[bytes] = []
+    with client(router, reader) as agent, client(router, "world") as world:
+        agent.declare_subscriber(STEP, lambda s: seen.append(s.payload.to_bytes()))
+        wait_until(lambda: False, SETTLE_S)
+        world.put(STEP, b"observation of robot_1")
+        if delivered:
+            assert wait_until(lambda: seen == [b"observation of robot_1"], 5.0)
+        else:
+            wait_until(lambda: False, SETTLE_S)
+            assert seen == []
 
 
 @pytest.mark.parametrize(("actor", "key", "delivered"), [
