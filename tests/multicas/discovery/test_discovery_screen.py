@@ -9,6 +9,7 @@ from campus_files import campus_from_text
 from test_algorithm import SMALL, door_records, operator_answer
 
 from multicas.discovery import DiscoverySettings, discover
+from multicas.discovery.algorithm import candidates_to_validate
 from multicas.domain import build_domain
 from multicas.feedback import CountsProfile, FeedbackLog
 from multicas.ga2m import GA2MProfile
@@ -62,3 +63,20 @@ def test_a_pass_the_screen_sees_no_gain_in_is_rejected_without_a_ga2m_fit(tmp_pa
     assert "screened accuracy gain" in result.reason, result.reason
     assert result.evaluated
     assert factory.made == 1  # the action's own profile of step 1 only
+
+
+def test_the_screen_also_validates_the_candidates_that_explain_the_action_best() -> None:
+    # The sampled context ranks a proxy third and the cause fourth by noise (large campus, seed 4); across
+    # the action's rows the cause explains more, so with k = 3 both are validated, in the score's order.
+    ranked = [(("time_of_day",), 0.42), (("mechanism", "time_of_day"), 0.36), (("color", "mechanism"), 0.359),
+              (("mechanism", "size"), 0.347), (("color",), 0.30), (("size",), 0.29)]  # fmt: skip
+    loo = {ranked[0][0]: 0.55, ranked[1][0]: 0.60, ranked[2][0]: 0.78, ranked[3][0]: 0.93, ranked[4][0]: 0.70,
+           ranked[5][0]: 0.74}  # fmt: skip
+
+    def explains(group):
+        return np.array([loo[d] for d in group])
+
+    top = candidates_to_validate(ranked, explains, 3)
+    assert [d for d, _ in top] == [d for d, _ in ranked[:4]] + [("size",)]
+    assert candidates_to_validate(ranked, explains, 1) == [ranked[0], ranked[3]]
+    assert candidates_to_validate(ranked[:2], explains, 3) == ranked[:2]
