@@ -40,6 +40,7 @@ SIGINT / SIGTERM stop the world first (it writes what it finished), then the pie
 from __future__ import annotations
 
 import logging
+import os
 import signal
 import subprocess
 import sys
@@ -72,6 +73,20 @@ log = logging.getLogger(__name__)
 _LAUNCHER_OWNED = ("transport", "operators_at", "discovery_at", "out", "run_id", "credentials", "insecure")
 #: How long a piece may take to log its ready line.
 READY_TIMEOUT_S = 60.0
+#: Zenoh's thread pools in every launched piece (``ZENOH_RUNTIME``, unless the caller's environment sets it):
+#: every pool handed over to the application's one. A piece is one of some 20 processes on a few cores, and
+#: Zenoh's default (six worker threads: rx 2, tx, net, acc, app) hands each message between threads.
+#: Measured with ``benchmarks/distributed.py``'s topology (16 agent processes), 6 interleaved pairs: 75-90
+#: -> 78-96 env steps/s (medians 80 -> 89), better in 5 of 6; a bare fan-out to 16 processes and back:
+#: 488-494 -> 537-540 rounds/s, p99 3.4-3.7 -> 2.8 ms.
+PIECE_RUNTIME = "(rx: (handover: app), tx: (handover: app), acc: (handover: app), net: (handover: app))"
+
+
+def piece_environment() -> dict[str, str]:
+    """The environment of a launched piece: this process's, with :data:`PIECE_RUNTIME` as a default."""
+    env = dict(os.environ)
+    env.setdefault("ZENOH_RUNTIME", PIECE_RUNTIME)
+    return env
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -254,14 +269,16 @@ class Launch:
         self._start(services)
         argv = [sys.executable, "-m", "multicas.cli", "world", *_flags(asdict(config)), *run_flags]
         log.info("starting the world: %s", " ".join(argv[3:]))
-        self.run = subprocess.Popen(argv, stdin=subprocess.DEVNULL)
+        self.run = subprocess.Popen(argv, stdin=subprocess.DEVNULL, env=piece_environment())
 
     def _start(self, pieces: Mapping[str, list[str]]) -> None:
         """Start ``pieces`` (name -> ``multicas`` arguments) side by side and wait until each is ready."""
         log.info("starting %s", ", ".join(pieces))
 
         def start(args: list[str]) -> ServiceProcess:
-            return ServiceProcess(["-m", "multicas.cli", *args], ready_timeout_s=READY_TIMEOUT_S)
+            return ServiceProcess(
+                ["-m", "multicas.cli", *args], ready_timeout_s=READY_TIMEOUT_S, env=piece_environment()
+            )
 
         with ThreadPoolExecutor(max_workers=max(len(pieces), 1)) as pool:
             futures = {name: pool.submit(start, args) for name, args in pieces.items()}

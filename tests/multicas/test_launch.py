@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from multicas.runtime import RunConfig, run
-from multicas.runtime.launch import Launch, launch_main, load_topology
+from multicas.runtime.launch import PIECE_RUNTIME, Launch, launch_main, load_topology, piece_environment
 from multicas.transport.config import wait_until
 
 pytestmark = pytest.mark.zenoh
@@ -115,3 +115,12 @@ def test_run_processes_is_the_default_topology(tmp_path: Path) -> None:
     assert main([*argv, "--max-cycles", "40", "--seed", "2", "--out", str(out), "--quiet"]) == 0
     assert len((out / "metrics.csv").read_text().splitlines()) == 3
     assert {"credentials", "discovery.sqlite", "feedback.sqlite", "summary.md"} <= {p.name for p in out.iterdir()}
+
+
+def test_launched_pieces_share_one_zenoh_thread_pool_unless_the_caller_chose(monkeypatch) -> None:
+    monkeypatch.delenv("ZENOH_RUNTIME", raising=False)
+    assert piece_environment()["ZENOH_RUNTIME"] == PIECE_RUNTIME
+    monkeypatch.setenv("ZENOH_RUNTIME", "(rx: (worker_threads: 3))")
+    assert piece_environment()["ZENOH_RUNTIME"] == "(rx: (worker_threads: 3))"
+    monkeypatch.setenv("MULTICAS_SOMETHING", "kept")
+    assert piece_environment()["MULTICAS_SOMETHING"] == "kept"
