@@ -11,7 +11,7 @@ One pass of :func:`discover`:
    (:func:`discrimination_scores`), and keep the top ``k``, and also the top ``k`` by how well they
    explain all of the action's training rows (leave-one-out accuracy, see below): on a small context a
    proxy's score and the cause's differ by noise, and a cut at ``k`` by score alone could keep the proxy
-   and drop the cause (:func:`candidates_to_validate`);
+   and drop the cause (:func:`~multicas.discovery.ties.to_validate`);
 4. train a profile on active + D for each, and the current profile (active features only) on the SAME
    training rows; compare their accuracies on the validation rows; take the best D*;
 5. accept D* only if it gains at least ``alpha`` accuracy on the validation rows, the gain is significant
@@ -191,26 +191,6 @@ def _prefer_singles(
         out = [e for e in out if e.candidate not in (best.candidate, single.candidate)] + [single]
 
 
-def candidates_to_validate(
-    ranked: Sequence[tuple[Candidate, float]], explains: Callable[[Sequence[Candidate]], np.ndarray], k: int
-) -> list[tuple[Candidate, float]]:
-    """The candidates step 4 trains and validates (with a screen: screens first): the top ``k`` of ``ranked``
-    (by discrimination score), then the top ``k`` by ``explains`` (leave-one-out accuracy on all of the
-    action's training rows) that are not among them, in the order of ``ranked``.
-
-    On a small context a proxy's score and the cause's differ by noise: a cut at ``k`` by score alone kept
-    colour + mechanism (0.359, third) and dropped size + mechanism (0.347, fourth) on the large campus
-    (seed 4), and the proxy was accepted. The cause explains the action's other contexts better, so it is
-    screened too. Both rankings use training rows only; the validation rows then choose among at most 2k.
-    """
-    top = list(ranked[:k])
-    if len(ranked) <= k:
-        return top
-    accuracy = explains([d for d, _ in ranked])
-    best = np.argsort(-accuracy, kind="stable")[:k]
-    return top + [ranked[i] for i in sorted(int(i) for i in best) if ranked[i] not in top]
-
-
 #: With a screen, a pass whose screened D* gains less than this share of alpha over the screened current
 #: profile is rejected without training the profile itself. The GA2M is shrunk toward the same counts: on
 #: the default runs' passes (seeds 0-2) its gain was below alpha wherever the screen's was, and more than
@@ -267,11 +247,11 @@ def discover(
         sample_actions: sample the indiscriminate state among these actions' states only (default all);
             the other actions' feedback still counts in every check.
         screen: a cheap profile (e.g. counts) that step 4 trains and validates the candidates with first
-            (:func:`candidates_to_validate`), to choose among them; only the screen's best (its top k with ``try_all``),
-            the singles the parsimony rule compares with it and the current profile are then trained with
-            ``profile_factory``, and ``evaluated`` and step 5 use those; unless the screen's best gains
-            less than :data:`SCREEN_MARGIN` x alpha over the screened current profile, which rejects the
-            pass at once. None (the default) trains every candidate with ``profile_factory``.
+            (:func:`~multicas.discovery.ties.to_validate`), to choose among them; only the screen's best (its
+            top k with ``try_all``), the singles the parsimony rule compares with it and the current profile
+            are then trained with ``profile_factory``, and ``evaluated`` and step 5 use those; unless the
+            screen's best gains less than :data:`SCREEN_MARGIN` x alpha over the screened current profile,
+            which rejects the pass at once. None (the default) trains every candidate with ``profile_factory``.
     """
     settings = DiscoverySettings() if settings is None else settings
     tables = _tables(log)
@@ -326,7 +306,7 @@ def discover(
         priority=ties.priorities(cands, drawn),
     )
     positive = [(d, s) for d, s in ranked if s > 0.0]
-    top = candidates_to_validate(positive, explains, settings.k)
+    top = ties.to_validate(positive, explains, settings.k)
     where = replace(where, candidates=tuple(ranked))
     if not top:
         return replace(where, reason="no candidate correlates with the feedback here")

@@ -96,3 +96,23 @@ def rank(names: Sequence[Candidate], keys: Sequence[Key], tolerance: float = TIE
 def n_values(cardinality: Sequence[int], columns: Sequence[str], candidate: Candidate) -> int:
     """The number of values of ``candidate``: the product of its features' cardinalities."""
     return int(np.prod([cardinality[columns.index(f)] for f in candidate], dtype=np.int64))
+
+
+def to_validate(
+    ranked: Sequence[tuple[Candidate, float]], explains: Callable[[Sequence[Candidate]], np.ndarray], k: int
+) -> list[tuple[Candidate, float]]:
+    """The candidates Algorithm 1's step 4 trains and validates (with a screen: screens first): the top
+    ``k`` of ``ranked`` (by discrimination score), then the top ``k`` by ``explains`` (leave-one-out accuracy
+    on all of the action's training rows) that are not among them, in the order of ``ranked``.
+
+    On a small context a proxy's score and the cause's differ by noise: a cut at ``k`` by score alone kept
+    colour + mechanism (0.359, third) and dropped size + mechanism (0.347, fourth) on the large campus
+    (seed 4), and the proxy was accepted. The cause explains the action's other contexts better, so it is
+    screened too. Both rankings use training rows only; the validation rows then choose among at most 2k.
+    """
+    top = list(ranked[:k])
+    if len(ranked) <= k:
+        return top
+    accuracy = explains([d for d, _ in ranked])
+    best = np.argsort(-accuracy, kind="stable")[:k]
+    return top + [ranked[i] for i in sorted(int(i) for i in best) if ranked[i] not in top]

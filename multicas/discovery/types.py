@@ -27,7 +27,7 @@ class DiscoverySettings:
             which only makes sense as that confidence (1 - delta), not as delta itself.
         k: candidates trained and validated per pass (the conference paper used 1, the journal 3), by
             discrimination score; up to k more that explain the action's rows best join them
-            (:func:`~multicas.discovery.algorithm.candidates_to_validate`).
+            (:func:`~multicas.discovery.ties.to_validate`).
         alpha: minimum validation-accuracy gain of D* over the current profile.
         significance: the gain must also be significant: D* is accepted only when McNemar's exact
             one-sided test (a sign test on the rows of ``evidence`` where the two profiles' correctness

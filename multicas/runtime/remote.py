@@ -32,13 +32,7 @@ from multicas.feedback import FeedbackRecord
 from multicas.runtime.evaluation import BASELINES, PlanScores
 from multicas.runtime.outputs import MetricsRow
 from multicas.runtime.robots import UNKNOWN_SCORES, EpisodeStart, FeatureTaker, Starts, baseline_row
-from multicas.runtime.world_messages import (
-    AgentReply,
-    WorldMessage,
-    encode_records,
-    reset_observation,
-    step_observation,
-)
+from multicas.runtime.world_messages import AgentReply, WorldMessage, reset_observation, step_observation
 from multicas.types import N_LEVELS, WAIT, AnswerStatus, ResetInfo, StepInfo
 from multicas.validation import RecordRules
 
@@ -245,7 +239,7 @@ class RemoteRobots:
     def _send(self, message: WorldMessage) -> None:
         """``message`` to every live process, each with its own robots' part; a step with nothing for a
         process (none of its robots, no records) is not sent to it."""
-        texts = encode_records(message.records)
+        texts = message.record_texts()
         for proc, publisher in self._pubs.items():
             if proc in self.dead:
                 continue

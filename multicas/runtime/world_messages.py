@@ -80,15 +80,19 @@ class WorldMessage:
             updates={a: u for a, u in self.updates.items() if a in mine},
         )
 
+    def record_texts(self) -> list[str]:
+        """The records as the message carries them (each its own JSON text)."""
+        return [encode_record(r).decode("utf-8") for r in self.records]
+
     def to_json(self, record_texts: Sequence[str] | None = None) -> bytes:
-        """Encode; the records as ``record_texts`` if given (:func:`encode_records` of them, encoded once for
-        the messages of every process), else encoded here."""
+        """Encode; the records as ``record_texts`` if given (:meth:`record_texts`, encoded once for the
+        messages of every process), else encoded here."""
         body = {
             "kind": self.kind,
             "round": self.round,
             "robots": self.robots,
             "live": list(self.live),
-            "records": list(record_texts) if record_texts is not None else encode_records(self.records),
+            "records": list(record_texts) if record_texts is not None else self.record_texts(),
             "episode": self.episode,
             "trial": self.trial,
             "number": self.number,
@@ -198,11 +202,6 @@ class AgentReply:
             starts=starts,
             baselines=tuple(baselines),
         )
-
-
-def encode_records(records: Sequence[FeedbackRecord]) -> list[str]:
-    """The records as a world message carries them (each its own JSON text)."""
-    return [encode_record(r).decode("utf-8") for r in records]
 
 
 def reset_observation(pose: Sequence[Any], globals_: Mapping[str, str], task: tuple[str, str], goal: Any) -> dict:

@@ -9,7 +9,7 @@ from campus_files import campus_from_text
 from test_algorithm import SMALL, door_records, operator_answer
 
 from multicas.discovery import DiscoverySettings, discover
-from multicas.discovery.algorithm import candidates_to_validate
+from multicas.discovery.ties import to_validate
 from multicas.domain import build_domain
 from multicas.feedback import CountsProfile, FeedbackLog
 from multicas.ga2m import GA2MProfile
@@ -76,7 +76,7 @@ def test_the_screen_also_validates_the_candidates_that_explain_the_action_best()
     def explains(group):
         return np.array([loo[d] for d in group])
 
-    top = candidates_to_validate(ranked, explains, 3)
+    top = to_validate(ranked, explains, 3)
     assert [d for d, _ in top] == [d for d, _ in ranked[:4]] + [("size",)]
-    assert candidates_to_validate(ranked, explains, 1) == [ranked[0], ranked[3]]
-    assert candidates_to_validate(ranked[:2], explains, 3) == ranked[:2]
+    assert to_validate(ranked, explains, 1) == [ranked[0], ranked[3]]
+    assert to_validate(ranked[:2], explains, 3) == ranked[:2]
