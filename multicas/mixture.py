@@ -125,18 +125,6 @@ def pooled_rate(n: np.ndarray, y: np.ndarray) -> np.ndarray:
     return (y.sum(axis=0) + 1.0) / (n.sum(axis=0) + 2.0)
 
 
-def _logsumexp_rows(x: np.ndarray) -> np.ndarray:
-    """log(sum(exp(x), axis=1)), stable (plain numpy: scipy's version costs more than the EM step itself)."""
-    top = x.max(axis=1)
-    return np.asarray(top + np.log(np.exp(x - top[:, None]).sum(axis=1)))
-
-
-def _log_lik(n: np.ndarray, y: np.ndarray, theta: np.ndarray) -> np.ndarray:
-    """(n_operators, K): each operator's log-likelihood under each type."""
-    t = np.clip(theta, _CLIP, 1.0 - _CLIP)
-    return np.asarray(y @ np.log(t).T + (n - y) @ np.log1p(-t).T)
-
-
 def _m_step(
     n: np.ndarray, y: np.ndarray, r: np.ndarray, prior_mean: np.ndarray, strength: float
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -194,10 +182,12 @@ def _em(n: np.ndarray, y: np.ndarray, r: np.ndarray, prior_mean: np.ndarray, set
 def _em_loop(
     n: np.ndarray, y: np.ndarray, r: np.ndarray, prior_mean: np.ndarray, strength: float, max_iter: int, tol: float
 ) -> tuple[np.ndarray, float]:
-    """The EM iterations of :func:`_em` as loops: M-step (:func:`_m_step`), each operator's log-likelihood
-    under each type (:func:`_log_lik`), the posterior memberships; stops as :func:`_em` says. Compiled: the
-    arrays are small (operators x cells, a few types) and the numpy version spent most of its time calling
-    numpy (24 ms per fit, 16 fits per episode in a fleet of agent processes)."""
+    """The EM iterations of :func:`_em` as loops: the M-step of :func:`_m_step` (theta clipped to
+    [1e-6, 1 - 1e-6] for its logarithms), each operator's Bernoulli log-likelihood under each type plus the
+    type's log weight, the posterior memberships (a stable log-sum-exp per operator); stops once the
+    log-likelihood gains less than ``tol`` relative to it. Compiled: the arrays are small (operators x cells,
+    a few types) and the numpy version spent most of its time calling numpy (24 ms per fit, 16 fits per
+    episode in a fleet of agent processes)."""
     n_ops, n_cells = n.shape
     k = r.shape[1]
     log_t = np.empty((k, n_cells))
