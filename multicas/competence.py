@@ -116,9 +116,9 @@ def obstacle_level_hits(
     robot_plan: Plan,
     obstacle_actions: np.ndarray,
     occurs: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The obstacle states :func:`obstacle_level_optimality` scores, their obstacle actions, and whether the
-    level the robot's plan would use for that action is chi there (same arguments)."""
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The obstacle states :func:`obstacle_level_optimality` scores, their obstacle actions, the level the
+    robot's plan would use for that action, and whether it is chi there (same arguments)."""
     # Only where the obstacle action can be taken at all (crossing into a wall is a no-op: Q inf at every level).
     meaningful = np.isfinite(truth.q[truth.obstacle_states, obstacle_actions, :].min(axis=1))
     if occurs is not None:
@@ -126,7 +126,7 @@ def obstacle_level_hits(
     states, actions = truth.obstacle_states[meaningful], obstacle_actions[meaningful]
     q = robot_plan.q[projection[states], actions, :]
     levels = np.argmin(q, axis=1)
-    return states, actions, truth.level_optimal(states, actions, levels) & np.isfinite(q.min(axis=1))
+    return states, actions, levels, truth.level_optimal(states, actions, levels) & np.isfinite(q.min(axis=1))
 
 
 def obstacle_level_optimality(
@@ -154,7 +154,7 @@ def obstacle_level_optimality(
             states that cannot occur are left out too (half of the obstacle states have a heading out of
             a wall). None keeps every state.
     """
-    _, _, ok = obstacle_level_hits(truth, projection, robot_plan, obstacle_actions, occurs)
+    *_, ok = obstacle_level_hits(truth, projection, robot_plan, obstacle_actions, occurs)
     return float(ok.mean()) if ok.size else float("nan")
 
 

@@ -62,28 +62,27 @@ def diagnose(
     projection = evaluator.projection(agent.domain)
     obstacle_actions = complete.obstacle_action[complete.obstacle_states]
     belief = agent.belief
-    hits = {"plan": 0, "estimate": 0}
-    scored = 0
+    hits_plan = hits_estimate = scored = 0
     misses: dict[tuple[str, ...], list[Miss]] = defaultdict(list)
     for goal in campus.offices.values():
         truth = evaluator.competence(agent.index, goal)
-        robot_plan = agent.plan_for(goal)
-        ok = {}
-        for name, chosen in (("plan", robot_plan), ("estimate", agent.plan_for(goal, belief.mean))):
-            states, actions, ok[name] = obstacle_level_hits(
-                truth, projection, chosen, obstacle_actions, complete.heading_occurs
-            )
-            hits[name] += int(ok[name].sum())
+        states, actions, levels, ok_plan = obstacle_level_hits(
+            truth, projection, agent.plan_for(goal), obstacle_actions, complete.heading_occurs
+        )
+        *_, ok_estimate = obstacle_level_hits(
+            truth, projection, agent.plan_for(goal, belief.mean), obstacle_actions, complete.heading_occurs
+        )
+        hits_plan += int(ok_plan.sum())
+        hits_estimate += int(ok_estimate.sum())
         scored += states.size
         robot = projection[states]
-        levels = np.argmin(robot_plan.q[robot, actions, :], axis=1)
         every_level = np.arange(N_LEVELS)
-        for i in np.flatnonzero(~ok["plan"]):
+        for i in np.flatnonzero(~ok_plan):
             s, a, r = int(states[i]), int(actions[i]), int(robot[i])
             optimal = truth.level_optimal(np.full(N_LEVELS, s), np.full(N_LEVELS, a), every_level)
             chi = tuple(int(level) for level in np.flatnonzero(optimal))
             kappa = int(agent.allowed_levels[r, a])
-            cause = "exploration" if ok["estimate"][i] else "kappa" if min(chi) > kappa else "estimate"
+            cause = "exploration" if ok_estimate[i] else "kappa" if min(chi) > kappa else "estimate"
             features = agent.domain.features(r)
             key = (str(complete.kind(s)), *(f"{k}={v}" for k, v in features.items() if k != "state"))
             misses[key].append(
@@ -100,7 +99,7 @@ def diagnose(
             )
     if scored == 0:
         return float("nan"), float("nan"), misses, 0
-    return hits["plan"] / scored, hits["estimate"] / scored, misses, scored
+    return hits_plan / scored, hits_estimate / scored, misses, scored
 
 
 def run_and_keep(config: RunConfig) -> tuple[RunResult, LocalRobots]:
