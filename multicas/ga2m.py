@@ -2,9 +2,8 @@
 
 :class:`GA2MProfile` implements :class:`multicas.feedback.FeedbackProfile`: one binary model per obstacle
 action that predicts P(yes | active features, level), "yes" being approve at level 1 / no override at
-level 2. Every input is nominal (the integer codes of :class:`~multicas.feedback.FeedbackTable`), so EBM
-bins are exactly the categories; the EBM is shared by the levels and each level's prediction is its
-posterior toward the context's answers at that level.
+level 2. Every input is nominal (the integer codes of :class:`~multicas.feedback.FeedbackTable`, the level
+included), so EBM bins are exactly the categories.
 
 Costs are kept small because the profile is refitted during a run: fast EBM settings
 (one outer bag, one worker, no smoothing rounds, 50 rounds at learning rate 0.2 with early stopping: on the
@@ -77,18 +76,18 @@ def _ebm_class() -> Any:
 
 @dataclass(eq=False)
 class GA2MProfile:
-    """lambda for one obstacle action as a GA2M: an EBM over nominal inputs (the features) with pairs.
+    """lambda for one obstacle action as a GA2M: an EBM over nominal inputs (features + level) with pairs.
 
-    **Why one binary model per obstacle action, shared by the levels.** The signals at level 1
+    **Why one binary model per obstacle action, with the level as an input.** The signals at level 1
     (approve / disapprove) and level 2 (none / override) are disjoint, so a four-class model over the
     signals would spend capacity on a split that is always known (the level decides which pair is
     possible) and would couple two binary questions through one softmax. One model per level cannot use
     the level-1 answers, which come first while kappa is still {0, 1}, for the level-2 estimate that
-    decides whether level 3 may be unlocked. A single binary model "yes" (approve / no override) over the
-    context's features shares every term across levels, so level-1 data inform level 2; a human who
-    answers the two questions differently in a context shows it through that context's answers at each
-    level, which take over in the per-level posterior (:attr:`GA2MSettings.shrinkage`). The level is not
-    an input by default (:attr:`GA2MSettings.level_input` says why).
+    decides whether level 3 may be unlocked. A single binary model "yes" (approve / no override) with the
+    level as one more nominal input shares every feature and pair term across levels, so level-1 data
+    inform level 2; its level main term and level x feature pairs still separate the levels where the
+    human answers them differently. A level never seen in training contributes nothing (EBM scores an
+    unseen category 0), so its prediction is the other level's.
 
     Args (dataclass fields):
         settings: fit settings (:class:`GA2MSettings`).
@@ -155,9 +154,7 @@ class GA2MProfile:
         self._cardinality = tuple(table.cardinality[i] for i in idx)
         n_rows = len(yes)
         n_yes = int(yes.sum())
-        # With no input the EBM would be a constant: the counts are that constant, per context and level.
-        inputs = len(features) + int(self.settings.level_input)
-        usable = inputs > 0 and n_rows >= self.settings.min_rows and 0 < n_yes < n_rows
+        usable = n_rows >= self.settings.min_rows and 0 < n_yes < n_rows
         if usable and self.settings.search and self.params is None and n_rows >= self.settings.search_min_rows:
             self._search(codes, level, yes)
         params = self.effective_params
@@ -211,23 +208,18 @@ class GA2MProfile:
         return _digest(codes[:old], level[:old], yes[:old]) == current.digest
 
     def _design(self, codes: np.ndarray, level: np.ndarray) -> np.ndarray:
-        if not self.settings.level_input:
-            return codes.astype(np.int64)
         return np.column_stack([codes.astype(np.int64), level.astype(np.int64)])
 
     def _names(self) -> list[str]:
-        if not self.settings.level_input:
-            return list(self.features)
         level_name = "level"
         while level_name in self.features:
             level_name += "_"
         return [*self.features, level_name]
 
     def _new_ebm(self, params: Mapping[str, Any]) -> Any:
-        names = self._names()
         return _ebm_class()(
-            feature_names=names,
-            feature_types=["nominal"] * len(names),
+            feature_names=self._names(),
+            feature_types=["nominal"] * (len(self.features) + 1),
             n_jobs=self.settings.n_jobs,
             random_state=self.seed,
             **params,

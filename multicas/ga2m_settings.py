@@ -64,16 +64,6 @@ class GA2MSettings:
             :mod:`multicas.exploration` (Beta with strength answers + 2 around this mean) are this
             posterior's. 0 turns it off (the raw EBM).
         prior_clip: how certain the EBM may be as a prior (see ``shrinkage``).
-        level_input: give the EBM the level as one more input (False: the EBM models the human's judgement
-            of the context, shared by both questions, and each level departs from it only through its own
-            answers in the ``shrinkage`` posterior). With the level as an input, its main term and level x
-            feature pairs absorbed who asked where: a robot supervises (level 2) where it already expects
-            approval, so before a missing feature is found the level-2 rows come from the contexts the
-            hidden feature favours, and the EBM extrapolated that to combinations never seen at level 2 (a
-            busy crosswalk refused three times at level 1 and never tried at level 2: 0.73 at level 2, true
-            0.03). Off, the estimate's plan on the reference campus went from 90.6 to 98.1% obstacle
-            level-optimality on seed 1 (``tools/lo_failures.py``), and a human who answers the levels
-            differently is still learned from the context's answers at each level.
         refit_growth: a refit on the same rows plus fewer than this share of new ones (same features) keeps
             the EBM and refreshes only the counts it is shrunk toward, so a profile refitted after every
             episode fits its EBM about log(n) / log(1 + refit_growth) times instead of n times; 0 refits
@@ -97,7 +87,6 @@ class GA2MSettings:
     prior_strength: float = 2.0
     shrinkage: float = 2.0
     prior_clip: float = 0.02
-    level_input: bool = False
     refit_growth: float = 0.25
     search: bool = False
     search_min_rows: int = 200
