@@ -316,6 +316,10 @@ class CountsProfile:
         n, n_yes = stats[rows, lvl, 0], stats[rows, lvl, 1]
         return (n_yes + self.prior_strength * q) / (n + self.prior_strength)
 
+    def level_counts(self, codes: np.ndarray, levels: np.ndarray) -> np.ndarray:
+        """Number of answers seen for each row's context at its level (1 or 2)."""
+        return self.level_answers(codes, levels)[0]
+
     def level_answers(self, codes: np.ndarray, levels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Answers and yes answers seen for each row's context at its level (1 or 2)."""
         stats = self._lookup(codes)

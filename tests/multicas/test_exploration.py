@@ -65,13 +65,14 @@ def test_optimism_only_while_answers_are_scarce(tiny_campus: Campus) -> None:
     settings = ExploreSettings(mode="optimistic", until=10)
     scarce, door = _belief(tiny_campus, [False] * 4, settings)
     plenty, _ = _belief(tiny_campus, [False] * 12, settings)
-    # The profile here is the counts themselves: the question's hope is their upper bound,
-    assert scarce.for_planning(settings)[door, OPEN, 0] == scarce.upper[door, OPEN, 0] > scarce.mean[door, OPEN, 0]
+    # The profile here is the counts themselves, so both sides of the model check are one Beta: the hope is
+    # its upper bound (to the bisection's 1e-9).
+    planned = scarce.for_planning(settings)[door, OPEN, 0]
+    assert planned == pytest.approx(scarce.upper[door, OPEN, 0], abs=1e-8)
+    assert planned > scarce.mean[door, OPEN, 0]
     assert plenty.for_planning(settings)[door, OPEN, 0] == plenty.mean[door, OPEN, 0]
     # Scarcity is per level: twelve level-1 answers say nothing about overrides at level 2, which stays
     # optimistic (or a robot asked at level 1 would never try level 2, and never learn it may act alone).
-    # Both sides of supervision's model check are then one Beta: its hope is that upper bound (to the
-    # bisection's 1e-9).
     planned = plenty.for_planning(settings)[door, OPEN, 1]
     assert planned == pytest.approx(plenty.upper[door, OPEN, 1], abs=1e-8)
     assert planned > plenty.mean[door, OPEN, 1]
