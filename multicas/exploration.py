@@ -15,32 +15,12 @@ The remedy here is Bayesian and has one knob for confidence and one for effort:
   the *lower* credible bound of P(no override) is at or above the raising gate: the robot stops asking
   only where it is sure, and never acts alone on a lucky streak.
 * **Optimism where answers are scarce** (mode ``optimistic``). While a level of a context has fewer than
-  ``until`` answers (Algorithm 1's ``m`` by default), the planner uses an upper credible bound of P(yes)
-  (:attr:`FeedbackBelief.hopeful`) instead of the estimate: asking there looks as good as it plausibly
-  is, so the robot keeps asking until the level holds enough answers to be judged, and then stops being
-  optimistic. This is optimism in the face of uncertainty with a hard cap: at most ``until`` answers per
-  context and level are bought by exploration, which bounds what exploration costs the humans (the
-  signals are reported with every result).
-
-  *Whose* uncertainty: a question's hope (level 1) is the upper bound of the context's own answers (the
-  counts posterior), because questions are how discovery gets the answers of contexts that hide a
-  feature. Supervision's hope (level 2) is checked against the model: a context either follows the
-  profile's model (the GA2M, which pools every context's answers) or departs from it (a feature or a
-  pair the model lacks), and the bound is taken from the mixture of the two posteriors, the profile's
-  estimate with the context's answers as its strength and the context's own answers alone. The weight of
-  "departs" is its posterior probability given the context's answers at both levels: prior ``off_model``
-  (0.5), the likelihood of the answers under the estimate against their Beta-binomial likelihood under a
-  uniform prior. Where the answers contradict the model the hope stays as wide as the answers allow;
-  where they agree with it (a busy crosswalk refused four times, predicted 0.04 from every busy
-  crosswalk) it moves toward the model's own bound (0.38 -> 0.18). This matters because under the default
-  costs supervising is a near-tie with handing over (an override costs 1 more than level 0), so the
-  counts' hope alone kept robots planning to supervise wherever the human had refused a few times, in
-  contexts they rarely decide in (busy traffic is waited out). A context never asked keeps half its weight
-  on the uniform prior, so it stays worth trying. The estimate also used the context's answers when it
-  was fitted, which makes the check slightly lenient toward the model; ``off_model = 1`` is the counts'
-  bound alone (the behaviour before the check). Checking the question's hope too cost discovery (on the
-  large campus 2 of 10 trials took street for visibility: the crosswalks where they differ got fewer
-  questions), see the README.
+  ``until`` answers (Algorithm 1's ``m`` by default), the planner uses the upper credible bound of P(yes)
+  from that context's own answers (:attr:`FeedbackBelief.hopeful`) instead of the estimate: asking there
+  looks as good as it plausibly is, so the robot keeps asking until the level holds enough answers to be
+  judged, and then stops being optimistic. This is optimism in the face of uncertainty with a hard cap:
+  at most ``until`` answers per context and level are bought by exploration, which bounds what
+  exploration costs the humans (the signals are reported with every result).
 
 * **Directed asking** (mode ``directed``, the default). Optimism changes what a question looks like, but
   not whether the robot ever faces one: at a crosswalk in light traffic, waiting for an empty street is
@@ -67,7 +47,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import betainc, betaincinv, betaln
+from scipy.special import betaincinv
 
 from multicas.domain import DomainModel
 from multicas.errors import ConfigError
@@ -101,9 +81,6 @@ class ExploreSettings:
             bound there cost more than it saved, see the README).
         until: a level of a context with fewer answers than this is planned optimistically (and, with
             ``directed``, a context with fewer level-1 answers is asked about).
-        off_model: the prior probability that a context departs from the profile's model, which the
-            optimistic bound of level 2 checks (see the module docstring); 1 = the bound of the context's
-            own answers alone, 0 = the profile's own bound.
         ask_margin: ``directed``: how much more than the plan's best action a question may cost, in cost
             units; None = rho at level 1 (the price of one question).
     """
@@ -112,7 +89,6 @@ class ExploreSettings:
     credibility: float = 0.9
     raise_credibility: float = 0.75
     until: int = 30
-    off_model: float = 0.5
     ask_margin: float | None = None
 
     def __post_init__(self) -> None:
@@ -123,8 +99,6 @@ class ExploreSettings:
                 raise ConfigError(f"explore {name} must lie in [0.5, 1), got {getattr(self, name)!r}")
         if isinstance(self.until, bool) or not isinstance(self.until, int) or self.until < 0:
             raise ConfigError(f"explore until must be an integer >= 0, got {self.until!r}")
-        if not 0.0 <= self.off_model <= 1.0:
-            raise ConfigError(f"explore off_model must lie in [0, 1], got {self.off_model!r}")
         if self.ask_margin is not None and not self.ask_margin >= 0:
             raise ConfigError(f"explore ask_margin must be >= 0, got {self.ask_margin!r}")
 
@@ -139,13 +113,12 @@ class FeedbackBelief:
     Attributes:
         mean: the profile's estimate.
         lower, upper: the one-sided credible bounds around it (at ``raise_credibility`` and ``credibility``).
-        hopeful: what optimism plans with while answers are scarce (module docstring): at level 1 the
-            upper credible bound (at ``credibility``) of the context's own answers (the counts posterior),
-            not of the profile's estimate (a GA2M that extrapolates 0.03 to a context asked twice is a Beta
-            with its mass piled at 0 even at strength 4, upper bound 0.1, so optimism about it vanished
-            before the context had the answers to show that it differs: a crosswalk in light traffic with
-            high visibility, where the other light-traffic answers were refusals); at level 2 the bound of
-            the model-checked mixture of the profile's posterior and the counts'.
+        hopeful: what optimism plans with while answers are scarce: the upper credible bound (at
+            ``credibility``) of the context's own answers (the counts posterior), not of the profile's
+            estimate. A GA2M that extrapolates 0.03 to a context asked twice is a Beta with its mass
+            piled at 0 even at strength 4 (upper bound 0.1), so optimism about it vanished before the
+            context had the answers to show that it differs (a crosswalk in light traffic with high
+            visibility, where the other light-traffic answers were refusals).
         answers: answers seen on each state's context at each level (slot 0: level 1, slot 1: level 2),
             shape (n_states, N_ACTIONS, 2).
     """
@@ -185,53 +158,6 @@ def _beta_quantile(mean: np.ndarray, strength: np.ndarray, q: float) -> np.ndarr
     return betaincinv(m * strength, (1.0 - m) * strength, q)
 
 
-def _mixture_quantile(
-    weight: np.ndarray, first: tuple[np.ndarray, np.ndarray], second: tuple[np.ndarray, np.ndarray], q: float
-) -> np.ndarray:
-    """The ``q`` quantile of ``(1 - weight) * Beta(*first) + weight * Beta(*second)``, by bisection to 1e-9."""
-    low, high = np.zeros(weight.shape), np.ones(weight.shape)
-    for _ in range(30):
-        x = 0.5 * (low + high)
-        below = (1.0 - weight) * betainc(*first, x) + weight * betainc(*second, x) < q
-        low, high = np.where(below, x, low), np.where(below, high, x)
-    return 0.5 * (low + high)
-
-
-def checked_hope(
-    mean: np.ndarray, centre: np.ndarray, n: np.ndarray, n_yes: np.ndarray, prior: float, settings: ExploreSettings
-) -> np.ndarray:
-    """The model-checked optimistic bound of each context's P(yes) at levels 1 and 2 (module docstring;
-    :func:`feedback_belief` uses it for level 2).
-
-    Args:
-        mean: the profile's estimate, shape (n_contexts, 2) (slot 0: level 1, slot 1: level 2).
-        centre: the counts posterior mean of the context's own answers, same shape.
-        n, n_yes: the context's answers and yes answers at each level, same shape.
-        prior: the counts prior strength (the posteriors' strength is ``n + prior``).
-        settings: ``credibility`` (the quantile) and ``off_model`` (the prior weight of the counts).
-
-    Returns:
-        The ``credibility`` quantile of the mixture, shape (n_contexts, 2).
-    """
-    m = np.clip(mean, 1e-9, 1.0 - 1e-9)
-    c = np.clip(centre, 1e-9, 1.0 - 1e-9)
-    strength = n + prior
-    counts = (c * strength, (1.0 - c) * strength)
-    w0 = settings.off_model
-    if w0 >= 1.0:
-        return betaincinv(*counts, settings.credibility)
-    model = (m * strength, (1.0 - m) * strength)
-    if w0 <= 0.0:
-        return betaincinv(*model, settings.credibility)
-    # log P(answers | the model) - log P(answers | a uniform prior), both levels together; the binomial
-    # coefficients are common to both and cancel.
-    log_model = (n_yes * np.log(m) + (n - n_yes) * np.log1p(-m)).sum(axis=1)
-    log_counts = betaln(1.0 + n_yes, 1.0 + n - n_yes).sum(axis=1)
-    weight = 1.0 / (1.0 + np.exp(np.clip(np.log1p(-w0) - np.log(w0) + log_model - log_counts, -700.0, 700.0)))
-    weight = np.broadcast_to(weight[:, None], m.shape)
-    return _mixture_quantile(weight, model, counts, settings.credibility)
-
-
 def _beta_bounds(mean: np.ndarray, strength: np.ndarray, low: float, high: float) -> tuple[np.ndarray, np.ndarray]:
     """One-sided credible bounds of Beta(mean * strength, (1 - mean) * strength): the lower one at
     credibility ``low``, the upper one at credibility ``high``."""
@@ -260,21 +186,16 @@ def feedback_belief(
         counted = counts.get(action)
         prior = CountsProfile().prior_strength if counted is None else counted.prior_strength
         codes = None if counted is None else state_codes(domain, counted.features, states, kind)
-        seen, yes, centre = np.zeros((states.size, 2)), np.zeros((states.size, 2)), np.full((states.size, 2), 0.5)
         for slot, level in ((0, 1), (1, 2)):
-            if counted is not None and codes is not None:
+            if counted is None or codes is None:
+                seen, centre = np.zeros(states.size), np.full(states.size, 0.5)
+            else:
                 levels = np.full(states.size, level)
-                seen[:, slot], yes[:, slot] = counted.level_answers(codes, levels)
-                centre[:, slot] = counted.predict_yes(codes, levels)
+                seen, centre = counted.level_counts(codes, levels), counted.predict_yes(codes, levels)
+            answers[states, a, slot] = seen
             low, high = _beta_bounds(
-                mean[states, a, slot], seen[:, slot] + prior, settings.raise_credibility, settings.credibility
+                mean[states, a, slot], seen + prior, settings.raise_credibility, settings.credibility
             )
             lower[states, a, slot], upper[states, a, slot] = low, high
-        answers[states, a] = seen
-        # States of one context share every input: check each distinct context once.
-        rows = np.column_stack([mean[states, a], centre, seen, yes])
-        distinct, inverse = np.unique(rows, axis=0, return_inverse=True)
-        hope = checked_hope(distinct[:, 0:2], distinct[:, 2:4], distinct[:, 4:6], distinct[:, 6:8], prior, settings)
-        hopeful[states, a, 0] = _beta_quantile(centre[:, 0], seen[:, 0] + prior, settings.credibility)
-        hopeful[states, a, 1] = hope[inverse.reshape(-1), 1]
+            hopeful[states, a, slot] = _beta_quantile(centre, seen + prior, settings.credibility)
     return FeedbackBelief(mean=mean, lower=lower, upper=upper, answers=answers, hopeful=hopeful)
