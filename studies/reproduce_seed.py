@@ -47,7 +47,6 @@ VARIANTS: dict[str, dict[str, str]] = {
     "oracle": {"discovery": "off", "learner": "oracle"},
 }
 LEARNING = ("modified", "standard")
-POOL = "paper"
 TAGS = ["campus", "experiment", "variant", "trial"]
 
 
@@ -59,6 +58,7 @@ class Args:
     episodes: int = arg(400, "episodes of the random-task experiment")
     fixed_episodes: int = arg(150, "episodes of the fixed-task experiment")
     campuses: str = arg("reference,large", "comma-separated campuses")
+    pool: str = arg("paper", "operator pool: the paper's human (paper), default, or a pool TOML file")
     profile: str = arg("ga2m", "feedback profile: ga2m (the paper's) or counts")
     explore: str = arg("directed", "exploration of the learning CAS: directed, optimistic, bounds or off (the paper)")
     checkpoint_every: int = arg(50, "random tasks: score the mean regret over every task every N episodes")
@@ -85,7 +85,7 @@ def _one(job: Job) -> tuple[list[dict[str, object]], list[dict[str, object]]]:
     campus, experiment, variant, seed, episodes, args = job
     config = RunConfig(
         campus=campus,
-        pool=POOL,
+        pool=args.pool,
         robots=1,
         episodes=episodes,
         seed=seed,
@@ -104,6 +104,8 @@ def _one(job: Job) -> tuple[list[dict[str, object]], list[dict[str, object]]]:
 
 def run_study(args: Args) -> Path:
     """Run every (campus, experiment, variant, trial) and write the raw CSVs and the study's settings."""
+    for campus in args.campuses.split(","):  # a broken campus or pool fails here, before any trial runs
+        load_pool(args.pool, load_campus(campus))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     jobs: list[Job] = [
@@ -169,12 +171,14 @@ def _found(
     return ever, end
 
 
-def summary_rows(raw: list[dict[str, str]], disc: list[dict[str, str]], profile: str) -> list[dict[str, object]]:
-    """One row per campus x experiment x CAS (the rows of ``summary.json``)."""
+def summary_rows(
+    raw: list[dict[str, str]], disc: list[dict[str, str]], profile: str, pool: str = "paper"
+) -> list[dict[str, object]]:
+    """One row per campus x experiment x CAS (the rows of ``summary.json``); the causal set is ``pool``'s."""
     rows: list[dict[str, object]] = []
     for campus in sorted({r["campus"] for r in raw}):
         loaded = load_campus(campus)
-        causal = causal_features(load_pool(POOL, loaded), loaded)
+        causal = causal_features(load_pool(pool, loaded), loaded)
         for experiment in ("random", "fixed"):
             for variant in VARIANTS:
                 lo = _series(raw, campus, experiment, variant, "level_optimality_all")
@@ -201,6 +205,7 @@ def summary_rows(raw: list[dict[str, str]], disc: list[dict[str, str]], profile:
                         "experiment": experiment,
                         "cas": variant,
                         "profile": profile if variant in LEARNING else "none",
+                        "pool": pool,
                         "trials": n,
                         "regret_end": regret,
                         "regret_end_se": regret_se,
@@ -234,7 +239,7 @@ def _pm(mean: object, se: object, scale: float = 100.0, digits: int = 1) -> str:
     return "n/a" if math.isnan(m) else f"{scale * m:.{digits}f} +- {scale * s:.{digits}f}"
 
 
-def summary_markdown(rows: list[dict[str, object]]) -> str:
+def summary_markdown(rows: list[dict[str, object]], pool: str = "paper") -> str:
     """The table (ours, with the baselines), the published figures, and the targets."""
     lines = [
         "# Reproducing 'Improving Competence for Reliable Autonomy'",
@@ -268,7 +273,7 @@ def summary_markdown(rows: list[dict[str, object]]) -> str:
         )
     lines += [
         "",
-        f"Causal features (from the pool file `{POOL}`, the features its rules use that the robot starts without): "
+        f"Causal features (from the pool file `{pool}`, the features its rules use that the robot starts without): "
         + (str(rows[0]["causal_set"]) if rows else "-"),
         "",
         "## Published figures (the paper and the pyCAS reference implementation)",
@@ -414,9 +419,10 @@ def plot_study(out: Path) -> Path:
         fig.tight_layout()
         fig.savefig(out / f"cost_{campus}.png", dpi=110)
         plt.close(fig)
-    rows = summary_rows(raw, disc, str(settings.get("profile", "ga2m")))
+    pool = str(settings.get("pool", "paper"))
+    rows = summary_rows(raw, disc, str(settings.get("profile", "ga2m")), pool)
     write_json(out / "summary.json", rows)
-    (out / "summary.md").write_text(summary_markdown(rows), encoding="utf-8")
+    (out / "summary.md").write_text(summary_markdown(rows, pool), encoding="utf-8")
     return out
 
 

@@ -100,3 +100,34 @@ def test_a_feature_dropped_later_counts_as_a_distractor_ever_but_not_at_the_end(
     # Rows written before the column existed have no "removed": nothing is dropped.
     old = [{k: v for k, v in row("2", 5, "size+mechanism").items() if k != "removed"}]
     assert _found(old, "c", "random", "modified")[1]["2"]["door"] == {"size", "mechanism"}
+
+
+def test_the_causal_set_is_the_study_s_pool_s(quick: tuple[Path, str], tmp_path: Path) -> None:
+    # Redraw the quick study's summary as if it had run the default pool of three operators: its causal
+    # set is read from that pool file (op_daytime's rule adds time of day), and the summary names it.
+    out, _ = quick
+    copy = tmp_path / "rs"
+    copy.mkdir()
+    for name in ("raw.csv", "discoveries.csv"):
+        (copy / name).write_bytes((out / name).read_bytes())
+    settings = json.loads((out / "study.json").read_text())
+    assert settings["pool"] == "paper"
+    (copy / "study.json").write_text(json.dumps({**settings, "pool": "default"}))
+    assert main(["study", "reproduce-seed", "--plot", "--out", str(copy)]) == 0
+    summary = (copy / "summary.md").read_text()
+    assert "from the pool file `default`" in summary
+    table = json.loads((copy / "summary.json").read_text())
+    assert {row["pool"] for row in table} == {"default"}
+    assert "time_of_day" in table[0]["causal_set"]
+    assert "time_of_day" not in json.loads((out / "summary.json").read_text())[0]["causal_set"]
+
+
+def test_a_broken_pool_fails_before_any_trial(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    broken = tmp_path / "pool.toml"
+    broken.write_text('[pool]\nassignment = "round_robin"\n[[operator]]\nid = "x"\nnoise = "loud"\n')
+    out = tmp_path / "out"
+    assert main(["study", "reproduce-seed", "--pool", str(broken), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1
+    assert "pool.toml" in err[0]
+    assert not out.exists()  # nothing written: the pool is checked before the output folder is made
