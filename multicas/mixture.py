@@ -125,11 +125,28 @@ def pooled_rate(n: np.ndarray, y: np.ndarray) -> np.ndarray:
     return (y.sum(axis=0) + 1.0) / (n.sum(axis=0) + 2.0)
 
 
+@numba.njit(cache=True, nogil=True)
 def _m_step(
     n: np.ndarray, y: np.ndarray, r: np.ndarray, prior_mean: np.ndarray, strength: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    theta = (r.T @ y + strength * prior_mean) / (r.T @ n + strength)
-    weights = (r.sum(axis=0) + 1e-3) / (r.shape[0] + 1e-3 * r.shape[1])
+    """Each type's rate per cell, shrunk toward ``prior_mean`` with ``strength``, and the types' weights
+    (compiled: :func:`_em_loop` calls it every iteration)."""
+    n_ops, n_cells = n.shape
+    k = r.shape[1]
+    theta = np.empty((k, n_cells))
+    weights = np.empty(k)
+    for t in range(k):
+        total = 0.0
+        for o in range(n_ops):
+            total += r[o, t]
+        weights[t] = (total + 1e-3) / (n_ops + 1e-3 * k)
+        for c in range(n_cells):
+            num = 0.0
+            den = 0.0
+            for o in range(n_ops):
+                num += r[o, t] * y[o, c]
+                den += r[o, t] * n[o, c]
+            theta[t, c] = (num + strength * prior_mean[c]) / (den + strength)
     return theta, weights
 
 
@@ -182,36 +199,21 @@ def _em(n: np.ndarray, y: np.ndarray, r: np.ndarray, prior_mean: np.ndarray, set
 def _em_loop(
     n: np.ndarray, y: np.ndarray, r: np.ndarray, prior_mean: np.ndarray, strength: float, max_iter: int, tol: float
 ) -> tuple[np.ndarray, float]:
-    """The EM iterations of :func:`_em` as loops: the M-step of :func:`_m_step` (theta clipped to
-    [1e-6, 1 - 1e-6] for its logarithms), each operator's Bernoulli log-likelihood under each type plus the
+    """The EM iterations of :func:`_em` as loops: :func:`_m_step` (theta clipped to [1e-6, 1 - 1e-6] for
+    its logarithms), each operator's Bernoulli log-likelihood under each type plus the
     type's log weight, the posterior memberships (a stable log-sum-exp per operator); stops once the
     log-likelihood gains less than ``tol`` relative to it. Compiled: the arrays are small (operators x cells,
     a few types) and the numpy version spent most of its time calling numpy (24 ms per fit, 16 fits per
     episode in a fleet of agent processes)."""
     n_ops, n_cells = n.shape
     k = r.shape[1]
-    log_t = np.empty((k, n_cells))
-    log_f = np.empty((k, n_cells))
-    log_w = np.empty(k)
     joint = np.empty(k)
     previous = -np.inf
     loglik = -np.inf
     for _ in range(max_iter):
-        for t in range(k):
-            total = 0.0
-            for o in range(n_ops):
-                total += r[o, t]
-            log_w[t] = math.log((total + 1e-3) / (n_ops + 1e-3 * k))
-            for c in range(n_cells):
-                num = 0.0
-                den = 0.0
-                for o in range(n_ops):
-                    num += r[o, t] * y[o, c]
-                    den += r[o, t] * n[o, c]
-                p = (num + strength * prior_mean[c]) / (den + strength)
-                p = min(max(p, _CLIP), 1.0 - _CLIP)
-                log_t[t, c] = math.log(p)
-                log_f[t, c] = math.log1p(-p)
+        theta, weights = _m_step(n, y, r, prior_mean, strength)
+        clipped = np.minimum(np.maximum(theta, _CLIP), 1.0 - _CLIP)
+        log_t, log_f, log_w = np.log(clipped), np.log1p(-clipped), np.log(weights)
         loglik = 0.0
         for o in range(n_ops):
             top = -np.inf
