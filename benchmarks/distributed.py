@@ -5,7 +5,7 @@ Part 1, the whole run: ``multicas launch`` topologies (a router, one operators p
 on the large campus with counts profiles, alternately secure (credentials, access control) and
 ``--insecure``. Measured from each run's own ``config.json`` and ``metrics.csv``: env steps per second (an
 env step moves every robot still on its way) from the world's first reset to its end (``world_steps_per_s``:
-resets, starts scored by the agents and discovery steps included; start-up of the processes excluded) and
+resets, the starts scored by the world and discovery steps included; start-up of the processes excluded) and
 over the run's wall time (world start-up included), robot steps per second, and the action round trip
 (the world publishes a step's observations -> every live robot's action is in; p50/p99 over the run's steps),
 and the stepping rate (env steps per second of the steps themselves: a round, the env's step and the world's

@@ -11,6 +11,7 @@ robot's plan costs under the truth. These only measure; the learning code never 
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -91,8 +92,40 @@ def competence(
     )
 
 
+@dataclass(frozen=True, slots=True)
+class PlanPolicy:
+    """What the truth-side scores read of a robot's plan, per state of the robot's own model: the action and
+    level it takes, and the level it would use for that state's obstacle action (-1 where the state has
+    none, or no level of it is allowed or possible). ``active`` names the model (its features), so a
+    process that holds no agent (the world of agent processes) can score a plan it was sent.
+    """
+
+    active: Mapping[str, tuple[str, ...]]
+    action: np.ndarray
+    level: np.ndarray
+    obstacle_level: np.ndarray
+
+    @classmethod
+    def of(cls, robot_plan: Plan, domain: DomainModel) -> PlanPolicy:
+        """The policy of ``robot_plan``, a plan on ``domain``."""
+        obstacle = domain.obstacle_action
+        q = robot_plan.q[np.arange(domain.n_states), np.maximum(obstacle, 0), :]
+        levels = np.argmin(q, axis=1)
+        levels[(obstacle < 0) | ~np.isfinite(q.min(axis=1))] = -1
+        return cls(dict(domain.active), robot_plan.action.astype(np.int64), robot_plan.level.astype(np.int64), levels)
+
+
+def _obstacle_levels(robot_plan: Plan | PlanPolicy, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """The level ``robot_plan`` would use for ``actions`` (the obstacle actions of its ``states``), -1 where
+    none is possible."""
+    if isinstance(robot_plan, PlanPolicy):
+        return robot_plan.obstacle_level[states]
+    q = robot_plan.q[states, actions, :]
+    return np.where(np.isfinite(q.min(axis=1)), np.argmin(q, axis=1), -1)
+
+
 def level_optimality(
-    truth: Competence, projection: np.ndarray, robot_plan: Plan, states: np.ndarray | None = None
+    truth: Competence, projection: np.ndarray, robot_plan: Plan | PlanPolicy, states: np.ndarray | None = None
 ) -> float:
     """Share of complete obstacle states (or of ``states``) where the robot's plan acts at its competence.
 
@@ -113,26 +146,25 @@ def level_optimality(
 def obstacle_level_hits(
     truth: Competence,
     projection: np.ndarray,
-    robot_plan: Plan,
+    robot_plan: Plan | PlanPolicy,
     obstacle_actions: np.ndarray,
     occurs: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The obstacle states :func:`obstacle_level_optimality` scores, their obstacle actions, the level the
-    robot's plan would use for that action, and whether it is chi there (same arguments)."""
+    robot's plan would use for that action (-1: none possible), and whether it is chi there (same arguments)."""
     # Only where the obstacle action can be taken at all (crossing into a wall is a no-op: Q inf at every level).
     meaningful = np.isfinite(truth.q[truth.obstacle_states, obstacle_actions, :].min(axis=1))
     if occurs is not None:
         meaningful &= occurs[truth.obstacle_states]
     states, actions = truth.obstacle_states[meaningful], obstacle_actions[meaningful]
-    q = robot_plan.q[projection[states], actions, :]
-    levels = np.argmin(q, axis=1)
-    return states, actions, levels, truth.level_optimal(states, actions, levels) & np.isfinite(q.min(axis=1))
+    levels = _obstacle_levels(robot_plan, projection[states], actions)
+    return states, actions, levels, truth.level_optimal(states, actions, np.maximum(levels, 0)) & (levels >= 0)
 
 
 def obstacle_level_optimality(
     truth: Competence,
     projection: np.ndarray,
-    robot_plan: Plan,
+    robot_plan: Plan | PlanPolicy,
     obstacle_actions: np.ndarray,
     occurs: np.ndarray | None = None,
 ) -> float:
@@ -161,7 +193,7 @@ def obstacle_level_optimality(
 # -- what the robot's policy costs under the truth ----------------------------------------------------
 
 
-def executed_policy(projection: np.ndarray, robot_plan: Plan) -> tuple[np.ndarray, np.ndarray]:
+def executed_policy(projection: np.ndarray, robot_plan: Plan | PlanPolicy) -> tuple[np.ndarray, np.ndarray]:
     """The (action, level) a robot's plan takes in every complete state (through ``projection``)."""
     return robot_plan.action[projection], robot_plan.level[projection]
 

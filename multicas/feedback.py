@@ -28,6 +28,7 @@ from multicas.types import ACTION_INDEX, OBSTACLE_ACTION, Signal, shallow_fields
 
 KIND_OF_ACTION: dict[str, str] = {action: kind for kind, action in OBSTACLE_ACTION.items()}
 
+_SIGNAL_VALUES = frozenset(s.value for s in Signal)
 #: The columns of a stored record (:meth:`FeedbackRecord.to_row`), in order.
 RECORD_COLUMNS = ("record_id", "run", "robot", "operator", "episode", "step", "action", "level", "signal", "features")
 
@@ -50,7 +51,7 @@ class FeedbackRecord:
     def __post_init__(self) -> None:
         if self.level not in (1, 2):
             raise ConfigError(f"feedback record {self.record_id}: level must be 1 or 2, got {self.level!r}")
-        if self.signal not in {s.value for s in Signal}:
+        if self.signal not in _SIGNAL_VALUES:
             raise ConfigError(f"feedback record {self.record_id}: unknown signal {self.signal!r}")
 
     @property

@@ -20,11 +20,12 @@ from multicas.types import ACTIONS, AnswerStatus, Signal, shallow_fields
 from multicas.validation import (
     MAX_COUNTER,
     MAX_FEATURES,
-    MAX_ID_LENGTH,
+    MAX_TEXT,
     RecordRules,
     clean_text,
     counter,
     is_clean,
+    is_plain_id,
     text_map,
     validate_id,
 )
@@ -232,15 +233,37 @@ def decode_record(payload: bytes | str, rules: RecordRules | None = None) -> Fee
     """Decode and validate a feedback record (against ``rules`` too, if given); TransportError with the reason.
 
     Ids (record, robot, operator, run) are single key chunks of at most 128 characters, episode and
-    step lie in ``0 .. MAX_COUNTER``; ``run`` may be empty.
+    step lie in ``0 .. MAX_COUNTER``; ``run`` may be empty. A plain record (:func:`_plain_record`, what
+    multicas itself sends) is built straight from its parsed fields, any other by :func:`checked_record`,
+    whose checks name what is wrong. Every agent process decodes every robot's records: this is hot.
     """
+    data = decode_message(payload, RECORD_KIND)
+    if _plain_record(data, None):
+        record = FeedbackRecord(
+            record_id=data["record_id"],
+            robot=data["robot"],
+            operator=data["operator"],
+            episode=data["episode"],
+            step=data["step"],
+            action=data["action"],
+            level=data["level"],
+            signal=data["signal"],
+            features=data["features"],
+            run=data.get("run", ""),
+        )
+    else:
+        record = checked_record(data)
+    return record if rules is None else rules.check(record)
+
+
+def checked_record(data: Mapping[str, Any]) -> FeedbackRecord:
+    """The record of a parsed record message, field by field; TransportError naming the first bad field."""
     kind = RECORD_KIND
-    data = decode_message(payload, kind)
     run = data.get("run", "")
     if run != "":
         run = message_id(data, kind, "run")
     try:
-        record = FeedbackRecord(
+        return FeedbackRecord(
             record_id=message_id(data, kind, "record_id"),
             robot=message_id(data, kind, "robot"),
             operator=message_id(data, kind, "operator"),
@@ -254,20 +277,37 @@ def decode_record(payload: bytes | str, rules: RecordRules | None = None) -> Fee
         )
     except ValueError as err:  # ConfigError from the record's own validation
         raise TransportError(f"{kind}: {err}") from err
-    return record if rules is None else rules.check(record)
 
 
-def _fast_id(value: object) -> bool:
-    """A cheap test that implies :func:`multicas.transport.keys.validate_id` accepts ``value``."""
-    return (
-        type(value) is str
-        and 0 < len(value) <= MAX_ID_LENGTH
-        and value.isascii()
-        and value.isprintable()
-        and " " not in value
-        and not any(c in value for c in "/*?#$")
-        and not value.startswith("@")
-    )
+def _plain_record(data: Mapping[str, Any], robot: str | None) -> bool:
+    """Whether the parsed record ``data`` is plainly valid (and from ``robot``, if given): ids that
+    :func:`~multicas.validation.is_plain_id` accepts, counters in range, level 1 or 2, a known signal, an
+    ASCII action and ASCII features of at most 512 characters. Stricter than the field checks of
+    :func:`decode_record`, never looser: a record it passes decodes there to the same fields."""
+    names = ("record_id", "operator") if robot is not None else ("record_id", "operator", "robot")
+    for name in names:
+        if not is_plain_id(data.get(name)):
+            return False
+    action, features, run = data.get("action"), data.get("features"), data.get("run", "")
+    if type(action) is not str or len(action) > MAX_TEXT or not action.isascii():
+        return False
+    for name in _INT_FIELDS:
+        value = data.get(name)
+        if type(value) is not int or not 0 <= value <= MAX_COUNTER:
+            return False
+    if (robot is not None and data.get("robot") != robot) or (run != "" and not is_plain_id(run)):
+        return False
+    signal = data.get("signal")
+    if type(features) is not dict or data["level"] not in (1, 2) or type(signal) is not str:
+        return False
+    if signal not in _VALID_SIGNALS:
+        return False
+    if len(features) > MAX_FEATURES:
+        return False
+    for key, value in features.items():  # keys of a JSON object are always strings
+        if type(value) is not str or not (key.isascii() and value.isascii()) or len(key) > 512 or len(value) > 512:
+            return False
+    return True
 
 
 def decode_record_row(payload: bytes, robot: str | None, rules: RecordRules | None = None) -> tuple[object, ...] | None:
@@ -289,29 +329,14 @@ def decode_record_row(payload: bytes, robot: str | None, rules: RecordRules | No
         return None
     if type(data) is not dict or data.get("schema") != SCHEMA_VERSION or data.get("type") != RECORD_KIND:
         return None
-    for name in ("record_id", "operator"):
-        if not _fast_id(data.get(name)):
-            return None
-    for name in ("action", "signal"):
-        if type(data.get(name)) is not str:
-            return None
-    for name in _INT_FIELDS:
-        value = data.get(name)
-        if type(value) is not int or not 0 <= value <= MAX_COUNTER:
-            return None
-    features, run = data.get("features"), data.get("run", "")
-    if data.get("robot") != robot or (run != "" and not _fast_id(run)) or type(features) is not dict:
+    if not _plain_record(data, robot):
         return None
-    if data["level"] not in (1, 2) or data["signal"] not in _VALID_SIGNALS or len(features) > MAX_FEATURES:
-        return None
-    for key, value in features.items():  # keys of a JSON object are always strings
-        if type(value) is not str or not (key.isascii() and value.isascii()) or len(key) > 512 or len(value) > 512:
-            return None
+    features = data["features"]
     if rules is not None and rules.problem(data["action"], data["level"], data["signal"], features) is not None:
         return None
     return (
         data["record_id"],
-        run,
+        data.get("run", ""),
         robot,
         data["operator"],
         data["episode"],

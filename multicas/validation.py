@@ -51,6 +51,8 @@ def validate_id(value: object, what: str = "id") -> str:
     Raises:
         ConfigError: the id is not a non-empty string or contains a forbidden character.
     """
+    if is_plain_id(value):
+        return value  # type: ignore[return-value]  # is_plain_id checked it is a str
     if not isinstance(value, str) or not value:
         raise ConfigError(f"{what} id must be a non-empty string, got {value!r}")
     if len(value) > MAX_ID_LENGTH:
@@ -61,6 +63,21 @@ def validate_id(value: object, what: str = "id") -> str:
     if value.startswith("@"):
         raise ConfigError(f"{what} id {value!r} must not start with '@' (reserved by Zenoh)")
     return value
+
+
+def is_plain_id(value: object) -> bool:
+    """A cheap test that implies :func:`validate_id` accepts ``value``: printable ASCII without spaces or
+    the forbidden characters, 1 to :data:`MAX_ID_LENGTH` long, not starting with '@' (ids are checked on
+    every message; the character-by-character scan of :func:`validate_id` is left for the others)."""
+    return (
+        type(value) is str
+        and 0 < len(value) <= MAX_ID_LENGTH
+        and value.isascii()
+        and value.isprintable()
+        and " " not in value
+        and _FORBIDDEN.isdisjoint(value)
+        and value[0] != "@"
+    )
 
 
 def is_clean(text: str, limit: int = MAX_TEXT) -> bool:

@@ -8,8 +8,9 @@
 The process holds a liveliness token (``multicas/{run}/agents/{proc}/alive``, ``proc`` = its first robot),
 offers its robots to the world (``join``, repeated until the world answers), builds its agents from the
 run's settings the world sends (seeded exactly as in ``multicas run``), then answers every world message:
-it starts episodes (and scores each start against the truth, for the metrics only), observes outcomes,
-picks actions and hands back its records. A fleet-wide competence learns from every robot's records,
+it starts episodes (and sends each start's plan, which the world scores against the truth for the
+metrics: this process never reads the operators' truth, except to hand it to an oracle learner), observes
+outcomes, picks actions and hands back its records. A fleet-wide competence learns from every robot's records,
 which the world forwards in the run's order. It exits 0 when the world finishes the run, 1 when the world
 leaves or stays silent for ``--idle-timeout`` seconds, 2 for bad input.
 """
@@ -32,7 +33,7 @@ from multicas.errors import ConfigError, MulticasError, TransportError
 from multicas.feedback import FeedbackRecord
 from multicas.planning import warm_up
 from multicas.runtime.config import RunConfig
-from multicas.runtime.robots import LocalRobots, baseline_fields, build_local, start_fields
+from multicas.runtime.robots import LocalRobots, build_local
 from multicas.runtime.world_messages import AgentReply, WorldMessage, decode_reset, decode_step
 from multicas.transport.config import TransportConfig, add_security_arguments, auth_from_args, open_session
 from multicas.transport.process import run_service, service_parser
@@ -185,7 +186,7 @@ class AgentProcess:
             raise ConfigError(f"the run's settings from the world: {err}") from err
         if any(int(r.rsplit("_", 1)[1]) >= config.robots for r in self.robots):
             raise ConfigError(f"the run has {config.robots} robots; this process drives {', '.join(self.robots)}")
-        self.local = build_local(config, campus, pool, run, self.robots)
+        self.local = build_local(config, campus, pool, run, self.robots, scoring=False)
         self.local.feed_fleet = False
         log.info("agent %s: %s ready for run %s", self.proc, ", ".join(self.robots), run)
 
@@ -200,22 +201,14 @@ class AgentProcess:
                 except (ConfigError, TypeError) as err:
                     raise TransportError(f"update of {name}: {err}") from None
         infos: dict[str, Any] = {}
-        tasks: dict[str, tuple[str, str]] = {}
         for a in own:
             decoded = decode_reset(message.robots[a], f"reset of {a}")
-            tasks[a] = decoded.pop("task")
+            decoded.pop("task")
             infos[a] = decoded
-        starts, baselines = local.begin(
-            message.number, message.episode, message.trial, infos, tasks, message.checkpoint
-        )
+        reports = local.start_agents(message.number, message.trial, infos, message.checkpoint)
         actions = local.act([a for a in message.live if a in local.agents])
-        self._reply(
-            kind="act",
-            round=message.round,
-            actions=actions,
-            starts={a: start_fields(s) for a, s in starts.items()},
-            baselines=tuple(baseline_fields(r) for r in baselines),
-        )
+        starts = {a: report for a, report in reports.items() if report is not None}
+        self._reply(kind="act", round=message.round, actions=actions, starts=starts)
 
     def _step(self, local: LocalRobots, message: WorldMessage, own: list[str]) -> None:
         records = []

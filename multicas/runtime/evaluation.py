@@ -22,16 +22,18 @@ has regret 0 and level-optimality 1 by construction.
 from __future__ import annotations
 
 import weakref
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
 
-from multicas.agent import CASAgent
+from multicas.agent import CASAgent, format_features
 from multicas.autonomy import CostModel, initial_allowed_levels, level_mask
 from multicas.campus import Campus
 from multicas.cas import Plan, build_cas, plan
 from multicas.competence import (
     Competence,
+    PlanPolicy,
     executed_policy,
     level_optimality,
     obstacle_level_optimality,
@@ -42,6 +44,7 @@ from multicas.competence import (
 from multicas.domain import DomainModel, build_domain
 from multicas.errors import ConfigError
 from multicas.feedback import feedback_array
+from multicas.runtime.outputs import MetricsRow
 from multicas.types import N_LEVELS, Pose
 from operators.pool import OperatorPool
 from operators.truth import TrueFeedback, complete_model
@@ -60,6 +63,25 @@ class PlanScores:
     visited: float
 
 
+#: What a robot's start of an episode reports when it could not be scored (the robot's process is gone).
+UNKNOWN_SCORES = PlanScores(float("nan"), float("nan"), float("nan"), float("nan"))
+
+
+@dataclass(frozen=True, slots=True)
+class EpisodeStart:
+    """A robot at the start of an episode: its task, its active features, its plan's scores and V(s0).
+
+    ``task_regret`` is the mean regret over every task (at checkpoints; NaN otherwise).
+    """
+
+    scores: PlanScores
+    expected_cost: float
+    features: str
+    start: str
+    goal: str
+    task_regret: float = float("nan")
+
+
 class Evaluator:
     """Scores robots' plans against the truth of an operator pool on the campus's complete model."""
 
@@ -70,6 +92,7 @@ class Evaluator:
         self.costs = costs
         self._obstacle_actions = self.complete.obstacle_action[self.complete.obstacle_states]
         self._projections: weakref.WeakKeyDictionary[DomainModel, np.ndarray] = weakref.WeakKeyDictionary()
+        self._projections_of: dict[tuple[tuple[str, tuple[str, ...]], ...], tuple[np.ndarray, int]] = {}
         self._initial = build_domain(campus)
         self._baseline_values: dict[
             tuple[str, bytes, tuple[int, int]], tuple[Plan, np.ndarray, tuple[float, float]]
@@ -81,6 +104,21 @@ class Evaluator:
         if cached is None:
             cached = self._projections[domain] = domain.project(self.complete)
         return cached
+
+    def projection_for(self, policy: PlanPolicy) -> np.ndarray:
+        """Complete state -> state of the model ``policy`` is a plan on (built once per feature set).
+
+        Raises:
+            ConfigError: features the campus does not have, or a policy of another size than their model.
+        """
+        key = tuple(sorted((kind, tuple(names)) for kind, names in policy.active.items()))
+        cached = self._projections_of.get(key)
+        if cached is None:
+            domain = build_domain(self.campus, dict(key))
+            cached = self._projections_of[key] = (domain.project(self.complete), domain.n_states)
+        if not policy.action.size == policy.level.size == policy.obstacle_level.size == cached[1]:
+            raise ConfigError(f"a plan of {policy.action.size} states on a model of {cached[1]}")
+        return cached[0]
 
     def complete_state(self, pose: Pose, globals_: dict[str, str]) -> int:
         """The complete-model state of a world pose."""
@@ -94,8 +132,8 @@ class Evaluator:
     def _score(
         self,
         truth: Competence,
-        domain: DomainModel,
-        robot_plan: Plan,
+        proj: np.ndarray,
+        robot_plan: Plan | PlanPolicy,
         values: np.ndarray,
         start: int,
         visited: set[int],
@@ -103,7 +141,6 @@ class Evaluator:
     ) -> PlanScores:
         """``plan_scores``: the plan's obstacle and all-state level-optimality if known (they depend on the
         truth and the plan only)."""
-        proj = self.projection(domain)
         obstacle = set(truth.obstacle_states.tolist())
         seen = np.array(sorted(visited & obstacle), dtype=np.int64)
         obstacle_lo, all_lo = self._plan_scores(truth, proj, robot_plan) if plan_scores is None else plan_scores
@@ -114,7 +151,7 @@ class Evaluator:
             visited=level_optimality(truth, proj, robot_plan, seen) if seen.size else float("nan"),
         )
 
-    def _plan_scores(self, truth: Competence, proj: np.ndarray, robot_plan: Plan) -> tuple[float, float]:
+    def _plan_scores(self, truth: Competence, proj: np.ndarray, robot_plan: Plan | PlanPolicy) -> tuple[float, float]:
         """The plan's level-optimality at the obstacle actions and over all obstacle states."""
         return (
             obstacle_level_optimality(truth, proj, robot_plan, self._obstacle_actions, self.complete.heading_occurs),
@@ -129,11 +166,26 @@ class Evaluator:
         """
         if agent.current_plan is None:
             raise ConfigError(f"{agent.name}: scoring needs a plan (call begin_episode first)")
-        truth = self.competence(agent.index, goal)
-        action, level = executed_policy(self.projection(agent.domain), agent.current_plan)
+        policy = PlanPolicy.of(agent.current_plan, agent.domain)
+        return self.score_policy(agent.index, goal, policy, start, visited, self.projection(agent.domain))
+
+    def score_policy(
+        self,
+        robot: int,
+        goal: tuple[int, int],
+        policy: PlanPolicy,
+        start: int,
+        visited: set[int],
+        projection: np.ndarray | None = None,
+    ) -> PlanScores:
+        """Score robot ``robot``'s plan ``policy`` towards ``goal`` from complete state ``start``
+        (``projection``: onto the plan's model, if known; else :meth:`projection_for`, which may raise)."""
+        truth = self.competence(robot, goal)
+        proj = self.projection_for(policy) if projection is None else projection
+        action, level = executed_policy(proj, policy)
         # Only V(start) is scored: the solve is on the states the plan can reach from it.
         values = policy_values(truth, action, level, self.costs, only_from=np.array([start]))
-        return self._score(truth, agent.domain, agent.current_plan, values, start, visited)
+        return self._score(truth, proj, policy, values, start, visited)
 
     def score_baseline(self, name: str, robot: int, goal: tuple[int, int], start: int, visited: set[int]) -> PlanScores:
         """Score a never-learning baseline (:data:`BASELINES`) on the same task."""
@@ -147,7 +199,7 @@ class Evaluator:
             action, level = executed_policy(proj, baseline)
             values = policy_values(truth, action, level, self.costs)
             cached = self._baseline_values[key] = (baseline, values, self._plan_scores(truth, proj, baseline))
-        return self._score(truth, self._initial, cached[0], cached[1], start, visited, cached[2])
+        return self._score(truth, self.projection(self._initial), cached[0], cached[1], start, visited, cached[2])
 
     def _baseline_plan(self, name: str, goal: tuple[int, int]) -> Plan:
         domain = self._initial
@@ -164,31 +216,39 @@ class Evaluator:
         """Freeze ``agent`` into the never-learning ``learner`` (``level0``, ``initial``, ``oracle``); ``cas``
         leaves it learning. The oracle is handed the truth here, on the runtime side of the honesty boundary.
         """
-        if learner == "cas":
-            return
-        if learner == "initial":
-            agent.freeze()
-        elif learner == "level0":
-            kappa = agent.allowed_levels.copy()
-            kappa[agent.domain.flagged] = 0
-            agent.freeze(allowed_levels=kappa)
-        elif learner == "oracle":
+        if learner != "oracle":
+            freeze_learner(agent, learner)
+        else:
             complete = self.complete
             feedback = self.truth.feedback(self.truth.weights(agent.index))
             allowed = truth_allowed(complete.flagged, feedback)
             kappa = np.where(allowed[..., N_LEVELS - 1], N_LEVELS - 1, N_LEVELS - 2).astype(np.int8)
             agent.freeze(domain=complete, feedback=feedback, allowed_levels=kappa)
-        else:
-            raise ConfigError(f"unknown learner {learner!r}")
 
     def task_regret(self, agent: CASAgent) -> float:
         """Mean policy regret over every (start, goal) office pair, contexts weighted alike (a checkpoint)."""
+        goals = list(self.campus.offices.values())
+        policies = {goal: PlanPolicy.of(agent.plan_for(goal), agent.domain) for goal in goals}
+        return self.task_regret_of(agent.index, policies, self.projection(agent.domain))
+
+    def task_regret_of(
+        self, robot: int, policies: Mapping[tuple[int, int], PlanPolicy], projection: np.ndarray | None = None
+    ) -> float:
+        """:meth:`task_regret` of robot ``robot`` from its plan towards every office (``policies``, by goal).
+
+        Raises:
+            ConfigError: an office without a plan (or a plan :meth:`projection_for` refuses).
+        """
         regrets: list[np.ndarray] = []
         offices = list(self.campus.offices.values())
+        missing = [goal for goal in offices if goal not in policies]
+        if missing:
+            raise ConfigError(f"no plan towards the office at {missing[0]} ({len(missing)} missing)")
         for goal in offices:
-            truth = self.competence(agent.index, goal)
-            robot_plan = agent.plan_for(goal)
-            action, level = executed_policy(self.projection(agent.domain), robot_plan)
+            truth = self.competence(robot, goal)
+            policy = policies[goal]
+            proj = self.projection_for(policy) if projection is None else projection
+            action, level = executed_policy(proj, policy)
             values = policy_values(truth, action, level, self.costs)
             starts = np.array(
                 [
@@ -201,3 +261,94 @@ class Evaluator:
             )
             regrets.append(policy_regret(truth, values, starts))
         return float(np.mean(np.concatenate(regrets)))
+
+    def start(
+        self,
+        episode: int,
+        name: str,
+        robot: int,
+        goal: tuple[int, int],
+        here: int,
+        visited: set[int],
+        task: tuple[str, str],
+        got: StartReport,
+    ) -> tuple[EpisodeStart, list[MetricsRow]]:
+        """A robot's start of ``episode`` scored from its plan (``got``; None: it could not say, its scores are
+        NaN), and the never-learning baselines' rows on the same task."""
+        if got is None:
+            begun = EpisodeStart(UNKNOWN_SCORES, float("nan"), "", task[0], task[1])
+        else:
+            tasks = float("nan") if got.tasks is None else self.task_regret_of(robot, got.tasks, got.projection)
+            begun = EpisodeStart(
+                scores=self.score_policy(robot, goal, got.policy, here, visited, got.projection),
+                expected_cost=got.expected_cost,
+                features=got.features,
+                start=task[0],
+                goal=task[1],
+                task_regret=tasks,
+            )
+        rows = [
+            baseline_row(episode, name, baseline, self.score_baseline(baseline, robot, goal, here, visited))
+            for baseline in BASELINES
+        ]
+        return begun, rows
+
+
+def freeze_learner(agent: CASAgent, learner: str) -> None:
+    """Freeze ``agent`` into the never-learning ``learner`` that needs no truth (``level0``, ``initial``);
+    ``cas`` leaves it learning; the oracle needs the truth (:meth:`Evaluator.make_baseline`).
+
+    Raises:
+        ConfigError: an unknown learner, or ``oracle``.
+    """
+    if learner == "initial":
+        agent.freeze()
+    elif learner == "level0":
+        kappa = agent.allowed_levels.copy()
+        kappa[agent.domain.flagged] = 0
+        agent.freeze(allowed_levels=kappa)
+    elif learner != "cas":
+        raise ConfigError(f"unknown learner {learner!r}" + (" (it needs the truth)" if learner == "oracle" else ""))
+
+
+@dataclass(frozen=True, slots=True)
+class PlanReport:
+    """What a robot says of its start (to be scored): its plan's policy, V(s0), its features, and at a
+    checkpoint its plan towards every office (by goal). ``projection``: onto its model, where known."""
+
+    policy: PlanPolicy
+    expected_cost: float
+    features: str
+    tasks: Mapping[tuple[int, int], PlanPolicy] | None = None
+    projection: np.ndarray | None = None
+
+
+StartReport = PlanReport | None
+
+
+def plan_report(agent: CASAgent, checkpoint: bool, projection: np.ndarray | None = None) -> PlanReport:
+    """What ``agent`` says of the start it just made (:meth:`CASAgent.begin_episode` first)."""
+    if agent.current_plan is None:
+        raise ConfigError(f"{agent.name}: a start report needs a plan (call begin_episode first)")
+    tasks = None
+    if checkpoint:
+        tasks = {goal: PlanPolicy.of(agent.plan_for(goal), agent.domain) for goal in agent.campus.offices.values()}
+    return PlanReport(
+        PlanPolicy.of(agent.current_plan, agent.domain),
+        agent.stats.expected_cost,
+        format_features(agent.active),
+        tasks,
+        projection,
+    )
+
+
+def baseline_row(episode: int, robot: str, baseline: str, scores: PlanScores) -> MetricsRow:
+    """The ``baselines.csv`` row of a never-learning baseline on a robot's task."""
+    return {
+        "episode": episode,
+        "robot": robot,
+        "baseline": baseline,
+        "policy_regret": scores.regret,
+        "level_optimality_obstacle": scores.obstacle,
+        "level_optimality_all": scores.all_states,
+    }

@@ -25,7 +25,7 @@ from multicas.errors import ConfigError
 from multicas.feedback import FeedbackRecord
 from multicas.fleet import FleetCompetence
 from multicas.runtime.config import RunConfig
-from multicas.runtime.evaluation import Evaluator
+from multicas.runtime.evaluation import EpisodeStart, Evaluator, baseline_row
 from multicas.runtime.folder import RESUME_FILE, RunFiles, check_resumable, prepare_out, stored_config, write_config
 from multicas.runtime.guard import OutageGuard
 from multicas.runtime.inputs import check_campus_for_run, check_pool_for_run
@@ -40,15 +40,7 @@ from multicas.runtime.outputs import (
 )
 from multicas.runtime.progress import Progress
 from multicas.runtime.resume import ResumePoint, ResumeWriter, load_point
-from multicas.runtime.robots import (
-    EpisodeStart,
-    EpisodeTotals,
-    LocalRobots,
-    Robots,
-    agent_settings,
-    baseline_row,
-    build_local,
-)
+from multicas.runtime.robots import EpisodeTotals, LocalRobots, Robots, agent_settings, build_local
 from multicas.runtime.signals import StopRequest
 from multicas.runtime.wiring import Engines, Wiring
 from multicas.store import FeedbackStore

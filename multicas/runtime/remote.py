@@ -11,7 +11,9 @@ on while the others go on. Every wait has a timeout.
 The world forwards each robot's records to the discovery service and, with every message, to every agent
 process (a fleet-wide competence learns from every robot's records, in the run's order). It computes each
 robot's execution statistics from the outcomes it applied, so the metrics of a robot whose process is
-gone are still written (its plan's scores are then NaN).
+gone are still written (its plan's scores are then NaN). It also scores every robot's start against the
+truth, from the plan the robot's process sends (:mod:`multicas.runtime.plan_wire`): the truth stays in
+the world, and one truth cache serves every robot.
 """
 
 from __future__ import annotations
@@ -27,11 +29,11 @@ import zenoh
 
 from multicas.agent import EpisodeStats
 from multicas.campus import Campus
-from multicas.errors import TransportError
+from multicas.errors import ConfigError, TransportError
 from multicas.feedback import FeedbackRecord
-from multicas.runtime.evaluation import BASELINES, PlanScores
+from multicas.runtime.evaluation import EpisodeStart, Evaluator
 from multicas.runtime.outputs import MetricsRow
-from multicas.runtime.robots import UNKNOWN_SCORES, EpisodeStart, FeatureTaker, Starts, baseline_row
+from multicas.runtime.robots import FeatureTaker, Starts
 from multicas.runtime.world_messages import AgentReply, WorldMessage, reset_observation, step_observation
 from multicas.types import N_LEVELS, WAIT, AnswerStatus, ResetInfo, StepInfo
 from multicas.validation import RecordRules
@@ -64,6 +66,7 @@ class RemoteRobots:
         names: the run's robots, in order.
         config: the run's settings, sent to the agent processes (``dataclasses.asdict`` of a RunConfig).
         campus: records are checked against it.
+        evaluator: scores each robot's start (the plan its process sends) against the truth, for the metrics.
         step_deadline_s: how long the world waits for a step's actions.
         start_deadline_s: how long it waits for the replies to a reset (planning and scoring take longer).
         join_timeout_s: how long it waits for agent processes to offer every robot.
@@ -77,6 +80,7 @@ class RemoteRobots:
         config: Mapping[str, Any],
         campus: Campus,
         *,
+        evaluator: Evaluator,
         step_deadline_s: float,
         start_deadline_s: float = 300.0,
         join_timeout_s: float = 60.0,
@@ -88,6 +92,9 @@ class RemoteRobots:
             join_timeout_s,
         )
         self.rules = RecordRules.for_campus(campus)
+        self.evaluator = evaluator
+        #: The complete states each robot visited (the visited-states level-optimality).
+        self.visited: dict[str, set[int]] = {a: set() for a in self.names}
         self.procs: dict[str, tuple[str, ...]] = {}
         self.owner: dict[str, str] = {}
         self.dead: set[str] = set()
@@ -239,14 +246,9 @@ class RemoteRobots:
     def _send(self, message: WorldMessage) -> None:
         """``message`` to every live process, each with its own robots' part; a step with nothing for a
         process (none of its robots, no records) is not sent to it."""
-        texts = message.record_texts()
-        for proc, publisher in self._pubs.items():
-            if proc in self.dead:
-                continue
-            part = message.for_robots(self.procs[proc])
-            if message.kind == "step" and not (part.robots or part.live or texts):
-                continue
-            publisher.put(part.to_json(texts))
+        live = {proc: robots for proc, robots in self.procs.items() if proc not in self.dead}
+        for proc, payload in message.encode_for(live, skip_empty=message.kind == "step").items():
+            self._pubs[proc].put(payload)
 
     def _exchange(self, message: WorldMessage, robots: Sequence[str], timeout_s: float) -> dict[str, AgentReply]:
         """Send ``message`` and collect the replies of the live processes of ``robots`` until the deadline."""
@@ -313,37 +315,27 @@ class RemoteRobots:
         self._stats = {a: EpisodeStats() for a in self.names}
         robots = {a: reset_observation(i["pose"], i["globals"], tasks[a], i["goal"]) for a, i in infos.items()}
         updates, self.updates = self.updates, {}
-        message = self._message(
-            "reset",
-            robots=robots,
-            live=tuple(infos),
-            episode=episode,
-            trial=trial,
-            number=number,
-            checkpoint=checkpoint,
-            updates=updates,
-        )
+        fields = {"episode": episode, "trial": trial, "number": number, "checkpoint": checkpoint}
+        message = self._message("reset", robots=robots, live=tuple(infos), updates=updates, **fields)
         replies = self._exchange(message, list(infos), self.start_deadline_s)
         self._prefetched = self._actions(replies, list(infos), 0)
+        here = {a: self.evaluator.complete_state(i["pose"], i["globals"]) for a, i in infos.items()}
+        for a, state in here.items():
+            self.visited[a].add(state)
         if trial != 0:
             return {}, []
         starts: dict[str, EpisodeStart] = {}
         baselines: list[MetricsRow] = []
-        for a in infos:
+        for a, info in infos.items():
             reply = replies.get(self.owner[a])
-            got = None if reply is None else reply.starts.get(a)
-            if got is None:  # its process is gone or late: the row is written all the same, with NaN scores
-                starts[a] = EpisodeStart(UNKNOWN_SCORES, float("nan"), "", tasks[a][0], tasks[a][1])
-            else:
-                scores = PlanScores(got["regret"], got["obstacle"], got["all_states"], got["visited"])
-                starts[a] = EpisodeStart(
-                    scores, got["expected_cost"], got["features"], tasks[a][0], tasks[a][1], got["task_regret"]
-                )
-            rows = {} if reply is None else {(r, b): (x, y, z) for r, b, x, y, z in reply.baselines if r == a}
-            for baseline in BASELINES:
-                scored = rows.get((a, baseline))
-                score = UNKNOWN_SCORES if scored is None else PlanScores(*scored, float("nan"))
-                baselines.append(baseline_row(episode, a, baseline, score))
+            got = None if reply is None else reply.starts.get(a)  # None: its process is gone or late
+            task = (episode, a, int(a.rsplit("_", 1)[1]), info["goal"], here[a], self.visited[a], tasks[a])
+            try:
+                starts[a], rows = self.evaluator.start(*task, got)
+            except ConfigError as err:  # a plan that does not fit the campus: the row is written, with NaN scores
+                self._bad(self.owner[a], f"the plan of {a}: {err}")
+                starts[a], rows = self.evaluator.start(*task, None)
+            baselines.extend(rows)
         return starts, baselines
 
     def act(self, live: Sequence[str]) -> dict[str, int]:
@@ -379,6 +371,7 @@ class RemoteRobots:
                 stats.signals += 1
                 self._signals[a] += 1
             self._pending[a] = step_observation(info, reward, action)
+            self.visited[a].add(self.evaluator.complete_state(info["pose"], info["globals"]))
         return self._take_ready()
 
     def _take_ready(self) -> list[FeedbackRecord]:

@@ -15,35 +15,18 @@ from typing import Protocol
 
 import numpy as np
 
-from multicas.agent import AgentSettings, CASAgent, EpisodeStats, format_features
+from multicas.agent import AgentSettings, CASAgent, EpisodeStats
 from multicas.campus import Campus
+from multicas.errors import ConfigError
 from multicas.exploration import ExploreSettings
 from multicas.feedback import FeedbackRecord
 from multicas.fleet import FleetCompetence
 from multicas.profiles import make_profile_factory
 from multicas.runtime.config import RunConfig
-from multicas.runtime.evaluation import BASELINES, Evaluator, PlanScores
+from multicas.runtime.evaluation import EpisodeStart, Evaluator, PlanReport, freeze_learner, plan_report
 from multicas.runtime.outputs import MetricsRow
 from multicas.types import Pose, ResetInfo, StepInfo
 from operators.pool import OperatorPool
-
-#: What a robot's start of an episode reports when the robot could not say (its process is gone).
-UNKNOWN_SCORES = PlanScores(float("nan"), float("nan"), float("nan"), float("nan"))
-
-
-@dataclass(frozen=True, slots=True)
-class EpisodeStart:
-    """A robot at the start of an episode: its task, its active features, its plan's scores and V(s0).
-
-    ``task_regret`` is the mean regret over every task (at checkpoints; NaN otherwise).
-    """
-
-    scores: PlanScores
-    expected_cost: float
-    features: str
-    start: str
-    goal: str
-    task_regret: float = float("nan")
 
 
 @dataclass(slots=True)
@@ -144,11 +127,19 @@ def agent_seeds(config: RunConfig) -> list[np.random.SeedSequence]:
 
 
 def build_local(
-    config: RunConfig, campus: Campus, pool: OperatorPool, run_name: str, names: Sequence[str]
+    config: RunConfig,
+    campus: Campus,
+    pool: OperatorPool,
+    run_name: str,
+    names: Sequence[str],
+    *,
+    scoring: bool = True,
 ) -> LocalRobots:
     """The agents ``names`` (of the run's ``robot_0`` ..), seeded as in a run of every robot, with baselines.
 
     The fleet-wide profiles (``competence="shared"``) are seeded as the first robot's own would be.
+    ``scoring=False``: the robots are scored elsewhere (by the world, for an agent process), so nothing here
+    reads the operators' truth, except to hand it to an oracle learner.
     """
     settings = agent_settings(config)
     seqs = agent_seeds(config)
@@ -176,10 +167,13 @@ def build_local(
             ),
             fleet=fleet,
         )
-    evaluator = Evaluator(campus, pool, settings.costs)
+    evaluator = Evaluator(campus, pool, settings.costs) if scoring or config.learner == "oracle" else None
     for agent in agents.values():
-        evaluator.make_baseline(agent, config.learner)
-    return LocalRobots(agents, {a: set() for a in names}, evaluator, fleet)
+        if evaluator is not None:
+            evaluator.make_baseline(agent, config.learner)
+        else:
+            freeze_learner(agent, config.learner)
+    return LocalRobots(agents, {a: set() for a in names}, evaluator if scoring else None, fleet)
 
 
 class LocalRobots:
@@ -188,7 +182,8 @@ class LocalRobots:
     Args:
         agents: the agents by robot name, in the run's order.
         visited: the complete states each robot visited (the visited-states level-optimality).
-        evaluator: scores each start against the truth (metrics only).
+        evaluator: scores each start against the truth (metrics only); None: the starts are scored elsewhere
+            (:meth:`start_agents` only, for an agent process).
         fleet: the fleet-wide competence, or None.
         feed_fleet: add each record to ``fleet`` as it is produced (False: the caller feeds the fleet every
             robot's records in the run's order, as an agent process does at the end of an episode).
@@ -198,7 +193,7 @@ class LocalRobots:
         self,
         agents: dict[str, CASAgent],
         visited: dict[str, set[int]],
-        evaluator: Evaluator,
+        evaluator: Evaluator | None,
         fleet: FleetCompetence | None,
         *,
         feed_fleet: bool = True,
@@ -221,29 +216,31 @@ class LocalRobots:
     ) -> Starts:
         """Start every agent named in ``infos`` (see :class:`Robots`)."""
         evaluator = self.evaluator
+        if evaluator is None:
+            raise ConfigError("these robots are scored elsewhere: start them with start_agents")
         starts: dict[str, EpisodeStart] = {}
         baselines: list[MetricsRow] = []
+        for a, report in self.start_agents(number, trial, infos, checkpoint).items():
+            here = evaluator.complete_state(infos[a]["pose"], infos[a]["globals"])
+            self.visited[a].add(here)
+            if report is not None:
+                index, goal = self.agents[a].index, infos[a]["goal"]
+                starts[a], rows = evaluator.start(episode, a, index, goal, here, self.visited[a], tasks[a], report)
+                baselines.extend(rows)
+        return starts, baselines
+
+    def start_agents(
+        self, number: int, trial: int, infos: Mapping[str, ResetInfo], checkpoint: bool
+    ) -> dict[str, PlanReport | None]:
+        """Start every agent named in ``infos``; returns what each says of its plan (on trial 0; else None)."""
+        reports: dict[str, PlanReport | None] = {}
         for a, info in infos.items():
             agent = self.agents[a]
-            goal = info["goal"]
             self.poses[a] = info["pose"]
-            agent.begin_episode(number, info["pose"], goal, info["globals"])
-            here = evaluator.complete_state(info["pose"], info["globals"])
-            self.visited[a].add(here)
-            if trial != 0:
-                continue
-            starts[a] = EpisodeStart(
-                scores=evaluator.score(agent, goal, here, self.visited[a]),
-                expected_cost=agent.stats.expected_cost,
-                features=format_features(agent.active),
-                start=tasks[a][0],
-                goal=tasks[a][1],
-                task_regret=evaluator.task_regret(agent) if checkpoint else float("nan"),
-            )
-            for baseline in BASELINES:
-                scored = evaluator.score_baseline(baseline, agent.index, goal, here, self.visited[a])
-                baselines.append(baseline_row(episode, a, baseline, scored))
-        return starts, baselines
+            agent.begin_episode(number, info["pose"], info["goal"], info["globals"])
+            projection = None if self.evaluator is None else self.evaluator.projection(agent.domain)
+            reports[a] = None if trial != 0 else plan_report(agent, checkpoint, projection)
+        return reports
 
     def act(self, live: Sequence[str]) -> dict[str, int]:
         """The action each agent in ``live`` picks at its pose."""
@@ -253,7 +250,8 @@ class LocalRobots:
         """One agent takes in its step's outcome; returns its record, if any."""
         record = self.agents[name].observe(info, reward)
         self.poses[name] = info["pose"]
-        self.visited[name].add(self.evaluator.complete_state(info["pose"], info["globals"]))
+        if self.evaluator is not None:
+            self.visited[name].add(self.evaluator.complete_state(info["pose"], info["globals"]))
         if record is not None and self.feed_fleet and self.fleet is not None:
             self.fleet.add(record)
         return record
@@ -296,37 +294,3 @@ class LocalRobots:
 
     def close(self) -> None:
         """Nothing to release."""
-
-
-def baseline_row(episode: int, robot: str, baseline: str, scores: PlanScores) -> MetricsRow:
-    """The ``baselines.csv`` row of a never-learning baseline on a robot's task."""
-    return {
-        "episode": episode,
-        "robot": robot,
-        "baseline": baseline,
-        "policy_regret": scores.regret,
-        "level_optimality_obstacle": scores.obstacle,
-        "level_optimality_all": scores.all_states,
-    }
-
-
-def start_fields(start: EpisodeStart) -> dict[str, object]:
-    """A start as an agent process reports it (its scores, V(s0), features and task regret)."""
-    scores = start.scores
-    return {
-        "regret": scores.regret,
-        "obstacle": scores.obstacle,
-        "all_states": scores.all_states,
-        "visited": scores.visited,
-        "expected_cost": start.expected_cost,
-        "task_regret": start.task_regret,
-        "features": start.features,
-    }
-
-
-def baseline_fields(row: MetricsRow) -> tuple[str, str, float, float, float]:
-    """A ``baselines.csv`` row as an agent process reports it: (robot, baseline, regret, obstacle, all)."""
-    regret, obstacle, all_states = (
-        float(str(row[k])) for k in ("policy_regret", "level_optimality_obstacle", "level_optimality_all")
-    )
-    return str(row["robot"]), str(row["baseline"]), regret, obstacle, all_states

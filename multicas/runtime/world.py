@@ -21,10 +21,11 @@ from collections.abc import Sequence
 from multicas.campus import Campus
 from multicas.errors import ConfigError
 from multicas.runtime.config import RunConfig
+from multicas.runtime.evaluation import Evaluator
 from multicas.runtime.loop import run
 from multicas.runtime.outputs import RunResult
 from multicas.runtime.remote import RemoteRobots
-from multicas.runtime.robots import Robots
+from multicas.runtime.robots import Robots, agent_settings
 from multicas.runtime.signals import StopRequest
 from multicas.transport.config import TransportConfig, close_quietly, open_raw, parse_endpoint
 from multicas.transport.security import load_credentials, warn_insecure
@@ -96,6 +97,7 @@ def run_world(
             names,
             dataclasses.asdict(cfg),
             campus,
+            evaluator=Evaluator(campus, pool, agent_settings(cfg).costs),
             step_deadline_s=settings.step_deadline_s,
             start_deadline_s=settings.start_deadline_s,
             join_timeout_s=settings.join_timeout_s,

@@ -29,6 +29,8 @@ from typing import Any, TypeVar, cast
 from multicas.errors import TransportError
 from multicas.feedback import KIND_OF_ACTION, FeedbackRecord
 from multicas.messages import SCHEMA_VERSION, decode_record, encode_message, encode_record, message_field
+from multicas.runtime.evaluation import PlanReport
+from multicas.runtime.plan_wire import decode_report, reports_field
 from multicas.types import ACTIONS, N_ACTIONS, N_LEVELS, AnswerStatus, Signal, StepInfo
 from multicas.validation import MAX_COUNTER, RecordRules, is_clean, text_map, validate_id
 
@@ -40,9 +42,6 @@ REPLY_KINDS = ("join", "ready", "act")
 N_ENV_ACTIONS = N_ACTIONS * N_LEVELS
 _STATUSES = frozenset(s.value for s in AnswerStatus)
 _SIGNALS = frozenset(s.value for s in Signal)
-#: The fields of a start's scores (see :class:`multicas.runtime.robots.EpisodeStart`).
-START_FIELDS = ("regret", "obstacle", "all_states", "visited", "expected_cost", "task_regret")
-BASELINE_FIELDS = ("regret", "obstacle", "all_states")
 T = TypeVar("T")
 #: The largest world message or reply (a step message carries about 350 bytes per robot).
 MAX_MESSAGE_BYTES = 1024 * 1024
@@ -84,25 +83,44 @@ class WorldMessage:
         """The records as the message carries them (each its own JSON text)."""
         return [encode_record(r).decode("utf-8") for r in self.records]
 
-    def to_json(self, record_texts: Sequence[str] | None = None) -> bytes:
-        """Encode; the records as ``record_texts`` if given (:meth:`record_texts`, encoded once for the
-        messages of every process), else encoded here."""
+    def to_json(self) -> bytes:
+        """Encode (the message as it is: :meth:`encode_for` encodes the parts of several processes)."""
+        return self._shared_json()[:-1] + b"," + self._own_json(self.robots, self.live, self.updates)[1:]
+
+    def encode_for(self, procs: Mapping[str, Sequence[str]], *, skip_empty: bool = False) -> dict[str, bytes]:
+        """Each process's message (:meth:`for_robots` of its robots), encoded; what every process gets (the
+        records above all) is encoded once. ``skip_empty``: leave out a process with nothing in its part and
+        no records."""
+        shared = self._shared_json()[:-1] + b","
+        out = {}
+        for proc, robots in procs.items():
+            mine = set(robots)
+            own = {a: o for a, o in self.robots.items() if a in mine}
+            live = [a for a in self.live if a in mine]
+            if skip_empty and not (own or live or self.records):
+                continue
+            updates = {a: u for a, u in self.updates.items() if a in mine}
+            out[proc] = shared + self._own_json(own, live, updates)[1:]
+        return out
+
+    def _shared_json(self) -> bytes:
         body = {
             "kind": self.kind,
             "round": self.round,
-            "robots": self.robots,
-            "live": list(self.live),
-            "records": list(record_texts) if record_texts is not None else self.record_texts(),
+            "records": self.record_texts(),
             "episode": self.episode,
             "trial": self.trial,
             "number": self.number,
             "checkpoint": self.checkpoint,
-            "updates": self.updates,
             "run": self.run,
             "config": self.config,
             "procs": {k: list(v) for k, v in self.procs.items()},
         }
         return encode_message(WORLD_KIND, body)
+
+    @staticmethod
+    def _own_json(robots: Mapping[str, Any], live: Sequence[str], updates: Mapping[str, Any]) -> bytes:
+        return json.dumps({"robots": robots, "live": list(live), "updates": updates}, separators=(",", ":")).encode()
 
     @classmethod
     def from_json(cls, payload: bytes | str) -> WorldMessage:
@@ -138,8 +156,8 @@ class WorldMessage:
 class AgentReply:
     """What an agent process answers (see the module docstring).
 
-    ``starts`` maps robot -> its start's numbers (:data:`START_FIELDS`, plus ``features``); ``baselines``
-    are (robot, baseline, regret, obstacle, all_states) in the order the baselines were scored.
+    ``starts`` maps robot -> what it says of its start (its plan, V(s0), its features), which the world
+    scores against the truth (:mod:`multicas.runtime.plan_wire`).
     """
 
     kind: str
@@ -148,8 +166,7 @@ class AgentReply:
     robots: tuple[str, ...] = ()
     actions: Mapping[str, int] = field(default_factory=dict)
     records: tuple[FeedbackRecord, ...] = ()
-    starts: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
-    baselines: tuple[tuple[str, str, float, float, float], ...] = ()
+    starts: Mapping[str, PlanReport] = field(default_factory=dict)
 
     def to_json(self) -> bytes:
         """Encode (records as their own JSON text)."""
@@ -160,8 +177,7 @@ class AgentReply:
             "robots": list(self.robots),
             "actions": dict(self.actions),
             "records": [encode_record(r).decode("utf-8") for r in self.records],
-            "starts": self.starts,
-            "baselines": [list(b) for b in self.baselines],
+            "starts": reports_field(self.starts),
         }
         return encode_message(REPLY_KIND, body)
 
@@ -179,19 +195,10 @@ class AgentReply:
             if type(action) is not int or not 0 <= action < N_ENV_ACTIONS:
                 raise TransportError(f"{kind}: action of {robot!r} must be an integer in 0..{N_ENV_ACTIONS - 1}")
             actions[_id(robot, "robot")] = action
-        starts = {}
-        for robot, start in _mapping(message_field(data, kind, "starts", dict), f"{kind}: starts").items():
-            numbers = {name: _number(start.get(name), f"{kind}: starts.{robot}.{name}") for name in START_FIELDS}
-            features = start.get("features")
-            if not isinstance(features, str) or not is_clean(features):
-                raise TransportError(f"{kind}: starts.{robot}.features must be text")
-            starts[robot] = {**numbers, "features": features}
-        baselines = []
-        for row in message_field(data, kind, "baselines", list):
-            if not isinstance(row, list) or len(row) != 5 or not all(isinstance(x, str) for x in row[:2]):
-                raise TransportError(f"{kind}: a baseline is [robot, baseline, regret, obstacle, all_states]")
-            regret, obstacle, all_states = (_number(x, f"{kind}: baselines") for x in row[2:])
-            baselines.append((_id(row[0], "robot"), _id(row[1], "baseline"), regret, obstacle, all_states))
+        starts = {
+            robot: decode_report(start, f"{kind}: starts.{robot[:40]}")
+            for robot, start in _mapping(message_field(data, kind, "starts", dict), f"{kind}: starts").items()
+        }
         return cls(
             kind=_choice(message_field(data, kind, "kind", str), REPLY_KINDS, f"{kind}: kind"),
             proc=_id(message_field(data, kind, "proc", str), "proc"),
@@ -200,7 +207,6 @@ class AgentReply:
             actions=actions,
             records=_records(message_field(data, kind, "records", list), rules),
             starts=starts,
-            baselines=tuple(baselines),
         )
 
 

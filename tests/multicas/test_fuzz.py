@@ -27,6 +27,8 @@ from multicas.feedback import FeedbackRecord
 from multicas.messages import (
     FeedbackAnswer,
     FeedbackQuery,
+    checked_record,
+    decode_message,
     decode_record,
     decode_record_row,
     encode_record,
@@ -124,10 +126,22 @@ def _decode_record_both_ways(payload: bytes) -> None:
         full = decode_record(payload, RULES)
     except MulticasError:
         assert fast is None
+        _checked_fails_too(payload)
         return
     _check_row(full.to_row())
     if fast is not None:
         assert fast == full.to_row()
+    # The plain-record shortcut of decode_record decodes exactly as the field-by-field checks do.
+    assert RULES.check(checked_record(decode_message(payload, "feedback_record"))) == full
+
+
+def _checked_fails_too(payload: bytes) -> None:
+    try:
+        data = decode_message(payload, "feedback_record")
+    except MulticasError:
+        return
+    with pytest.raises(MulticasError):
+        RULES.check(checked_record(data))
 
 
 DECODERS: dict[str, Callable[[bytes], object]] = {

@@ -6,6 +6,7 @@ ready, and answers each step as the test says (in time, late, with garbage, or n
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 from collections.abc import Callable, Iterator
 
@@ -13,14 +14,19 @@ import numpy as np
 import pytest
 import zenoh
 
+from multicas.autonomy import CostModel
 from multicas.campus import Campus, load_campus
 from multicas.domain import build_domain, complete_features
 from multicas.feedback import FeedbackRecord
+from multicas.runtime import RunConfig
+from multicas.runtime.evaluation import Evaluator
 from multicas.runtime.remote import WAIT_ACTION, RemoteRobots
+from multicas.runtime.robots import build_local
 from multicas.runtime.world_messages import AgentReply, WorldMessage
 from multicas.transport import peer_pair
 from multicas.transport.config import wait_until
 from multicas.types import ACTION_INDEX
+from operators.pool import load_pool
 
 pytestmark = pytest.mark.zenoh
 RUN = "remote"
@@ -71,6 +77,11 @@ def small() -> Campus:
     return load_campus("small")
 
 
+def evaluator(campus: Campus) -> Evaluator:
+    """The world's scorer of the robots' starts (the paper's operator's truth)."""
+    return Evaluator(campus, load_pool("paper", campus), CostModel())
+
+
 @pytest.fixture
 def pair() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
     with peer_pair() as sessions:
@@ -80,8 +91,8 @@ def pair() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
 def connected(pair, small: Campus, procs: dict[str, list[str]], deadline_s: float = 0.3):
     """A world with ``procs`` joined and ready (the agent offers its robots until the world took them)."""
     world_session, agent_session = pair
-    robots = RemoteRobots(world_session, RUN, NAMES, {"robots": 2}, small, step_deadline_s=deadline_s,
-                          start_deadline_s=5.0, join_timeout_s=10.0)  # fmt: skip
+    robots = RemoteRobots(world_session, RUN, NAMES, {"robots": 2}, small, evaluator=evaluator(small),
+                          step_deadline_s=deadline_s, start_deadline_s=5.0, join_timeout_s=10.0)  # fmt: skip
     agent = ScriptedAgent(agent_session, procs)
     stop = threading.Event()
 
@@ -101,7 +112,7 @@ def connected(pair, small: Campus, procs: dict[str, list[str]], deadline_s: floa
 
 
 def start(robots: RemoteRobots) -> dict[str, int]:
-    infos = {a: {"pose": (1, 1, -1, ""), "globals": {}, "goal": (2, 2)} for a in NAMES}
+    infos = {a: {"pose": (2, 2, -1, ""), "globals": {"time_of_day": "morning"}, "goal": (2, 6)} for a in NAMES}
     robots.begin(0, 0, 1, infos, {a: ("a", "b") for a in NAMES}, False)  # type: ignore[arg-type]
     return robots.act(NAMES)
 
@@ -148,6 +159,38 @@ def test_each_process_gets_its_own_robots_observations_and_every_record(pair, sm
     finally:
         robots.close()
     assert wait_until(lambda: {p for p, m in agent.received if m.kind == "finish"} == set(NAMES), 5.0)
+
+
+def test_the_world_scores_the_plans_it_is_sent_and_a_plan_that_does_not_fit_scores_nan(pair, small: Campus) -> None:
+    """The agent sends its plan, not its scores: the world scores it exactly as a run in process would; a plan
+    of the wrong size is a bad reply, its robot's scores are NaN, and the baselines are scored all the same."""
+    robots, agent = connected(pair, small, {"robot_0": ["robot_0"], "robot_1": ["robot_1"]})
+    config = RunConfig(campus="small", pool="paper", robots=2)
+    local = build_local(config, small, load_pool("paper", small), RUN, ["robot_0"], scoring=False)
+    assert local.evaluator is None  # nothing in an agent process reads the truth
+    info = {"pose": (2, 2, -1, ""), "globals": {"time_of_day": "morning"}, "goal": (2, 6)}
+    report = local.start_agents(0, 0, {"robot_0": info}, checkpoint=True)["robot_0"]
+    assert report is not None
+    short = dataclasses.replace(report.policy, action=report.policy.action[:-1])
+
+    def plans(proc: str, message: WorldMessage) -> list[bytes]:
+        start = {proc: report if proc == "robot_0" else dataclasses.replace(report, policy=short)}
+        return [AgentReply(kind="act", proc=proc, round=message.round, actions={proc: 23}, starts=start).to_json()]
+
+    agent.answer = plans
+    try:
+        starts, baselines = robots.begin(0, 0, 0, dict.fromkeys(NAMES, info), dict.fromkeys(NAMES, ("a", "b")), True)
+    finally:
+        robots.close()
+    here = evaluator(small).complete_state(info["pose"], info["globals"])
+    expected, rows = evaluator(small).start(0, "robot_0", 0, (2, 6), here, {here}, ("a", "b"), report)
+    assert repr(starts["robot_0"]) == repr(expected)  # NaN-safe: the same scores, V(s0), features, task regret
+    assert np.isfinite(starts["robot_0"].scores.regret)
+    assert np.isfinite(starts["robot_0"].task_regret)
+    assert np.isnan(starts["robot_1"].scores.regret)
+    assert robots.report()["bad_replies"] == 1
+    assert [(r["robot"], r["baseline"]) for r in baselines] == [(a, b) for a in NAMES for b in ("level0", "initial")]
+    assert baselines[:2] == rows
 
 
 def test_a_missing_action_at_the_deadline_makes_the_robot_wait_and_is_counted(pair, small: Campus) -> None:
@@ -205,7 +248,9 @@ def test_no_process_for_a_robot_is_a_one_line_error_in_time(pair, small: Campus)
     from multicas.errors import TransportError
 
     world_session, _ = pair
-    robots = RemoteRobots(world_session, RUN, NAMES, {}, small, step_deadline_s=1.0, join_timeout_s=0.5)
+    robots = RemoteRobots(
+        world_session, RUN, NAMES, {}, small, evaluator=evaluator(small), step_deadline_s=1.0, join_timeout_s=0.5
+    )
     try:
         with pytest.raises(TransportError, match=r"no agent process offered robot_0, robot_1 within 0\.5 s"):
             robots.connect()

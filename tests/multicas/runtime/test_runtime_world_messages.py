@@ -2,16 +2,21 @@
 
 from __future__ import annotations
 
+import base64
 import contextlib
 import json
-import math
+import zlib
 
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from multicas.competence import PlanPolicy
 from multicas.errors import TransportError
 from multicas.feedback import FeedbackRecord
+from multicas.runtime.evaluation import PlanReport
+from multicas.runtime.plan_wire import decode_report, encode_policy
 from multicas.runtime.world_messages import (
     AgentReply,
     WorldMessage,
@@ -86,28 +91,42 @@ def test_a_reset_observation_round_trips() -> None:
     assert decoded == {"pose": (0, 1, -1, ""), "globals": {"time_of_day": "night"}, "task": ("a", "b"), "goal": (4, 5)}
 
 
-def test_a_reply_round_trips_with_nan_scores() -> None:
-    reply = AgentReply(
-        kind="act",
-        proc="robot_0",
-        round=3,
-        actions={"robot_0": 27, "robot_1": 0},
-        records=(record(),),
-        starts={"robot_0": {"regret": 1.25, "obstacle": 0.5, "all_states": 0.9, "visited": 1.0, "expected_cost": 12.0,
-                            "task_regret": float("nan"), "features": "door:region+state;crosswalk:region;global:"}},
-        baselines=(("robot_0", "level0", 0.2, 0.7, 0.95),),
-    )  # fmt: skip
+def policy(states: int = 5) -> PlanPolicy:
+    action = np.arange(states) % 7
+    return PlanPolicy({"door": ("region", "state"), "global": ()}, action, action % 4, np.where(action > 2, 1, -1))
+
+
+def test_a_reply_round_trips_with_its_plans() -> None:
+    report = PlanReport(
+        policy(), 12.5, "door:region+state;crosswalk:region;global:", {(2, 6): policy(), (4, 1): policy()}
+    )
+    reply = AgentReply(kind="act", proc="robot_0", round=3, actions={"robot_0": 27, "robot_1": 0},
+                       records=(record(),), starts={"robot_0": report})  # fmt: skip
     back = AgentReply.from_json(reply.to_json())
     assert back.actions == {"robot_0": 27, "robot_1": 0}
     assert back.records == (record(),)
-    assert math.isnan(back.starts["robot_0"]["task_regret"])
-    assert back.starts["robot_0"]["regret"] == 1.25
-    assert back.baselines == (("robot_0", "level0", 0.2, 0.7, 0.95),)
+    got = back.starts["robot_0"]
+    assert (got.expected_cost, got.features) == (12.5, report.features)
+    for sent, came in [(report.policy, got.policy), *((report.tasks[g], got.tasks[g]) for g in report.tasks)]:
+        assert came.active == sent.active
+        for name in ("action", "level", "obstacle_level"):
+            np.testing.assert_array_equal(getattr(came, name), getattr(sent, name))
+    assert got.tasks is not None
+    assert sorted(got.tasks) == [(2, 6), (4, 1)]
+
+
+def _plan(**changes: object) -> dict[str, object]:
+    body = {**encode_policy(policy()), **changes}
+    return {"policy": body, "expected_cost": 1.0, "features": "door:region", "tasks": None}
+
+
+def _packed(values: list[int], level: int = 1) -> str:
+    return base64.b64encode(zlib.compress(bytes(np.array(values, dtype=np.int8).tobytes()), level)).decode()
 
 
 def _reply(**changes: object) -> bytes:
     body = {"schema": 1, "type": "agent_reply", "kind": "act", "proc": "robot_0", "round": 1, "robots": [],
-            "actions": {}, "records": [], "starts": {}, "baselines": []}  # fmt: skip
+            "actions": {}, "records": [], "starts": {}}  # fmt: skip
     body.update(changes)
     return json.dumps(body).encode()
 
@@ -125,9 +144,16 @@ def _reply(**changes: object) -> bytes:
         (_reply(round=-1), "round"),
         (_reply(records=[{"not": "a text"}]), "JSON texts"),
         (_reply(records=["{}"]), "schema"),
-        (_reply(starts={"robot_0": {"regret": "high"}}), "number"),
+        (_reply(starts={"robot_0": {**_plan(), "expected_cost": "high"}}), "number"),
         (_reply(starts={"robot_0": []}), "object"),
-        (_reply(baselines=[["robot_0", "level0", 1.0]]), "baseline"),
+        (_reply(starts={"robot_0": _plan(packed="not base64!")}), "base64"),
+        (_reply(starts={"robot_0": _plan(states=6)}), "expected 18"),
+        (_reply(starts={"robot_0": _plan(states=0)}), "states"),
+        (_reply(starts={"robot_0": _plan(packed=_packed([0] * 14 + [9]), states=5)}), "out of range"),
+        (_reply(starts={"robot_0": _plan(packed=_packed([7, 0, 0] + [0] * 12), states=5)}), "out of range"),
+        (_reply(starts={"robot_0": _plan(packed=_packed([0] * 10**6, 9), states=5)}), "expected 15"),
+        (_reply(starts={"robot_0": _plan(active={"door": "region"})}), "list"),
+        (_reply(starts={"robot_0": {**_plan(), "tasks": [[1, 2]]}}), "row, col, plan"),
         (_reply(robots="robot_0"), "wrong type"),
         (b'{"schema": 1, "type": "agent_reply"}', "missing field"),
     ],
@@ -187,7 +213,7 @@ json_values = st.recursive(
 
 @settings(max_examples=300, deadline=None)
 @given(st.dictionaries(st.sampled_from(["kind", "round", "robots", "live", "records", "actions", "starts",
-                                        "baselines", "proc", "updates", "procs", "config", "run", "pose",
+                                        "policy", "proc", "updates", "procs", "config", "run", "pose",
                                         "status", "action", "step", "reward"]), json_values))  # fmt: skip
 def test_any_json_object_decodes_or_gives_a_transport_error(body: dict[str, object]) -> None:
     for kind, decode in (("world_step", WorldMessage.from_json), ("agent_reply", AgentReply.from_json)):
@@ -196,3 +222,12 @@ def test_any_json_object_decodes_or_gives_a_transport_error(body: dict[str, obje
     for observation in (decode_step, decode_reset):
         with contextlib.suppress(TransportError):
             observation(body, "obs")
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.dictionaries(st.sampled_from(["policy", "expected_cost", "features", "tasks", "active", "states", "packed"]),
+                       json_values))  # fmt: skip
+def test_any_plan_report_decodes_or_gives_a_transport_error(body: dict[str, object]) -> None:
+    for value in (body, {**_plan(), **body}, _plan(**body)):
+        with contextlib.suppress(TransportError):
+            decode_report(value, "starts.robot_0")
