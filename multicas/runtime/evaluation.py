@@ -22,7 +22,7 @@ has regret 0 and level-optimality 1 by construction.
 from __future__ import annotations
 
 import weakref
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -189,17 +189,34 @@ class Evaluator:
 
     def score_baseline(self, name: str, robot: int, goal: tuple[int, int], start: int, visited: set[int]) -> PlanScores:
         """Score a never-learning baseline (:data:`BASELINES`) on the same task."""
+        baseline, values, plan_scores = self._baseline(name, robot, goal)
         truth = self.competence(robot, goal)
+        return self._score(truth, self.projection(self._initial), baseline, values, start, visited, plan_scores)
+
+    def _baseline(self, name: str, robot: int, goal: tuple[int, int]) -> tuple[Plan, np.ndarray, tuple[float, float]]:
+        """A baseline's plan towards ``goal``, its values under robot ``robot``'s truth and its level-optimality."""
         # Robots answered by the same mixture of operators share a truth, so they share the baseline's values.
         key = (name, self.truth.weights(robot).tobytes(), goal)
         cached = self._baseline_values.get(key)
         if cached is None:
+            truth = self.competence(robot, goal)
             baseline = self._baseline_plan(name, goal)
             proj = self.projection(self._initial)
             action, level = executed_policy(proj, baseline)
             values = policy_values(truth, action, level, self.costs)
             cached = self._baseline_values[key] = (baseline, values, self._plan_scores(truth, proj, baseline))
-        return self._score(truth, self.projection(self._initial), cached[0], cached[1], start, visited, cached[2])
+        return cached
+
+    def warm(self, robots: Sequence[int]) -> None:
+        """Solve the truth (chi) and the baselines' values towards every office for the operator mixtures of
+        ``robots``, ahead of the starts that will read them (the world does this while its agent processes
+        start up: results are the same, they are only computed earlier). Not thread-safe: nothing else may
+        use this evaluator meanwhile."""
+        mixtures = {self.truth.weights(robot).tobytes(): robot for robot in robots}
+        for robot in mixtures.values():
+            for goal in self.campus.offices.values():
+                for name in BASELINES:
+                    self._baseline(name, robot, goal)
 
     def _baseline_plan(self, name: str, goal: tuple[int, int]) -> Plan:
         domain = self._initial

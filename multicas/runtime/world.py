@@ -16,6 +16,7 @@ actions (the robot waited), the processes that left, bad replies and the round t
 from __future__ import annotations
 
 import dataclasses
+import threading
 from collections.abc import Sequence
 
 from multicas.campus import Campus
@@ -91,13 +92,17 @@ def run_world(
     session = open_raw(TransportConfig(mode="client", connect=(settings.agents_at,), auth=auth))
 
     def factory(cfg: RunConfig, campus: Campus, pool: OperatorPool, run_name: str, names: Sequence[str]) -> Robots:
+        evaluator = Evaluator(campus, pool, agent_settings(cfg).costs)
+        # The truth the starts are scored on, solved while the agent processes start up (the world waits anyway).
+        warm = threading.Thread(target=evaluator.warm, args=(range(len(names)),), name="truth-warm-up", daemon=True)
+        warm.start()
         robots = RemoteRobots(
             session,
             run_name,
             names,
             dataclasses.asdict(cfg),
             campus,
-            evaluator=Evaluator(campus, pool, agent_settings(cfg).costs),
+            evaluator=evaluator,
             step_deadline_s=settings.step_deadline_s,
             start_deadline_s=settings.start_deadline_s,
             join_timeout_s=settings.join_timeout_s,
@@ -107,6 +112,8 @@ def run_world(
         except BaseException:
             robots.close()
             raise
+        finally:
+            warm.join()  # the evaluator is not shared between threads: the first start waits for it
         return robots
 
     try:

@@ -12,7 +12,7 @@ from multicas.autonomy import CostModel
 from multicas.campus import Campus, load_campus
 from multicas.errors import ConfigError
 from multicas.feedback import CountsProfile
-from multicas.runtime.evaluation import BASELINES, Evaluator
+from multicas.runtime.evaluation import BASELINES, Evaluator, plan_report
 from operators.pool import load_pool
 
 
@@ -101,3 +101,20 @@ def test_scoring_needs_a_plan_and_projections_are_kept_per_domain(campus: Campus
     assert evaluator.projection(robot.domain) is projection
     assert projection.shape == (evaluator.complete.n_states,)
     assert (evaluator.projection(evaluator.complete) == np.arange(evaluator.complete.n_states)).all()
+
+
+def test_warming_the_truth_solves_it_ahead_and_changes_no_score(campus: Campus) -> None:
+    """The world warms its evaluator while its agent processes start: every office's chi and baselines are
+    solved then, and a start scored afterwards is scored exactly as by an evaluator that was never warmed."""
+    pool = load_pool("default", campus)  # several operators: every robot has the mixture of the pool as truth
+    cold, warm = Evaluator(campus, pool, CostModel()), Evaluator(campus, pool, CostModel())
+    warm.warm(range(4))
+    offices = list(campus.offices.values())
+    assert len(warm.truth._cache) == len(offices)  # one mixture of operators, every office
+    assert len(warm._baseline_values) == len(BASELINES) * len(offices)
+    robot = agent(campus, cold)
+    goal, here = start(campus, robot, cold)
+    for evaluator in (cold, warm):
+        report = plan_report(robot, checkpoint=True)
+        got = evaluator.start(0, "robot_0", 0, goal, here, {here}, ("a", "b"), report)
+        assert repr(got) == repr(cold.start(0, "robot_0", 0, goal, here, {here}, ("a", "b"), report))  # NaN-safe
