@@ -27,6 +27,7 @@ from multicas.transport import peer_pair
 from multicas.transport.config import wait_until
 from multicas.types import ACTION_INDEX
 from operators.pool import load_pool
+from operators.truth import TrueFeedback
 
 pytestmark = pytest.mark.zenoh
 RUN = "remote"
@@ -161,15 +162,19 @@ def test_each_process_gets_its_own_robots_observations_and_every_record(pair, sm
     assert wait_until(lambda: {p for p, m in agent.received if m.kind == "finish"} == set(NAMES), 5.0)
 
 
-def test_the_world_scores_the_plans_it_is_sent_and_a_plan_that_does_not_fit_scores_nan(pair, small: Campus) -> None:
+def test_the_world_scores_the_plans_it_is_sent_and_a_plan_that_does_not_fit_scores_nan(
+    pair, small: Campus, monkeypatch
+) -> None:
     """The agent sends its plan, not its scores: the world scores it exactly as a run in process would; a plan
     of the wrong size is a bad reply, its robot's scores are NaN, and the baselines are scored all the same."""
     robots, agent = connected(pair, small, {"robot_0": ["robot_0"], "robot_1": ["robot_1"]})
     config = RunConfig(campus="small", pool="paper", robots=2)
-    local = build_local(config, small, load_pool("paper", small), RUN, ["robot_0"], scoring=False)
-    assert local.evaluator is None  # nothing in an agent process reads the truth
-    info = {"pose": (2, 2, -1, ""), "globals": {"time_of_day": "morning"}, "goal": (2, 6)}
-    report = local.start_agents(0, 0, {"robot_0": info}, checkpoint=True)["robot_0"]
+    with monkeypatch.context() as patch:  # an agent process's robots never build the operators' truth
+        patch.setattr(TrueFeedback, "__init__", lambda *a: pytest.fail("the agent process read the truth"))
+        local = build_local(config, small, load_pool("paper", small), RUN, ["robot_0"], scoring=False)
+        info = {"pose": (2, 2, -1, ""), "globals": {"time_of_day": "morning"}, "goal": (2, 6)}
+        report = local.start_agents(0, 0, {"robot_0": info}, checkpoint=True)["robot_0"]
+    assert local.evaluator is None
     assert report is not None
     short = dataclasses.replace(report.policy, action=report.policy.action[:-1])
 
