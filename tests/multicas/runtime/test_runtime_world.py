@@ -27,6 +27,7 @@ episodes = {episodes}
 profile = "{profile}"
 seed = 3
 max_cycles = 60
+checkpoint_every = {checkpoint}
 out = "{out}"
 run_id = "worlds"
 
@@ -38,24 +39,38 @@ step_deadline = {deadline}
 LEARNING = ("policy_regret", "level_optimality_obstacle", "expected_cost", "signals", "active_features", "steps")
 
 
-def topology(tmp_path: Path, *, episodes: int, processes: int, profile: str = "counts", deadline: float = 30.0):
+def topology(
+    tmp_path: Path,
+    *,
+    episodes: int,
+    processes: int,
+    profile: str = "counts",
+    deadline: float = 30.0,
+    checkpoint: int = 0,
+):
     path = tmp_path / "topology.toml"
     text = TOPOLOGY.format(
-        episodes=episodes, processes=processes, profile=profile, deadline=deadline, out=tmp_path / "run"
+        episodes=episodes,
+        processes=processes,
+        profile=profile,
+        deadline=deadline,
+        out=tmp_path / "run",
+        checkpoint=checkpoint,
     )
     path.write_text(text, encoding="utf-8")
     return load_topology(path)
 
 
 def test_two_robots_in_one_agent_process_learn_exactly_as_in_process(tmp_path: Path) -> None:
-    job = Launch(topology(tmp_path, episodes=4, processes=1, profile="ga2m"))
+    """Checkpoints included: the world scores the task regret from the plans towards every office."""
+    job = Launch(topology(tmp_path, episodes=4, processes=1, profile="ga2m", checkpoint=2))
     try:
         job.start()
         assert job.supervise() == 0
     finally:
         job.stop()
     local = tmp_path / "memory"
-    config = RunConfig(campus="small", robots=2, episodes=4, profile="ga2m", seed=3, max_cycles=60)
+    config = RunConfig(campus="small", robots=2, episodes=4, profile="ga2m", seed=3, max_cycles=60, checkpoint_every=2)
     run(dataclasses.replace(config, transport="memory", out=str(local)), progress=False)
     world = json.loads((tmp_path / "run" / "config.json").read_text())["world"]
     assert world["missed_actions"] == 0  # no step missed its deadline, so the runs must agree exactly
@@ -65,6 +80,9 @@ def test_two_robots_in_one_agent_process_learn_exactly_as_in_process(tmp_path: P
         assert (tmp_path / "run" / name).read_text() == (local / name).read_text(), name
     header = (local / "metrics.csv").read_text().splitlines()[0].split(",")
     assert set(LEARNING) <= set(header)
+    column = header.index("policy_regret_tasks")
+    scored = [row.split(",")[column] for row in (local / "metrics.csv").read_text().splitlines()[1:]]
+    assert sum(value not in ("", "nan") for value in scored) == 2 * 3  # episodes 0, 2 and 3 (the last), 2 robots
 
 
 def test_feature_updates_reach_the_agent_processes_as_they_reach_agents_in_process(tmp_path: Path) -> None:
