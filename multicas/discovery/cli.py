@@ -18,6 +18,7 @@ from multicas.discovery.engine import DiscoveryEngine
 from multicas.discovery.service import DiscoveryService
 from multicas.errors import ServiceFailure
 from multicas.operator_models import DEFAULT_OPERATOR_MODEL, OPERATOR_MODELS
+from multicas.planning import warm_up
 from multicas.profiles import PROFILES, make_profile_factory, screen_for
 from multicas.store import FeedbackStore
 from multicas.transport import keys
@@ -110,6 +111,9 @@ def main(
         algorithm = on_step
         if algorithm is None and not args.store_only:
             algorithm = engine_for(args.campus, args.profile, args.seed, args.operator_model).on_step
+            # The compiled kernels (the operator types' EM, the solver) loaded before the service is ready:
+            # otherwise the first step of the run loads them while the world waits (about 0.2 s).
+            warm_up()
         failures: list[str] = []
 
         def give_up(reason: str) -> None:
