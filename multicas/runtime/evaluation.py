@@ -41,7 +41,7 @@ from multicas.competence import (
     policy_values,
     truth_allowed,
 )
-from multicas.domain import DomainModel, build_domain
+from multicas.domain import DomainModel, build_domain, normalise_features
 from multicas.errors import ConfigError
 from multicas.feedback import feedback_array
 from multicas.runtime.outputs import MetricsRow
@@ -111,10 +111,11 @@ class Evaluator:
         Raises:
             ConfigError: features the campus does not have, or a policy of another size than their model.
         """
-        key = tuple(sorted((kind, tuple(names)) for kind, names in policy.active.items()))
+        active = normalise_features(self.campus, policy.active)  # one entry per feature set the campus has
+        key = tuple(sorted(active.items()))
         cached = self._projections_of.get(key)
         if cached is None:
-            domain = build_domain(self.campus, dict(key))
+            domain = build_domain(self.campus, active)
             cached = self._projections_of[key] = (domain.project(self.complete), domain.n_states)
         if not policy.action.size == policy.level.size == policy.obstacle_level.size == cached[1]:
             raise ConfigError(f"a plan of {policy.action.size} states on a model of {cached[1]}")
