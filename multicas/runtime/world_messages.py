@@ -23,7 +23,7 @@ import functools
 import json
 import math
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any, TypeVar, cast
 
 from multicas.errors import TransportError
@@ -69,16 +69,6 @@ class WorldMessage:
     config: Mapping[str, Any] = field(default_factory=dict)
     procs: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
 
-    def for_robots(self, robots: Sequence[str]) -> WorldMessage:
-        """The message as the process of ``robots`` gets it: their observations, liveness and updates only."""
-        mine = set(robots)
-        return replace(
-            self,
-            robots={a: o for a, o in self.robots.items() if a in mine},
-            live=tuple(a for a in self.live if a in mine),
-            updates={a: u for a, u in self.updates.items() if a in mine},
-        )
-
     def record_texts(self) -> list[str]:
         """The records as the message carries them (each its own JSON text)."""
         return [encode_record(r).decode("utf-8") for r in self.records]
@@ -88,9 +78,9 @@ class WorldMessage:
         return self._shared_json()[:-1] + b"," + self._own_json(self.robots, self.live, self.updates)[1:]
 
     def encode_for(self, procs: Mapping[str, Sequence[str]], *, skip_empty: bool = False) -> dict[str, bytes]:
-        """Each process's message (:meth:`for_robots` of its robots), encoded; what every process gets (the
-        records above all) is encoded once. ``skip_empty``: leave out a process with nothing in its part and
-        no records."""
+        """Each process's message, encoded: the observations, liveness and updates of its own robots only
+        (``procs``: process -> its robots), and what every process gets (the records above all), encoded once.
+        ``skip_empty``: leave out a process with nothing in its part and no records."""
         shared = self._shared_json()[:-1] + b","
         out = {}
         for proc, robots in procs.items():

@@ -231,3 +231,25 @@ def test_any_plan_report_decodes_or_gives_a_transport_error(body: dict[str, obje
     for value in (body, {**_plan(), **body}, _plan(**body)):
         with contextlib.suppress(TransportError):
             decode_report(value, "starts.robot_0")
+
+
+def test_each_process_gets_its_own_robots_part_and_every_record() -> None:
+    obs = reset_observation((0, 1, -1, ""), {"time_of_day": "night"}, ("a", "b"), (4, 5))
+    message = WorldMessage(
+        kind="step",
+        round=4,
+        robots={"robot_0": obs, "robot_1": obs, "robot_2": obs},
+        live=("robot_0", "robot_2"),
+        records=(record(),),
+        updates={"robot_1": {"active": {}, "version": 3}},
+    )
+    payloads = message.encode_for({"p0": ["robot_0"], "p1": ["robot_1", "robot_2"]})
+    mine = {proc: WorldMessage.from_json(payload) for proc, payload in payloads.items()}
+    assert set(mine["p0"].robots) == {"robot_0"}
+    assert set(mine["p1"].robots) == {"robot_1", "robot_2"}
+    assert (mine["p0"].live, mine["p1"].live) == (("robot_0",), ("robot_2",))
+    assert (dict(mine["p0"].updates), set(mine["p1"].updates)) == ({}, {"robot_1"})
+    assert mine["p0"].records == mine["p1"].records == (record(),)
+    assert all(m.round == 4 and m.kind == "step" for m in mine.values())
+    quiet = WorldMessage(kind="step", round=5, robots={"robot_0": obs}, live=("robot_0",))
+    assert set(quiet.encode_for({"p0": ["robot_0"], "p1": ["robot_1"]}, skip_empty=True)) == {"p0"}
