@@ -21,7 +21,6 @@ has regret 0 and level-optimality 1 by construction.
 
 from __future__ import annotations
 
-import weakref
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -91,19 +90,15 @@ class Evaluator:
         self.truth = TrueFeedback(pool, self.complete)
         self.costs = costs
         self._obstacle_actions = self.complete.obstacle_action[self.complete.obstacle_states]
-        self._projections: weakref.WeakKeyDictionary[DomainModel, np.ndarray] = weakref.WeakKeyDictionary()
-        self._projections_of: dict[tuple[tuple[str, tuple[str, ...]], ...], tuple[np.ndarray, int]] = {}
+        self._projections: dict[tuple[tuple[str, tuple[str, ...]], ...], tuple[np.ndarray, int]] = {}
         self._initial = build_domain(campus)
         self._baseline_values: dict[
             tuple[str, bytes, tuple[int, int]], tuple[Plan, np.ndarray, tuple[float, float]]
         ] = {}
 
     def projection(self, domain: DomainModel) -> np.ndarray:
-        """Complete state -> state of ``domain`` (kept while the domain lives)."""
-        cached = self._projections.get(domain)
-        if cached is None:
-            cached = self._projections[domain] = domain.project(self.complete)
-        return cached
+        """Complete state -> state of ``domain`` (one per feature set, shared with :meth:`projection_for`)."""
+        return self._projection(domain.active, domain)[0]
 
     def projection_for(self, policy: PlanPolicy) -> np.ndarray:
         """Complete state -> state of the model ``policy`` is a plan on (built once per feature set).
@@ -111,15 +106,22 @@ class Evaluator:
         Raises:
             ConfigError: features the campus does not have, or a policy of another size than their model.
         """
-        active = normalise_features(self.campus, policy.active)  # one entry per feature set the campus has
-        key = tuple(sorted(active.items()))
-        cached = self._projections_of.get(key)
+        projection, n_states = self._projection(policy.active)
+        if not policy.action.size == policy.level.size == policy.obstacle_level.size == n_states:
+            raise ConfigError(f"a plan of {policy.action.size} states on a model of {n_states}")
+        return projection
+
+    def _projection(
+        self, active: Mapping[str, tuple[str, ...]], domain: DomainModel | None = None
+    ) -> tuple[np.ndarray, int]:
+        """The projection onto the model of ``active`` (``domain``, if built already) and its state count."""
+        normalised = normalise_features(self.campus, active)  # one entry per feature set the campus has
+        key = tuple(sorted(normalised.items()))
+        cached = self._projections.get(key)
         if cached is None:
-            domain = build_domain(self.campus, active)
-            cached = self._projections_of[key] = (domain.project(self.complete), domain.n_states)
-        if not policy.action.size == policy.level.size == policy.obstacle_level.size == cached[1]:
-            raise ConfigError(f"a plan of {policy.action.size} states on a model of {cached[1]}")
-        return cached[0]
+            model = build_domain(self.campus, normalised) if domain is None else domain
+            cached = self._projections[key] = (model.project(self.complete), model.n_states)
+        return cached
 
     def complete_state(self, pose: Pose, globals_: dict[str, str]) -> int:
         """The complete-model state of a world pose."""
@@ -167,22 +169,18 @@ class Evaluator:
         """
         if agent.current_plan is None:
             raise ConfigError(f"{agent.name}: scoring needs a plan (call begin_episode first)")
-        policy = PlanPolicy.of(agent.current_plan, agent.domain)
-        return self.score_policy(agent.index, goal, policy, start, visited, self.projection(agent.domain))
+        return self.score_policy(agent.index, goal, PlanPolicy.of(agent.current_plan, agent.domain), start, visited)
 
     def score_policy(
-        self,
-        robot: int,
-        goal: tuple[int, int],
-        policy: PlanPolicy,
-        start: int,
-        visited: set[int],
-        projection: np.ndarray | None = None,
+        self, robot: int, goal: tuple[int, int], policy: PlanPolicy, start: int, visited: set[int]
     ) -> PlanScores:
-        """Score robot ``robot``'s plan ``policy`` towards ``goal`` from complete state ``start``
-        (``projection``: onto the plan's model, if known; else :meth:`projection_for`, which may raise)."""
+        """Score robot ``robot``'s plan ``policy`` towards ``goal`` from complete state ``start``.
+
+        Raises:
+            ConfigError: a policy :meth:`projection_for` refuses.
+        """
         truth = self.competence(robot, goal)
-        proj = self.projection_for(policy) if projection is None else projection
+        proj = self.projection_for(policy)
         action, level = executed_policy(proj, policy)
         # Only V(start) is scored: the solve is on the states the plan can reach from it.
         values = policy_values(truth, action, level, self.costs, only_from=np.array([start]))
@@ -245,13 +243,9 @@ class Evaluator:
 
     def task_regret(self, agent: CASAgent) -> float:
         """Mean policy regret over every (start, goal) office pair, contexts weighted alike (a checkpoint)."""
-        goals = list(self.campus.offices.values())
-        policies = {goal: PlanPolicy.of(agent.plan_for(goal), agent.domain) for goal in goals}
-        return self.task_regret_of(agent.index, policies, self.projection(agent.domain))
+        return self.task_regret_of(agent.index, office_policies(agent))
 
-    def task_regret_of(
-        self, robot: int, policies: Mapping[tuple[int, int], PlanPolicy], projection: np.ndarray | None = None
-    ) -> float:
+    def task_regret_of(self, robot: int, policies: Mapping[tuple[int, int], PlanPolicy]) -> float:
         """:meth:`task_regret` of robot ``robot`` from its plan towards every office (``policies``, by goal).
 
         Raises:
@@ -265,8 +259,7 @@ class Evaluator:
         for goal in offices:
             truth = self.competence(robot, goal)
             policy = policies[goal]
-            proj = self.projection_for(policy) if projection is None else projection
-            action, level = executed_policy(proj, policy)
+            action, level = executed_policy(self.projection_for(policy), policy)
             values = policy_values(truth, action, level, self.costs)
             starts = np.array(
                 [
@@ -289,16 +282,16 @@ class Evaluator:
         here: int,
         visited: set[int],
         task: tuple[str, str],
-        got: StartReport,
+        got: PlanReport | None,
     ) -> tuple[EpisodeStart, list[MetricsRow]]:
         """A robot's start of ``episode`` scored from its plan (``got``; None: it could not say, its scores are
         NaN), and the never-learning baselines' rows on the same task."""
         if got is None:
             begun = EpisodeStart(UNKNOWN_SCORES, float("nan"), "", task[0], task[1])
         else:
-            tasks = float("nan") if got.tasks is None else self.task_regret_of(robot, got.tasks, got.projection)
+            tasks = float("nan") if got.tasks is None else self.task_regret_of(robot, got.tasks)
             begun = EpisodeStart(
-                scores=self.score_policy(robot, goal, got.policy, here, visited, got.projection),
+                scores=self.score_policy(robot, goal, got.policy, here, visited),
                 expected_cost=got.expected_cost,
                 features=got.features,
                 start=task[0],
@@ -332,31 +325,28 @@ def freeze_learner(agent: CASAgent, learner: str) -> None:
 @dataclass(frozen=True, slots=True)
 class PlanReport:
     """What a robot says of its start (to be scored): its plan's policy, V(s0), its features, and at a
-    checkpoint its plan towards every office (by goal). ``projection``: onto its model, where known."""
+    checkpoint its plan towards every office (by goal)."""
 
     policy: PlanPolicy
     expected_cost: float
     features: str
     tasks: Mapping[tuple[int, int], PlanPolicy] | None = None
-    projection: np.ndarray | None = None
 
 
-StartReport = PlanReport | None
+def office_policies(agent: CASAgent) -> dict[tuple[int, int], PlanPolicy]:
+    """The plan ``agent`` would start towards each office with, by goal (nothing in the agent changes)."""
+    return {goal: PlanPolicy.of(agent.plan_for(goal), agent.domain) for goal in agent.campus.offices.values()}
 
 
-def plan_report(agent: CASAgent, checkpoint: bool, projection: np.ndarray | None = None) -> PlanReport:
+def plan_report(agent: CASAgent, checkpoint: bool) -> PlanReport:
     """What ``agent`` says of the start it just made (:meth:`CASAgent.begin_episode` first)."""
     if agent.current_plan is None:
         raise ConfigError(f"{agent.name}: a start report needs a plan (call begin_episode first)")
-    tasks = None
-    if checkpoint:
-        tasks = {goal: PlanPolicy.of(agent.plan_for(goal), agent.domain) for goal in agent.campus.offices.values()}
     return PlanReport(
         PlanPolicy.of(agent.current_plan, agent.domain),
         agent.stats.expected_cost,
         format_features(agent.active),
-        tasks,
-        projection,
+        office_policies(agent) if checkpoint else None,
     )
 
 

@@ -76,7 +76,7 @@ def decode_policy(value: object, where: str) -> PlanPolicy:
 
 
 def encode_report(report: PlanReport) -> dict[str, Any]:
-    """A robot's start report as JSON values (its projection stays home: the world builds its own)."""
+    """A robot's start report as JSON values."""
     tasks = None
     if report.tasks is not None:
         tasks = [[int(goal[0]), int(goal[1]), encode_policy(p)] for goal, p in report.tasks.items()]
@@ -109,6 +109,6 @@ def decode_report(value: object, where: str) -> PlanReport:
     return PlanReport(decode_policy(value.get("policy"), f"{where}.policy"), float(cost), features, plans)
 
 
-def reports_field(reports: Mapping[str, PlanReport | None]) -> dict[str, Any]:
-    """The ``starts`` of an agent reply: each robot's report (robots without one are left out)."""
-    return {robot: encode_report(report) for robot, report in reports.items() if report is not None}
+def reports_field(reports: Mapping[str, PlanReport]) -> dict[str, Any]:
+    """The ``starts`` of an agent reply: each robot's report."""
+    return {robot: encode_report(report) for robot, report in reports.items()}

@@ -238,8 +238,7 @@ class LocalRobots:
             agent = self.agents[a]
             self.poses[a] = info["pose"]
             agent.begin_episode(number, info["pose"], info["goal"], info["globals"])
-            projection = None if self.evaluator is None else self.evaluator.projection(agent.domain)
-            reports[a] = None if trial != 0 else plan_report(agent, checkpoint, projection)
+            reports[a] = None if trial != 0 else plan_report(agent, checkpoint)
         return reports
 
     def act(self, live: Sequence[str]) -> dict[str, int]:
