@@ -33,7 +33,7 @@ from multicas.errors import ConfigError, MulticasError, TransportError
 from multicas.feedback import FeedbackRecord
 from multicas.planning import warm_up
 from multicas.runtime.config import RunConfig
-from multicas.runtime.robots import LocalRobots, build_local
+from multicas.runtime.robots import LocalRobots, build_local, robot_index
 from multicas.runtime.world_messages import AgentReply, WorldMessage, decode_reset, decode_step
 from multicas.transport.config import TransportConfig, add_security_arguments, auth_from_args, open_session
 from multicas.transport.process import run_service, service_parser
@@ -184,7 +184,7 @@ class AgentProcess:
             run = validate_id(message.run, "run")
         except (TypeError, MulticasError) as err:
             raise ConfigError(f"the run's settings from the world: {err}") from err
-        if any(int(r.rsplit("_", 1)[1]) >= config.robots for r in self.robots):
+        if any(robot_index(r) >= config.robots for r in self.robots):
             raise ConfigError(f"the run has {config.robots} robots; this process drives {', '.join(self.robots)}")
         self.local = build_local(config, campus, pool, run, self.robots, scoring=False)
         self.local.feed_fleet = False

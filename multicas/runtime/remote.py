@@ -33,7 +33,7 @@ from multicas.errors import ConfigError, TransportError
 from multicas.feedback import FeedbackRecord
 from multicas.runtime.evaluation import EpisodeStart, Evaluator
 from multicas.runtime.outputs import MetricsRow
-from multicas.runtime.robots import FeatureTaker, Starts
+from multicas.runtime.robots import FeatureTaker, Starts, robot_index
 from multicas.runtime.world_messages import AgentReply, WorldMessage, reset_observation, step_observation
 from multicas.types import N_LEVELS, WAIT, AnswerStatus, ResetInfo, StepInfo
 from multicas.validation import RecordRules
@@ -329,7 +329,7 @@ class RemoteRobots:
         for a, info in infos.items():
             reply = replies.get(self.owner[a])
             got = None if reply is None else reply.starts.get(a)  # None: its process is gone or late
-            task = (episode, a, int(a.rsplit("_", 1)[1]), info["goal"], here[a], self.visited[a], tasks[a])
+            task = (episode, a, robot_index(a), info["goal"], here[a], self.visited[a], tasks[a])
             try:
                 starts[a], rows = self.evaluator.start(*task, got)
             except ConfigError as err:  # a plan that does not fit the campus: the row is written, with NaN scores

@@ -121,6 +121,11 @@ def agent_settings(config: RunConfig) -> AgentSettings:
     return AgentSettings(explore=ExploreSettings(mode=config.explore))
 
 
+def robot_index(name: str) -> int:
+    """The index of robot ``robot_N`` (its seed stream, its operator under a fixed assignment)."""
+    return int(name.rsplit("_", 1)[1])
+
+
 def agent_seeds(config: RunConfig) -> list[np.random.SeedSequence]:
     """One seed sequence per robot, split from the root seed as :func:`multicas.runtime.loop.run` splits it."""
     return list(np.random.SeedSequence(config.seed).spawn(3 + config.robots)[3:])
@@ -151,7 +156,7 @@ def build_local(
         fleet = FleetCompetence(campus, fleet_factory)
     agents = {}
     for name in names:
-        i = int(name.rsplit("_", 1)[1])
+        i = robot_index(name)
         agents[name] = CASAgent(
             name,
             i,
