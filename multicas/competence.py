@@ -109,10 +109,15 @@ class PlanPolicy:
     def of(cls, robot_plan: Plan, domain: DomainModel) -> PlanPolicy:
         """The policy of ``robot_plan``, a plan on ``domain``."""
         obstacle = domain.obstacle_action
-        q = robot_plan.q[np.arange(domain.n_states), np.maximum(obstacle, 0), :]
-        levels = np.argmin(q, axis=1)
-        levels[(obstacle < 0) | ~np.isfinite(q.min(axis=1))] = -1
+        levels = _least_levels(robot_plan, np.arange(domain.n_states), np.maximum(obstacle, 0))
+        levels[obstacle < 0] = -1
         return cls(dict(domain.active), robot_plan.action.astype(np.int64), robot_plan.level.astype(np.int64), levels)
+
+
+def _least_levels(robot_plan: Plan, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """The least-Q level of ``actions`` in ``states`` of ``robot_plan``, -1 where no level is finite."""
+    q = robot_plan.q[states, actions, :]
+    return np.where(np.isfinite(q.min(axis=1)), np.argmin(q, axis=1), -1)
 
 
 def _obstacle_levels(robot_plan: Plan | PlanPolicy, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
@@ -120,8 +125,7 @@ def _obstacle_levels(robot_plan: Plan | PlanPolicy, states: np.ndarray, actions:
     none is possible."""
     if isinstance(robot_plan, PlanPolicy):
         return robot_plan.obstacle_level[states]
-    q = robot_plan.q[states, actions, :]
-    return np.where(np.isfinite(q.min(axis=1)), np.argmin(q, axis=1), -1)
+    return _least_levels(robot_plan, states, actions)
 
 
 def level_optimality(
