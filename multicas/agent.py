@@ -25,7 +25,7 @@ from multicas.domain import DomainModel, build_domain, normalise_features
 from multicas.errors import ConfigError
 from multicas.exploration import ExploreSettings, FeedbackBelief, feedback_belief
 from multicas.feedback import KIND_OF_ACTION, CountsProfile, FeedbackLog, FeedbackProfile, FeedbackRecord
-from multicas.fleet import FleetCompetence
+from multicas.fleet import FleetBeliefs
 from multicas.types import N_ACTIONS, N_LEVELS, OBSTACLE_ACTION, AnswerStatus, Pose, Signal, StepInfo
 
 log = logging.getLogger(__name__)
@@ -84,7 +84,7 @@ class CASAgent:
         rng: np.random.Generator,
         settings: AgentSettings | None = None,
         run: str = "",
-        fleet: FleetCompetence | None = None,
+        fleet: FleetBeliefs | None = None,
     ) -> None:
         self.name = name
         self.index = index
@@ -148,7 +148,7 @@ class CASAgent:
             self._believe()
         return changed
 
-    def _adopt_fleet(self, fleet: FleetCompetence) -> bool:
+    def _adopt_fleet(self, fleet: FleetBeliefs) -> bool:
         """Take the fleet's profiles for this robot's features (fitted there once for every robot)."""
         changed = False
         for action in OBSTACLE_ACTION.values():

@@ -256,7 +256,7 @@ class FeedbackProfile(Protocol):
         ...
 
 
-def _mixed_radix(codes: np.ndarray, cardinality: Sequence[int]) -> np.ndarray:
+def mixed_radix(codes: np.ndarray, cardinality: Sequence[int]) -> np.ndarray:
     """One integer per row for a tuple of codes (unknown values -1 map to their own digit)."""
     key = np.zeros(len(codes), dtype=np.int64)
     for j, card in enumerate(cardinality):
@@ -287,7 +287,7 @@ class CountsProfile:
         self.features = tuple(features)
         idx = table.column_indices(self.features)
         self._cardinality = tuple(table.cardinality[i] for i in idx)
-        keys = _mixed_radix(table.codes[:, idx], self._cardinality)
+        keys = mixed_radix(table.codes[:, idx], self._cardinality)
         uniq, inverse = np.unique(keys, return_inverse=True)
         stats = np.zeros((len(uniq), 3, 2))
         yes = table.yes.astype(float)
@@ -297,11 +297,30 @@ class CountsProfile:
         self._keys, self._stats = uniq, stats
         return self
 
+    def parts(self) -> tuple[tuple[int, ...], np.ndarray, np.ndarray]:
+        """What the fitted counts are: the cardinality of :attr:`features`, the sorted context keys and their
+        (any, l1, l2) x (n, n_yes) statistics (:meth:`from_parts` puts them together again)."""
+        if self._keys is None or self._stats is None:
+            raise NotFittedError("CountsProfile used before fit")
+        return self._cardinality, self._keys, self._stats
+
+    @classmethod
+    def from_parts(
+        cls,
+        prior_strength: float,
+        features: Sequence[str],
+        cardinality: Sequence[int],
+        keys: np.ndarray,
+        stats: np.ndarray,
+    ) -> CountsProfile:
+        """Fitted counts from :meth:`parts` (checked by whoever received them)."""
+        return cls(prior_strength, tuple(features), tuple(cardinality), keys, stats)
+
     def _lookup(self, codes: np.ndarray) -> np.ndarray:
         """The (any, l1, l2) x (n, n_yes) statistics of each row's context (zeros for unseen contexts)."""
         if self._keys is None or self._stats is None:
             raise NotFittedError("CountsProfile used before fit")
-        keys = _mixed_radix(np.asarray(codes), self._cardinality)
+        keys = mixed_radix(np.asarray(codes), self._cardinality)
         if not len(self._keys):  # fitted on no rows: every context is unseen
             return np.zeros((len(keys), 3, 2))
         pos = np.clip(np.searchsorted(self._keys, keys), 0, len(self._keys) - 1)

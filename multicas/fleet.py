@@ -14,19 +14,41 @@ the action's previous profile chose by its search (:func:`multicas.profiles.carr
 feature update costs a refit, not a new search. The belief about lambda that robots build from the same
 profiles on the same feature set is the same array for each of them: :meth:`FleetCompetence.belief`
 computes it once and hands every such robot the same read-only arrays.
+
+Where the robots are agent processes of their own (``multicas agent``), the fleet lives in the world, which
+has every robot's records in the run's order: it fits each profile once and sends it to every agent
+process as a :class:`FleetTable`, its predictions at every context a robot on those features can be in,
+with the counts over the same rows (the wire format: :mod:`multicas.runtime.fleet_wire`). An agent process
+holds a :class:`RelayedFleet` of the tables it received, whose profiles (:class:`TableProfile`) predict
+exactly what the fitted ones do (the same floats: a run of processes writes the in-process metrics). So a
+profile is fitted once per change of the data, not once per process, and no agent process reads another
+robot's records.
 """
 
 from __future__ import annotations
 
 from collections import OrderedDict
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
+import numpy as np
+
 from multicas.campus import Campus
 from multicas.domain import DomainModel
-from multicas.feedback import CountsProfile, FeedbackLog, FeedbackProfile, FeedbackRecord
+from multicas.errors import ConfigError
+from multicas.feedback import (
+    KIND_OF_ACTION,
+    CountsProfile,
+    FeedbackLog,
+    FeedbackProfile,
+    FeedbackRecord,
+    FeedbackTable,
+    mixed_radix,
+    state_codes,
+)
 from multicas.profiles import carry_hyperparameters
+from multicas.types import ACTION_INDEX
 
 #: Beliefs kept by :meth:`FleetCompetence.belief` (robots on more feature sets recompute theirs).
 BELIEF_CACHE_SIZE = 4
@@ -54,7 +76,53 @@ class FittedProfile:
     version: int
 
 
-class FleetCompetence:
+class FleetBeliefs:
+    """What a robot reads of a fleet: its fitted profiles, and beliefs computed once for every robot that asks
+    with the same domain, profiles and settings. Subclasses say where the profiles come from."""
+
+    def __init__(self) -> None:
+        self._versions: dict[int, int] = {}  # id of a profile (kept alive by the subclass) -> its last fit
+        self._beliefs: OrderedDict[tuple[object, ...], tuple[tuple[object, ...], Any]] = OrderedDict()
+
+    def fitted(self, action: str, features: tuple[str, ...]) -> FittedProfile | None:
+        """The fleet's profile of ``action`` over ``features``; None while the fleet has no answer for it."""
+        raise NotImplementedError
+
+    def belief(
+        self,
+        domain: DomainModel,
+        profiles: Mapping[str, FeedbackProfile],
+        counts: Mapping[str, CountsProfile],
+        settings: object,
+        compute: Callable[[], T],
+    ) -> T:
+        """What ``compute`` returns for a robot on ``domain`` with these profiles, counts and settings;
+        computed once for every robot that asks with the same campus, active features and objects.
+
+        The entry holds the objects themselves (not only their ids), so an id is never reused while its
+        entry lives; a profile refitted in place has a new fit number, so it is a new key.
+        """
+        parts = (domain.campus, *profiles.values(), *counts.values())
+        key = (
+            tuple(sorted((kind, tuple(names)) for kind, names in domain.active.items())),
+            settings,
+            id(domain.campus),
+            tuple(sorted((a, id(p), self._versions.get(id(p), -1)) for a, p in profiles.items())),
+            tuple(sorted((a, id(c)) for a, c in counts.items())),
+        )
+        cached = self._beliefs.get(key)
+        if cached is not None:
+            self._beliefs.move_to_end(key)
+            value: T = cached[1]
+            return value
+        value = compute()
+        self._beliefs[key] = (parts, value)
+        while len(self._beliefs) > BELIEF_CACHE_SIZE:
+            self._beliefs.popitem(last=False)
+        return value
+
+
+class FleetCompetence(FleetBeliefs):
     """lambda learned from every robot's records (see the module docstring).
 
     Args:
@@ -63,13 +131,13 @@ class FleetCompetence:
     """
 
     def __init__(self, campus: Campus, profile_factory: Callable[[], FeedbackProfile]) -> None:
+        super().__init__()
         self.log = FeedbackLog(campus)
         self.profile_factory = profile_factory
         self._fitted: dict[tuple[str, tuple[str, ...]], FittedProfile] = {}
         self._latest: dict[str, FeedbackProfile] = {}
-        self._versions: dict[int, int] = {}  # id of a profile (kept alive in _fitted) -> its last fit
         self._fits = 0
-        self._beliefs: OrderedDict[tuple[object, ...], tuple[tuple[object, ...], Any]] = OrderedDict()
+        self._tables: dict[tuple[str, tuple[str, ...]], FleetTable] = {}
 
     def add(self, record: FeedbackRecord) -> bool:
         """Take in one robot's record (idempotent by record id); returns False if it was known."""
@@ -105,35 +173,115 @@ class FleetCompetence:
         self._versions[id(profile)] = self._fits
         return entry
 
-    def belief(
-        self,
-        domain: DomainModel,
-        profiles: Mapping[str, FeedbackProfile],
-        counts: Mapping[str, CountsProfile],
-        settings: object,
-        compute: Callable[[], T],
-    ) -> T:
-        """What ``compute`` returns for a robot on ``domain`` with these profiles, counts and settings;
-        computed once for every robot that asks with the same campus, active features and objects.
+    def table(self, action: str, features: tuple[str, ...], complete: DomainModel) -> FleetTable | None:
+        """:meth:`fitted` as a :class:`FleetTable` over every context of ``action`` on ``features`` in the
+        ``complete`` model (the campus with every feature active); None while the fleet has no answer."""
+        entry = self.fitted(action, features)
+        if entry is None:
+            return None
+        key = (action, features)
+        made = self._tables.get(key)
+        if made is not None and made.version == entry.version:
+            return made
+        contexts = fleet_contexts(complete, action, features)
+        every = np.ones(len(contexts), dtype=np.int64)
+        yes = np.stack([entry.profile.predict_yes(contexts, every * level) for level in (1, 2)], axis=1)
+        made = FleetTable(action, features, entry.version, entry.rows, contexts, yes, entry.counts)
+        self._tables[key] = made
+        return made
 
-        The entry holds the objects themselves (not only their ids), so an id is never reused while its
-        entry lives; a profile refitted in place has a new fit number, so it is a new key.
-        """
-        parts = (domain.campus, *profiles.values(), *counts.values())
-        key = (
-            tuple(sorted((kind, tuple(names)) for kind, names in domain.active.items())),
-            settings,
-            id(domain.campus),
-            tuple(sorted((a, id(p), self._versions.get(id(p), -1)) for a, p in profiles.items())),
-            tuple(sorted((a, id(c)) for a, c in counts.items())),
-        )
-        cached = self._beliefs.get(key)
-        if cached is not None:
-            self._beliefs.move_to_end(key)
-            value: T = cached[1]
-            return value
-        value = compute()
-        self._beliefs[key] = (parts, value)
-        while len(self._beliefs) > BELIEF_CACHE_SIZE:
-            self._beliefs.popitem(last=False)
-        return value
+
+def fleet_contexts(complete: DomainModel, action: str, features: Sequence[str]) -> np.ndarray:
+    """The distinct codes of ``features`` over the states of ``complete`` where ``action`` is the obstacle
+    action: every context a robot sensing ``features`` can meet there (its states refine no further)."""
+    states = np.flatnonzero(complete.obstacle_action == ACTION_INDEX[action])
+    codes = state_codes(complete, features, states, KIND_OF_ACTION[action])
+    return np.unique(codes, axis=0).astype(np.int16)
+
+
+@dataclass(frozen=True, eq=False)
+class FleetTable:
+    """A fitted fleet profile as what it predicts: all an agent process needs of it, with no model inside.
+
+    Attributes:
+        action: the obstacle action.
+        features: the features the profile uses (its kind's, then the globals, as a robot asks for them).
+        version: the fit number (:attr:`FittedProfile.version`).
+        rows: the rows it was fitted on.
+        contexts: int16 codes (n, len(features)), distinct rows: every context a robot on ``features`` meets.
+        yes: float (n, 2): P(yes) in each context at levels 1 and 2.
+        counts: the counts over the same rows and features.
+    """
+
+    action: str
+    features: tuple[str, ...]
+    version: int
+    rows: int
+    contexts: np.ndarray
+    yes: np.ndarray
+    counts: CountsProfile
+
+    def fitted(self) -> FittedProfile:
+        """The table as a fitted profile a robot plans with."""
+        cardinality = self.counts.parts()[0]
+        profile = TableProfile(self.features, cardinality, self.contexts, self.yes)
+        return FittedProfile(profile, self.counts, self.rows, self.version)
+
+
+class TableProfile:
+    """A profile that predicts by looking up a :class:`FleetTable`'s contexts (it cannot be fitted here).
+
+    Raises (from :meth:`predict_yes`):
+        ConfigError: a context the table does not hold (the world sent another campus's or features' table).
+    """
+
+    def __init__(
+        self, features: tuple[str, ...], cardinality: Sequence[int], contexts: np.ndarray, yes: np.ndarray
+    ) -> None:
+        self.features = tuple(features)
+        self.cardinality = tuple(cardinality)
+        keys = mixed_radix(contexts, self.cardinality)
+        order = np.argsort(keys, kind="stable")
+        self._keys, self._yes = keys[order], yes[order]
+
+    def fit(self, table: FeedbackTable, features: Sequence[str]) -> TableProfile:
+        """Refused: the fleet's profiles are fitted where its records are."""
+        raise ConfigError("a relayed fleet profile is fitted by the world, not by an agent")
+
+    def predict_yes(self, codes: np.ndarray, levels: np.ndarray) -> np.ndarray:
+        """P(yes) for rows of codes over :attr:`features` at ``levels`` (1 or 2), as the fitted profile said."""
+        keys = mixed_radix(np.asarray(codes), self.cardinality)
+        if not len(self._keys):
+            raise ConfigError(f"the fleet's profile over {'+'.join(self.features)} holds no context")
+        pos = np.minimum(np.searchsorted(self._keys, keys), len(self._keys) - 1)
+        if not np.array_equal(self._keys[pos], keys):
+            raise ConfigError(f"the fleet's profile over {'+'.join(self.features)} lacks a context of this robot")
+        return self._yes[pos, np.asarray(levels, dtype=np.int64) - 1]
+
+
+class RelayedFleet(FleetBeliefs):
+    """The fleet of an agent process: the tables the world sent (:meth:`install`), as fitted profiles."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._entries: dict[tuple[str, tuple[str, ...]], FittedProfile] = {}
+
+    def install(self, tables: Iterable[FleetTable]) -> int:
+        """Take the world's tables (a table of a version already held is skipped); returns how many were new."""
+        new = 0
+        for table in tables:
+            key = (table.action, table.features)
+            held = self._entries.get(key)
+            if held is not None and held.version == table.version:
+                continue
+            if held is not None:
+                self._versions.pop(id(held.profile), None)
+            entry = table.fitted()
+            self._entries[key] = entry
+            self._versions[id(entry.profile)] = entry.version
+            new += 1
+        return new
+
+    def fitted(self, action: str, features: tuple[str, ...]) -> FittedProfile | None:
+        """The table the world sent for ``action`` over ``features``; None if it sent none (no answer yet)."""
+        return self._entries.get((action, features))

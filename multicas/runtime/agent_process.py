@@ -10,9 +10,11 @@ offers its robots to the world (``join``, repeated until the world answers), bui
 run's settings the world sends (seeded exactly as in ``multicas run``), then answers every world message:
 it starts episodes (and sends each start's plan, which the world scores against the truth for the
 metrics: this process never reads the operators' truth, except to hand it to an oracle learner), observes
-outcomes, picks actions and hands back its records. A fleet-wide competence learns from every robot's records,
-which the world forwards in the run's order. It exits 0 when the world finishes the run, 1 when the world
-leaves or stays silent for ``--idle-timeout`` seconds, 2 for bad input.
+outcomes, picks actions and hands back its records. With a fleet-wide competence its robots plan with the
+profiles the world fitted on every robot's records and sends with the ``end`` and ``reset`` messages
+(:mod:`multicas.runtime.fleet_wire`): this process reads no other robot's records. It exits 0 when the
+world finishes the run, 1 when the world leaves or stays silent for ``--idle-timeout`` seconds, 2 for bad
+input.
 """
 
 from __future__ import annotations
@@ -30,9 +32,10 @@ import zenoh
 
 from multicas.campus import load_campus
 from multicas.errors import ConfigError, MulticasError, TransportError
-from multicas.feedback import FeedbackRecord
+from multicas.fleet import RelayedFleet
 from multicas.planning import warm_up
 from multicas.runtime.config import RunConfig
+from multicas.runtime.fleet_wire import decode_tables
 from multicas.runtime.robots import LocalRobots, build_local, robot_index
 from multicas.runtime.world_messages import AgentReply, WorldMessage, decode_reset, decode_step
 from multicas.transport.config import TransportConfig, add_security_arguments, auth_from_args, open_session
@@ -74,7 +77,6 @@ class AgentProcess:
         self.idle_timeout_s = idle_timeout_s
         self.local: LocalRobots | None = None
         self.bad_messages = 0
-        self._fleet_pending: list[FeedbackRecord] = []
         self._outcome = threading.Event()
         self._failure: Exception | None = None
         self._heard = time.monotonic()
@@ -157,17 +159,14 @@ class AgentProcess:
         local = self.local
         if local is None:
             return
-        self._fleet_pending.extend(message.records)
-        if message.kind == "end":
-            if local.fleet is not None:
-                for record in self._fleet_pending:
-                    local.fleet.add(record)
-            self._fleet_pending.clear()
-            local.end_episode()
-            return
         own = [a for a in self.robots if a in message.robots]
         try:
-            if message.kind == "reset":
+            if message.fleet and isinstance(local.fleet, RelayedFleet):
+                first = next(iter(local.agents.values()))
+                local.fleet.install(decode_tables(message.fleet, first.campus, f"{message.kind}: fleet"))
+            if message.kind == "end":
+                local.end_episode()
+            elif message.kind == "reset":
                 self._reset(local, message, own)
             else:
                 self._step(local, message, own)
@@ -187,7 +186,6 @@ class AgentProcess:
         if any(robot_index(r) >= config.robots for r in self.robots):
             raise ConfigError(f"the run has {config.robots} robots; this process drives {', '.join(self.robots)}")
         self.local = build_local(config, campus, pool, run, self.robots, scoring=False)
-        self.local.feed_fleet = False
         log.info("agent %s: %s ready for run %s", self.proc, ", ".join(self.robots), run)
 
     def _reset(self, local: LocalRobots, message: WorldMessage, own: list[str]) -> None:

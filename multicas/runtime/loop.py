@@ -23,7 +23,7 @@ from multicas.campus import Campus, load_campus
 from multicas.consistency import operator_consistency
 from multicas.errors import ConfigError
 from multicas.feedback import FeedbackRecord
-from multicas.fleet import FleetCompetence
+from multicas.fleet import FleetBeliefs
 from multicas.runtime.config import RunConfig
 from multicas.runtime.evaluation import EpisodeStart, Evaluator, baseline_row
 from multicas.runtime.folder import RESUME_FILE, RunFiles, check_resumable, prepare_out, stored_config, write_config
@@ -103,7 +103,7 @@ class _State:
     published: int = 0
     authority: dict[str, object] | None = None
     first: bool = True
-    fleet: FleetCompetence | None = None
+    fleet: FleetBeliefs | None = None
 
 
 def _resume(config: RunConfig, out: Path | None, existing: str, live: dict[str, object]) -> tuple[int, _State | None]:

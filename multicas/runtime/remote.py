@@ -8,8 +8,9 @@ waits that step (``wait`` alone), which is logged and counted (``config.json``, 
 Agent processes hold liveliness tokens: one that leaves is reported by name and its robots wait from then
 on while the others go on. Every wait has a timeout.
 
-The world forwards each robot's records to the discovery service and, with every message, to every agent
-process (a fleet-wide competence learns from every robot's records, in the run's order). It computes each
+The world forwards each robot's records to the discovery service, and with a fleet-wide competence it feeds
+them to the fleet (:class:`~multicas.runtime.fleet_wire.FleetSender`, in the run's order), fits each profile
+once and sends the profiles to every agent process with the ``end`` and ``reset`` messages. It computes each
 robot's execution statistics from the outcomes it applied, so the metrics of a robot whose process is
 gone are still written (its plan's scores are then NaN). It also scores every robot's start against the
 truth, from the plan the robot's process sends (:mod:`multicas.runtime.plan_wire`): the truth stays in
@@ -32,6 +33,7 @@ from multicas.campus import Campus
 from multicas.errors import ConfigError, TransportError
 from multicas.feedback import FeedbackRecord
 from multicas.runtime.evaluation import EpisodeStart, Evaluator
+from multicas.runtime.fleet_wire import FleetSender
 from multicas.runtime.outputs import MetricsRow
 from multicas.runtime.robots import FeatureTaker, Starts, robot_index
 from multicas.runtime.world_messages import AgentReply, WorldMessage, reset_observation, step_observation
@@ -54,6 +56,8 @@ class _Taker:
 
     def set_active_features(self, active: Mapping[str, tuple[str, ...]], version: int | None = None) -> bool:
         self.owner.updates[self.name] = {"active": {k: list(v) for k, v in active.items()}, "version": version}
+        if self.owner.fleet is not None:
+            self.owner.fleet.follow(self.name, active, version)
         return True
 
 
@@ -70,6 +74,7 @@ class RemoteRobots:
         step_deadline_s: how long the world waits for a step's actions.
         start_deadline_s: how long it waits for the replies to a reset (planning and scoring take longer).
         join_timeout_s: how long it waits for agent processes to offer every robot.
+        fleet: the fleet-wide competence whose profiles the agent processes plan with, or None.
     """
 
     def __init__(
@@ -84,6 +89,7 @@ class RemoteRobots:
         step_deadline_s: float,
         start_deadline_s: float = 300.0,
         join_timeout_s: float = 60.0,
+        fleet: FleetSender | None = None,
     ) -> None:
         self.run, self.names, self.config = run, list(names), dict(config)
         self.step_deadline_s, self.start_deadline_s, self.join_timeout_s = (
@@ -93,6 +99,7 @@ class RemoteRobots:
         )
         self.rules = RecordRules.for_campus(campus)
         self.evaluator = evaluator
+        self.fleet = fleet
         #: The complete states each robot visited (the visited-states level-optimality).
         self.visited: dict[str, set[int]] = {a: set() for a in self.names}
         self.procs: dict[str, tuple[str, ...]] = {}
@@ -110,7 +117,6 @@ class RemoteRobots:
         self._events: queue.Queue[tuple[str, str, bytes]] = queue.Queue()
         self._round = 0
         self._pending: dict[str, dict[str, Any]] = {}
-        self._outbox: list[FeedbackRecord] = []
         self._ready: list[FeedbackRecord] = []
         self._prefetched: dict[str, int] | None = None
         self._stats = {a: EpisodeStats() for a in self.names}
@@ -245,7 +251,7 @@ class RemoteRobots:
 
     def _send(self, message: WorldMessage) -> None:
         """``message`` to every live process, each with its own robots' part; a step with nothing for a
-        process (none of its robots, no records) is not sent to it."""
+        process (none of its robots) is not sent to it."""
         live = {proc: robots for proc, robots in self.procs.items() if proc not in self.dead}
         for proc, payload in message.encode_for(live, skip_empty=message.kind == "step").items():
             self._pubs[proc].put(payload)
@@ -296,8 +302,7 @@ class RemoteRobots:
 
     def _message(self, kind: str, **fields: Any) -> WorldMessage:
         self._round += 1
-        records, self._outbox = tuple(self._outbox), []
-        return WorldMessage(kind=kind, round=self._round, records=records, **fields)
+        return WorldMessage(kind=kind, round=self._round, **fields)
 
     # ------------------------------------------------------------------ the Robots protocol
     def begin(
@@ -316,7 +321,8 @@ class RemoteRobots:
         robots = {a: reset_observation(i["pose"], i["globals"], tasks[a], i["goal"]) for a, i in infos.items()}
         updates, self.updates = self.updates, {}
         fields = {"episode": episode, "trial": trial, "number": number, "checkpoint": checkpoint}
-        message = self._message("reset", robots=robots, live=tuple(infos), updates=updates, **fields)
+        fleet = () if self.fleet is None else self.fleet.at_start()
+        message = self._message("reset", robots=robots, live=tuple(infos), updates=updates, fleet=fleet, **fields)
         replies = self._exchange(message, list(infos), self.start_deadline_s)
         self._prefetched = self._actions(replies, list(infos), 0)
         here = {a: self.evaluator.complete_state(i["pose"], i["globals"]) for a, i in infos.items()}
@@ -376,7 +382,8 @@ class RemoteRobots:
 
     def _take_ready(self) -> list[FeedbackRecord]:
         ready, self._ready = self._ready, []
-        self._outbox.extend(ready)
+        if self.fleet is not None:
+            self.fleet.add(ready)
         return ready
 
     def end_trial(self) -> list[FeedbackRecord]:
@@ -399,7 +406,7 @@ class RemoteRobots:
 
     def end_episode(self) -> None:
         """Tell the agent processes the episode is over (they refit and update kappa before the next reset)."""
-        self._send_all(self._message("end").to_json())
+        self._send_all(self._message("end", fleet=() if self.fleet is None else self.fleet.at_end()).to_json())
 
     def takers(self) -> Mapping[str, FeatureTaker]:
         """Stand-ins that send feature updates with the next reset."""

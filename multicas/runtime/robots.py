@@ -20,7 +20,7 @@ from multicas.campus import Campus
 from multicas.errors import ConfigError
 from multicas.exploration import ExploreSettings
 from multicas.feedback import FeedbackRecord
-from multicas.fleet import FleetCompetence
+from multicas.fleet import FleetBeliefs, FleetCompetence, RelayedFleet
 from multicas.profiles import make_profile_factory
 from multicas.runtime.config import RunConfig
 from multicas.runtime.evaluation import EpisodeStart, Evaluator, PlanReport, freeze_learner, plan_report
@@ -131,6 +131,16 @@ def agent_seeds(config: RunConfig) -> list[np.random.SeedSequence]:
     return list(np.random.SeedSequence(config.seed).spawn(3 + config.robots)[3:])
 
 
+def fleet_competence(config: RunConfig, campus: Campus) -> FleetCompetence | None:
+    """The run's fleet-wide competence (``competence="shared"`` and the CAS learner), or None: its profiles are
+    seeded as the first robot's own would be."""
+    if config.competence != "shared" or config.learner != "cas":
+        return None
+    seed = int(agent_seeds(config)[0].generate_state(1)[0] >> 1)
+    factory = make_profile_factory(config.profile, seed, search=True, operator_model=config.operator_model)
+    return FleetCompetence(campus, factory)
+
+
 def build_local(
     config: RunConfig,
     campus: Campus,
@@ -142,18 +152,15 @@ def build_local(
 ) -> LocalRobots:
     """The agents ``names`` (of the run's ``robot_0`` ..), seeded as in a run of every robot, with baselines.
 
-    The fleet-wide profiles (``competence="shared"``) are seeded as the first robot's own would be.
-    ``scoring=False``: the robots are scored elsewhere (by the world, for an agent process), so nothing here
-    reads the operators' truth, except to hand it to an oracle learner.
+    ``scoring=False``: the robots are those of an agent process, scored by the world, so nothing here reads
+    the operators' truth, except to hand it to an oracle learner; their fleet-wide profiles are the world's
+    (a :class:`~multicas.fleet.RelayedFleet` of the tables it sends).
     """
     settings = agent_settings(config)
     seqs = agent_seeds(config)
-    fleet = None
-    if config.competence == "shared" and config.learner == "cas":
-        fleet_factory = make_profile_factory(
-            config.profile, int(seqs[0].generate_state(1)[0] >> 1), search=True, operator_model=config.operator_model
-        )
-        fleet = FleetCompetence(campus, fleet_factory)
+    fleet: FleetBeliefs | None = fleet_competence(config, campus) if scoring else None
+    if not scoring and config.competence == "shared" and config.learner == "cas":
+        fleet = RelayedFleet()
     agents = {}
     for name in names:
         i = robot_index(name)
@@ -189,9 +196,8 @@ class LocalRobots:
         visited: the complete states each robot visited (the visited-states level-optimality).
         evaluator: scores each start against the truth (metrics only); None: the starts are scored elsewhere
             (:meth:`start_agents` only, for an agent process).
-        fleet: the fleet-wide competence, or None.
-        feed_fleet: add each record to ``fleet`` as it is produced (False: the caller feeds the fleet every
-            robot's records in the run's order, as an agent process does at the end of an episode).
+        fleet: the fleet-wide competence (fed each record as it is produced), the world's profiles as an agent
+            process receives them, or None.
     """
 
     def __init__(
@@ -199,15 +205,12 @@ class LocalRobots:
         agents: dict[str, CASAgent],
         visited: dict[str, set[int]],
         evaluator: Evaluator | None,
-        fleet: FleetCompetence | None,
-        *,
-        feed_fleet: bool = True,
+        fleet: FleetBeliefs | None,
     ) -> None:
         self.agents = agents
         self.visited = visited
         self.evaluator = evaluator
         self.fleet = fleet
-        self.feed_fleet = feed_fleet
         self.poses: dict[str, Pose] = {}
 
     def begin(
@@ -256,7 +259,7 @@ class LocalRobots:
         self.poses[name] = info["pose"]
         if self.evaluator is not None:
             self.visited[name].add(self.evaluator.complete_state(info["pose"], info["globals"]))
-        if record is not None and self.feed_fleet and self.fleet is not None:
+        if record is not None and isinstance(self.fleet, FleetCompetence):
             self.fleet.add(record)
         return record
 

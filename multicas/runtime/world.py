@@ -23,10 +23,11 @@ from multicas.campus import Campus
 from multicas.errors import ConfigError
 from multicas.runtime.config import RunConfig
 from multicas.runtime.evaluation import Evaluator
+from multicas.runtime.fleet_wire import FleetSender
 from multicas.runtime.loop import run
 from multicas.runtime.outputs import RunResult
 from multicas.runtime.remote import RemoteRobots
-from multicas.runtime.robots import Robots, agent_settings
+from multicas.runtime.robots import Robots, agent_settings, fleet_competence
 from multicas.runtime.signals import StopRequest
 from multicas.transport.config import TransportConfig, close_quietly, open_raw, parse_endpoint
 from multicas.transport.security import load_credentials, warn_insecure
@@ -96,6 +97,9 @@ def run_world(
         # The truth the starts are scored on, solved while the agent processes start up (the world waits anyway).
         warm = threading.Thread(target=evaluator.warm, args=(range(len(names)),), name="truth-warm-up", daemon=True)
         warm.start()
+        # The fleet learns from the records alone; of the evaluator it takes the campus's complete model (its
+        # structure: which contexts exist), never the truth.
+        fleet = fleet_competence(cfg, campus)
         robots = RemoteRobots(
             session,
             run_name,
@@ -106,6 +110,7 @@ def run_world(
             step_deadline_s=settings.step_deadline_s,
             start_deadline_s=settings.start_deadline_s,
             join_timeout_s=settings.join_timeout_s,
+            fleet=None if fleet is None else FleetSender(fleet, campus, evaluator.complete, names),
         )
         try:
             robots.connect()

@@ -2,7 +2,8 @@
 
 Each round the world sends every agent process a :class:`WorldMessage` of its own on
 ``multicas/{run}/world/step/{proc}``, carrying the observations of that process's robots, keyed by robot
-(and every robot's records, for a fleet-wide competence); each agent process answers with one
+(and, at the end of an episode and the start of the next, the fleet-wide profiles the world fitted on every
+robot's records: :mod:`multicas.runtime.fleet_wire`); each agent process answers with one
 :class:`AgentReply` on ``multicas/{run}/world/action/{proc}`` carrying the actions (and the records,
 scores, baselines) of all its robots. A process thus decodes its own robots' observations only, and an
 agent's identity reads no other robot's observations (the access control says so too). ``round`` numbers
@@ -30,6 +31,7 @@ from multicas.errors import TransportError
 from multicas.feedback import KIND_OF_ACTION, FeedbackRecord
 from multicas.messages import SCHEMA_VERSION, decode_record, encode_message, encode_record, message_field
 from multicas.runtime.evaluation import PlanReport
+from multicas.runtime.fleet_wire import check_tables
 from multicas.runtime.plan_wire import decode_report, reports_field
 from multicas.types import ACTIONS, N_ACTIONS, N_LEVELS, AnswerStatus, Signal, StepInfo
 from multicas.validation import MAX_COUNTER, RecordRules, is_clean, text_map, validate_id
@@ -51,15 +53,16 @@ MAX_MESSAGE_BYTES = 1024 * 1024
 class WorldMessage:
     """What the world sends every agent process (see the module docstring).
 
-    ``robots`` maps robot -> its reset or step observation (plain JSON values); ``records`` are every
-    robot's records since the last message, in the run's order (fleet-wide competence learns from them).
+    ``robots`` maps robot -> its reset or step observation (plain JSON values); ``fleet`` holds the
+    fleet-wide profiles the world fitted (JSON objects, checked against the campus by the agent process:
+    :func:`multicas.runtime.fleet_wire.decode_tables`).
     """
 
     kind: str
     round: int = 0
     robots: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
     live: tuple[str, ...] = ()
-    records: tuple[FeedbackRecord, ...] = ()
+    fleet: tuple[dict[str, Any], ...] = ()
     episode: int = 0
     trial: int = 0
     number: int = 0
@@ -69,25 +72,21 @@ class WorldMessage:
     config: Mapping[str, Any] = field(default_factory=dict)
     procs: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
 
-    def record_texts(self) -> list[str]:
-        """The records as the message carries them (each its own JSON text)."""
-        return [encode_record(r).decode("utf-8") for r in self.records]
-
     def to_json(self) -> bytes:
         """Encode (the message as it is: :meth:`encode_for` encodes the parts of several processes)."""
         return self._shared_json()[:-1] + b"," + self._own_json(self.robots, self.live, self.updates)[1:]
 
     def encode_for(self, procs: Mapping[str, Sequence[str]], *, skip_empty: bool = False) -> dict[str, bytes]:
         """Each process's message, encoded: the observations, liveness and updates of its own robots only
-        (``procs``: process -> its robots), and what every process gets (the records above all), encoded once.
-        ``skip_empty``: leave out a process with nothing in its part and no records."""
+        (``procs``: process -> its robots), and what every process gets (the fleet's tables), encoded once.
+        ``skip_empty``: leave out a process with nothing in its part and no tables."""
         shared = self._shared_json()[:-1] + b","
         out = {}
         for proc, robots in procs.items():
             mine = set(robots)
             own = {a: o for a, o in self.robots.items() if a in mine}
             live = [a for a in self.live if a in mine]
-            if skip_empty and not (own or live or self.records):
+            if skip_empty and not (own or live or self.fleet):
                 continue
             updates = {a: u for a, u in self.updates.items() if a in mine}
             out[proc] = shared + self._own_json(own, live, updates)[1:]
@@ -97,7 +96,7 @@ class WorldMessage:
         body = {
             "kind": self.kind,
             "round": self.round,
-            "records": self.record_texts(),
+            "fleet": list(self.fleet),
             "episode": self.episode,
             "trial": self.trial,
             "number": self.number,
@@ -130,7 +129,7 @@ class WorldMessage:
             round=_count(message_field(data, kind, "round", int), f"{kind}: round"),
             robots=robots,
             live=_ids(message_field(data, kind, "live", list), f"{kind}: live"),
-            records=_records(message_field(data, kind, "records", list), None),
+            fleet=check_tables(message_field(data, kind, "fleet", list), f"{kind}: fleet"),
             episode=_count(message_field(data, kind, "episode", int), f"{kind}: episode"),
             trial=_count(message_field(data, kind, "trial", int), f"{kind}: trial"),
             number=_count(message_field(data, kind, "number", int), f"{kind}: number"),

@@ -17,9 +17,11 @@ import zenoh
 from multicas.autonomy import CostModel
 from multicas.campus import Campus, load_campus
 from multicas.domain import build_domain, complete_features
-from multicas.feedback import FeedbackRecord
+from multicas.feedback import CountsProfile, FeedbackRecord
+from multicas.fleet import FleetCompetence
 from multicas.runtime import RunConfig
 from multicas.runtime.evaluation import Evaluator
+from multicas.runtime.fleet_wire import FleetSender
 from multicas.runtime.remote import WAIT_ACTION, RemoteRobots
 from multicas.runtime.robots import build_local
 from multicas.runtime.world_messages import AgentReply, WorldMessage
@@ -89,11 +91,12 @@ def pair() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
         yield sessions
 
 
-def connected(pair, small: Campus, procs: dict[str, list[str]], deadline_s: float = 0.3):
+def connected(pair, small: Campus, procs: dict[str, list[str]], deadline_s: float = 0.3, fleet=None):
     """A world with ``procs`` joined and ready (the agent offers its robots until the world took them)."""
     world_session, agent_session = pair
     robots = RemoteRobots(world_session, RUN, NAMES, {"robots": 2}, small, evaluator=evaluator(small),
-                          step_deadline_s=deadline_s, start_deadline_s=5.0, join_timeout_s=10.0)  # fmt: skip
+                          step_deadline_s=deadline_s, start_deadline_s=5.0, join_timeout_s=10.0,
+                          fleet=fleet)  # fmt: skip
     agent = ScriptedAgent(agent_session, procs)
     stop = threading.Event()
 
@@ -132,7 +135,8 @@ def test_every_robot_acts_when_its_process_answers_in_time(pair, small: Campus) 
     assert wait_until(lambda: agent.seen[-1].kind == "finish", 5.0)
 
 
-def test_each_process_gets_its_own_robots_observations_and_every_record(pair, small: Campus) -> None:
+def test_each_process_gets_its_own_robots_observations_and_no_records(pair, small: Campus) -> None:
+    """A process reads its own robots' observations; records go to discovery and the fleet, never to agents."""
     robots, agent = connected(pair, small, {"robot_0": ["robot_0"], "robot_1": ["robot_1"]})
     domain = build_domain(small, complete_features(small))
     door = int(np.flatnonzero(domain.obstacle_action == ACTION_INDEX["open"])[0])
@@ -156,10 +160,47 @@ def test_each_process_gets_its_own_robots_observations_and_every_record(pair, sm
         for proc, message in steps:
             assert set(message.robots) <= {proc}, (proc, message.robots)
             assert set(message.live) == {proc}
-        assert sorted(p for p, m in steps if m.records == (record,)) == ["robot_0", "robot_1"]
+        raw = [m for _, m in agent.received]
+        assert all(m.fleet == () for m in raw)  # no fleet in this world: nothing but observations
     finally:
         robots.close()
     assert wait_until(lambda: {p for p, m in agent.received if m.kind == "finish"} == set(NAMES), 5.0)
+
+
+def test_the_world_fits_the_fleet_once_and_sends_its_tables_to_every_process(pair, small: Campus) -> None:
+    """At the end of an episode every process gets the tables of the feature sets in use, fitted on the
+    records the agents sent; the next reset carries the table of a set a feature update brought."""
+    complete = build_domain(small, complete_features(small))
+    fleet = FleetCompetence(small, CountsProfile)
+    sender = FleetSender(fleet, small, complete, NAMES)
+    robots, agent = connected(pair, small, {"robot_0": ["robot_0"], "robot_1": ["robot_1"]}, fleet=sender)
+    door = int(np.flatnonzero(complete.obstacle_action == ACTION_INDEX["open"])[0])
+    record = FeedbackRecord(
+        record_id=FeedbackRecord.new_id(RUN, "robot_1", 0, 1), robot="robot_1", operator="op_paper", episode=0,
+        step=1, action="open", level=1, signal="disapprove", features=complete.features(door), run=RUN,
+    )  # fmt: skip
+    try:
+        start(robots)
+        in_time = agent.answer
+        agent.answer = lambda proc, m: [
+            AgentReply(kind="act", proc=proc, round=m.round, actions={proc: 23},
+                       records=(record,) if proc == "robot_1" else ()).to_json()
+        ]  # fmt: skip
+        robots.act(NAMES)
+        agent.answer = in_time
+        assert robots.observe({}, {}, {}) == [record]
+        robots.end_episode()
+        assert wait_until(lambda: {p for p, m in agent.received if m.kind == "end"} == set(NAMES), 5.0)
+        ends = [m for _, m in agent.received if m.kind == "end"]
+        assert all(m.fleet == ends[0].fleet for m in ends)
+        assert [(t["action"], t["rows"]) for t in ends[0].fleet] == [("open", 1)]  # no crosswalk answer yet
+        assert fleet.fits == 1  # once for both processes
+        robots.takers()["robot_0"].set_active_features({**small.active, "door": ("region", "size", "state")}, 1)
+        start(robots)
+        resets = [m for p, m in agent.received if m.kind == "reset"][-2:]
+        assert [tuple(t["features"]) for t in resets[-1].fleet] == [("region", "size", "state")]
+    finally:
+        robots.close()
 
 
 def test_the_world_scores_the_plans_it_is_sent_and_a_plan_that_does_not_fit_scores_nan(

@@ -27,6 +27,8 @@ from multicas.runtime.world_messages import (
 )
 from multicas.types import AnswerStatus, Signal
 
+#: A fleet table as the message layer sees it (a JSON object; its contents are the agent's to check).
+TABLE = {"action": "open", "features": ["region", "state"], "version": 3}
 DOOR = {"region": "b1", "size": "small", "color": "red", "mechanism": "push", "state": "closed", "time_of_day": "day"}
 
 
@@ -67,14 +69,14 @@ def test_a_world_step_round_trips_with_every_robot_keyed() -> None:
         round=12,
         robots={"robot_0": step_observation(step_info(), -1.5, 17), "robot_1": step_observation(step_info(), 0.0, 27)},
         live=("robot_1",),
-        records=(record(),),
+        fleet=(TABLE,),
         updates={"robot_0": {"active": {"door": ["region", "state"]}, "version": 2}},
     )
     back = WorldMessage.from_json(message.to_json())
     assert back.kind == "step"
     assert back.round == 12
     assert back.live == ("robot_1",)
-    assert back.records == (record(),)
+    assert back.fleet == (TABLE,)  # checked against the campus by the agent process (test_runtime_fleet_wire)
     info, reward = decode_step(back.robots["robot_0"], "step of robot_0")
     assert reward == -1.5
     assert info["pose"] == (2, 3, 1, "closed")
@@ -212,7 +214,7 @@ json_values = st.recursive(
 
 
 @settings(max_examples=300, deadline=None)
-@given(st.dictionaries(st.sampled_from(["kind", "round", "robots", "live", "records", "actions", "starts",
+@given(st.dictionaries(st.sampled_from(["kind", "round", "robots", "live", "records", "fleet", "actions", "starts",
                                         "policy", "proc", "updates", "procs", "config", "run", "pose",
                                         "status", "action", "step", "reward"]), json_values))  # fmt: skip
 def test_any_json_object_decodes_or_gives_a_transport_error(body: dict[str, object]) -> None:
@@ -233,14 +235,14 @@ def test_any_plan_report_decodes_or_gives_a_transport_error(body: dict[str, obje
             decode_report(value, "starts.robot_0")
 
 
-def test_each_process_gets_its_own_robots_part_and_every_record() -> None:
+def test_each_process_gets_its_own_robots_part_and_the_fleet_tables() -> None:
     obs = reset_observation((0, 1, -1, ""), {"time_of_day": "night"}, ("a", "b"), (4, 5))
     message = WorldMessage(
         kind="step",
         round=4,
         robots={"robot_0": obs, "robot_1": obs, "robot_2": obs},
         live=("robot_0", "robot_2"),
-        records=(record(),),
+        fleet=(TABLE,),
         updates={"robot_1": {"active": {}, "version": 3}},
     )
     payloads = message.encode_for({"p0": ["robot_0"], "p1": ["robot_1", "robot_2"]})
@@ -249,7 +251,7 @@ def test_each_process_gets_its_own_robots_part_and_every_record() -> None:
     assert set(mine["p1"].robots) == {"robot_1", "robot_2"}
     assert (mine["p0"].live, mine["p1"].live) == (("robot_0",), ("robot_2",))
     assert (dict(mine["p0"].updates), set(mine["p1"].updates)) == ({}, {"robot_1"})
-    assert mine["p0"].records == mine["p1"].records == (record(),)
+    assert mine["p0"].fleet == mine["p1"].fleet == (TABLE,)
     assert all(m.round == 4 and m.kind == "step" for m in mine.values())
     quiet = WorldMessage(kind="step", round=5, robots={"robot_0": obs}, live=("robot_0",))
     assert set(quiet.encode_for({"p0": ["robot_0"], "p1": ["robot_1"]}, skip_empty=True)) == {"p0"}
