@@ -153,9 +153,15 @@ class FeedbackBelief:
 
 
 def _beta_quantile(mean: np.ndarray, strength: np.ndarray, q: float) -> np.ndarray:
-    """The ``q`` quantile of Beta(mean * strength, (1 - mean) * strength)."""
+    """The ``q`` quantile of Beta(mean * strength, (1 - mean) * strength), elementwise.
+
+    Computed once per distinct (mean, strength) pair: the states of one context share both, and the inverse
+    incomplete beta is the dearest part of a belief (the same floats as computing every element)."""
     m = np.clip(mean, 1e-9, 1.0 - 1e-9)
-    return betaincinv(m * strength, (1.0 - m) * strength, q)
+    m, strength = np.broadcast_arrays(m, strength)
+    distinct, inverse = np.unique((m + 1j * strength).ravel(), return_inverse=True)  # one sort of both at once
+    dm, ds = distinct.real, distinct.imag
+    return betaincinv(dm * ds, (1.0 - dm) * ds, q)[inverse.reshape(-1)].reshape(m.shape)
 
 
 def _beta_bounds(mean: np.ndarray, strength: np.ndarray, low: float, high: float) -> tuple[np.ndarray, np.ndarray]:
