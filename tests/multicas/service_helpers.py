@@ -1,9 +1,12 @@
 """Feedback records and a stand-in for Algorithm 1, shared by the tests of the discovery service, its memory twin,
-its CLI and the record encoders; and how far a run in another process has got."""
+its CLI and the record encoders; how far a run in another process has got; any JSON value (the fuzz tests of
+the total decoders)."""
 
 from __future__ import annotations
 
 from pathlib import Path
+
+from hypothesis import strategies as st
 
 from multicas.discovery.messages import FeatureUpdate
 from multicas.feedback import FeedbackRecord
@@ -56,3 +59,11 @@ def episodes_written(out: Path, robots: int = 2) -> int:
     """Episodes a run of ``robots`` robots has written to ``out/metrics.csv`` so far (one row per robot)."""
     path = out / "metrics.csv"
     return max(len(path.read_text(encoding="utf-8").splitlines()) - 1, 0) // robots if path.is_file() else 0
+
+
+#: Any small JSON value (nested lists and objects of scalars), for the decoders that must be total.
+json_values = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=20),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=10), inner, max_size=4),
+    max_leaves=20,
+)

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from service_helpers import json_values
 
 from multicas.agent import CASAgent
 from multicas.campus import Campus, load_campus
@@ -199,13 +200,6 @@ def test_a_round_trip_keeps_every_number(small) -> None:
             np.testing.assert_array_equal(ours, theirs)
         assert (back.version, back.rows, back.features) == (table.version, table.rows, table.features)
     assert encode_table(decode_tables([sent], small, "fleet")[0]) == sent
-
-
-json_values = st.recursive(
-    st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=12),
-    lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=8), inner, max_size=3),
-    max_leaves=12,
-)
 
 
 @settings(max_examples=300, deadline=None)

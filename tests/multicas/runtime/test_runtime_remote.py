@@ -135,25 +135,31 @@ def test_every_robot_acts_when_its_process_answers_in_time(pair, small: Campus) 
     assert wait_until(lambda: agent.seen[-1].kind == "finish", 5.0)
 
 
+def one_record(robots: RemoteRobots, agent: ScriptedAgent, campus: Campus, robot: str, signal: str) -> FeedbackRecord:
+    """One step in which ``robot``'s process sends a record of a door answer with its action; returns it."""
+    domain = build_domain(campus, complete_features(campus))
+    door = int(np.flatnonzero(domain.obstacle_action == ACTION_INDEX["open"])[0])
+    record = FeedbackRecord(
+        record_id=FeedbackRecord.new_id(RUN, robot, 0, 1), robot=robot, operator="op_paper", episode=0,
+        step=1, action="open", level=1, signal=signal, features=domain.features(door), run=RUN,
+    )  # fmt: skip
+    in_time = agent.answer
+    agent.answer = lambda proc, m: [
+        AgentReply(kind="act", proc=proc, round=m.round, actions={proc: 23},
+                   records=(record,) if proc == robot else ()).to_json()
+    ]  # fmt: skip
+    robots.act(NAMES)
+    agent.answer = in_time
+    assert robots.observe({}, {}, {}) == [record]  # for discovery and the fleet
+    return record
+
+
 def test_each_process_gets_its_own_robots_observations_and_no_records(pair, small: Campus) -> None:
     """A process reads its own robots' observations; records go to discovery and the fleet, never to agents."""
     robots, agent = connected(pair, small, {"robot_0": ["robot_0"], "robot_1": ["robot_1"]})
-    domain = build_domain(small, complete_features(small))
-    door = int(np.flatnonzero(domain.obstacle_action == ACTION_INDEX["open"])[0])
-    record = FeedbackRecord(
-        record_id=FeedbackRecord.new_id(RUN, "robot_0", 0, 1), robot="robot_0", operator="op_paper", episode=0,
-        step=1, action="open", level=1, signal="approve", features=domain.features(door), run=RUN,
-    )  # fmt: skip
     try:
         start(robots)
-        in_time = agent.answer
-        agent.answer = lambda proc, m: [
-            AgentReply(kind="act", proc=proc, round=m.round, actions={proc: 23},
-                       records=(record,) if proc == "robot_0" else ()).to_json()
-        ]  # fmt: skip
-        robots.act(NAMES)
-        agent.answer = in_time
-        assert robots.observe({}, {}, {}) == [record]  # robot_0's record, for discovery and the fleet
+        one_record(robots, agent, small, "robot_0", "approve")
         robots.act(NAMES)
         steps = [(p, m) for p, m in agent.received if m.kind in ("reset", "step")]
         assert {p for p, _ in steps} == {"robot_0", "robot_1"}
@@ -174,21 +180,9 @@ def test_the_world_fits_the_fleet_once_and_sends_its_tables_to_every_process(pai
     fleet = FleetCompetence(small, CountsProfile)
     sender = FleetSender(fleet, small, complete, NAMES)
     robots, agent = connected(pair, small, {"robot_0": ["robot_0"], "robot_1": ["robot_1"]}, fleet=sender)
-    door = int(np.flatnonzero(complete.obstacle_action == ACTION_INDEX["open"])[0])
-    record = FeedbackRecord(
-        record_id=FeedbackRecord.new_id(RUN, "robot_1", 0, 1), robot="robot_1", operator="op_paper", episode=0,
-        step=1, action="open", level=1, signal="disapprove", features=complete.features(door), run=RUN,
-    )  # fmt: skip
     try:
         start(robots)
-        in_time = agent.answer
-        agent.answer = lambda proc, m: [
-            AgentReply(kind="act", proc=proc, round=m.round, actions={proc: 23},
-                       records=(record,) if proc == "robot_1" else ()).to_json()
-        ]  # fmt: skip
-        robots.act(NAMES)
-        agent.answer = in_time
-        assert robots.observe({}, {}, {}) == [record]
+        one_record(robots, agent, small, "robot_1", "disapprove")
         robots.end_episode()
         assert wait_until(lambda: {p for p, m in agent.received if m.kind == "end"} == set(NAMES), 5.0)
         ends = [m for _, m in agent.received if m.kind == "end"]

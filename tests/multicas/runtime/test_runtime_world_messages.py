@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from service_helpers import json_values
 
 from multicas.competence import PlanPolicy
 from multicas.errors import TransportError
@@ -204,13 +205,6 @@ def test_any_bytes_decode_or_give_a_transport_error(payload: bytes) -> None:
     for decode in (WorldMessage.from_json, AgentReply.from_json):
         with contextlib.suppress(TransportError):
             decode(payload)
-
-
-json_values = st.recursive(
-    st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=20),
-    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=10), inner, max_size=4),
-    max_leaves=20,
-)
 
 
 @settings(max_examples=300, deadline=None)
