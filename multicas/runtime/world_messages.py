@@ -27,7 +27,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, TypeVar, cast
 
-from multicas.errors import TransportError
+from multicas.errors import ConfigError, TransportError
 from multicas.feedback import KIND_OF_ACTION, FeedbackRecord
 from multicas.messages import SCHEMA_VERSION, decode_record, encode_message, encode_record, message_field
 from multicas.runtime.evaluation import PlanReport
@@ -105,7 +105,13 @@ class WorldMessage:
             "config": self.config,
             "procs": {k: list(v) for k, v in self.procs.items()},
         }
-        return encode_message(WORLD_KIND, body)
+        shared = encode_message(WORLD_KIND, body)
+        if len(shared) > MAX_MESSAGE_BYTES // 2:  # an agent would refuse it: say so here, once, and stop
+            raise ConfigError(
+                f"a world {self.kind} message would be {len(shared)} bytes before its robots' part, over half the "
+                f"{MAX_MESSAGE_BYTES}-byte limit ({len(self.fleet)} fleet tables: the campus has too many contexts)"
+            )
+        return shared
 
     @staticmethod
     def _own_json(robots: Mapping[str, Any], live: Sequence[str], updates: Mapping[str, Any]) -> bytes:

@@ -14,11 +14,12 @@ from hypothesis import strategies as st
 from service_helpers import json_values
 
 from multicas.competence import PlanPolicy
-from multicas.errors import TransportError
+from multicas.errors import ConfigError, TransportError
 from multicas.feedback import FeedbackRecord
 from multicas.runtime.evaluation import PlanReport
 from multicas.runtime.plan_wire import decode_report, encode_policy
 from multicas.runtime.world_messages import (
+    MAX_MESSAGE_BYTES,
     AgentReply,
     WorldMessage,
     decode_reset,
@@ -249,3 +250,11 @@ def test_each_process_gets_its_own_robots_part_and_the_fleet_tables() -> None:
     assert all(m.round == 4 and m.kind == "step" for m in mine.values())
     quiet = WorldMessage(kind="step", round=5, robots={"robot_0": obs}, live=("robot_0",))
     assert set(quiet.encode_for({"p0": ["robot_0"], "p1": ["robot_1"]}, skip_empty=True)) == {"p0"}
+
+
+def test_a_world_message_an_agent_would_refuse_is_refused_by_the_world_with_its_size() -> None:
+    """Fleet tables too large for a message stop the world with one line, instead of agents dropping every end."""
+    table = {**TABLE, "contexts": "A" * (MAX_MESSAGE_BYTES // 2)}
+    with pytest.raises(ConfigError, match=r"would be \d+ bytes .*1 fleet tables") as err:
+        WorldMessage(kind="end", round=3, fleet=(table,)).to_json()
+    assert "\n" not in str(err.value)
