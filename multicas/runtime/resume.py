@@ -34,7 +34,7 @@ from typing import Any
 from multicas import __version__
 from multicas.errors import ConfigError
 
-FORMAT = 1
+FORMAT = 2
 #: The first line of a resume point; anything else is refused before unpickling.
 MAGIC = b"multicas resume point\n"
 #: A point is written once the time since the last is at least this many times what the last one took.
@@ -45,15 +45,24 @@ def _mapping_proxy(data: dict[Any, Any]) -> MappingProxyType[Any, Any]:
     return MappingProxyType(data)
 
 
+def _live_object(name: str) -> object:
+    """Where a point names a live object; :class:`_Unpickler` resolves it to the run's own object."""
+    raise pickle.UnpicklingError(f"the live object {name!r} can only be put back by load_point")
+
+
 class _Pickler(pickle.Pickler):
+    """Live objects are stored by name through ``reducer_override``, which the C pickler skips for ints, floats,
+    strings and the other builtins (a ``persistent_id`` hook was called for every one of them: 250,000 calls
+    per point of a 16-robot run, over half of its writing time)."""
+
     def __init__(self, file: io.BytesIO, live: Mapping[str, object]) -> None:
         super().__init__(file, protocol=pickle.HIGHEST_PROTOCOL)
         self._live = {id(obj): name for name, obj in live.items()}
 
-    def persistent_id(self, obj: object) -> str | None:
-        return self._live.get(id(obj))
-
     def reducer_override(self, obj: object) -> Any:
+        name = self._live.get(id(obj))
+        if name is not None:
+            return _live_object, (name,)
         if type(obj) is MappingProxyType:
             return _mapping_proxy, (dict(obj),)
         return NotImplemented
@@ -64,10 +73,15 @@ class _Unpickler(pickle.Unpickler):
         super().__init__(file)
         self._live = live
 
-    def persistent_load(self, pid: object) -> object:
-        if not isinstance(pid, str) or pid not in self._live:
-            raise pickle.UnpicklingError(f"unknown live object {pid!r}")
-        return self._live[pid]
+    def find_class(self, module: str, name: str) -> Any:
+        if (module, name) == (__name__, "_live_object"):
+            return self._live_object
+        return super().find_class(module, name)
+
+    def _live_object(self, name: object) -> object:
+        if not isinstance(name, str) or name not in self._live:
+            raise pickle.UnpicklingError(f"unknown live object {name!r}")
+        return self._live[name]
 
 
 @dataclass(slots=True)

@@ -21,6 +21,7 @@ from service_helpers import episodes_written
 from multicas.errors import ConfigError, RunInterrupted
 from multicas.runtime import RunConfig, run
 from multicas.runtime.folder import RESUME_FILE
+from multicas.runtime.resume import ResumePoint, ResumeWriter, load_point
 from multicas.runtime.signals import StopRequest
 from multicas.transport.config import wait_until
 
@@ -160,3 +161,15 @@ def test_signals_to_the_cli_stop_it_and_resume_gives_the_uninterrupted_outputs(
     uninterrupted = _cli(whole)
     uninterrupted.communicate(timeout=300)
     assert_same_run(out, whole)
+
+
+def test_live_objects_are_stored_by_name_and_only_the_loader_puts_them_back(tmp_path: Path) -> None:
+    """The campus a point refers to is the run's own object again; a name the loader lacks is refused."""
+    campus, other = object(), object()
+    path = tmp_path / RESUME_FILE
+    ResumeWriter(path, {"campus": campus}, last_episode=0).write(ResumePoint(0, {"map": campus, "n": [1, 2.5, "x"]}))
+    point = load_point(path, {"campus": other})
+    assert point.state == {"map": other, "n": [1, 2.5, "x"]}
+    assert point.state["map"] is other  # type: ignore[index]
+    with pytest.raises(ConfigError, match="unknown live object 'campus'"):
+        load_point(path, {})
