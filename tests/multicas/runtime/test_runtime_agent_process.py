@@ -9,10 +9,16 @@ from collections.abc import Iterator
 
 import pytest
 import zenoh
+from service_helpers import DOOR
 
+from multicas.campus import load_campus
+from multicas.domain import build_domain, complete_features
 from multicas.errors import ConfigError, TransportError
+from multicas.feedback import CountsProfile, FeedbackRecord
+from multicas.fleet import FleetCompetence, RelayedFleet
 from multicas.runtime import RunConfig
 from multicas.runtime.agent_process import AgentProcess, parse_robots
+from multicas.runtime.fleet_wire import FleetSender
 from multicas.runtime.world_messages import AgentReply, WorldMessage
 from multicas.transport import peer_pair
 from multicas.transport.config import wait_until
@@ -103,3 +109,32 @@ def test_robots_are_parsed(robot, robots, expected) -> None:
 def test_bad_robots_are_refused(robot, robots) -> None:
     with pytest.raises(ConfigError):
         parse_robots(robot, robots)
+
+
+def test_a_bad_fleet_table_is_a_bad_message_and_a_good_one_is_taken(agent) -> None:
+    """The fleet's tables are checked against the campus: a broken one is counted and skipped, never fatal."""
+    world, process, replies, outcome = agent
+    config = dataclasses.asdict(RunConfig(campus="small", robots=1, profile="counts"))
+    for _ in range(120):
+        world.put(STEP, welcome(config))
+        if wait_until(lambda: any(r.kind == "ready" for r in replies), 0.5):
+            break
+    assert process.local is not None
+    fleet = process.local.fleet
+    assert isinstance(fleet, RelayedFleet)  # shared competence (the default): the world's tables
+    campus = load_campus("small")
+    complete = build_domain(campus, complete_features(campus))
+    sender = FleetSender(FleetCompetence(campus, CountsProfile), campus, complete, ["robot_0"])
+    sender.add([FeedbackRecord(
+        record_id=FeedbackRecord.new_id(RUN, "robot_0", 0, 1), robot="robot_0", operator="op_paper", episode=0,
+        step=1, action="open", level=1, signal="approve", features=DOOR, run=RUN,
+    )])  # fmt: skip
+    good = sender.at_end()
+    bad = ({**good[0], "cardinality": [1, 1]},)
+    world.put(STEP, WorldMessage(kind="end", round=2, fleet=bad).to_json())
+    assert wait_until(lambda: process.bad_messages == 1, 10.0)
+    assert fleet.fitted("open", ("region", "state")) is None
+    world.put(STEP, WorldMessage(kind="end", round=3, fleet=good).to_json())
+    assert wait_until(lambda: fleet.fitted("open", ("region", "state")) is not None, 10.0)
+    assert process.bad_messages == 1
+    assert outcome["error"] is None
