@@ -21,7 +21,7 @@ import numpy as np
 from multicas.autonomy import CostModel, KappaUpdate, initial_allowed_levels, level_mask, update_allowed_levels
 from multicas.campus import GLOBAL, KINDS, Campus
 from multicas.cas import CASModel, Plan, all_level_q, build_cas, plan
-from multicas.domain import DomainModel, build_domain, normalise_features
+from multicas.domain import DomainModel, build_domain, is_newer_update, normalise_features
 from multicas.errors import ConfigError
 from multicas.exploration import ExploreSettings, FeedbackBelief, feedback_belief
 from multicas.feedback import KIND_OF_ACTION, CountsProfile, FeedbackLog, FeedbackProfile, FeedbackRecord
@@ -190,7 +190,7 @@ class CASAgent:
         Returns False (and does nothing) if the set is unchanged or not newer than the current version.
         """
         new_active = normalise_features(self.campus, active)
-        if not self.learning or (version is not None and version <= self.feature_version):
+        if not self.learning or not is_newer_update(version, self.feature_version):
             return False
         if version is not None:
             self.feature_version = version

@@ -42,6 +42,12 @@ def complete_features(campus: Campus) -> dict[str, tuple[str, ...]]:
     return {kind: tuple(campus.features[kind]) for kind in (*KINDS, GLOBAL)}
 
 
+def is_newer_update(version: int | None, held: int) -> bool:
+    """Whether a feature update numbered ``version`` (None: unnumbered, always taken) replaces the features of
+    version ``held``: an agent applies it, and the world's fleet follows it, by this one rule."""
+    return version is None or version > held
+
+
 def normalise_features(campus: Campus, active: FeatureSet) -> dict[str, tuple[str, ...]]:
     """Validate ``active`` against ``campus`` and order each kind's features as the campus declares them."""
     result: dict[str, tuple[str, ...]] = {}

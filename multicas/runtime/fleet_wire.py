@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from multicas.campus import GLOBAL, Campus
-from multicas.domain import DomainModel, normalise_features
+from multicas.domain import DomainModel, is_newer_update, normalise_features
 from multicas.errors import ConfigError, TransportError
 from multicas.feedback import KIND_OF_ACTION, CountsProfile, FeedbackRecord
 from multicas.fleet import FleetCompetence, FleetTable
@@ -169,7 +169,7 @@ class FleetSender:
     def follow(self, robot: str, active: Mapping[str, tuple[str, ...]], version: int | None) -> None:
         """A feature update sent to ``robot`` (ignored as the agent ignores it: an older version, bad names)."""
         held_version = self.active[robot][1]
-        if version is not None and version <= held_version:
+        if not is_newer_update(version, held_version):
             return
         try:
             self.active[robot] = (normalise_features(self.campus, active), held_version if version is None else version)

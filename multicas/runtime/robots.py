@@ -131,10 +131,15 @@ def agent_seeds(config: RunConfig) -> list[np.random.SeedSequence]:
     return list(np.random.SeedSequence(config.seed).spawn(3 + config.robots)[3:])
 
 
+def _shares_competence(config: RunConfig) -> bool:
+    """Whether the run's robots learn lambda as a fleet (``competence="shared"`` and the CAS learner)."""
+    return config.competence == "shared" and config.learner == "cas"
+
+
 def fleet_competence(config: RunConfig, campus: Campus) -> FleetCompetence | None:
-    """The run's fleet-wide competence (``competence="shared"`` and the CAS learner), or None: its profiles are
-    seeded as the first robot's own would be."""
-    if config.competence != "shared" or config.learner != "cas":
+    """The run's fleet-wide competence (see :func:`_shares_competence`), or None: its profiles are seeded as
+    the first robot's own would be."""
+    if not _shares_competence(config):
         return None
     seed = int(agent_seeds(config)[0].generate_state(1)[0] >> 1)
     factory = make_profile_factory(config.profile, seed, search=True, operator_model=config.operator_model)
@@ -158,9 +163,9 @@ def build_local(
     """
     settings = agent_settings(config)
     seqs = agent_seeds(config)
-    fleet: FleetBeliefs | None = fleet_competence(config, campus) if scoring else None
-    if not scoring and config.competence == "shared" and config.learner == "cas":
-        fleet = RelayedFleet()
+    fleet: FleetBeliefs | None = None
+    if _shares_competence(config):  # an agent process relays the fleet the world fits
+        fleet = fleet_competence(config, campus) if scoring else RelayedFleet()
     agents = {}
     for name in names:
         i = robot_index(name)

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import base64
 import contextlib
 import copy
+import functools
 
 import numpy as np
 import pytest
@@ -117,15 +119,22 @@ def test_a_relayed_profile_cannot_be_fitted_and_names_a_context_it_does_not_hold
     with pytest.raises(ConfigError, match="fitted by the world"):
         profile.fit(None, ())  # type: ignore[arg-type]
     missing = table.contexts.max(axis=0, keepdims=True) + 0
-    missing[0, 0] = small.features["door"][table.features[0]].__len__()  # one past the last value
+    missing[0, 0] = len(small.features["door"][table.features[0]])  # one past the last value
     with pytest.raises(ConfigError, match="lacks a context"):
         profile.predict_yes(missing, np.array([1]))
 
 
-def _valid(small: Campus) -> dict[str, object]:
-    world = sender(small)
-    world.add(records(small, 20))
-    return copy.deepcopy(world.at_end()[0])
+@functools.cache
+def _sample() -> dict[str, object]:
+    """A valid table of the small campus (fitted once for every test that breaks a copy of it)."""
+    campus = load_campus("small")
+    world = sender(campus)
+    world.add(records(campus, 20))
+    return world.at_end()[0]
+
+
+def _valid() -> dict[str, object]:
+    return copy.deepcopy(_sample())
 
 
 @pytest.mark.parametrize(
@@ -144,7 +153,7 @@ def _valid(small: Campus) -> dict[str, object]:
     ],
 )
 def test_a_bad_table_is_refused_with_one_line_naming_what(small, change, reason) -> None:
-    table = {**_valid(small), **change}
+    table = {**_valid(), **change}
     with pytest.raises(TransportError, match=reason) as err:
         decode_tables([table], small, "end: fleet")
     assert "\n" not in str(err.value)
@@ -152,8 +161,6 @@ def test_a_bad_table_is_refused_with_one_line_naming_what(small, change, reason)
 
 
 def _with_array(table: dict[str, object], name: str, dtype: str, edit) -> dict[str, object]:
-    import base64
-
     array = np.frombuffer(base64.b64decode(str(table[name])), dtype=dtype).copy()
     edit(array)
     return {**table, name: base64.b64encode(array.tobytes()).decode("ascii")}
@@ -172,7 +179,7 @@ def _with_array(table: dict[str, object], name: str, dtype: str, edit) -> dict[s
     ],
 )
 def test_a_table_whose_arrays_are_out_of_range_is_refused(small, name, dtype, edit, reason) -> None:
-    table = _valid(small)
+    table = _valid()
     if name == "keys" and int(table["k"]) < 2:  # type: ignore[call-overload]
         pytest.fail("the sample table should count at least two contexts")
     with pytest.raises(TransportError, match=reason):
@@ -180,7 +187,7 @@ def test_a_table_whose_arrays_are_out_of_range_is_refused(small, name, dtype, ed
 
 
 def test_a_duplicate_context_is_refused(small) -> None:
-    table = _valid(small)
+    table = _valid()
     width = len(table["features"])  # type: ignore[arg-type]
     bad = _with_array(table, "contexts", "<i2", lambda a: a.__setitem__(slice(width, 2 * width), a[:width].copy()))
     with pytest.raises(TransportError, match="appears twice"):
@@ -207,16 +214,8 @@ def test_a_round_trip_keeps_every_number(small) -> None:
                                         "keys", "k", "stats", "cardinality"]), json_values))  # fmt: skip
 def test_any_table_decodes_or_gives_a_transport_error(body: dict[str, object]) -> None:
     campus = load_campus("small")
-    for value in (body, {**_SAMPLE, **body}):
+    for value in (body, {**_sample(), **body}):
         with contextlib.suppress(TransportError):
             decode_tables(check_tables([value], "fleet"), campus, "fleet")
     with contextlib.suppress(TransportError):
         check_tables(body, "fleet")
-
-
-_SAMPLE: dict[str, object] = {}
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _sample(small: Campus) -> None:
-    _SAMPLE.update(_valid(small))
