@@ -21,6 +21,7 @@ import numpy as np
 from multicas.autonomy import CostModel, KappaUpdate, initial_allowed_levels, level_mask, update_allowed_levels
 from multicas.campus import GLOBAL, KINDS, Campus
 from multicas.cas import CASModel, Plan, all_level_q, build_cas, plan
+from multicas.competence import PlanPolicy
 from multicas.domain import DomainModel, build_domain, is_newer_update, normalise_features
 from multicas.errors import ConfigError
 from multicas.exploration import ExploreSettings, FeedbackBelief, feedback_belief
@@ -275,6 +276,52 @@ class CASAgent:
         self._last = (s, a, lvl)
         return a * N_LEVELS + lvl
 
+    def _ask_margin(self) -> float:
+        """How much more than the plan's best action a directed question may cost."""
+        explore = self.settings.explore
+        return self.settings.costs.human_cost[1] if explore.ask_margin is None else explore.ask_margin
+
+    def policy(self, robot_plan: Plan, goal: tuple[int, int] | None = None) -> PlanPolicy:
+        """What the truth-side scores read of ``robot_plan``, a plan of this robot's towards ``goal`` (None: the
+        episode's) made at the start of an episode (no bans): its actions and levels, and per state the level
+        it would use for the obstacle action there:
+
+        * where the plan takes the obstacle action, the plan's least-Q level of it;
+        * where directed asking would ask (:meth:`act`), level 1;
+        * elsewhere the least-Q allowed level under its estimate (``belief.mean``, not the optimistic lambda
+          it plans with), with the plan's values for what follows.
+
+        Optimism (:mod:`multicas.exploration`) makes a choice look as good as it plausibly is so that the
+        robot tries it. On a choice the plan does not make it changes nothing the robot does (where the
+        estimate's Q of that choice is not below V, V and the policy are those of a plan with optimism on
+        the chosen pairs only), so the least-Q level under it would score the bonus, not what the robot
+        believes: at a busy crosswalk it waits out, the hope of a few answers kept supervised crossing
+        looking cheaper than handing over for good. A robot that does not learn (a baseline) or plans on
+        its estimate is scored on its plan's least-Q levels alone.
+        """
+        base = PlanPolicy.of(robot_plan, self.domain)
+        if not self.learning or self.feedback is self.belief.mean:
+            return base
+        obstacle = self.domain.obstacle_action
+        states = np.flatnonzero(obstacle >= 0)
+        actions = obstacle[states]
+        goals = self.goals if goal is None else self.domain.goal_states(*goal)
+        allowed = level_mask(self.allowed_levels)
+        ssp = build_cas(self.domain, self.belief.mean, allowed, goals, int(goals[0]), self.settings.costs)
+        only = obstacle[:, None] == np.arange(N_ACTIONS)[None, :]
+        q = np.where(allowed, all_level_q(ssp, robot_plan.values, only=only), np.inf)[states, actions, :]
+        levels = base.obstacle_level.copy()
+        taken = robot_plan.action[states] == actions
+        levels[states[~taken]] = np.where(np.isfinite(q.min(axis=1)), np.argmin(q, axis=1), -1)[~taken]
+        if self.settings.explore.mode == "directed":
+            asked = (
+                ~(taken & (robot_plan.level[states] > 0))
+                & (self.belief.answers[states, actions, 0] < self.settings.explore.until)
+                & (robot_plan.q[states, actions, 1] <= robot_plan.values[states] + self._ask_margin())
+            )
+            levels[states[asked]] = 1
+        return PlanPolicy(base.active, base.action, base.level, levels)
+
     def _directed(self, s: int, a: int, lvl: int) -> tuple[int, int]:
         """Directed asking (:mod:`multicas.exploration`): the question to ask at ``s`` instead of ``(a, lvl)``."""
         o = int(self.domain.obstacle_action[s])
@@ -285,8 +332,7 @@ class CASAgent:
             return a, lvl
         assert self.current_plan is not None
         ask = float(self.current_plan.q[s, o, 1])  # inf at kappa 0 or after a refusal this episode
-        margin = self.settings.costs.human_cost[1] if explore.ask_margin is None else explore.ask_margin
-        if ask <= float(self.current_plan.values[s]) + margin:
+        if ask <= float(self.current_plan.values[s]) + self._ask_margin():
             return o, 1
         return a, lvl
 

@@ -176,10 +176,12 @@ def obstacle_level_optimality(
 
     :func:`level_optimality` (the paper's definition) scores the action the policy picks, so a robot that
     routes around a door it has learned to hand to the human scores as level-optimal there (level 3 is the
-    competence of a move). This variant asks, at every closed door and crosswalk, which level the robot's
-    plan would pick for ``open`` / ``cross`` (the least-Q allowed level) and compares it with chi; it
-    measures what the robot knows about its competence, independently of the route it takes. States in
-    which the obstacle action is physically impossible (a heading facing a wall) are left out.
+    competence of a move). This variant asks, at every closed door and crosswalk, which level the robot
+    would use for ``open`` / ``cross`` and compares it with chi; it measures what the robot knows about its
+    competence, independently of the route it takes. Of a :class:`~multicas.cas.Plan` that is the least-Q
+    allowed level; of a learning robot's :class:`PlanPolicy` the level the robot reports
+    (:meth:`multicas.agent.CASAgent.policy`: its exploration bonus counts only where it acts on it). States
+    in which the obstacle action is physically impossible (a heading facing a wall) are left out.
 
     Args:
         truth: the competence on the complete model.

@@ -208,25 +208,29 @@ def summary_rows(
         episodes = 1 + max(int(r["episode"]) for r in mine)
         row: dict[str, object] = {**dict(zip(KEY, key, strict=True)), "trials": len(trials)}
         row["robots"] = int(key[0])
-        to90, tolo, rohe, reached = [], [], [], []
+        per_trial: dict[str, list[float]] = {}
         for t in trials:
             runs = [r for r in mine if int(r["trial"]) == t]
             per_robot: dict[str, list[dict[str, str]]] = {}
             for r in runs:
                 per_robot.setdefault(r["robot"], []).append(r)
-            s90 = np.array([_signals_to(v, 0.9) for v in per_robot.values()])
-            slo = np.array([_signals_to(v, lo_level) for v in per_robot.values()])
-            reached.append(float(np.mean(~np.isnan(s90))))
-            to90.append(float(np.nanmean(s90)) if (~np.isnan(s90)).any() else math.nan)
-            tolo.append(float(np.nanmean(slo)) if (~np.isnan(slo)).any() else math.nan)
+            received = np.array([max(number(r["signals_cumulative"]) for r in v) for v in per_robot.values()])
+            for suffix, level in (("90", 0.9), ("lo", lo_level)):
+                needed = np.array([_signals_to(v, level) for v in per_robot.values()])
+                got = ~np.isnan(needed)
+                per_trial.setdefault(f"signals_to_{suffix}_per_robot", []).append(
+                    float(np.mean(needed[got])) if got.any() else math.nan
+                )
+                # A robot that never got there needs more than everything it received: a lower bound.
+                per_trial.setdefault(f"signals_to_{suffix}_at_least", []).append(
+                    float(np.mean(np.where(got, needed, received)))
+                )
+                per_trial.setdefault(f"reached_{suffix}", []).append(float(np.mean(got)))
             answers = sum(number(r["signals"]) for r in runs)
-            rohe.append(sum(number(r["reached_goal"]) for r in runs) / answers if answers else math.nan)
-        for name, values in (
-            ("signals_to_90_per_robot", to90),
-            ("signals_to_lo_per_robot", tolo),
-            ("reached_90", reached),
-            ("rohe", rohe),
-        ):
+            per_trial.setdefault("rohe", []).append(
+                sum(number(r["reached_goal"]) for r in runs) / answers if answers else math.nan
+            )
+        for name, values in per_trial.items():
             mean, se = mean_se(np.array(values))
             row[name], row[f"{name}_se"] = float(mean), float(se)
         for name, metric in (("regret_end", "policy_regret"), ("lo_obstacle_end", "lo_obstacle")):
@@ -264,20 +268,61 @@ def target(rows: Rows) -> str:
     ]
     by = {(r["robots"], r["competence"], r["discovery"]): r for r in rows}
     for discovery in MODES:
-        fleet, lone = by.get((8, "shared", discovery)), by.get((1, "per-robot", discovery))
+        # A lone robot's competence is its own whichever mode it runs in.
+        fleet = by.get((8, "shared", discovery))
+        lone = by.get((1, "per-robot", discovery)) or by.get((1, "shared", discovery))
         if fleet is None or lone is None:
             continue
-        for name in ("signals_to_90_per_robot", "signals_to_lo_per_robot"):
-            a, b = float(str(fleet[name])), float(str(lone[name]))
-            ratio = a / b if b > 0 else math.nan
-            met = "-" if math.isnan(ratio) else ("yes" if ratio <= 0.25 else "NO")
+        for suffix in ("90", "lo"):
+            name = f"signals_to_{suffix}_per_robot"
+            ratio, met = _verdict(fleet, lone, suffix)
             out.append(
-                f"| 8 shared, discovery {discovery} | {name} | {_pm(fleet, name)} | {_pm(lone, name)} "
-                f"| {ratio:.2f} | {met} |"
+                f"| 8 shared, discovery {discovery} | {name} | {_needed(fleet, suffix)} | {_needed(lone, suffix)} "
+                f"| {ratio} | {met} |"
             )
     if len(out) == 4:
         out.append("| - | needs robots 1 and 8 with shared competence in the study | - | - | - | - |")
+    out += [
+        "",
+        "A robot that never got there within the run needs more than every signal it received: where some did",
+        "not, its side is that lower bound (>=), the ratio a bound, and the target is met or missed only if",
+        "the bounds decide it ('open' otherwise).",
+    ]
     return "\n".join(out)
+
+
+def _needed(row: dict[str, object], suffix: str) -> str:
+    """The signals a condition's robots needed, as the summary knows them (a lower bound if some never got
+    there)."""
+    reached = float(str(row[f"reached_{suffix}"]))
+    if reached >= 1.0:
+        return _pm(row, f"signals_to_{suffix}_per_robot")
+    return f">= {_pm(row, f'signals_to_{suffix}_at_least')} (reached {100 * reached:.0f}%)"
+
+
+def _verdict(fleet: dict[str, object], lone: dict[str, object], suffix: str) -> tuple[str, str]:
+    """(ratio, met) of the fleet's signals against the lone robot's at one level, with censoring: a side on
+    which every robot got there is known; otherwise only its lower bound is."""
+
+    def bounds(row: dict[str, object]) -> tuple[float, float]:
+        low = float(str(row[f"signals_to_{suffix}_at_least"]))
+        known = float(str(row[f"reached_{suffix}"])) >= 1.0
+        return low, (float(str(row[f"signals_to_{suffix}_per_robot"])) if known else math.inf)
+
+    (fleet_low, fleet_high), (lone_low, lone_high) = bounds(fleet), bounds(lone)
+    if math.isfinite(fleet_high) and math.isfinite(lone_high):
+        ratio = f"{fleet_high / lone_high:.2f}" if lone_high > 0 else "-"
+    elif math.isfinite(fleet_high):
+        ratio = f"<= {fleet_high / lone_low:.2f}" if lone_low > 0 else "-"
+    elif math.isfinite(lone_high):
+        ratio = f">= {fleet_low / lone_high:.2f}" if lone_high > 0 else "-"
+    else:
+        ratio = "-"
+    if fleet_high <= 0.25 * lone_low:
+        return ratio, "yes"
+    if fleet_low > 0.25 * lone_high:
+        return ratio, "NO"
+    return ratio, "open"
 
 
 def summary_markdown(rows: Rows, settings: dict[str, object]) -> str:

@@ -169,7 +169,7 @@ class Evaluator:
         """
         if agent.current_plan is None:
             raise ConfigError(f"{agent.name}: scoring needs a plan (call begin_episode first)")
-        return self.score_policy(agent.index, goal, PlanPolicy.of(agent.current_plan, agent.domain), start, visited)
+        return self.score_policy(agent.index, goal, agent.policy(agent.current_plan), start, visited)
 
     def score_policy(
         self, robot: int, goal: tuple[int, int], policy: PlanPolicy, start: int, visited: set[int]
@@ -335,7 +335,7 @@ class PlanReport:
 
 def office_policies(agent: CASAgent) -> dict[tuple[int, int], PlanPolicy]:
     """The plan ``agent`` would start towards each office with, by goal (nothing in the agent changes)."""
-    return {goal: PlanPolicy.of(agent.plan_for(goal), agent.domain) for goal in agent.campus.offices.values()}
+    return {goal: agent.policy(agent.plan_for(goal), goal) for goal in agent.campus.offices.values()}
 
 
 def plan_report(agent: CASAgent, checkpoint: bool) -> PlanReport:
@@ -343,7 +343,7 @@ def plan_report(agent: CASAgent, checkpoint: bool) -> PlanReport:
     if agent.current_plan is None:
         raise ConfigError(f"{agent.name}: a start report needs a plan (call begin_episode first)")
     return PlanReport(
-        PlanPolicy.of(agent.current_plan, agent.domain),
+        agent.policy(agent.current_plan),
         agent.stats.expected_cost,
         format_features(agent.active),
         office_policies(agent) if checkpoint else None,

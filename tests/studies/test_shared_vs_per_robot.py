@@ -98,6 +98,20 @@ def test_the_summary_and_the_target_by_hand() -> None:
     table = target(rows)
     assert "| 0.25 | yes |" in table  # 10 signals against 40
 
+    # Censored: a robot that never gets there within the run needs more than all it received.
+    never = raw(1, "per-robot", "robot_0", [10, 20, 40, 80], [0.1, 0.5, 0.8, 0.85])
+    rows = summary_rows(never + fleet, [], [], 0.6)
+    by = {r["robots"]: r for r in rows}
+    assert math.isnan(by[1]["signals_to_90_per_robot"])
+    assert by[1]["reached_90"] == 0.0
+    assert by[1]["signals_to_90_at_least"] == 80
+    assert "| >= 80.0 +- 0.0 (reached 0%) | <= 0.12 | yes |" in target(rows)  # 10 against at least 80
+    slow = [r for i in range(8) for r in raw(8, "shared", f"robot_{i}", [5, 10, 15, 20], [0.1, 0.5, 0.8, 0.85])]
+    rows = summary_rows(never + slow, [], [], 0.6)
+    assert "| - | open |" in target(rows)  # at least 20 against at least 80: the bounds do not decide
+    rows = summary_rows(lone + slow, [], [], 0.6)
+    assert "| >= 0.50 | NO |" in target(rows)  # at least 20 against exactly 40
+
 
 def test_the_same_summary_with_one_job_two_jobs_or_dask(tmp_path: Path) -> None:
     flags = ["--robots", "1,2", "--competence", "shared", "--discovery", "shared,per-robot"]
