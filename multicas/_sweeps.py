@@ -231,6 +231,30 @@ def q_table(
 
 
 @numba.njit(cache=True, nogil=True)
+def row_parts(
+    indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, values: np.ndarray, rows: np.ndarray, owners: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per CSR row ``rows[i]`` of state ``owners[i]``: the probability of staying, ``sum_{s' != s} T V(s')``
+    (summed in CSR order) and whether the row puts probability on a state of infinite value."""
+    stay = np.zeros(rows.size)
+    acc = np.zeros(rows.size)
+    dead = np.zeros(rows.size, dtype=np.bool_)
+    for i in range(rows.size):
+        r, s = rows[i], owners[i]
+        for j in range(indptr[r], indptr[r + 1]):
+            t = indices[j]
+            if t == s:
+                stay[i] += data[j]
+            elif data[j] != 0.0:
+                value = values[t]
+                if math.isinf(value):
+                    dead[i] = True
+                else:
+                    acc[i] += data[j] * value
+    return stay, acc, dead
+
+
+@numba.njit(cache=True, nogil=True)
 def row_q(
     indptr: np.ndarray,
     indices: np.ndarray,
@@ -245,24 +269,11 @@ def row_q(
     ``(C + sum_{s' != s} T V(s')) / (1 - p_self)``, summed in CSR order; inf if the row never leaves
     (``1 - p_self <= 1e-12``) or puts probability on a state of infinite value.
     """
+    stay, acc, dead = row_parts(indptr, indices, data, values, rows, rows // n_actions)
     out = np.empty(rows.size)
     for i in range(rows.size):
-        r = rows[i]
-        s = r // n_actions
-        stay = acc = 0.0
-        dead = False
-        for j in range(indptr[r], indptr[r + 1]):
-            t = indices[j]
-            if t == s:
-                stay += data[j]
-            elif data[j] != 0.0:
-                value = values[t]
-                if math.isinf(value):
-                    dead = True
-                else:
-                    acc += data[j] * value
-        escape = 1.0 - stay
-        out[i] = INF if dead or escape <= 1e-12 else (costs[r] + acc) / escape
+        escape = 1.0 - stay[i]
+        out[i] = INF if dead[i] or escape <= 1e-12 else (costs[rows[i]] + acc[i]) / escape
     return out
 
 

@@ -15,12 +15,13 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 from multicas.autonomy import CostModel, KappaUpdate, initial_allowed_levels, level_mask, update_allowed_levels
 from multicas.campus import GLOBAL, KINDS, Campus
-from multicas.cas import CASModel, Plan, all_level_q, build_cas, plan
+from multicas.cas import CASModel, Plan, all_level_q, build_cas, pair_q, plan
 from multicas.competence import PlanPolicy
 from multicas.domain import DomainModel, build_domain, is_newer_update, normalise_features
 from multicas.errors import ConfigError
@@ -276,15 +277,20 @@ class CASAgent:
         self._last = (s, a, lvl)
         return a * N_LEVELS + lvl
 
-    def _ask_margin(self) -> float:
-        """How much more than the plan's best action a directed question may cost."""
+    def _asks(self, robot_plan: Plan, s: Any, o: Any) -> Any:
+        """Whether directed asking (:mod:`multicas.exploration`) asks at state(s) ``s`` about obstacle action(s)
+        ``o`` (ints or arrays), whatever the plan picks there: the context has fewer than ``until`` level-1
+        answers, level 1 is allowed and not refused this episode (Q is finite), and asking costs at most the
+        margin (None: rho at level 1, the price of one question) more than the plan's best action."""
         explore = self.settings.explore
-        return self.settings.costs.human_cost[1] if explore.ask_margin is None else explore.ask_margin
+        margin = self.settings.costs.human_cost[1] if explore.ask_margin is None else explore.ask_margin
+        scarce = self.belief.answers[s, o, 0] < explore.until
+        return scarce & (robot_plan.q[s, o, 1] <= robot_plan.values[s] + margin)  # inf at kappa 0 or refused
 
-    def policy(self, robot_plan: Plan, goal: tuple[int, int] | None = None) -> PlanPolicy:
-        """What the truth-side scores read of ``robot_plan``, a plan of this robot's towards ``goal`` (None: the
-        episode's) made at the start of an episode (no bans): its actions and levels, and per state the level
-        it would use for the obstacle action there:
+    def policy(self, robot_plan: Plan) -> PlanPolicy:
+        """What the truth-side scores read of ``robot_plan``, a plan of this robot's made at the start of an
+        episode (no bans): its actions and levels, and per state the level it would use for the obstacle
+        action there:
 
         * where the plan takes the obstacle action, the plan's least-Q level of it;
         * where directed asking would ask (:meth:`act`), level 1;
@@ -305,36 +311,24 @@ class CASAgent:
         obstacle = self.domain.obstacle_action
         states = np.flatnonzero(obstacle >= 0)
         actions = obstacle[states]
-        goals = self.goals if goal is None else self.domain.goal_states(*goal)
-        allowed = level_mask(self.allowed_levels)
-        ssp = build_cas(self.domain, self.belief.mean, allowed, goals, int(goals[0]), self.settings.costs)
-        only = obstacle[:, None] == np.arange(N_ACTIONS)[None, :]
-        q = np.where(allowed, all_level_q(ssp, robot_plan.values, only=only), np.inf)[states, actions, :]
         levels = base.obstacle_level.copy()
         taken = robot_plan.action[states] == actions
-        levels[states[~taken]] = np.where(np.isfinite(q.min(axis=1)), np.argmin(q, axis=1), -1)[~taken]
+        believed, its = states[~taken], actions[~taken]
+        q = pair_q(self.domain, self.belief.mean, robot_plan.values, believed, its, self.settings.costs)
+        q = np.where(level_mask(self.allowed_levels)[believed, its], q, np.inf)
+        levels[believed] = np.where(np.isfinite(q.min(axis=1)), np.argmin(q, axis=1), -1)
         if self.settings.explore.mode == "directed":
-            asked = (
-                ~(taken & (robot_plan.level[states] > 0))
-                & (self.belief.answers[states, actions, 0] < self.settings.explore.until)
-                & (robot_plan.q[states, actions, 1] <= robot_plan.values[states] + self._ask_margin())
-            )
+            asked = ~(taken & (robot_plan.level[states] > 0)) & self._asks(robot_plan, states, actions)
             levels[states[asked]] = 1
         return PlanPolicy(base.active, base.action, base.level, levels)
 
     def _directed(self, s: int, a: int, lvl: int) -> tuple[int, int]:
         """Directed asking (:mod:`multicas.exploration`): the question to ask at ``s`` instead of ``(a, lvl)``."""
         o = int(self.domain.obstacle_action[s])
-        if o < 0 or (o == a and lvl > 0):
-            return a, lvl
-        explore = self.settings.explore
-        if self.belief.answers[s, o, 0] >= explore.until:
+        if o < 0 or (o == a and lvl > 0) or self.belief.answers[s, o, 0] >= self.settings.explore.until:
             return a, lvl
         assert self.current_plan is not None
-        ask = float(self.current_plan.q[s, o, 1])  # inf at kappa 0 or after a refusal this episode
-        if ask <= float(self.current_plan.values[s]) + self._ask_margin():
-            return o, 1
-        return a, lvl
+        return (o, 1) if self._asks(self.current_plan, s, o) else (a, lvl)
 
     def observe(self, info: StepInfo, reward: float) -> FeedbackRecord | None:
         """Take in the outcome of the last action; returns the feedback record it produced, if any."""

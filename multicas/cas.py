@@ -260,3 +260,62 @@ def all_level_q(ssp: SSP, values: np.ndarray, only: np.ndarray | None = None) ->
         q = np.full(n_rows, np.inf)
         q[rows] = got
     return q.reshape(n_s, N_ACTIONS, N_LEVELS)
+
+
+def pair_q(
+    domain: DomainModel,
+    feedback: np.ndarray,
+    values: np.ndarray,
+    states: np.ndarray,
+    actions: np.ndarray,
+    costs: CostModel = CostModel(),
+) -> np.ndarray:
+    """Q(s, (a, l)) at every level of the pairs ``(states[i], actions[i])``, given V, under ``feedback``.
+
+    The numbers :func:`all_level_q` gives at those rows of ``build_cas(domain, feedback, ...)`` (every level,
+    allowed or not; self-loops in closed form), from the domain's T and tau rows of the pairs alone, without
+    building the model. Shape ``(len(states), N_LEVELS)``.
+    """
+    states, actions = np.asarray(states, dtype=np.int64), np.asarray(actions, dtype=np.int64)
+    values = np.asarray(values, dtype=float)
+
+    t_stay, t_next, t_dead = _row_parts(domain.transitions, values, states, actions)
+    h_stay, h_next, h_dead = _row_parts(domain.human_transitions, values, states, actions)
+    approve, no_override = feedback[states, actions, 0], feedback[states, actions, 1]
+    level_cost = np.asarray(costs.human_cost) + np.asarray(costs.autonomy_cost)
+    base = domain.costs[states, actions]
+    # Per level: the cost, the expected next value (self-loops aside), the probability of staying, dead ends.
+    levels = (
+        (base + level_cost[0], h_next, h_stay, h_dead),
+        (base + level_cost[1], approve * t_next, approve * t_stay + (1.0 - approve), (approve > 0) & t_dead),
+        (
+            base + level_cost[2] + costs.override_cost * (1.0 - no_override),
+            no_override * t_next + (1.0 - no_override) * h_next,
+            no_override * t_stay + (1.0 - no_override) * h_stay,
+            ((no_override > 0) & t_dead) | ((no_override < 1) & h_dead),
+        ),
+        (base + level_cost[3], t_next, t_stay, t_dead),
+    )
+    q = np.empty((states.size, N_LEVELS))
+    for lvl, (cost, expected, p_stay, dead) in enumerate(levels):
+        escape = 1.0 - p_stay
+        with np.errstate(divide="ignore", invalid="ignore"):
+            q[:, lvl] = np.where(dead | (escape <= 1e-12), np.inf, (cost + expected) / escape)
+    return q
+
+
+def _row_parts(
+    matrix: sp.csr_matrix, values: np.ndarray, states: np.ndarray, actions: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per pair, of its row in ``matrix`` (T or tau): the probability of staying, ``sum_{s' != s} P V(s')`` and
+    whether it puts probability on a state of infinite value."""
+    from multicas._sweeps import read_only, row_parts  # numba: imported (and compiled) on first use
+
+    return row_parts(
+        read_only(matrix.indptr),
+        read_only(matrix.indices),
+        read_only(matrix.data),
+        read_only(np.asarray(values, dtype=float)),
+        states * N_ACTIONS + actions,
+        states,
+    )

@@ -67,7 +67,7 @@ def diagnose(
     for goal in campus.offices.values():
         truth = evaluator.competence(agent.index, goal)
         states, actions, levels, ok_plan = obstacle_level_hits(
-            truth, projection, agent.policy(agent.plan_for(goal), goal), obstacle_actions, complete.heading_occurs
+            truth, projection, agent.policy(agent.plan_for(goal)), obstacle_actions, complete.heading_occurs
         )
         *_, ok_estimate = obstacle_level_hits(
             truth, projection, agent.plan_for(goal, belief.mean), obstacle_actions, complete.heading_occurs

@@ -335,7 +335,7 @@ class PlanReport:
 
 def office_policies(agent: CASAgent) -> dict[tuple[int, int], PlanPolicy]:
     """The plan ``agent`` would start towards each office with, by goal (nothing in the agent changes)."""
-    return {goal: agent.policy(agent.plan_for(goal), goal) for goal in agent.campus.offices.values()}
+    return {goal: agent.policy(agent.plan_for(goal)) for goal in agent.campus.offices.values()}
 
 
 def plan_report(agent: CASAgent, checkpoint: bool) -> PlanReport:

@@ -66,7 +66,7 @@ def test_optimism_counts_only_on_the_choices_the_plan_makes(learner: CASAgent) -
             only_chosen = agent.plan_for(goal, chosen)
             np.testing.assert_allclose(only_chosen.values, optimistic.values, rtol=1e-6)
             np.testing.assert_array_equal(only_chosen.action, optimistic.action)
-            policy = agent.policy(optimistic, goal)
+            policy = agent.policy(optimistic)
             np.testing.assert_array_equal(
                 policy.obstacle_level, PlanPolicy.of(only_chosen, agent.domain).obstacle_level
             )
@@ -85,9 +85,9 @@ def test_where_directed_asking_would_ask_the_level_is_a_question(learner: CASAge
     asked = 0
     for goal in _goals(agent):
         robot_plan = agent.plan_for(goal)
-        policy = agent.policy(robot_plan, goal)
+        policy = agent.policy(robot_plan)
         with _mode(agent, "optimistic"):
-            without = agent.policy(robot_plan, goal)
+            without = agent.policy(robot_plan)
         kept_plan, agent.current_plan = agent.current_plan, robot_plan
         try:
             for s in np.flatnonzero(agent.domain.obstacle_action >= 0):
@@ -108,12 +108,12 @@ def test_a_robot_planning_on_its_estimate_is_scored_on_its_plan(learner: CASAgen
     with _mode(learner, "off") as agent:
         robot_plan = agent.plan_for(goal)
         np.testing.assert_array_equal(
-            agent.policy(robot_plan, goal).obstacle_level, PlanPolicy.of(robot_plan, agent.domain).obstacle_level
+            agent.policy(robot_plan).obstacle_level, PlanPolicy.of(robot_plan, agent.domain).obstacle_level
         )
     frozen = CASAgent("robot_9", 9, learner.campus, profile_factory=CountsProfile, rng=np.random.default_rng(0))
     frozen.freeze(domain=learner.domain, feedback=learner.feedback, allowed_levels=learner.allowed_levels)
     robot_plan = frozen.plan_for(goal)
     assert frozen.feedback is not frozen.belief.mean  # an optimistic lambda, but frozen
     np.testing.assert_array_equal(
-        frozen.policy(robot_plan, goal).obstacle_level, PlanPolicy.of(robot_plan, frozen.domain).obstacle_level
+        frozen.policy(robot_plan).obstacle_level, PlanPolicy.of(robot_plan, frozen.domain).obstacle_level
     )

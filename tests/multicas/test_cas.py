@@ -250,3 +250,26 @@ def test_a_read_only_feedback_array_is_built_once_for_every_model_that_uses_it(r
     assert np.shares_memory(shared[0].transitions.data, shared[1].transitions.data)
     np.testing.assert_array_equal(shared[0].transitions.toarray(), fresh[0].transitions.toarray())
     np.testing.assert_array_equal(plan(shared[1]).values, plan(fresh[1]).values)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_pair_q_is_all_level_q_of_the_built_model_at_those_pairs(reference_campus: Campus, seed: int) -> None:
+    """Q of chosen pairs from the domain's rows alone: every level, certain and impossible answers, dead ends."""
+    domain = build_domain(reference_campus)
+    rng = np.random.default_rng(seed)
+    feedback = rng.random((domain.n_states, N_ACTIONS, 2))
+    feedback[feedback < 0.15] = 0.0  # never approved / always overridden: rows that drop a branch
+    feedback[feedback > 0.85] = 1.0
+    goals = domain.goal_states(*list(reference_campus.offices.values())[seed])
+    allowed = np.ones((domain.n_states, N_ACTIONS, N_LEVELS), dtype=bool)
+    model = build_cas(domain, feedback, allowed, goals, int(goals[0]))
+    values = plan(model).values.copy()
+    values[rng.integers(0, domain.n_states, 5)] = np.inf  # states a plan cannot leave
+    states = np.repeat(np.arange(domain.n_states), N_ACTIONS)
+    actions = np.tile(np.arange(N_ACTIONS), domain.n_states)
+    expected = all_level_q(model, values)[states, actions]
+    got = cas_module.pair_q(domain, feedback, values, states, actions)
+    np.testing.assert_array_equal(np.isinf(got), np.isinf(expected))
+    finite = np.isfinite(expected)
+    assert finite.mean() > 0.25  # a third of the pairs: the rest face walls or lead to the dead ends
+    np.testing.assert_allclose(got[finite], expected[finite], rtol=1e-12, atol=1e-9)
