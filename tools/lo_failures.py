@@ -2,12 +2,14 @@
 
 Runs ``multicas run`` in process (memory transport) and, for one robot at the end, scores obstacle
 level-optimality over every office as goal (the metric of ``metrics.csv`` scores only the episode's goal)
-twice: on the robot's plan (what it would do: the exploration bonus included) and on the plan its
+twice: on the levels the robot would use (:meth:`multicas.agent.CASAgent.policy`, as ``metrics.csv``: its
+plan, exploration's optimism and directed questions included where it acts on them) and on the plan its
 estimate alone gives (its learned lambda, same kappa). Then it lists the robot's contexts (its own active
-features) where the plan misses chi, with the cause (a context that hides a feature the robot lacks mixes
+features) where the robot misses chi, with the cause (a context that hides a feature the robot lacks mixes
 states of different chi and truth: a row shows its first missed state's, and every cause seen in it):
 
-* ``exploration``: the estimate's plan is level-optimal there; the optimism of ``--explore`` is not;
+* ``exploration``: the estimate's plan is level-optimal there; what the robot does (optimism, a question)
+  is not;
 * ``kappa``: no level-optimal level is allowed by the robot's kappa;
 * ``estimate``: the learned lambda itself leads to another level.
 
