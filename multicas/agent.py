@@ -325,7 +325,7 @@ class CASAgent:
     def _directed(self, s: int, a: int, lvl: int) -> tuple[int, int]:
         """Directed asking (:mod:`multicas.exploration`): the question to ask at ``s`` instead of ``(a, lvl)``."""
         o = int(self.domain.obstacle_action[s])
-        if o < 0 or (o == a and lvl > 0) or self.belief.answers[s, o, 0] >= self.settings.explore.until:
+        if o < 0 or (o == a and lvl > 0):
             return a, lvl
         assert self.current_plan is not None
         return (o, 1) if self._asks(self.current_plan, s, o) else (a, lvl)

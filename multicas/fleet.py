@@ -137,7 +137,6 @@ class FleetCompetence(FleetBeliefs):
         self._fitted: dict[tuple[str, tuple[str, ...]], FittedProfile] = {}
         self._latest: dict[str, FeedbackProfile] = {}
         self._fits = 0
-        self._tables: dict[tuple[str, tuple[str, ...]], FleetTable] = {}
 
     def add(self, record: FeedbackRecord) -> bool:
         """Take in one robot's record (idempotent by record id); returns False if it was known."""
@@ -179,16 +178,10 @@ class FleetCompetence(FleetBeliefs):
         entry = self.fitted(action, features)
         if entry is None:
             return None
-        key = (action, features)
-        made = self._tables.get(key)
-        if made is not None and made.version == entry.version:
-            return made
         contexts = fleet_contexts(complete, action, features)
         every = np.ones(len(contexts), dtype=np.int64)
         yes = np.stack([entry.profile.predict_yes(contexts, every * level) for level in (1, 2)], axis=1)
-        made = FleetTable(action, features, entry.version, entry.rows, contexts, yes, entry.counts)
-        self._tables[key] = made
-        return made
+        return FleetTable(action, features, entry.version, entry.rows, contexts, yes, entry.counts)
 
 
 def fleet_contexts(complete: DomainModel, action: str, features: Sequence[str]) -> np.ndarray:

@@ -189,12 +189,14 @@ class FleetSender:
     def _encode(self, sets: Iterable[tuple[str, tuple[str, ...]]]) -> tuple[dict[str, Any], ...]:
         out = []
         for key in sets:
-            table = self.fleet.table(*key, self.complete)
-            if table is None:
+            entry = self.fleet.fitted(*key)
+            if entry is None:
                 continue
             cached = self._encoded.get(key)
-            if cached is None or cached[0] != table.version:
-                cached = (table.version, encode_table(table))
+            if cached is None or cached[0] != entry.version:  # tabulated once per fit
+                table = self.fleet.table(*key, self.complete)
+                assert table is not None  # the profile fitted just above
+                cached = (entry.version, encode_table(table))
                 self._encoded[key] = cached
             out.append(cached[1])
         return tuple(out)
