@@ -7,7 +7,7 @@ Three measurements (``--parts``, comma separated; all by default):
   ``--repeats`` times; the minimum of each is compared (target: GA2M <= 1.3 x counts). interpret is imported
   before the clock starts (its one-off import, about a second, is not part of either run);
 - ``heldout``: the GA2M settings against earlier ones (early stopping after 20 rounds; the settings before
-  the learning-cost work) on the records of the GA2M run: each robot's
+  the learning-cost work; the level as an EBM input) on the records of the GA2M run: each robot's
   records of each obstacle action in arrival order, a profile refitted after every episode on the robot's
   records so far (as a robot does) and scored on the next episode's answers (prequential log-loss, the
   answers it had not seen), over the campus's initial features and over every feature of the kind; the
@@ -131,6 +131,7 @@ def main() -> None:
             "ga2m": lambda: GA2MProfile(seed=0),
             "ga2m_stop20": lambda: GA2MProfile(settings=slower_stopping_settings(), seed=0),
             "ga2m_previous": lambda: GA2MProfile(settings=previous_settings(), seed=0),
+            "ga2m_level_term": lambda: GA2MProfile(settings=GA2MSettings(level_term=True), seed=0),
             "counts": CountsProfile,
         }
         heldout: dict[str, dict[str, float]] = {}
@@ -139,7 +140,7 @@ def main() -> None:
                 loss, rows, fit_s = prequential(records, campus, make, features)
                 heldout[f"{name}/{features}"] = {"logloss": round(loss, 4), "rows": rows, "fit_s": round(fit_s, 2)}
                 print(
-                    f"held-out ({features} features) {name:14s} log-loss {loss:.4f} on {rows} answers, "
+                    f"held-out ({features} features) {name:15s} log-loss {loss:.4f} on {rows} answers, "
                     f"fits {fit_s:.1f} s"
                 )
         out["heldout"] = heldout

@@ -6,9 +6,10 @@ sensors give every feature; the profile uses only the active ones). The feedback
 learned per obstacle action (``open`` at doors, ``cross`` at crosswalks).
 
 Every profile here predicts a *binary* outcome, "yes" = approve at level 1 / no override at level 2,
-with the level as an input. One model per action therefore covers both levels, and the level-1 answers
-(which come first, while kappa is still {0, 1}) inform the level-2 estimate that decides whether level 3
-may be unlocked; see :class:`CountsProfile` and :mod:`multicas.ga2m` for the two model families.
+at a given level. One model per action therefore covers both levels, and (in the GA2M, through a prior
+both levels share) the level-1 answers, which come first while kappa is still {0, 1}, inform the level-2
+estimate that decides whether level 3 may be unlocked; see :class:`CountsProfile` and :mod:`multicas.ga2m`
+for the two model families.
 """
 
 from __future__ import annotations

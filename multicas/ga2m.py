@@ -2,8 +2,9 @@
 
 :class:`GA2MProfile` implements :class:`multicas.feedback.FeedbackProfile`: one binary model per obstacle
 action that predicts P(yes | active features, level), "yes" being approve at level 1 / no override at
-level 2. Every input is nominal (the integer codes of :class:`~multicas.feedback.FeedbackTable`, the level
-included), so EBM bins are exactly the categories.
+level 2: an EBM over the features, blind to the level the robot chose to ask at, is the prior of every
+context's Beta posterior at each level (see :class:`GA2MProfile` for why). Every input is nominal (the
+integer codes of :class:`~multicas.feedback.FeedbackTable`), so EBM bins are exactly the categories.
 
 Costs are kept small because the profile is refitted during a run: fast EBM settings
 (one outer bag, one worker, no smoothing rounds, 50 rounds at learning rate 0.2 with early stopping: on the
@@ -76,18 +77,28 @@ def _ebm_class() -> Any:
 
 @dataclass(eq=False)
 class GA2MProfile:
-    """lambda for one obstacle action as a GA2M: an EBM over nominal inputs (features + level) with pairs.
+    """lambda for one obstacle action as a GA2M: an EBM over the nominal features, with pairs, as the prior
+    of each context's answers at each level.
 
-    **Why one binary model per obstacle action, with the level as an input.** The signals at level 1
-    (approve / disapprove) and level 2 (none / override) are disjoint, so a four-class model over the
-    signals would spend capacity on a split that is always known (the level decides which pair is
-    possible) and would couple two binary questions through one softmax. One model per level cannot use
-    the level-1 answers, which come first while kappa is still {0, 1}, for the level-2 estimate that
-    decides whether level 3 may be unlocked. A single binary model "yes" (approve / no override) with the
-    level as one more nominal input shares every feature and pair term across levels, so level-1 data
-    inform level 2; its level main term and level x feature pairs still separate the levels where the
-    human answers them differently. A level never seen in training contributes nothing (EBM scores an
-    unseen category 0), so its prediction is the other level's.
+    **Why one binary model per obstacle action, over both levels.** The signals at level 1 (approve /
+    disapprove) and level 2 (none / override) are disjoint, so a four-class model over the signals would
+    spend capacity on a split that is always known (the level decides which pair is possible) and would
+    couple two binary questions through one softmax. One model per level cannot use the level-1 answers,
+    which come first while kappa is still {0, 1}, for the level-2 estimate that decides whether level 3
+    may be unlocked. So one binary model "yes" (approve / no override) is fitted on the answers of both
+    levels.
+
+    **Why the level is not an input of the EBM** (:attr:`GA2MSettings.level_term` puts it back). The level
+    a robot asks at is its own choice, made from its estimate: it supervises (level 2) only where level 1
+    was approved, and asks first or hands over where it was refused. Given the level, a model learns that
+    selection: level-2 rows are nearly all approvals, so a level main term says "at level 2 the human
+    agrees", and a busy crosswalk refused three times at level 1, never tried at level 2, was predicted
+    0.4-0.6 at level 2 (one robot, the paper's human: 2-4 points of obstacle level-optimality lost on
+    such contexts). Without the level, the EBM learns the human's judgement of a context from every
+    answer, and it is the prior of both levels; the Beta posterior of each context and level (see
+    :attr:`GA2MSettings.shrinkage`) still separates the levels wherever the human answers them
+    differently, after a few answers at each. A profile with no feature at all keeps the level as its
+    one input.
 
     Args (dataclass fields):
         settings: fit settings (:class:`GA2MSettings`).
@@ -207,10 +218,19 @@ class GA2MProfile:
             return False
         return _digest(codes[:old], level[:old], yes[:old]) == current.digest
 
+    @property
+    def _level_input(self) -> bool:
+        """Whether the EBM takes the level as an input (see the class docstring)."""
+        return self.settings.level_term or not self.features
+
     def _design(self, codes: np.ndarray, level: np.ndarray) -> np.ndarray:
+        if not self._level_input:
+            return codes.astype(np.int64)
         return np.column_stack([codes.astype(np.int64), level.astype(np.int64)])
 
     def _names(self) -> list[str]:
+        if not self._level_input:
+            return list(self.features)
         level_name = "level"
         while level_name in self.features:
             level_name += "_"
@@ -219,7 +239,7 @@ class GA2MProfile:
     def _new_ebm(self, params: Mapping[str, Any]) -> Any:
         return _ebm_class()(
             feature_names=self._names(),
-            feature_types=["nominal"] * (len(self.features) + 1),
+            feature_types=["nominal"] * len(self._names()),
             n_jobs=self.settings.n_jobs,
             random_state=self.seed,
             **params,
@@ -258,12 +278,15 @@ class GA2MProfile:
     # -- prediction ----------------------------------------------------------------------------------
 
     def _keys(self, codes: np.ndarray, levels: np.ndarray) -> np.ndarray:
-        """One integer per (codes, level) row; codes outside a column's range count as unknown (-1)."""
+        """One integer per (codes, level) row (per codes row where the EBM ignores the level); codes outside a
+        column's range count as unknown (-1)."""
         key = np.zeros(len(levels), dtype=np.int64)
         for j, card in enumerate(self._cardinality):
             col = codes[:, j].astype(np.int64)
             col = np.where((col < -1) | (col >= card), -1, col)
             key = key * (card + 1) + (col + 1)
+        if not self._level_input:
+            return key
         lvl = np.asarray(levels, dtype=np.int64)
         return key * 3 + np.clip(lvl, 0, 2)
 

@@ -64,6 +64,10 @@ class GA2MSettings:
             :mod:`multicas.exploration` (Beta with strength answers + 2 around this mean) are this
             posterior's. 0 turns it off (the raw EBM).
         prior_clip: how certain the EBM may be as a prior (see ``shrinkage``).
+        level_term: give the EBM the level as an input (a level main term and level x feature pairs). Off by
+            default: the level a robot asks at is chosen from its own estimate (level 2 only where level 1
+            was approved), so a level term learns that selection, not the human (see
+            :class:`~multicas.ga2m.GA2MProfile`); each context's own answers still separate the levels.
         refit_growth: a refit on the same rows plus fewer than this share of new ones (same features) keeps
             the EBM and refreshes only the counts it is shrunk toward, so a profile refitted after every
             episode fits its EBM about log(n) / log(1 + refit_growth) times instead of n times; 0 refits
@@ -87,6 +91,7 @@ class GA2MSettings:
     prior_strength: float = 2.0
     shrinkage: float = 2.0
     prior_clip: float = 0.02
+    level_term: bool = False
     refit_growth: float = 0.25
     search: bool = False
     search_min_rows: int = 200
@@ -121,6 +126,8 @@ class GA2MSettings:
         for name in ("shrinkage", "refit_growth"):
             if not getattr(self, name) >= 0:
                 raise ConfigError(f"GA2MSettings.{name}: must be >= 0, got {getattr(self, name)!r}")
+        if not isinstance(self.level_term, bool):
+            raise ConfigError(f"GA2MSettings.level_term: expected true or false, got {self.level_term!r}")
         if not isinstance(self.search_folds, int) or self.search_folds < 2:
             raise ConfigError("GA2MSettings.search_folds: expected an integer >= 2")
         unknown = sorted(set(self.search_grid) - TUNABLE)

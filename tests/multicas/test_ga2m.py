@@ -75,6 +75,39 @@ def test_level_one_answers_inform_level_two() -> None:
     np.testing.assert_allclose(p2, profile.predict_yes(probe, np.full(3, 1)), atol=0.04)
 
 
+def test_the_level_a_robot_chose_is_not_learned_as_the_humans_judgement() -> None:
+    # A robot supervises (level 2) only where it was approved and asks first (level 1) where it was refused,
+    # so level-2 rows are approvals because of the robot's choice. With the level as an EBM input that
+    # selection becomes "the human agrees at level 2": a context never asked is then refused at level 1 and
+    # approved at level 2. Blind to the level, both levels get the same prior for it.
+    rng = np.random.default_rng(8)
+    codes = np.column_stack([rng.integers(0, 3, 900), rng.integers(0, 3, 900), rng.integers(0, 2, 900)])
+    codes = codes[~((codes[:, 0] == 2) & (codes[:, 1] == 2))]  # the context (2, 2, .) is never asked
+    approve = (codes[:, 0] + codes[:, 1]) % 2 == 0
+    yes = approve ^ (rng.random(len(codes)) < 0.05)
+    table = make_table(codes, np.where(approve, 2, 1), yes)
+    probe = np.array([[2, 2, 0], [2, 2, 1]])
+    blind = GA2MProfile(seed=0).fit(table, COLUMNS)
+    assert not any("level" in term for term in blind.term_importances())
+    np.testing.assert_array_equal(blind.predict_yes(probe, np.full(2, 1)), blind.predict_yes(probe, np.full(2, 2)))
+    assert (blind.predict_yes(probe, np.full(2, 2)) < 0.1).all()
+    given = GA2MProfile(settings=GA2MSettings(level_term=True), seed=0).fit(table, COLUMNS)
+    assert "level" in given.term_importances()
+    assert (given.predict_yes(probe, np.full(2, 1)) < 0.1).all()
+    assert (given.predict_yes(probe, np.full(2, 2)) > 0.9).all()
+
+
+def test_a_profile_without_features_keeps_the_level_as_its_input() -> None:
+    rng = np.random.default_rng(9)
+    level = rng.integers(1, 3, 300)
+    yes = (level == 1) ^ (rng.random(300) < 0.05)
+    profile = GA2MProfile(seed=0).fit(make_table(np.zeros((300, 3)), level, yes), ())
+    assert not profile.is_fallback
+    empty = np.zeros((2, 0))
+    assert profile.predict_yes(empty, np.array([1, 1]))[0] > 0.8
+    assert profile.predict_yes(empty, np.array([2, 2]))[0] < 0.2
+
+
 def test_levels_separate_when_the_human_answers_them_differently() -> None:
     rng = np.random.default_rng(5)
     n = 2000
@@ -195,6 +228,7 @@ def test_seeded_fits_are_deterministic() -> None:
         {"search_grid": {"bogus": (1, 2)}},
         {"search_grid": {"interactions": ()}},
         {"search_folds": 1},
+        {"level_term": "yes"},
     ],
 )
 def test_settings_are_validated(kwargs: dict[str, object]) -> None:
