@@ -41,7 +41,11 @@ def test_every_miss_is_counted_once_with_a_cause() -> None:
     assert 0.0 <= lo_estimate <= 1.0
     missed = sum(len(rows) for rows in misses.values())
     assert missed == round((1.0 - lo_plan) * scored)
-    assert {m.cause for rows in misses.values() for m in rows} <= {"exploration", "kappa", "estimate"}
+    assert {m.cause for rows in misses.values() for m in rows} <= {"exploration", "kappa", "estimate", "unasked"}
+    # A context is "unasked" exactly when it holds no answer at either level.
+    for rows in misses.values():
+        for m in rows:
+            assert (m.cause == "unasked") == (m.cause in ("estimate", "unasked") and m.answers == (0, 0))
     # Exploration misses are exactly where the estimate's plan is right: the estimate scores at least their share.
     exploration = sum(m.cause == "exploration" for rows in misses.values() for m in rows)
     assert lo_estimate >= lo_plan + exploration / scored - 1e-9

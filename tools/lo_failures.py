@@ -11,7 +11,9 @@ states of different chi and truth: a row shows its first missed state's, and eve
 * ``exploration``: the estimate's plan is level-optimal there; what the robot does (optimism, a question)
   is not;
 * ``kappa``: no level-optimal level is allowed by the robot's kappa;
-* ``estimate``: the learned lambda itself leads to another level.
+* ``estimate``: the learned lambda itself leads to another level, in a context with answers;
+* ``unasked``: the same in a context nobody has answered at either level (a door no route of the run
+  passed): only the profile's generalisation from other contexts speaks for it.
 
 The operators' true rules are read here only to measure (like :mod:`multicas.runtime.evaluation`); nothing
 is handed back to a robot.
@@ -84,7 +86,10 @@ def diagnose(
             optimal = truth.level_optimal(np.full(N_LEVELS, s), np.full(N_LEVELS, a), every_level)
             chi = tuple(int(level) for level in np.flatnonzero(optimal))
             kappa = int(agent.allowed_levels[r, a])
+            answers = (int(belief.answers[r, a, 0]), int(belief.answers[r, a, 1]))
             cause = "exploration" if ok_estimate[i] else "kappa" if min(chi) > kappa else "estimate"
+            if cause == "estimate" and answers == (0, 0):
+                cause = "unasked"
             features = agent.domain.features(r)
             key = (str(complete.kind(s)), *(f"{k}={v}" for k, v in features.items() if k != "state"))
             misses[key].append(
@@ -92,7 +97,7 @@ def diagnose(
                     chi=chi,
                     level=int(levels[i]),
                     kappa=kappa,
-                    answers=(int(belief.answers[r, a, 0]), int(belief.answers[r, a, 1])),
+                    answers=answers,
                     estimate=(float(belief.mean[r, a, 0]), float(belief.mean[r, a, 1])),
                     planning=(float(agent.feedback[r, a, 0]), float(agent.feedback[r, a, 1])),
                     truth=(float(truth.true_feedback[s, a, 0]), float(truth.true_feedback[s, a, 1])),
