@@ -93,12 +93,12 @@ class GA2MProfile:
     was approved, and asks first or hands over where it was refused. Given the level, a model learns that
     selection: level-2 rows are nearly all approvals, so a level main term says "at level 2 the human
     agrees", and a busy crosswalk refused three times at level 1, never tried at level 2, was predicted
-    0.4-0.6 at level 2 (one robot, the paper's human: 2-4 points of obstacle level-optimality lost on
-    such contexts). Without the level, the EBM learns the human's judgement of a context from every
-    answer, and it is the prior of both levels; the Beta posterior of each context and level (see
-    :attr:`GA2MSettings.shrinkage`) still separates the levels wherever the human answers them
-    differently, after a few answers at each. A profile with no feature at all keeps the level as its
-    one input.
+    0.4-0.6 at level 2 (the paper's human; blind to the level, the default reproduction study gained 1-3
+    points of obstacle level-optimality, see the README). Without the level, the EBM learns the human's
+    judgement of a context from every answer, and it is the prior of both levels; the Beta posterior of
+    each context and level (see :attr:`GA2MSettings.shrinkage`) still separates the levels wherever the
+    human answers them differently, after a few answers at each. A profile with no feature at all keeps
+    the level as its one input.
 
     Args (dataclass fields):
         settings: fit settings (:class:`GA2MSettings`).
