@@ -158,7 +158,7 @@ def dense_value_iteration(
     dense[:, :, 2] = no_override * t + (1.0 - no_override) * tau
     dense[:, :, 3] = t
     matrix = dense.reshape(n * N_ACTIONS * N_LEVELS, n)
-    level_cost = np.asarray(costs.human_cost) + np.asarray(costs.autonomy_cost)
+    level_cost = costs.level_costs()
     cost = domain.costs[:, :, None] + level_cost[None, None, :] + np.zeros((1, 1, N_LEVELS))
     cost[:, :, 2] += costs.override_cost * (1.0 - feedback[..., 1])
     cost = np.where(allowed, cost, np.inf).reshape(-1)

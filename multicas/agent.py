@@ -22,7 +22,7 @@ import numpy as np
 from multicas.autonomy import CostModel, KappaUpdate, initial_allowed_levels, level_mask, update_allowed_levels
 from multicas.campus import GLOBAL, KINDS, Campus
 from multicas.cas import CASModel, Plan, all_level_q, build_cas, pair_q, plan
-from multicas.competence import PlanPolicy
+from multicas.competence import PlanPolicy, least_q_levels
 from multicas.domain import DomainModel, build_domain, is_newer_update, normalise_features
 from multicas.errors import ConfigError
 from multicas.exploration import ExploreSettings, FeedbackBelief, feedback_belief
@@ -316,7 +316,7 @@ class CASAgent:
         believed, its = states[~taken], actions[~taken]
         q = pair_q(self.domain, self.belief.mean, robot_plan.values, believed, its, self.settings.costs)
         q = np.where(level_mask(self.allowed_levels)[believed, its], q, np.inf)
-        levels[believed] = np.where(np.isfinite(q.min(axis=1)), np.argmin(q, axis=1), -1)
+        levels[believed] = least_q_levels(q)
         if self.settings.explore.mode == "directed":
             asked = ~(taken & (robot_plan.level[states] > 0)) & self._asks(robot_plan, states, actions)
             levels[states[asked]] = 1

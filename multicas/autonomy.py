@@ -45,6 +45,10 @@ class CostModel:
             if not getattr(self, name) >= 0:
                 raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)!r}")
 
+    def level_costs(self) -> np.ndarray:
+        """rho + mu per level 0..3: what a level adds to the domain cost (before an override's cost)."""
+        return np.asarray(self.human_cost, dtype=float) + np.asarray(self.autonomy_cost, dtype=float)
+
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class KappaUpdate:

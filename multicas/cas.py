@@ -167,7 +167,7 @@ def build_cas(
         matrix = _matrix_generic(domain, feedback)
     else:
         matrix, fast = _built(layout, feedback)
-    level_cost = np.asarray(costs.human_cost) + np.asarray(costs.autonomy_cost)
+    level_cost = costs.level_costs()
     cost = np.empty((n_s, N_ACTIONS, N_LEVELS))
     for lvl in range(N_LEVELS):  # level by level: much faster than broadcasting over a short last axis
         np.add(domain.costs, level_cost[lvl], out=cost[:, :, lvl])
@@ -282,7 +282,7 @@ def pair_q(
     t_stay, t_next, t_dead = _row_parts(domain.transitions, values, states, actions)
     h_stay, h_next, h_dead = _row_parts(domain.human_transitions, values, states, actions)
     approve, no_override = feedback[states, actions, 0], feedback[states, actions, 1]
-    level_cost = np.asarray(costs.human_cost) + np.asarray(costs.autonomy_cost)
+    level_cost = costs.level_costs()
     base = domain.costs[states, actions]
     # Per level: the cost, the expected next value (self-loops aside), the probability of staying, dead ends.
     levels = (

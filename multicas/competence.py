@@ -114,10 +114,15 @@ class PlanPolicy:
         return cls(dict(domain.active), robot_plan.action.astype(np.int64), robot_plan.level.astype(np.int64), levels)
 
 
+def least_q_levels(q: np.ndarray) -> np.ndarray:
+    """Per row of ``q`` (Q at every level, inf where a level is not allowed): the least-Q level, -1 where no
+    level is finite."""
+    return np.where(np.isfinite(q.min(axis=1)), np.argmin(q, axis=1), -1)
+
+
 def _least_levels(robot_plan: Plan, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
     """The least-Q level of ``actions`` in ``states`` of ``robot_plan``, -1 where no level is finite."""
-    q = robot_plan.q[states, actions, :]
-    return np.where(np.isfinite(q.min(axis=1)), np.argmin(q, axis=1), -1)
+    return least_q_levels(robot_plan.q[states, actions, :])
 
 
 def _obstacle_levels(robot_plan: Plan | PlanPolicy, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
