@@ -95,10 +95,15 @@ class GA2MProfile:
     agrees", and a busy crosswalk refused three times at level 1, never tried at level 2, was predicted
     0.4-0.6 at level 2 (the paper's human; blind to the level, the default reproduction study gained 1-3
     points of obstacle level-optimality, see the README). Without the level, the EBM learns the human's
-    judgement of a context from every answer, and it is the prior of both levels; the Beta posterior of
-    each context and level (see :attr:`GA2MSettings.shrinkage`) still separates the levels wherever the
-    human answers them differently, after a few answers at each. A profile with no feature at all keeps
-    the level as its one input.
+    judgement of a context from every answer, and it is the prior of both levels. A context's answers at
+    one level then refine that shared prior for the other: the busy crosswalk refused three times at level
+    1 is no longer judged at level 2 by the EBM alone, which generalises from the features (busy traffic is
+    approved at other crosswalks), but by those refusals too (the large campus's obstacle level-optimality
+    rose from 93.8 to 95.5% on the paper's pool, see the README). The Beta posterior of each context and
+    level (see :attr:`GA2MSettings.shrinkage`) still separates the levels wherever the human answers them
+    differently, after a few answers at each: the other level's answers move the prior, the level's own
+    answers outweigh a prior of strength ``s`` once they are more than ``s``. A profile with no feature at
+    all keeps the level as its one input (and a per-level prior).
 
     Args (dataclass fields):
         settings: fit settings (:class:`GA2MSettings`).
@@ -323,12 +328,17 @@ class GA2MProfile:
         return np.clip(learned, eps, 1.0 - eps)
 
     def _posterior(self, fitted: _Fitted, learned: np.ndarray, codes: np.ndarray, levels: np.ndarray) -> np.ndarray:
-        """The context's Beta posterior mean with the EBM as its prior (see :attr:`GA2MSettings.shrinkage`)."""
+        """The context's Beta posterior mean with the EBM as its prior (see :attr:`GA2MSettings.shrinkage`);
+        blind to the level, the EBM is one prior for both levels, first updated with the context's answers at
+        the other level (with the same strength), then with its answers at the level asked."""
         s, clip = self.settings.shrinkage, self.settings.prior_clip
         prior = np.clip(learned, clip, 1.0 - clip)
         if fitted.support:
             support = np.min([sup[codes[:, j]] for j, sup in enumerate(fitted.support)], axis=0)
             prior = (support * prior + s * 0.5) / (support + s)
+        if not self._level_input:  # one prior for both levels: the context's answers at the other level refine it
+            n_other, yes_other = fitted.counts.level_answers(codes, 3 - np.asarray(levels, dtype=np.int64))
+            prior = (yes_other + s * prior) / (n_other + s)
         n, n_yes = fitted.counts.level_answers(codes, levels)
         return (n_yes + s * prior) / (n + s)
 

@@ -62,7 +62,9 @@ class GA2MSettings:
             with a value hardly seen stays near a coin: partial pooling with the GA2M as the shared level.
             The default strength, 2, is the counts prior's, so the credible bounds of
             :mod:`multicas.exploration` (Beta with strength answers + 2 around this mean) are this
-            posterior's. 0 turns it off (the raw EBM).
+            posterior's. 0 turns it off (the raw EBM). Without ``level_term`` the EBM is the prior of both
+            levels and the context's answers at the other level update it first: ``m`` becomes
+            ``(y' + s * m) / (n' + s)`` for ``n'`` answers at the other level, ``y'`` of them yes.
         prior_clip: how certain the EBM may be as a prior (see ``shrinkage``).
         level_term: give the EBM the level as an input (a level main term and level x feature pairs). Off by
             default: the level a robot asks at is chosen from its own estimate (level 2 only where level 1

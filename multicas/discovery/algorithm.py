@@ -32,8 +32,9 @@ accuracy are ordered by their accuracy on all of the action's validation rows, t
 leave-one-out accuracy, then by fewer values, then by the same draw. One row must not decide between a
 cause and a proxy: a step-3 leader that ties a rival (neither containing the other) on the sampled
 context must beat it significantly on the action's other rows, or the pass waits for more answers
-(:func:`~multicas.discovery.checks.undecided_tie`, ``tie_patience``); a rival beaten that way is ranked
-last in step 5.
+(:func:`~multicas.discovery.checks.undecided_tie`, ``tie_patience``; past the patience only while the two
+group the action's rows differently and no row tells them apart); a rival beaten that way is ranked last in
+step 5.
 
 Nothing here names a campus feature: candidates, contexts and refinements are read off the campus's
 feature spaces, so any campus file (and any global feature) works. Deviations from the reference implementation

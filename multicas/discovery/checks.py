@@ -310,6 +310,20 @@ def newly_indiscriminate(
 # -- step 3: a tie the data cannot break yet -------------------------------------------------------
 
 
+def _partitions_differ(
+    table: FeedbackTable, rows: np.ndarray, features: Sequence[str], first: Candidate, second: Candidate
+) -> bool:
+    """Whether ``first`` and ``second`` (each with ``features``) group ``rows`` into different cells: if they
+    group them alike, every row is predicted alike by both, held out or not, and no answer in those cells
+    can ever tell them apart."""
+    keys = []
+    for cand in (first, second):
+        idx = table.column_indices(_ordered(table.columns, (*features, *cand)))
+        keys.append(context_keys(table.codes[rows][:, idx], [table.cardinality[i] for i in idx]))
+    pairs = np.unique(np.stack(keys, axis=1), axis=0)
+    return not (len(pairs) == len(np.unique(keys[0])) == len(np.unique(keys[1])))
+
+
 def undecided_tie(
     table: FeedbackTable,
     train: np.ndarray,
@@ -325,7 +339,12 @@ def undecided_tie(
     The leader ties a rival on the sampled context; the action's training rows that one of them predicts
     right held out and the other does not are the evidence between them. The pass waits while that
     evidence is not significant and fewer than ``m`` rows tell them apart, up to ``tie_patience * m`` rows
-    of the sampled context. A rival the leader beats significantly there is a proxy of it: step 5 ranks
+    of the sampled context; past that, it waits on a tie no row breaks while the two group the training rows
+    differently (answers that break it can still come), and leaves to the tie rule's seeded draw only ties
+    the answers cannot break (a street that coincides with visibility wherever the robots ask), or a few
+    rows can. Drawing at ``tie_patience * m`` rows whatever the rows said took street for visibility on the
+    large campus (seed 2 of the paper's pool: 0 rows told them apart in 170 episodes, the robots crossing
+    rarely where they differ). A rival the leader beats significantly there is a proxy of it: step 5 ranks
     it last, so that one validation row cannot put it back in front (with ``try_all`` it is still tried
     if every other candidate fails a check). Rivals that contain the leader or that it contains are the
     parsimony rule's.
@@ -343,12 +362,17 @@ def undecided_tie(
         b, c, p = sign_test(right[0], rival_right)
         if p <= settings.level:
             proxies.add(rival)
-        elif patient and b + c < settings.m:
+        elif b + c < settings.m and (patient or b + c == 0):
+            if patient:
+                until = f"deciding by the tie rule from {math.ceil(settings.tie_patience * settings.m)}"
+            elif _partitions_differ(table, train, features, best, rival):
+                until = "they group the action's rows differently, so answers can still tell them apart"
+            else:
+                continue
             return (
                 f"{'+'.join(best)} and {'+'.join(rival)} discriminate the sampled context equally and the "
                 f"action's other rows do not tell them apart yet ({b} rows for the first, {c} for the second, "
-                f"p = {p:.3g} > {settings.level}; {context_rows} context rows, deciding by the tie rule from "
-                f"{math.ceil(settings.tie_patience * settings.m)})"
+                f"p = {p:.3g} > {settings.level}; {context_rows} context rows, {until})"
             ), set()
     return None, proxies
 

@@ -59,7 +59,12 @@ class DiscoverySettings:
             leader's advantage there is not significant (the sign test at ``level``), fewer than ``m`` rows
             tell them apart and the sampled context has fewer than ``tie_patience * m`` rows, the pass is
             deferred (rejected as undecided, so it is tried again on more answers) instead of letting one
-            row decide. Otherwise the tie rule of :mod:`multicas.discovery.ties` decides. 0 never defers.
+            row decide. Past that patience, a tie that no row breaks (0 rows tell them apart) still waits
+            while the two group the action's training rows into different cells: the robots' answers reach
+            contexts where the candidates differ, so answers that tell them apart can come. Only a tie the
+            answers cannot break (the two group every row alike, as features that coincide wherever the
+            robots ask do) or a few rows can (not significantly) goes to the tie rule of
+            :mod:`multicas.discovery.ties`. 0 defers only the first kind.
         evidence: the rows the significance test counts. "all" (default): the validation rows, judged by the
             profiles trained on the training rows, AND the training rows of the same scope (the sampled
             context's with ``validate_on="context"``, else the action's), each judged by a leave-one-out

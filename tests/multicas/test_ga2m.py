@@ -70,9 +70,32 @@ def test_level_one_answers_inform_level_two() -> None:
     assert p2[0] > 0.8
     assert p2[1] < 0.2
     assert p2[2] < 0.2
-    # An unseen level adds nothing to the EBM: level 2's posterior is the EBM prior alone, level 1's adds
-    # the context's own answers to the same prior, so the two levels agree up to those few answers.
-    np.testing.assert_allclose(p2, profile.predict_yes(probe, np.full(3, 1)), atol=0.04)
+    # The EBM is one prior for both levels and the context's level-1 answers refine it, so a level never
+    # answered in a context gets the other level's posterior.
+    np.testing.assert_allclose(p2, profile.predict_yes(probe, np.full(3, 1)))
+
+
+def test_a_context_refused_at_level_one_is_not_trusted_at_level_two_on_the_prior_alone() -> None:
+    # Everywhere else a = 0 is approved at both levels; the context (0, 2, 1) was refused at level 1 six
+    # times and never supervised (the robot supervises only where it was approved). Its level-2 estimate
+    # follows those refusals instead of the EBM prior, which generalises "a = 0 is approved" to it.
+    rng = np.random.default_rng(11)
+    codes = np.column_stack([rng.integers(0, 3, 900), rng.integers(0, 3, 900), rng.integers(0, 2, 900)])
+    codes = codes[~((codes[:, 0] == 0) & (codes[:, 1] == 2) & (codes[:, 2] == 1))]
+    level = rng.integers(1, 3, len(codes))
+    yes = (codes[:, 0] == 0) ^ (rng.random(len(codes)) < 0.05)
+    refused = np.tile([[0, 2, 1]], (6, 1))
+    table = make_table(
+        np.vstack([codes, refused]), np.concatenate([level, np.ones(6)]), np.concatenate([yes, np.zeros(6, bool)])
+    )
+    probe, approved = np.array([[0, 2, 1]]), np.array([[0, 2, 0]])
+    profile = GA2MProfile(seed=0).fit(table, COLUMNS)
+    assert profile.predict_yes(approved, np.array([2]))[0] > 0.8
+    np.testing.assert_allclose(profile.predict_yes(probe, np.array([2])), profile.predict_yes(probe, np.array([1])))
+    assert profile.predict_yes(probe, np.array([2]))[0] < 0.2  # 0.37 with the EBM alone as level 2's prior
+    # With the level as the EBM's input the prior is per level: the other level's answers stay out of it.
+    given = GA2MProfile(settings=GA2MSettings(level_term=True), seed=0).fit(table, COLUMNS)
+    assert given.predict_yes(probe, np.array([2]))[0] > 0.5
 
 
 def test_the_level_a_robot_chose_is_not_learned_as_the_humans_judgement() -> None:

@@ -199,6 +199,26 @@ def test_a_tie_the_other_contexts_cannot_break_yet_waits_for_answers(tmp_path: P
     assert set(impatient.features) in ({"x"}, {"y"})
 
 
+def test_a_tie_answers_could_still_break_waits_past_its_patience(tmp_path: Path) -> None:
+    campus = campus_from_text(tmp_path, proxy_campus_text(True), "proxy.toml")
+    human = lambda features, level, rng: features["x"] == "on"  # noqa: E731
+    domain = build_domain(campus)
+    # Answers at the r2 door where x is on and y off: the two candidates group the action's rows differently
+    # there, but both predict its answers (yes) right, so no row tells them apart. The robots do reach doors
+    # where they differ, so answers that decide it can still come: the pass waits, whatever its patience.
+    log = FeedbackLog(campus)
+    log.extend(door_records(campus, human, 200, np.random.default_rng(1), {R2_DISAGREE[0]: 3.0, R2_DISAGREE[1]: 0.0}))
+    waiting = discover(log, domain, counts, np.random.default_rng(2), DiscoverySettings(tie_patience=0.0))
+    assert not waiting.accepted
+    assert "0 rows for the first, 0 for the second" in waiting.reason
+    # A few answers at the other door tell them apart (for the cause), not yet significantly: past its
+    # patience the tie rule then decides, for the cause here, as it does where they group every row alike.
+    log.extend(door_records(campus, human, 400, np.random.default_rng(3), {R2_DISAGREE[1]: 0.4}))
+    decided = discover(log, domain, counts, np.random.default_rng(2), DiscoverySettings(tie_patience=0.0))
+    assert decided.accepted, decided.reason
+    assert decided.features == ("x",)
+
+
 def test_fully_duplicated_features_are_chosen_by_the_seeded_draw(tmp_path: Path) -> None:
     def text(order: Sequence[str]) -> str:
         base = proxy_campus_text(True).replace('x = "off"\ny = "on"', 'x = "off"\ny = "off"')
