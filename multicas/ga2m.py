@@ -96,10 +96,12 @@ class GA2MProfile:
     0.4-0.6 at level 2 (the paper's human; blind to the level, the default reproduction study gained 1-3
     points of obstacle level-optimality, see the README). Without the level, the EBM learns the human's
     judgement of a context from every answer, and it is the prior of both levels. A context's answers at
-    one level then refine that shared prior for the other: the busy crosswalk refused three times at level
-    1 is no longer judged at level 2 by the EBM alone, which generalises from the features (busy traffic is
-    approved at other crosswalks), but by those refusals too (the large campus's obstacle level-optimality
-    rose from 93.8 to 95.5% on the paper's pool, see the README). The Beta posterior of each context and
+    one level then refine that shared prior for the other: a context refused three times at level 1 and
+    never supervised is no longer judged at level 2 by the EBM alone, which generalises from other contexts
+    that share its feature values, but by those refusals too (with the tie rule of
+    :func:`~multicas.discovery.checks.undecided_tie` that waits on a tie answers can still break, the
+    default reproduction's obstacle level-optimality on the large campus rose from 93.8 to 95.5%, see the
+    README). The Beta posterior of each context and
     level (see :attr:`GA2MSettings.shrinkage`) still separates the levels wherever the human answers them
     differently, after a few answers at each: the other level's answers move the prior, the level's own
     answers outweigh a prior of strength ``s`` once they are more than ``s``. A profile with no feature at
