@@ -37,7 +37,7 @@ from scipy.special import betainc
 
 from multicas.campus import Campus
 from multicas.discovery import ties
-from multicas.discovery.scoring import _ordered, active_features, context_keys, loo_correct
+from multicas.discovery.scoring import _ordered, active_features, cell_keys, context_keys, loo_correct
 from multicas.discovery.types import Candidate, DiscoverySettings
 from multicas.domain import DomainModel
 from multicas.errors import ConfigError
@@ -316,10 +316,7 @@ def _partitions_differ(
     """Whether ``first`` and ``second`` (each with ``features``) group ``rows`` into different cells: if they
     group them alike, every row is predicted alike by both, held out or not, and no answer in those cells
     can ever tell them apart."""
-    keys = []
-    for cand in (first, second):
-        idx = table.column_indices(_ordered(table.columns, (*features, *cand)))
-        keys.append(context_keys(table.codes[rows][:, idx], [table.cardinality[i] for i in idx]))
+    keys = [cell_keys(table, (*features, *cand), rows) for cand in (first, second)]
     pairs = np.unique(np.stack(keys, axis=1), axis=0)
     return not (len(pairs) == len(np.unique(keys[0])) == len(np.unique(keys[1])))
 

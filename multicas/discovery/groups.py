@@ -30,7 +30,7 @@ import numpy as np
 
 from multicas.discovery.algorithm import discover
 from multicas.discovery.checks import indiscriminate_states, sign_test
-from multicas.discovery.scoring import _ordered, active_features, context_keys
+from multicas.discovery.scoring import active_features, cell_keys
 from multicas.discovery.types import DiscoveryResult, DiscoverySettings, ProfileFactory
 from multicas.domain import DomainModel
 from multicas.feedback import KIND_OF_ACTION, CountsProfile, FeedbackTable
@@ -81,8 +81,7 @@ def loo_correct(table: FeedbackTable, features: Sequence[str]) -> np.ndarray:
     """Per row: is its answer the majority of the OTHER rows of its cell (``features`` x level; yes on a tie)?"""
     if len(table) == 0:
         return np.zeros(0, dtype=bool)
-    idx = table.column_indices(_ordered(table.columns, features))
-    keys = context_keys(table.codes[:, idx], [table.cardinality[i] for i in idx]) * 3 + table.level.astype(np.int64)
+    keys = cell_keys(table, features) * 3 + table.level.astype(np.int64)
     _, inverse = np.unique(keys, return_inverse=True)
     yes = table.yes
     n_yes = np.bincount(inverse, weights=yes.astype(float))

@@ -117,6 +117,14 @@ def context_keys(codes: np.ndarray, cardinality: Sequence[int]) -> np.ndarray:
     return key
 
 
+def cell_keys(table: FeedbackTable, columns: Sequence[str], rows: np.ndarray | None = None) -> np.ndarray:
+    """:func:`context_keys` of the table's ``rows`` (every row if None) over ``columns`` (taken in the table's
+    column order): one key per row's cell."""
+    idx = table.column_indices(_ordered(table.columns, columns))
+    codes = table.codes if rows is None else table.codes[rows]
+    return context_keys(codes[:, idx], [table.cardinality[i] for i in idx])
+
+
 def loo_correct(
     table: FeedbackTable, rows: np.ndarray, candidates: Sequence[Candidate], features: Sequence[str]
 ) -> np.ndarray:
@@ -140,8 +148,7 @@ def loo_correct(
 
     def others(columns: Sequence[str]) -> np.ndarray:
         """Per row: yes minus no answers among the other rows of its cell over ``columns`` and level."""
-        idx = table.column_indices(_ordered(table.columns, columns))
-        keys = context_keys(table.codes[rows][:, idx], [table.cardinality[i] for i in idx]) * 3 + level
+        keys = cell_keys(table, columns, rows) * 3 + level
         _, inverse = np.unique(keys, return_inverse=True)
         n_yes = np.bincount(inverse, weights=yes.astype(float))
         n_all = np.bincount(inverse).astype(float)
