@@ -23,7 +23,14 @@ from multicas.autonomy import CostModel, KappaUpdate, initial_allowed_levels, le
 from multicas.campus import GLOBAL, KINDS, Campus
 from multicas.cas import CASModel, Plan, all_level_q, build_cas, pair_q, plan
 from multicas.competence import PlanPolicy, least_q_levels
-from multicas.domain import DomainModel, build_domain, is_newer_update, normalise_features
+from multicas.domain import (
+    DomainModel,
+    build_domain,
+    is_newer_update,
+    kind_features,
+    normalise_features,
+    state_globals,
+)
 from multicas.errors import ConfigError
 from multicas.exploration import ExploreSettings, FeedbackBelief, feedback_belief
 from multicas.feedback import KIND_OF_ACTION, CountsProfile, FeedbackLog, FeedbackProfile, FeedbackRecord
@@ -123,7 +130,7 @@ class CASAgent:
     def profile_features(self, action: str) -> tuple[str, ...]:
         """The active features the profile of ``action`` uses (its kind's, then the global ones)."""
         kind = KIND_OF_ACTION[action]
-        return (*self.active[kind], *self.active[GLOBAL])
+        return kind_features(self.active, kind)
 
     def refit(self) -> bool:
         """Refit every profile whose data or features changed (with a fleet: take the fleet's profiles for
@@ -199,8 +206,7 @@ class CASAgent:
         if new_active == self.active:
             return False
         old_domain, old_kappa = self.domain, self.allowed_levels
-        merged_globals = set(old_domain.active[GLOBAL]) | set(new_active[GLOBAL])
-        if merged_globals != set(new_active[GLOBAL]):
+        if not set(old_domain.globals) <= set(state_globals(self.campus, new_active)):
             raise ConfigError(f"{self.name}: a feature update may not remove global features")
         self.active = new_active
         self.domain = build_domain(self.campus, new_active)

@@ -33,7 +33,11 @@ NO_HEADING = -1
 
 #: A state key: (context values, row, col, heading or -1, dynamic value or "").
 StateKey = tuple[tuple[str, ...], int, int, int, str]
-#: Active features per kind ("door", "crosswalk", "global") -> feature names.
+#: Active features per kind ("door", "crosswalk", "global") -> feature names. A kind's entry lists its own
+#: features (campus order), then the global features discovered at its obstacles, which only its contexts
+#: distinguish; ``"global"`` lists the global features every kind's contexts distinguish (the campus's
+#: initially active ones). The state space distinguishes every global feature some kind reads
+#: (:func:`state_globals`).
 FeatureSet = Mapping[str, tuple[str, ...]]
 
 
@@ -49,18 +53,34 @@ def is_newer_update(version: int | None, held: int) -> bool:
 
 
 def normalise_features(campus: Campus, active: FeatureSet) -> dict[str, tuple[str, ...]]:
-    """Validate ``active`` against ``campus`` and order each kind's features as the campus declares them."""
+    """Validate ``active`` against ``campus`` and order each kind's features as the campus declares them:
+    a kind's own features, then the global ones only it reads (a global every kind reads is listed once,
+    under ``"global"``)."""
     result: dict[str, tuple[str, ...]] = {}
-    for kind in (*KINDS, GLOBAL):
+    for kind in (GLOBAL, *KINDS):
         names = set(active.get(kind, ()))
-        unknown = names - set(campus.features[kind])
+        allowed = campus.features[kind] if kind == GLOBAL else campus.kind_features(kind)
+        unknown = names - set(allowed)
         if unknown:
             raise ConfigError(f"{campus.source}: active.{kind}: unknown feature {sorted(unknown)[0]!r}")
-        result[kind] = tuple(f for f in campus.features[kind] if f in names)
+        result[kind] = tuple(f for f in allowed if f in names and (kind == GLOBAL or f not in result[GLOBAL]))
     for kind, dyn in DYNAMIC_FEATURE.items():
         if dyn not in result[kind]:
             raise ConfigError(f"{campus.source}: active.{kind}: the dynamic feature {dyn!r} must stay active")
     return result
+
+
+def kind_features(active: FeatureSet, kind: str) -> tuple[str, ...]:
+    """The features the contexts at an obstacle of ``kind`` distinguish under ``active`` (normalised): the
+    kind's own, the global ones discovered there, then the global ones every kind reads."""
+    return (*active[kind], *active[GLOBAL])
+
+
+def state_globals(campus: Campus, active: FeatureSet) -> tuple[str, ...]:
+    """The global features a state space over ``active`` distinguishes: every one some kind reads, in campus
+    order."""
+    read = set(active.get(GLOBAL, ())).union(*(active.get(kind, ()) for kind in KINDS))
+    return tuple(f for f in campus.global_features if f in read)
 
 
 @dataclass(frozen=True, eq=False)
@@ -98,8 +118,13 @@ class DomainModel:
 
     @cached_property
     def contexts(self) -> tuple[tuple[str, ...], ...]:
-        """Every combination of active global feature values (one empty context when none are active)."""
-        return _contexts(self.campus, self.active[GLOBAL])
+        """Every combination of the state space's global feature values (one empty context when none)."""
+        return _contexts(self.campus, self.globals)
+
+    @cached_property
+    def globals(self) -> tuple[str, ...]:
+        """The global features the states distinguish (:func:`state_globals`), in the order of a context."""
+        return state_globals(self.campus, self.active)
 
     @cached_property
     def obstacle_states(self) -> np.ndarray:
@@ -135,14 +160,16 @@ class DomainModel:
         return TOKEN_KIND.get(self.campus.grid[row][col])
 
     def features(self, state: int) -> dict[str, str]:
-        """The values of the active features the robot senses in ``state`` (empty for plain cells)."""
+        """The values of the active features the robot senses in ``state``: its kind's own, then every global
+        feature the states distinguish (empty for plain cells)."""
         ctx, row, col, _, dyn = self.states[state]
         kind = self.kind(state)
         if kind is None:
             return {}
         fixed = self.campus.obstacles[(row, col)].features
-        values = {f: (dyn if f == DYNAMIC_FEATURE[kind] else fixed[f]) for f in self.active[kind]}
-        values.update(zip(self.active[GLOBAL], ctx, strict=True))
+        own = (f for f in self.active[kind] if f not in self.campus.global_features)
+        values = {f: (dyn if f == DYNAMIC_FEATURE[kind] else fixed[f]) for f in own}
+        values.update(zip(self.globals, ctx, strict=True))
         return values
 
     @cached_property
@@ -150,13 +177,13 @@ class DomainModel:
         return {}
 
     def feature_codes(self, kind: str) -> tuple[tuple[str, ...], np.ndarray]:
-        """The active features of ``kind`` (its own, then the globals) and their value codes (campus value
+        """The features contexts of ``kind`` distinguish (:func:`kind_features`) and their value codes (campus value
         order) in every state, shape ``(n_states, n_features)``; -1 in states of another kind. Read-only,
         computed once per domain."""
         cached = self._codes.get(kind)
         if cached is not None:
             return cached
-        names = (*self.active[kind], *self.active[GLOBAL])
+        names = kind_features(self.active, kind)
         lookups = [{v: i for i, v in enumerate(self.campus.feature_values(kind, f))} for f in names]
         codes = np.full((self.n_states, len(names)), -1, dtype=np.int16)
         for s in range(self.n_states):
@@ -182,7 +209,7 @@ class DomainModel:
         Only global features change the state space, so the map drops the global values this model
         does not use. Returns an int array of length ``complete.n_states``.
         """
-        keep = [complete.active[GLOBAL].index(f) for f in self.active[GLOBAL]]
+        keep = [complete.globals.index(f) for f in self.globals]
         out = np.empty(complete.n_states, dtype=np.int64)
         for i, (ctx, row, col, heading, dyn) in enumerate(complete.states):
             out[i] = self.index[(tuple(ctx[k] for k in keep), row, col, heading, dyn)]
@@ -190,7 +217,7 @@ class DomainModel:
 
     def state_at(self, row: int, col: int, heading: int, dyn: str, globals_: Mapping[str, str]) -> int:
         """The state number for a robot pose as the world reports it."""
-        ctx = tuple(globals_[f] for f in self.active[GLOBAL])
+        ctx = tuple(globals_[f] for f in self.globals)
         if self.campus.grid[row][col] in TOKEN_KIND:
             return self.index[(ctx, row, col, heading, dyn)]
         return self.index[(ctx, row, col, NO_HEADING, "")]
@@ -205,7 +232,7 @@ def build_domain(campus: Campus, active: FeatureSet | None = None) -> DomainMode
     active = normalise_features(campus, campus.active if active is None else active)
     base_states, base_rows, base_cols, base_probs, obstacle = _shared_base(campus)
     n_base = len(base_states)
-    contexts = _contexts(campus, active[GLOBAL])
+    contexts = _contexts(campus, state_globals(campus, active))
     n_ctx = len(contexts)
     states = tuple((ctx, *key) for ctx in contexts for key in base_states)
     offsets = np.repeat(np.arange(n_ctx) * n_base, len(base_rows))

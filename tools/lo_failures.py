@@ -158,6 +158,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--robots", type=int, default=1)
     parser.add_argument("--episodes", type=int, default=400)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--competence", default="per-robot", help="per-robot or shared")
+    parser.add_argument("--discovery", default="shared", help="shared or per-robot")
+    parser.add_argument("--profile", default="ga2m", help="ga2m or counts")
     parser.add_argument("--robot", type=int, default=0, help="which robot to diagnose")
     parser.add_argument("--top", type=int, default=20, help="how many contexts to list")
     args = parser.parse_args(argv)
@@ -168,6 +171,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             robots=args.robots,
             episodes=args.episodes,
             seed=args.seed,
+            competence=args.competence,
+            discovery=args.discovery,
+            profile=args.profile,
             transport="memory",
         )
         if not 0 <= args.robot < args.robots:

@@ -21,7 +21,11 @@ One pass of :func:`discover`:
    predicted without itself), AND it turns no previously discriminate state indiscriminate
    (:func:`newly_indiscriminate`, which also guards contexts with fewer than ``m`` rows through a Beta
    posterior on their answers);
-   :func:`apply` then adds it to the active features.
+   :func:`apply` then adds it to the active features of the state's kind: a global feature found at
+   crosswalks (the time of day) splits the states by its values, but only crosswalk contexts tell them
+   apart; door contexts read it only once a door pass finds it too, so a cause of one kind does not
+   fragment the answers of another (each door context into one per time of day, its exploration and
+   credible bounds starting over on a third of the answers, for a feature no door answer depends on).
 
 Ties (steps 3 and 5, and the parsimony rule) are never decided by the order in which a campus declares
 its features (:mod:`multicas.discovery.ties`). In step 3, candidates with equal scores on the sampled
@@ -51,7 +55,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from multicas.campus import GLOBAL, Campus
+from multicas.campus import Campus
 from multicas.discovery import ties
 from multicas.discovery.checks import (
     _tables,
@@ -75,43 +79,8 @@ from multicas.discovery.scoring import (
 from multicas.discovery.types import Candidate, DiscoveryResult, DiscoverySettings, ProfileFactory
 from multicas.domain import DomainModel, FeatureSet, normalise_features
 from multicas.feedback import KIND_OF_ACTION, FeedbackLog, FeedbackProfile, FeedbackTable, state_codes
-from multicas.types import ACTION_INDEX
 
 logger = logging.getLogger(__name__)
-
-
-def _feature_kinds(campus: Campus, kind: str, names: Sequence[str]) -> tuple[str, ...]:
-    return tuple(GLOBAL if f in campus.global_features else kind for f in names)
-
-
-def _broken_by(
-    domain: DomainModel,
-    tables: Mapping[str, FeedbackTable],
-    action: str,
-    current: FeedbackProfile,
-    new: FeedbackProfile,
-    added: Candidate,
-    profile_factory: ProfileFactory,
-    rng: np.random.Generator,
-    settings: DiscoverySettings,
-) -> np.ndarray:
-    """States broken by ``added``: in the sampled action, and, for a global feature, in every other action
-    that has feedback (however little: the check guards small contexts too)."""
-    broken = [newly_indiscriminate(domain, tables[action], current, new, settings)]
-    if any(f in domain.campus.global_features for f in added):
-        for other, kind in KIND_OF_ACTION.items():
-            table = tables.get(other)
-            if other == action or table is None or len(table) == 0:
-                continue
-            if not (domain.obstacle_action == ACTION_INDEX[other]).any():
-                continue
-            train, _ = split(len(table), rng, settings.train_fraction)
-            sub = table.subset(train)
-            feats = active_features(domain, kind)
-            cur_o = profile_factory().fit(sub, feats)
-            new_o = profile_factory().fit(sub, _ordered(table.columns, (*feats, *added)))
-            broken.append(newly_indiscriminate(domain, table, cur_o, new_o, settings))
-    return np.unique(np.concatenate(broken))
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -404,7 +373,7 @@ def discover(
                 )
             )
             continue
-        broken = _broken_by(domain, tables, action, current, e.profile, d, profile_factory, rng, settings)
+        broken = newly_indiscriminate(domain, tables[action], current, e.profile, settings)
         if broken.size:
             rejected.append(
                 replace(
@@ -421,7 +390,7 @@ def discover(
             reason=f"{name}: accuracy {acc_current:.3f} -> {e.accuracy:.3f} on {len(val)} validation rows "
             f"({b} better, {c} worse of {tested}, p = {p:.3g})",
             features=d,
-            feature_kinds=_feature_kinds(domain.campus, kind, d),
+            feature_kinds=(kind,) * len(d),
         )
     logger.info("discovery: rejected (%s)", rejected[0].reason)
     return rejected[0]
@@ -431,8 +400,9 @@ def apply(active: FeatureSet, result: DiscoveryResult, campus: Campus | None = N
     """The active features after ``result``: unchanged unless accepted, else with its features added (and
     its ``removed`` ones dropped from its kind).
 
-    Kind features go to ``active[kind]``, global ones to ``active["global"]``. With ``campus`` the result
-    is validated and put in campus order (:func:`multicas.domain.normalise_features`).
+    Every feature goes to ``active[key]`` for its key in ``result.feature_kinds`` (the sampled state's kind,
+    global features included). With ``campus`` the result is validated and put in campus order
+    (:func:`multicas.domain.normalise_features`).
     """
     out = {key: tuple(names) for key, names in active.items()}
     if result.accepted:

@@ -149,7 +149,7 @@ class DiscoveryEngine:
             for _, done in self.accepted
             if done.kind == kind
             for name, key in zip(done.features, done.feature_kinds, strict=True)
-            if key == kind and name not in result.features
+            if key == kind and name not in result.features and name not in self.campus.global_features
         ]
         if not earlier:
             return result

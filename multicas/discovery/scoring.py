@@ -15,10 +15,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from multicas.campus import GLOBAL
 from multicas.discovery import ties
 from multicas.discovery.types import Candidate
-from multicas.domain import DomainModel
+from multicas.domain import DomainModel, kind_features
 from multicas.feedback import FeedbackTable
 from multicas.types import Signal
 
@@ -30,8 +29,8 @@ _BINCOUNT_LIMIT = 1 << 22
 
 
 def active_features(domain: DomainModel, kind: str) -> tuple[str, ...]:
-    """The active features at an obstacle of ``kind``: the kind's own, then the global ones."""
-    return (*domain.active[kind], *domain.active[GLOBAL])
+    """The active features at an obstacle of ``kind``: the kind's own, then the global ones it reads."""
+    return kind_features(domain.active, kind)
 
 
 def inactive_features(domain: DomainModel, kind: str) -> tuple[str, ...]:

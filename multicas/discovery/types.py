@@ -159,7 +159,8 @@ class DiscoveryResult:
         accepted: whether ``features`` should be added to the active features (see :func:`apply`).
         reason: a one-line human-readable explanation.
         features: the added feature names (empty unless accepted).
-        feature_kinds: per added feature, the active-feature key it goes to (the obstacle kind or "global").
+        feature_kinds: per added feature, the active-feature key it goes to: the obstacle kind (a global
+            feature too, which only that kind's contexts then distinguish).
         kind, action: the obstacle kind and action of the sampled state (None if none was sampled).
         state: the sampled indiscriminate state's key.
         best: the best evaluated discriminator D* (accepted or not).

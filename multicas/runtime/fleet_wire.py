@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from multicas.campus import GLOBAL, Campus
-from multicas.domain import DomainModel, is_newer_update, normalise_features
+from multicas.domain import DomainModel, is_newer_update, kind_features, normalise_features
 from multicas.errors import ConfigError, TransportError
 from multicas.feedback import KIND_OF_ACTION, CountsProfile, FeedbackRecord
 from multicas.fleet import FleetCompetence, FleetTable
@@ -180,7 +180,7 @@ class FleetSender:
         """The (action, features) of every robot's profiles, in the order its agents refit them (robot by robot,
         action by action): a new feature set's profile carries the hyperparameters of the one fitted before."""
         keys = (
-            (action, (*active[kind], *active[GLOBAL]))
+            (action, kind_features(active, kind))
             for active, _ in self.active.values()
             for kind, action in OBSTACLE_ACTION.items()
         )

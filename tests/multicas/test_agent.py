@@ -5,9 +5,11 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
+import pytest
 
 from multicas.agent import CASAgent
 from multicas.campus import load_campus
+from multicas.errors import ConfigError
 from multicas.exploration import ExploreSettings
 from multicas.feedback import CountsProfile
 from multicas.types import N_LEVELS, AnswerStatus, CostParts, Pose, StepInfo
@@ -39,6 +41,27 @@ def test_a_global_feature_update_keeps_a_plan_for_every_context():
     values = agent.current_plan.values[agent.domain.obstacle_states]
     assert np.isfinite(values).all()  # the goal exists in all three contexts
     assert len(agent.goals) == 3
+
+
+def test_a_global_feature_found_at_one_kind_splits_the_states_but_only_that_kind_reads_it():
+    agent = _agent()
+    _start(agent)
+    n_before = agent.domain.n_states
+    doors = agent.profile_features("open")
+    update = {**agent.active, "crosswalk": (*agent.active["crosswalk"], "time_of_day")}
+    assert agent.set_active_features(update, version=1)
+    assert agent.domain.n_states == 3 * n_before  # the robot tells the times of day apart everywhere
+    assert agent.profile_features("open") == doors  # but the door contexts do not split by them
+    assert agent.profile_features("cross") == (*update["crosswalk"],)
+    _start(agent)
+    assert np.isfinite(agent.current_plan.values[agent.domain.obstacle_states]).all()
+    # Read by every kind once listed under "global": listed there once, not under a kind any more.
+    assert agent.set_active_features({**agent.active, "global": ("time_of_day",)}, version=2)
+    assert "time_of_day" not in agent.active["crosswalk"]
+    assert agent.profile_features("open") == (*doors, "time_of_day")
+    # The states never lose a global feature once split by it.
+    with pytest.raises(ConfigError, match="may not remove global features"):
+        agent.set_active_features({**agent.active, "global": ()}, version=3)
 
 
 def test_an_older_or_equal_feature_version_is_ignored():

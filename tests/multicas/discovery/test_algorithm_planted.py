@@ -27,6 +27,7 @@ from multicas.discovery import (
     discover,
 )
 from multicas.discovery.algorithm import Evaluated, _prefer_singles, validation_order
+from multicas.discovery.scoring import inactive_features
 from multicas.domain import DomainModel, build_domain
 from multicas.feedback import CountsProfile, FeedbackLog, FeedbackRecord
 from operators.pool import load_pool
@@ -181,12 +182,19 @@ def test_discovers_a_global_feature(tmp_path: Path) -> None:
     result = discover(log, domain, ga2m_factory, np.random.default_rng(12))
     assert result.accepted, result.reason
     assert result.features == ("weather",)
-    assert result.feature_kinds == ("global",)
+    assert result.feature_kinds == ("crosswalk",)
     assert result.action == "cross"
     new_active = apply(domain.active, result, campus)
-    assert new_active["global"] == ("weather",)
-    assert new_active["crosswalk"] == domain.active["crosswalk"]
-    assert build_domain(campus, new_active).n_states == 2 * domain.n_states
+    # Found at crosswalks, the weather splits every state by its values, but only crosswalk contexts read
+    # it: the door answers (which do not depend on it) keep their contexts, and a door pass may still add it.
+    assert new_active["global"] == ()
+    assert new_active["crosswalk"] == (*domain.active["crosswalk"], "weather")
+    refined = build_domain(campus, new_active)
+    assert refined.n_states == 2 * domain.n_states
+    assert refined.globals == ("weather",)
+    assert refined.feature_codes("crosswalk")[0] == (*domain.active["crosswalk"], "weather")
+    assert refined.feature_codes("door")[0] == domain.feature_codes("door")[0]
+    assert "weather" in inactive_features(refined, "door")
 
 
 def test_reference_campus_paper_operator_journal_settings_find_the_causal_pair() -> None:
