@@ -286,12 +286,14 @@ class CASAgent:
     def _asks(self, robot_plan: Plan, s: Any, o: Any) -> Any:
         """Whether directed asking (:mod:`multicas.exploration`) asks at state(s) ``s`` about obstacle action(s)
         ``o`` (ints or arrays), whatever the plan picks there: the context has fewer than ``until`` level-1
-        answers, level 1 is allowed and not refused this episode (Q is finite), and asking costs at most the
-        margin (None: rho at level 1, the price of one question) more than the plan's best action."""
+        answers, kappa is below level 3, level 1 is allowed and not refused this episode (Q is finite), and
+        asking costs at most the margin (None: rho at level 1, the price of one question) times the robots
+        the answer teaches more than the plan's best action."""
         explore = self.settings.explore
         margin = self.settings.costs.human_cost[1] if explore.ask_margin is None else explore.ask_margin
-        scarce = self.belief.answers[s, o, 0] < explore.until
-        return scarce & (robot_plan.q[s, o, 1] <= robot_plan.values[s] + margin)  # inf at kappa 0 or refused
+        scarce = (self.belief.answers[s, o, 0] < explore.until) & (self.allowed_levels[s, o] < N_LEVELS - 1)
+        worth = robot_plan.q[s, o, 1] <= robot_plan.values[s] + margin * explore.shared_by
+        return scarce & worth  # Q is inf at kappa 0 or where refused this episode
 
     def policy(self, robot_plan: Plan) -> PlanPolicy:
         """What the truth-side scores read of ``robot_plan``, a plan of this robot's made at the start of an

@@ -34,7 +34,17 @@ The remedy here is Bayesian and has one knob for confidence and one for effort:
   obstacle action was nearly as good anyway); a refusal bans the question for the episode, so it is asked
   once per visit, and at most ``until`` times per context: the same hard cap on what exploration costs the
   humans. The obstacle actions the plan would never consider (far costlier than its choice, or at kappa
-  0) are never asked about.
+  0) are never asked about, nor are those whose kappa has reached level 3: the raising gate passed on
+  their level-2 answers, so the robot knows it may act alone there, and a level-1 answer would change no
+  level it uses (it would only tax the human and the robot's level-optimality).
+
+  An answer to a robot of a fleet that shares its competence (``--competence shared``) teaches every
+  robot of the fleet, so the margin is per robot it teaches (``shared_by``): a fleet of 8 may pay up to 8
+  questions' worth more than its plan for one answer that each of the 8 would otherwise have to buy itself.
+  Without it a fleet starves as one robot does, only sooner: 8 robots whose first seven pooled answers at
+  crosswalks in light traffic were refusals (all at low visibility) priced a question there at about five
+  times a wait, stopped asking at episode 7, and never had the answers that show visibility. The cap is
+  still ``until`` answers per context, now counted over the fleet.
 
 The bounds come from a Beta posterior per context and level: mean = the profile's estimate (GA2M or
 counts), strength = the answers seen in that context at that level plus the counts prior. With mode
@@ -82,7 +92,9 @@ class ExploreSettings:
         until: a level of a context with fewer answers than this is planned optimistically (and, with
             ``directed``, a context with fewer level-1 answers is asked about).
         ask_margin: ``directed``: how much more than the plan's best action a question may cost, in cost
-            units; None = rho at level 1 (the price of one question).
+            units, per robot its answer teaches; None = rho at level 1 (the price of one question).
+        shared_by: how many robots learn from each answer this robot receives: 1 for a robot that learns
+            from its own answers, the fleet's size under shared competence.
     """
 
     mode: str = "directed"
@@ -90,6 +102,7 @@ class ExploreSettings:
     raise_credibility: float = 0.75
     until: int = 30
     ask_margin: float | None = None
+    shared_by: int = 1
 
     def __post_init__(self) -> None:
         if self.mode not in EXPLORE_MODES:
@@ -101,6 +114,8 @@ class ExploreSettings:
             raise ConfigError(f"explore until must be an integer >= 0, got {self.until!r}")
         if self.ask_margin is not None and not self.ask_margin >= 0:
             raise ConfigError(f"explore ask_margin must be >= 0, got {self.ask_margin!r}")
+        if isinstance(self.shared_by, bool) or not isinstance(self.shared_by, int) or self.shared_by < 1:
+            raise ConfigError(f"explore shared_by must be an integer >= 1, got {self.shared_by!r}")
 
 
 @dataclass(frozen=True, slots=True)

@@ -117,8 +117,9 @@ class Robots(Protocol):
 
 
 def agent_settings(config: RunConfig) -> AgentSettings:
-    """How the robots of ``config`` plan and learn."""
-    return AgentSettings(explore=ExploreSettings(mode=config.explore))
+    """How the robots of ``config`` plan and learn: with shared competence an answer teaches the whole fleet."""
+    shared_by = config.robots if _shares_competence(config) else 1
+    return AgentSettings(explore=ExploreSettings(mode=config.explore, shared_by=shared_by))
 
 
 def robot_index(name: str) -> int:

@@ -185,3 +185,22 @@ def test_directed_asking_asks_at_a_scarce_obstacle_the_plan_passes_by():
     agent._ban[s, o, 1:] = True
     agent.replan(s)
     assert agent._directed(s, int(agent.current_plan.action[s]), int(agent.current_plan.level[s]))[0:2] != (o, 1)
+
+
+def test_an_answer_the_fleet_shares_is_worth_more_and_a_context_raised_to_level_3_is_not_asked():
+    agent = _agent()
+    _start(agent)
+    s, o, gap = _passed_by(agent)
+    plan = agent.current_plan
+    assert plan is not None
+    chosen = (int(plan.action[s]), int(plan.level[s]))
+    alone = ExploreSettings(mode="directed", ask_margin=gap / 2)
+    agent.settings = replace(agent.settings, explore=alone)
+    assert agent._directed(s, *chosen) == chosen  # for one robot the detour costs more than the answer is worth
+    agent.settings = replace(agent.settings, explore=replace(alone, shared_by=3))
+    assert agent._directed(s, *chosen) == (o, 1)  # its answer teaches three robots: worth asking
+    # Once kappa has reached level 3 there (the raising gate passed) a level-1 answer changes no level the
+    # robot uses: it is not asked, however scarce the level-1 answers.
+    assert agent.belief.answers[s, o, 0] < agent.settings.explore.until
+    agent.allowed_levels[s, o] = N_LEVELS - 1
+    assert agent._directed(s, *chosen) == chosen

@@ -87,7 +87,13 @@ def test_the_gates_read_the_cautious_side_of_the_bounds(tiny_campus: Campus) -> 
 
 @pytest.mark.parametrize(
     ("kwargs", "message"),
-    [({"mode": "sometimes"}, "--explore"), ({"credibility": 1.0}, "credibility"), ({"until": -1}, "until")],
+    [
+        ({"mode": "sometimes"}, "--explore"),
+        ({"credibility": 1.0}, "credibility"),
+        ({"until": -1}, "until"),
+        ({"shared_by": 0}, "shared_by"),
+        ({"shared_by": 2.0}, "shared_by"),
+    ],
 )
 def test_bad_explore_settings_are_clear_errors(kwargs: dict[str, object], message: str) -> None:
     with pytest.raises(ConfigError, match=message):

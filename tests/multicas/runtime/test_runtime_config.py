@@ -6,6 +6,7 @@ import pytest
 
 from multicas.errors import ConfigError
 from multicas.runtime import RunConfig, run
+from multicas.runtime.robots import agent_settings
 
 
 @pytest.mark.parametrize(
@@ -31,3 +32,10 @@ def test_unknown_task_office_is_a_clear_error():
 
 def test_discovery_on_is_the_shared_service():
     assert RunConfig(discovery="on").discovery == "shared"
+
+
+def test_an_answer_teaches_the_fleet_that_shares_competence_and_only_the_robot_otherwise():
+    assert agent_settings(RunConfig(robots=8, competence="shared")).explore.shared_by == 8
+    assert agent_settings(RunConfig(robots=8, competence="per-robot")).explore.shared_by == 1
+    baseline = RunConfig(robots=8, competence="shared", learner="level0", discovery="off")
+    assert agent_settings(baseline).explore.shared_by == 1
