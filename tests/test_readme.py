@@ -22,7 +22,7 @@ COMMANDS = (
         ["-m", "multicas.cli", "study", name]
         for name in ("reproduce-seed", "operator-consistency", "shared-vs-per-robot")
     ),
-    *([str(ROOT / "benchmarks" / name)] for name in ("fuzz_services.py", "soak.py", "distributed.py")),
+    *([str(ROOT / "benchmarks" / name)] for name in ("fuzz_services.py", "soak.py", "distributed.py", "learning.py")),
 )
 
 
