@@ -128,7 +128,7 @@ class CASAgent:
 
     # ------------------------------------------------------------------ learning state
     def profile_features(self, action: str) -> tuple[str, ...]:
-        """The active features the profile of ``action`` uses (its kind's, then the global ones)."""
+        """The active features the profile of ``action`` uses (:func:`~multicas.domain.kind_features`)."""
         kind = KIND_OF_ACTION[action]
         return kind_features(self.active, kind)
 

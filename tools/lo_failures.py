@@ -35,6 +35,7 @@ import numpy as np
 from multicas.agent import CASAgent
 from multicas.campus import Campus, load_campus
 from multicas.competence import obstacle_level_hits
+from multicas.domain import kind_features
 from multicas.errors import MulticasError
 from multicas.runtime import RunConfig, RunResult, run
 from multicas.runtime.evaluation import Evaluator
@@ -90,8 +91,9 @@ def diagnose(
             cause = "exploration" if ok_estimate[i] else "kappa" if min(chi) > kappa else "estimate"
             if cause == "estimate" and answers == (0, 0):
                 cause = "unasked"
-            features = agent.domain.features(r)
-            key = (str(complete.kind(s)), *(f"{k}={v}" for k, v in features.items() if k != "state"))
+            features, kind = agent.domain.features(r), str(complete.kind(s))
+            read = kind_features(agent.domain.active, kind)  # what the robot's context distinguishes
+            key = (kind, *(f"{k}={features[k]}" for k in read if k != "state"))
             misses[key].append(
                 Miss(
                     chi=chi,

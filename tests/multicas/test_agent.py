@@ -160,13 +160,19 @@ def _passed_by(agent: CASAgent) -> tuple[int, int, float]:
     raise AssertionError("no obstacle state where the plan passes the question by")
 
 
-def test_directed_asking_asks_at_a_scarce_obstacle_the_plan_passes_by():
+def _started_passing_by() -> tuple[CASAgent, int, int, float, tuple[int, int]]:
+    """A started agent, a state where its plan passes a question by (:func:`_passed_by`), and the plan's
+    (action, level) there."""
     agent = _agent()
     _start(agent)
     s, o, gap = _passed_by(agent)
     plan = agent.current_plan
     assert plan is not None
-    chosen = (int(plan.action[s]), int(plan.level[s]))
+    return agent, s, o, gap, (int(plan.action[s]), int(plan.level[s]))
+
+
+def test_directed_asking_asks_at_a_scarce_obstacle_the_plan_passes_by():
+    agent, s, o, gap, chosen = _started_passing_by()
     assert agent.belief.answers[s, o, 0] == 0  # nothing asked yet: scarce
     near = replace(agent.settings, explore=ExploreSettings(mode="directed", ask_margin=gap + 0.5))
     far = replace(agent.settings, explore=ExploreSettings(mode="directed", ask_margin=gap / 2))
@@ -188,12 +194,7 @@ def test_directed_asking_asks_at_a_scarce_obstacle_the_plan_passes_by():
 
 
 def test_an_answer_the_fleet_shares_is_worth_more_and_a_context_raised_to_level_3_is_not_asked():
-    agent = _agent()
-    _start(agent)
-    s, o, gap = _passed_by(agent)
-    plan = agent.current_plan
-    assert plan is not None
-    chosen = (int(plan.action[s]), int(plan.level[s]))
+    agent, s, o, gap, chosen = _started_passing_by()
     alone = ExploreSettings(mode="directed", ask_margin=gap / 2)
     agent.settings = replace(agent.settings, explore=alone)
     assert agent._directed(s, *chosen) == chosen  # for one robot the detour costs more than the answer is worth
