@@ -67,7 +67,7 @@ def normalise_features(campus: Campus, active: FeatureSet) -> dict[str, tuple[st
     for kind, dyn in DYNAMIC_FEATURE.items():
         if dyn not in result[kind]:
             raise ConfigError(f"{campus.source}: active.{kind}: the dynamic feature {dyn!r} must stay active")
-    return result
+    return {kind: result[kind] for kind in (*KINDS, GLOBAL)}  # the kinds first, as a campus lists them
 
 
 def kind_features(active: FeatureSet, kind: str) -> tuple[str, ...]:
