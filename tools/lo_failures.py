@@ -19,7 +19,8 @@ The operators' true rules are read here only to measure (like :mod:`multicas.run
 is handed back to a robot.
 
 Usage: ``python tools/lo_failures.py [--campus reference] [--pool paper] [--robots 1] [--episodes 400]
-[--seed 0] [--robot 0] [--top 20]`` (the other run settings are ``multicas run``'s defaults).
+[--seed 0] [--competence shared] [--discovery shared] [--profile ga2m] [--robot 0] [--top 20]`` (the other run
+settings are ``multicas run``'s defaults, and so are these three unless given).
 """
 
 from __future__ import annotations
@@ -160,9 +161,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--robots", type=int, default=1)
     parser.add_argument("--episodes", type=int, default=400)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--competence", default="per-robot", help="per-robot or shared")
-    parser.add_argument("--discovery", default="shared", help="shared or per-robot")
-    parser.add_argument("--profile", default="ga2m", help="ga2m or counts")
+    run_defaults = RunConfig()  # what the flags below leave as `multicas run` has it
+    parser.add_argument("--competence", default=run_defaults.competence, help="shared or per-robot")
+    parser.add_argument("--discovery", default=run_defaults.discovery, help="shared or per-robot")
+    parser.add_argument("--profile", default=run_defaults.profile, help="ga2m or counts")
     parser.add_argument("--robot", type=int, default=0, help="which robot to diagnose")
     parser.add_argument("--top", type=int, default=20, help="how many contexts to list")
     args = parser.parse_args(argv)
