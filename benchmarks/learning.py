@@ -4,14 +4,18 @@ Three measurements (``--parts``, comma separated; all by default):
 
 - ``ratio``: the default ``multicas run`` (large campus, 4 robots, default pool, shared discovery, Zenoh on
   loopback, 60 episodes) with ``--profile ga2m`` and with ``--profile counts``, in this process, interleaved
-  ``--repeats`` times; the minimum of each is compared (target: GA2M <= 1.3 x counts). interpret is imported
-  before the clock starts (its one-off import, about a second, is not part of either run);
+  ``--repeats`` times; the minimum of each is compared (target: GA2M <= 1.3 x counts), and the median of
+  the ratios of each GA2M run to the counts run after it is printed too (less moved by one lucky run).
+  interpret is imported before the clock starts (its one-off import, about a second, is not part of either
+  run);
 - ``heldout``: the GA2M settings against earlier ones (early stopping after 20 rounds; the settings before
   the learning-cost work; the level as an EBM input) on the records of the GA2M run: each robot's
   records of each obstacle action in arrival order, a profile refitted after every episode on the robot's
   records so far (as a robot does) and scored on the next episode's answers (prequential log-loss, the
   answers it had not seen), over the campus's initial features and over every feature of the kind; the
-  counts profile is shown for reference;
+  counts profile is shown for reference; and the fleet's stream (every robot's records as one, as the
+  default run's shared profile learns them) with and without the one-off hyperparameter search
+  (``--ga2m-search``);
 - ``fleet``: the large campus with 16 robots and 150 episodes, every other setting the default (target
   <= 45 s on 2 cores).
 
@@ -22,6 +26,7 @@ The last printed line is one JSON object.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import time
@@ -59,12 +64,20 @@ def timed_run(config: RunConfig) -> tuple[float, list[FeedbackRecord]]:
 
 
 def prequential(
-    records: Sequence[FeedbackRecord], campus: Campus, make: Callable[[], FeedbackProfile], features: str
+    records: Sequence[FeedbackRecord],
+    campus: Campus,
+    make: Callable[[], FeedbackProfile],
+    features: str,
+    *,
+    fleet: bool = False,
 ) -> tuple[float, int, float]:
     """Mean log-loss on each next episode's answers, the rows scored and the seconds spent fitting.
 
-    ``features`` is ``initial`` (the campus's starting features of the kind) or ``all`` (every feature).
+    ``features`` is ``initial`` (the campus's starting features of the kind) or ``all`` (every feature);
+    ``fleet``: one profile learns every robot's records (the shared competence) instead of one per robot.
     """
+    if fleet:
+        records = [dataclasses.replace(r, robot="fleet") for r in records]
     total, rows, fit_s = 0.0, 0, 0.0
     robots = sorted({r.robot for r in records})
     for robot in robots:
@@ -116,12 +129,16 @@ def main() -> None:
             best = {k: min(v) for k, v in times.items()}
             best_cpu = {k: min(v) for k, v in cpu.items()}
             ratio, cpu_ratio = best["ga2m"] / best["counts"], best_cpu["ga2m"] / best_cpu["counts"]
+            # each GA2M run against the counts run right after it: a lucky (or unlucky) run moves the minimum
+            # of one side only, the median of these pairs much less
+            paired = float(np.median([g / c for g, c in zip(times["ga2m"], times["counts"], strict=True)]))
             print(
                 f"default run: ga2m {best['ga2m']:.1f} s, counts {best['counts']:.1f} s, "
-                f"ratio {ratio:.2f} (target <= 1.3); CPU {best_cpu['ga2m']:.1f} s vs {best_cpu['counts']:.1f} s, "
-                f"ratio {cpu_ratio:.2f}"
+                f"ratio {ratio:.2f} (target <= 1.3), median of the {len(times['ga2m'])} paired ratios "
+                f"{paired:.2f}; CPU {best_cpu['ga2m']:.1f} s vs {best_cpu['counts']:.1f} s, ratio {cpu_ratio:.2f}"
             )
             out.update(ga2m_s=round(best["ga2m"], 2), counts_s=round(best["counts"], 2), ratio=round(ratio, 3))
+            out["paired_ratio"] = round(paired, 3)
             out.update(cpu_ratio=round(cpu_ratio, 3))
             out["runs"] = {k: [round(x, 2) for x in v] for k, v in times.items()}
             out["cpu"] = {k: [round(x, 2) for x in v] for k, v in cpu.items()}
@@ -141,6 +158,20 @@ def main() -> None:
                 heldout[f"{name}/{features}"] = {"logloss": round(loss, 4), "rows": rows, "fit_s": round(fit_s, 2)}
                 print(
                     f"held-out ({features} features) {name:15s} log-loss {loss:.4f} on {rows} answers, "
+                    f"fits {fit_s:.1f} s"
+                )
+        fleet_makers: dict[str, Callable[[], FeedbackProfile]] = {
+            "ga2m": lambda: GA2MProfile(seed=0),
+            "ga2m_search": lambda: GA2MProfile(settings=GA2MSettings(search=True), seed=0),
+            "counts": CountsProfile,
+        }
+        for features in ("initial", "all"):
+            for name, make in fleet_makers.items():
+                loss, rows, fit_s = prequential(records, campus, make, features, fleet=True)
+                row = {"logloss": round(loss, 4), "rows": rows, "fit_s": round(fit_s, 2)}
+                heldout[f"fleet/{name}/{features}"] = row
+                print(
+                    f"held-out fleet ({features} features) {name:11s} log-loss {loss:.4f} on {rows} answers, "
                     f"fits {fit_s:.1f} s"
                 )
         out["heldout"] = heldout

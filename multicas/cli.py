@@ -70,6 +70,11 @@ def _add_run_arguments(p: argparse.ArgumentParser, *, world: bool = False) -> No
         "fleet-wide profile; each robot keeps its own kappa and plan)",
         choices=COMPETENCE_MODES,
     )
+    add(
+        "--ga2m-search",
+        "each GA2M profile grid-searches its EBM hyperparameters once, at 200 rows (the paper's procedure)",
+        action="store_true",
+    )
     add("--transport", "zenoh = real sessions on 127.0.0.1; memory = in process", choices=TRANSPORTS)
     add(
         "--explore",

@@ -317,8 +317,12 @@ class CountsProfile:
         """Fitted counts from :meth:`parts` (checked by whoever received them)."""
         return cls(prior_strength, tuple(features), tuple(cardinality), keys, stats)
 
-    def _lookup(self, codes: np.ndarray) -> np.ndarray:
+    def context_stats(self, codes: np.ndarray) -> np.ndarray:
         """The (any, l1, l2) x (n, n_yes) statistics of each row's context (zeros for unseen contexts)."""
+        return self._lookup(codes)
+
+    def _lookup(self, codes: np.ndarray) -> np.ndarray:
+        """See :meth:`context_stats`."""
         if self._keys is None or self._stats is None:
             raise NotFittedError("CountsProfile used before fit")
         keys = mixed_radix(np.asarray(codes), self._cardinality)

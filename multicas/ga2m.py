@@ -319,10 +319,9 @@ class GA2MProfile:
                 f"(n,), got {codes.shape} and {levels.shape}"
             )
         eps = self.settings.eps
-        counted = fitted.counts.predict_yes(codes, levels)
         model = fitted.model
         if model is None:
-            return np.clip(counted, eps, 1.0 - eps)
+            return np.clip(fitted.counts.predict_yes(codes, levels), eps, 1.0 - eps)
         learned = self._predict_ebm(fitted, model, codes, levels)
         shrink = self.settings.shrinkage
         if shrink > 0:
@@ -338,11 +337,13 @@ class GA2MProfile:
         if fitted.support:
             support = np.min([sup[codes[:, j]] for j, sup in enumerate(fitted.support)], axis=0)
             prior = (support * prior + s * 0.5) / (support + s)
+        stats = fitted.counts.context_stats(codes)
+        rows, lvl = np.arange(len(stats)), np.asarray(levels, dtype=np.int64)
         if not self._level_input:  # one prior for both levels: the context's answers at the other level refine it
-            n_other, yes_other = fitted.counts.level_answers(codes, 3 - np.asarray(levels, dtype=np.int64))
-            prior = (yes_other + s * prior) / (n_other + s)
-        n, n_yes = fitted.counts.level_answers(codes, levels)
-        return (n_yes + s * prior) / (n + s)
+            other = stats[rows, 3 - lvl]
+            prior = (other[:, 1] + s * prior) / (other[:, 0] + s)
+        mine = stats[rows, lvl]
+        return (mine[:, 1] + s * prior) / (mine[:, 0] + s)
 
     def _predict_ebm(self, fitted: _Fitted, model: Any, codes: np.ndarray, levels: np.ndarray) -> np.ndarray:
         """The EBM's P(yes) per row; distinct (codes, level) rows are predicted once and cached per fit."""

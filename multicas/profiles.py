@@ -26,8 +26,9 @@ def make_profile_factory(
 
     With ``search`` each GA2M profile selects its hyperparameters once (a cross-validated grid search, as
     the paper did) when its data first reach the search threshold, and keeps them for every later refit;
-    the robots' long-lived profiles use it. Discovery fits a fresh profile per candidate and pass, so it
-    compares candidates under the fast default hyperparameters instead (the same for every candidate).
+    the robots' long-lived profiles use it with ``--ga2m-search``. Discovery fits a fresh profile per
+    candidate and pass, so it compares candidates under the fast default hyperparameters instead (the same
+    for every candidate).
     Each GA2M profile gets its own seed, counting up from ``seed``.
 
     Raises:

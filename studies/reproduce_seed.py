@@ -96,6 +96,7 @@ def _one(job: Job) -> tuple[list[dict[str, object]], list[dict[str, object]]]:
         checkpoint_every=args.checkpoint_every if experiment == "random" else 0,
         discovery=VARIANTS[variant]["discovery"],
         learner=VARIANTS[variant]["learner"],
+        ga2m_search=True,  # the paper grid-searched its GAM
     )
     result = run(config, progress=False, name=f"{campus}-{experiment}-{variant}-{seed}")
     tag = {"campus": campus, "experiment": experiment, "variant": variant, "trial": seed}

@@ -69,6 +69,10 @@ class RunConfig:
         insecure: with transport "zenoh", no authentication and no access control (debugging only).
         competence: ``per-robot`` (each robot learns lambda from its own records) or ``shared`` (one
             fleet-wide lambda from every robot's records, :mod:`multicas.fleet`); independent of ``discovery``.
+        ga2m_search: each GA2M profile grid-searches its EBM hyperparameters once, when its data first reach
+            200 rows (the paper's procedure; :class:`multicas.ga2m_settings.GA2MSettings`). Off by default: on
+            the default run it was half of what the GA2M costs over counts, and it changed no outcome (8
+            seeds) and no held-out log-loss (``benchmarks/learning.py``); ``reproduce-seed`` turns it on.
     """
 
     campus: str = "large"
@@ -93,6 +97,7 @@ class RunConfig:
     credentials: str = ""
     insecure: bool = False
     competence: str = "shared"
+    ga2m_search: bool = False
 
     def __post_init__(self) -> None:
         for name, (low, high) in LIMITS.items():
@@ -137,8 +142,9 @@ class RunConfig:
             raise ConfigError("--operators-at needs --transport zenoh")
         if self.operators_at:
             parse_endpoint(self.operators_at, listen=False)
-        if not isinstance(self.insecure, bool):
-            raise ConfigError(f"--insecure must be true or false, got {self.insecure!r}")
+        for name in ("insecure", "ga2m_search"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"--{name.replace('_', '-')} must be true or false, got {getattr(self, name)!r}")
         if (self.credentials or self.insecure) and self.transport != "zenoh":
             raise ConfigError("--credentials and --insecure need --transport zenoh")
         if self.credentials and self.insecure:

@@ -120,6 +120,7 @@ def stored_config(out: Path) -> RunConfig:
     names = {f.name for f in fields(RunConfig)}
     if not isinstance(data, dict) or not names & set(data):
         raise ConfigError(f"{path}: not a multicas run configuration")
+    data.setdefault("ga2m_search", True)  # a run stored before the setting existed always searched
     try:
         return RunConfig(**{k: v for k, v in data.items() if k in names})
     except TypeError as err:

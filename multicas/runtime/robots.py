@@ -143,7 +143,9 @@ def fleet_competence(config: RunConfig, campus: Campus) -> FleetCompetence | Non
     if not _shares_competence(config):
         return None
     seed = int(agent_seeds(config)[0].generate_state(1)[0] >> 1)
-    factory = make_profile_factory(config.profile, seed, search=True, operator_model=config.operator_model)
+    factory = make_profile_factory(
+        config.profile, seed, search=config.ga2m_search, operator_model=config.operator_model
+    )
     return FleetCompetence(campus, factory)
 
 
@@ -180,7 +182,7 @@ def build_local(
             profile_factory=make_profile_factory(
                 config.profile,
                 int(seqs[i].generate_state(1)[0] >> 1),
-                search=True,
+                search=config.ga2m_search,
                 operator_model=config.operator_model,
             ),
             fleet=fleet,

@@ -17,8 +17,9 @@ from multicas.runtime.robots import agent_settings
         ({"discovery": "sometimes"}, "--discovery"),
         ({"task": "ab"}, "--task"),
         ({"operator_model": "crowd"}, "--operator-model must be one of"),
+        ({"ga2m_search": "yes"}, "--ga2m-search must be true or false"),
     ],
-    ids=["robots=0", "episodes=0", "discovery=sometimes", "task=ab", "operator_model=crowd"],
+    ids=["robots=0", "episodes=0", "discovery=sometimes", "task=ab", "operator_model=crowd", "ga2m_search=yes"],
 )
 def test_bad_run_config_is_a_clear_error(kwargs, message):
     with pytest.raises(ConfigError, match=message):
@@ -39,3 +40,23 @@ def test_an_answer_teaches_the_fleet_that_shares_competence_and_only_the_robot_o
     assert agent_settings(RunConfig(robots=8, competence="per-robot")).explore.shared_by == 1
     baseline = RunConfig(robots=8, competence="shared", learner="level0", discovery="off")
     assert agent_settings(baseline).explore.shared_by == 1
+
+
+@pytest.mark.parametrize("competence", ["shared", "per-robot"])
+@pytest.mark.parametrize("search", [False, True])
+def test_the_ga2m_search_reaches_every_profile_of_the_run(search, competence):
+    from multicas.campus import load_campus
+    from multicas.runtime.robots import build_local
+    from operators.pool import load_pool
+
+    cfg = RunConfig(robots=2, ga2m_search=search, competence=competence, transport="memory")
+    campus = load_campus(cfg.campus)
+    local = build_local(cfg, campus, load_pool(cfg.pool, campus), "r", ["robot_0", "robot_1"])
+    factories = [agent.profile_factory for agent in local.agents.values()]
+    fleets = {id(agent.fleet): agent.fleet for agent in local.agents.values() if agent.fleet is not None}
+    factories += [fleet.profile_factory for fleet in fleets.values()]
+    assert len(fleets) == (competence == "shared")
+    for factory in factories:
+        profile = factory()
+        base = getattr(profile, "base", profile)  # the operator model wraps the pooled GA2M
+        assert base.settings.search is search

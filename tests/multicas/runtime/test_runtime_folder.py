@@ -126,8 +126,14 @@ def test_the_written_config_is_read_back_as_the_run_config(tmp_path: Path) -> No
     assert not (tmp_path / "config.json.tmp").exists()
     assert json.loads((tmp_path / "config.json").read_text(encoding="utf-8"))["status"] == "complete"
     assert stored_config(tmp_path) == mine  # the extra keys of the run's state are not settings
-    write_config(tmp_path, {"robots": 3})
+    write_config(tmp_path, {"robots": 3, "ga2m_search": False})
     assert stored_config(tmp_path) == RunConfig(robots=3)  # replaced whole
+
+
+def test_a_run_stored_before_the_search_setting_resumes_with_the_search_it_ran(tmp_path: Path) -> None:
+    """Before ``ga2m_search`` existed every GA2M profile of a run searched: a resumed old run must too."""
+    write_config(tmp_path, {"robots": 3})
+    assert stored_config(tmp_path) == RunConfig(robots=3, ga2m_search=True)
 
 
 @pytest.mark.parametrize(
