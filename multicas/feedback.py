@@ -319,10 +319,6 @@ class CountsProfile:
 
     def context_stats(self, codes: np.ndarray) -> np.ndarray:
         """The (any, l1, l2) x (n, n_yes) statistics of each row's context (zeros for unseen contexts)."""
-        return self._lookup(codes)
-
-    def _lookup(self, codes: np.ndarray) -> np.ndarray:
-        """See :meth:`context_stats`."""
         if self._keys is None or self._stats is None:
             raise NotFittedError("CountsProfile used before fit")
         keys = mixed_radix(np.asarray(codes), self._cardinality)
@@ -333,7 +329,7 @@ class CountsProfile:
 
     def predict_yes(self, codes: np.ndarray, levels: np.ndarray) -> np.ndarray:
         """Posterior mean P(yes); unseen contexts get the prior 0.5."""
-        stats = self._lookup(codes)
+        stats = self.context_stats(codes)
         rows = np.arange(len(stats))
         lvl = np.asarray(levels, dtype=np.int64)
         other = 3 - lvl  # level 1 backs off to level 2 and vice versa
@@ -347,13 +343,13 @@ class CountsProfile:
 
     def level_answers(self, codes: np.ndarray, levels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Answers and yes answers seen for each row's context at its level (1 or 2)."""
-        stats = self._lookup(codes)
+        stats = self.context_stats(codes)
         rows, lvl = np.arange(len(stats)), np.asarray(levels, dtype=np.int64)
         return stats[rows, lvl, 0], stats[rows, lvl, 1]
 
     def context_counts(self, codes: np.ndarray) -> np.ndarray:
         """Number of rows (all levels) seen for each row's context."""
-        return self._lookup(codes)[:, 0, 0]
+        return self.context_stats(codes)[:, 0, 0]
 
 
 def state_codes(domain: DomainModel, features: Sequence[str], states: np.ndarray, kind: str) -> np.ndarray:

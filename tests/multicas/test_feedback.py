@@ -97,6 +97,9 @@ def test_counts_profile_posterior_means_by_hand(tiny_campus: Campus) -> None:
     # b2 (level 2: 0 of 2; no level 1): level 1: q = 1/4, (0 + 2 * 1/4) / 2 = 1/4; level 2: (0 + 1) / 4 = 1/4.
     np.testing.assert_allclose(got, [2 / 3, 2 / 3, 1 / 4, 1 / 4])
     np.testing.assert_array_equal(profile.context_counts(codes), [4, 4, 2, 2])
+    stats = profile.context_stats(codes)  # (any, l1, l2) x (n, n_yes) per row
+    np.testing.assert_array_equal(stats[0], [[4, 3], [4, 3], [0, 0]])
+    np.testing.assert_array_equal(stats[2], [[2, 0], [0, 0], [2, 0]])
     # prior_strength 4: b1 level 1: (3 + 4 * 1/2) / (4 + 4) = 5/8.
     strong = CountsProfile(prior_strength=4.0).fit(table, ["region"])
     assert strong.predict_yes(np.array([[0]]), np.array([1]))[0] == pytest.approx(5 / 8)
