@@ -131,6 +131,27 @@ def test_peer_cluster_is_fully_meshed_without_a_router() -> None:
 
 
 @pytest.mark.zenoh
+def test_a_session_reaches_what_its_peers_declared_as_soon_as_it_is_open() -> None:
+    """open() does not wait for the peers' initial declarations (it stalled 500 ms in a third of the opens
+    on loopback); a put and a get issued at once still reach a subscriber and a queryable declared before."""
+    assert json.loads(zenoh_config().get_json("open/return_conditions/declares")) is False
+    endpoint = loopback_endpoint(free_port())
+    heard = threading.Event()
+    with open_session(TransportConfig(listen=(endpoint,))) as first:
+        sub = first.declare_subscriber("multicas/t/early", lambda _: heard.set())
+        queryable = first.declare_queryable("multicas/t/ask", lambda q: q.reply("multicas/t/ask", "yes"))
+        try:
+            with open_session(TransportConfig(connect=(endpoint,))) as second:
+                replies = [r.ok.payload.to_string() for r in second.get("multicas/t/ask", timeout=2.0) if r.ok]
+                second.put("multicas/t/early", "hello", congestion_control=zenoh.CongestionControl.BLOCK)
+                assert replies == ["yes"]
+                assert heard.wait(2.0)
+        finally:
+            sub.undeclare()
+            queryable.undeclare()
+
+
+@pytest.mark.zenoh
 def test_open_session_closes_and_wraps_errors() -> None:
     with open_session(TransportConfig(mode="peer")) as session:
         assert not session.is_closed()
