@@ -129,9 +129,9 @@ class TransportConfig:
         config.insert_json5("scouting/gossip/enabled", "false")
         config.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
         config.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
-        # Do not wait in open() for the connected sessions' initial declarations (Zenoh's default; "false may
-        # cause extra traffic at startup"): on loopback a third of the opens that connect stalled exactly
-        # 500 ms for them, and every piece here waits for what it needs itself (liveliness, matching).
+        # Do not wait in open() for the connected sessions' initial declarations (Zenoh's default waits): on
+        # loopback a third of the opens that connect stalled exactly 500 ms for them, and every piece here
+        # waits for what it needs itself (liveliness, matching); a first put or get still arrives (tested).
         config.insert_json5("open/return_conditions/declares", "false")
         if self.lease_s is not None:
             config.insert_json5("transport/link/tx/lease", json.dumps(int(self.lease_s * 1000)))
