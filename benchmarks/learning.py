@@ -34,7 +34,8 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from multicas.campus import GLOBAL, Campus, load_campus
+from multicas.campus import Campus, load_campus
+from multicas.domain import kind_features
 from multicas.feedback import KIND_OF_ACTION, CountsProfile, FeedbackLog, FeedbackProfile, FeedbackRecord
 from multicas.ga2m import GA2MProfile, GA2MSettings
 from multicas.runtime import RunConfig, run
@@ -84,8 +85,7 @@ def prequential(
         mine = sorted((r for r in records if r.robot == robot), key=lambda r: (r.episode, r.step))
         for action, kind in KIND_OF_ACTION.items():
             own = [r for r in mine if r.action == action]
-            names = campus.active[kind] if features == "initial" else campus.features[kind]
-            feats = (*names, *(campus.active[GLOBAL] if features == "initial" else campus.features[GLOBAL]))
+            feats = kind_features(campus.active, kind) if features == "initial" else campus.kind_features(kind)
             profile, log = make(), FeedbackLog(campus)
             for episode in sorted({r.episode for r in own}):
                 new = [r for r in own if r.episode == episode]
