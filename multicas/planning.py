@@ -274,7 +274,7 @@ def solve(
 
 def warm_up() -> None:
     """Compile (or load from numba's cache) every compiled kernel (the solver's, the exact policy values',
-    the Q of given rows, on a three-state SSP; the operator types' EM loop, on two operators).
+    the Q and the parts of given rows, on a three-state SSP; the operator types' EM loop, on two operators).
 
     The first solve in a fresh environment compiles for about 10 s; a process that must answer in time
     from its first step (a robot's agent process) calls this before it reports ready, and ``multicas
@@ -290,11 +290,12 @@ def warm_up() -> None:
     ssp = SSP(sp.csr_matrix(t.reshape(6, 3)), np.array([[0.0, 0.0], [1.0, 3.0], [1.0, 1.0]]), np.array([0]), 2)
     solution = solve(ssp)
     policy_values(ssp, solution.policy)
-    from multicas._sweeps import read_only, row_q
+    from multicas._sweeps import read_only, row_parts, row_q
 
     matrix, costs, values = ssp.transitions, ssp.costs.ravel(), solution.values
     ro = read_only
     row_q(ro(matrix.indptr), ro(matrix.indices), ro(matrix.data), ro(costs), ro(values), np.arange(6), 2)
+    row_parts(ro(matrix.indptr), ro(matrix.indices), ro(matrix.data), ro(values), np.arange(6), np.arange(6) // 2)
     from multicas.mixture import fit_mixture
 
     fit_mixture(np.array([[2.0, 1.0], [1.0, 2.0]]), np.array([[2.0, 0.0], [0.0, 1.0]]), 2, np.array([0.5, 0.5]))

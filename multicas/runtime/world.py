@@ -21,6 +21,7 @@ from collections.abc import Sequence
 
 from multicas.campus import Campus
 from multicas.errors import ConfigError
+from multicas.planning import warm_up
 from multicas.runtime.config import RunConfig
 from multicas.runtime.evaluation import Evaluator
 from multicas.runtime.fleet_wire import FleetSender
@@ -94,8 +95,14 @@ def run_world(
 
     def factory(cfg: RunConfig, campus: Campus, pool: OperatorPool, run_name: str, names: Sequence[str]) -> Robots:
         evaluator = Evaluator(campus, pool, agent_settings(cfg).costs)
-        # The truth the starts are scored on, solved while the agent processes start up (the world waits anyway).
-        warm = threading.Thread(target=evaluator.warm, args=(range(len(names)),), name="truth-warm-up", daemon=True)
+
+        # The truth the starts are scored on, solved while the agent processes start up (the world waits anyway),
+        # and every compiled kernel loaded (the fleet's operator types run the EM loop in the first episode).
+        def warm_all() -> None:
+            warm_up()
+            evaluator.warm(range(len(names)))
+
+        warm = threading.Thread(target=warm_all, name="truth-warm-up", daemon=True)
         warm.start()
         # The fleet learns from the records alone; of the evaluator it takes the campus's complete model (its
         # structure: which contexts exist), never the truth.

@@ -299,16 +299,17 @@ def test_a_random_walk_larger_than_an_exact_component_reaches_the_same_fixed_poi
 
 
 def test_warm_up_compiles_every_version_a_campus_plan_uses(reference_campus: Campus) -> None:
-    """After warm_up, planning a campus CAS, its kappa update's Q and the truth-side policy value compile
-    nothing new: an agent process that warms up never compiles behind the world's step deadline."""
+    """After warm_up, planning a campus CAS, its kappa update's Q, the Q of its obstacle pairs (the plan an
+    agent reports) and the truth-side policy value compile or load nothing new: an agent process that warms
+    up never compiles behind the world's step deadline, nor loads a kernel in its first episode."""
     from multicas import _components, _sweeps
-    from multicas.cas import all_level_q, plan
+    from multicas.cas import all_level_q, pair_q, plan
     from multicas.planning import warm_up
     from multicas.ssp import policy_values
 
     warm_up()
     kernels = [_sweeps.build_grid, _sweeps.sweep_setup, _sweeps.sweep, _sweeps.q_table, _sweeps.row_q]
-    kernels += [_components.evaluate, _components.policy_evaluation]
+    kernels += [_sweeps.row_parts, _components.evaluate, _components.policy_evaluation]
     before = [len(k.signatures) for k in kernels]
     assert min(before) >= 1
     domain = build_domain(reference_campus)
@@ -320,5 +321,7 @@ def test_warm_up_compiles_every_version_a_campus_plan_uses(reference_campus: Cam
     result = plan(model)
     plan(model, warm_start=result.values)
     all_level_q(model, result.values, only=domain.flagged)
+    obstacles = np.flatnonzero(domain.obstacle_action >= 0)
+    pair_q(domain, feedback_array(domain, {}), result.values, obstacles, domain.obstacle_action[obstacles])
     policy_values(model, result.solution.policy, only_from=np.array([model.start]))
     assert [len(k.signatures) for k in kernels] == before
