@@ -3,24 +3,22 @@
 :class:`RemoteRobots` is the :class:`~multicas.runtime.robots.Robots` of ``multicas world``. Every step it
 sends each agent process a :class:`~multicas.runtime.world_messages.WorldMessage` with its robots'
 observations (on ``world/step/{proc}``: a process decodes only its own robots') and waits, until the step
-deadline at most, for each live agent process's reply. A robot whose action is missing at the deadline
-waits that step (``wait`` alone), which is logged and counted (``config.json``, ``world.missed_actions``).
-Agent processes hold liveliness tokens: one that leaves is reported by name and its robots wait from then
-on while the others go on. Every wait has a timeout.
+deadline at most, for each live agent process's reply (decoded as it comes, on Zenoh's thread:
+:mod:`multicas.runtime.inbox`). A robot whose action is missing at the deadline waits that step (``wait``
+alone), logged and counted (``config.json``, ``world.missed_actions``). Agent processes hold liveliness
+tokens: one that leaves is reported by name and its robots wait from then on while the others go on.
 
-The world forwards each robot's records to the discovery service, and with a fleet-wide competence it feeds
-them to the fleet (:class:`~multicas.runtime.fleet_wire.FleetSender`, in the run's order), fits each profile
-once and sends the profiles to every agent process with the ``end`` and ``reset`` messages. It computes each
-robot's execution statistics from the outcomes it applied, so the metrics of a robot whose process is
-gone are still written (its plan's scores are then NaN). It also scores every robot's start against the
-truth, from the plan the robot's process sends (:mod:`multicas.runtime.plan_wire`): the truth stays in
-the world, and one truth cache serves every robot.
+The world forwards each robot's records to the discovery service and, with a fleet-wide competence, to the
+fleet (:class:`~multicas.runtime.fleet_wire.FleetSender`, in the run's order), whose profiles it fits once
+and sends to every agent process with the ``end`` and ``reset`` messages. It computes each robot's
+execution statistics from the outcomes it applied (a robot whose process is gone still has its metrics, its
+plan's scores NaN), and scores every start against the truth from the plan the robot's process sends
+(:mod:`multicas.runtime.plan_wire`): the truth stays in the world, one truth cache serves every robot.
 """
 
 from __future__ import annotations
 
 import logging
-import queue
 import time
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -34,6 +32,7 @@ from multicas.errors import ConfigError, TransportError
 from multicas.feedback import FeedbackRecord
 from multicas.runtime.evaluation import EpisodeStart, Evaluator
 from multicas.runtime.fleet_wire import FleetSender
+from multicas.runtime.inbox import Inbox
 from multicas.runtime.outputs import MetricsRow
 from multicas.runtime.robots import FeatureTaker, Starts, robot_index
 from multicas.runtime.world_messages import AgentReply, WorldMessage, reset_observation, step_observation
@@ -92,14 +91,9 @@ class RemoteRobots:
         fleet: FleetSender | None = None,
     ) -> None:
         self.run, self.names, self.config = run, list(names), dict(config)
-        self.step_deadline_s, self.start_deadline_s, self.join_timeout_s = (
-            step_deadline_s,
-            start_deadline_s,
-            join_timeout_s,
-        )
-        self.rules = RecordRules.for_campus(campus)
-        self.evaluator = evaluator
-        self.fleet = fleet
+        self.step_deadline_s, self.start_deadline_s = step_deadline_s, start_deadline_s
+        self.join_timeout_s = join_timeout_s
+        self.rules, self.evaluator, self.fleet = RecordRules.for_campus(campus), evaluator, fleet
         #: The complete states each robot visited (the visited-states level-optimality).
         self.visited: dict[str, set[int]] = {a: set() for a in self.names}
         self.procs: dict[str, tuple[str, ...]] = {}
@@ -114,7 +108,8 @@ class RemoteRobots:
         self.cycles_ms: list[float] = []
         self._last_act: float | None = None
         self.env_steps = 0
-        self._events: queue.Queue[tuple[str, str, bytes]] = queue.Queue()
+        #: (event, process, the decoded reply or why it did not decode), from Zenoh's threads.
+        self._events: Inbox[tuple[str, str, AgentReply | str | None]] = Inbox()
         self._round = 0
         self._pending: dict[str, dict[str, Any]] = {}
         self._ready: list[FeedbackRecord] = []
@@ -123,8 +118,7 @@ class RemoteRobots:
         self._signals = dict.fromkeys(self.names, 0)
         self._started: float | None = None
         self._closed = False
-        prefix = f"multicas/{run}"
-        self._prefix = prefix
+        self._prefix = prefix = f"multicas/{run}"
         self._session = session
         #: One publisher per agent process (``world/step/{proc}``), declared when the process joins.
         self._pubs: dict[str, zenoh.Publisher] = {}
@@ -135,30 +129,33 @@ class RemoteRobots:
 
     # ------------------------------------------------------------------ events (Zenoh threads)
     def _on_reply(self, sample: zenoh.Sample) -> None:
-        self._events.put(("reply", str(sample.key_expr).rsplit("/", 1)[-1], sample.payload.to_bytes()))
+        """Decode a reply here, on the subscriber's thread, as it comes (see :mod:`multicas.runtime.inbox`)."""
+        proc = str(sample.key_expr).rsplit("/", 1)[-1]
+        try:
+            reply = AgentReply.from_json(sample.payload.to_bytes(), self.rules)
+        except TransportError as err:
+            self._events.put(("reply", proc, str(err)))
+            return
+        answers = (reply.kind, reply.proc) == ("act", proc)
+        self._events.put(("reply", proc, reply), (reply.round, proc) if answers else None)
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         proc = str(sample.key_expr).split("/")[-2]
-        self._events.put(("left" if sample.kind == zenoh.SampleKind.DELETE else "alive", proc, b""))
+        self._events.put(("left" if sample.kind == zenoh.SampleKind.DELETE else "alive", proc, None))
 
     def _next(self, deadline: float) -> tuple[str, str, AgentReply | None] | None:
-        """The next event before ``deadline`` (None when it passed); replies decoded, bad ones counted."""
-        remaining = deadline - time.monotonic()
-        if remaining <= 0:
+        """The next event before ``deadline`` (None when it passed); bad replies counted."""
+        got = self._events.get(deadline)
+        if got is None:
             return None
-        try:
-            event, proc, payload = self._events.get(timeout=remaining)
-        except queue.Empty:
-            return None
+        event, proc, reply = got
         if event == "left":
             self._left(proc)
             return event, proc, None
-        if event != "reply":
+        if event != "reply" or reply is None:
             return event, proc, None
-        try:
-            reply = AgentReply.from_json(payload, self.rules)
-        except TransportError as err:
-            self._bad(proc, str(err))
+        if isinstance(reply, str):
+            self._bad(proc, reply)
             return event, proc, None
         if reply.proc != proc:
             self._bad(proc, f"a reply names process {reply.proc!r}")
@@ -174,6 +171,7 @@ class RemoteRobots:
         if proc not in self.procs or proc in self.dead:
             return
         self.dead.add(proc)
+        self._events.forget(proc)
         self.lost.append(proc)
         robots = ", ".join(self.procs[proc])
         log.error("world: agent process %s (%s) left; its robots wait from now on, the others go on", proc, robots)
@@ -260,16 +258,20 @@ class RemoteRobots:
         """Send ``message`` and collect the replies of the live processes of ``robots`` until the deadline."""
         expected = {self.owner[r] for r in robots} - self.dead
         begun = time.perf_counter()
+        self._events.expect(message.round, expected)
         self._send(message)
         replies: dict[str, AgentReply] = {}
         deadline = time.monotonic() + timeout_s
-        while expected - set(replies) - self.dead:
-            event = self._next(deadline)
-            if event is None:
-                break
-            reply = event[2]
-            if reply is not None and reply.kind == "act" and reply.round == message.round and reply.proc in expected:
-                replies[reply.proc] = reply
+        try:
+            while expected - set(replies) - self.dead:
+                event = self._next(deadline)
+                if event is None:
+                    break
+                reply = event[2]
+                if reply is not None and (reply.kind, reply.round) == ("act", message.round) and reply.proc in expected:
+                    replies[reply.proc] = reply
+        finally:
+            self._events.done()
         if message.kind == "step" and message.live and replies and not expected - set(replies):
             self.rounds_ms.append((time.perf_counter() - begun) * 1000.0)
         return replies

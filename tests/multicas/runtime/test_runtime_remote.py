@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import threading
+import time
 from collections.abc import Callable, Iterator
 
 import numpy as np
@@ -282,6 +283,30 @@ def test_a_process_that_leaves_is_reported_and_its_robots_wait_while_the_others_
     finally:
         robots.close()
     assert "agent process robot_1 (robot_1) left" in caplog.text
+
+
+def test_a_process_that_leaves_mid_round_does_not_hold_the_round_until_the_deadline(pair, small: Campus) -> None:
+    """robot_1's process leaves after the round began, robot_0's reply comes after that: the world goes on as
+    soon as it is in (the round waits no more for a process that left), not at the 30 s deadline."""
+    robots, agent = connected(pair, small, {"robot_0": ["robot_0"], "robot_1": ["robot_1"]}, deadline_s=30.0)
+    try:
+        start(robots)
+
+        def leave_late(proc: str, message: WorldMessage) -> list[bytes]:
+            if proc == "robot_0":
+                late = agent.in_time(proc, message)[0]
+                threading.Timer(0.3, agent.put, args=(proc, late)).start()
+            else:
+                agent.leave(proc)
+            return []
+
+        agent.answer = leave_late
+        begun = time.monotonic()
+        assert robots.act(NAMES) == {"robot_0": 23, "robot_1": WAIT_ACTION}
+        assert time.monotonic() - begun < 5.0
+        assert robots.report()["agents_lost"] == ["robot_1"]
+    finally:
+        robots.close()
 
 
 def test_no_process_for_a_robot_is_a_one_line_error_in_time(pair, small: Campus) -> None:
