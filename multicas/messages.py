@@ -10,7 +10,7 @@ count; they never crash on it.
 from __future__ import annotations
 
 import json
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
@@ -348,12 +348,22 @@ def decode_record_row(payload: bytes, robot: str | None, rules: RecordRules | No
     )
 
 
+def request_all(authority: Authority, queries: Sequence[FeedbackQuery]) -> list[FeedbackAnswer]:
+    """The answers to ``queries``, in order: one ``request_many`` when the authority has it (a pool over a
+    transport then asks its operators at once), else one ``request`` after another; the same answers."""
+    many = getattr(authority, "request_many", None)
+    if many is not None and len(queries) > 1:
+        return list(many(queries))
+    return [authority.request(query) for query in queries]
+
+
 @runtime_checkable
 class Authority(Protocol):
     """Who answers feedback queries: a pool of operators, in process or over a transport."""
 
     def request(self, query: FeedbackQuery) -> FeedbackAnswer:
-        """Answer ``query`` (status ``ok``, ``busy``, ``timeout`` or ``error``)."""
+        """Answer ``query`` (status ``ok``, ``busy``, ``timeout`` or ``error``). An authority may also have
+        ``request_many(queries)``, equal to requesting each in order (:func:`request_all`)."""
         ...
 
     def reset(self) -> None:

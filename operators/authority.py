@@ -29,7 +29,7 @@ Decisions are deterministic given the order of requests (and of changes to ``ali
 from __future__ import annotations
 
 import threading
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass
 
 from multicas.errors import ConfigError, TransportError
@@ -165,15 +165,37 @@ class PoolAuthority:
                 return decision
             operator = decision
         answer = self.backend.ask(operator.id, query)
+        self._count(operator.id, answer)
+        return answer
+
+    def request_many(self, queries: Sequence[FeedbackQuery]) -> list[FeedbackAnswer]:
+        """:meth:`request` of each query, in order, with the operators asked all at once (``ask_many`` of a
+        backend that has it): the same assignments, busy refusals and statistics, and the same answers
+        (they are counter-based: keyed on the query, not on when it is asked)."""
         with self._lock:
-            stats = self._stats[operator.id]
+            decisions = [self._assign(query) for query in queries]
+        asks = [(d.id, q) for d, q in zip(decisions, queries, strict=True) if not isinstance(d, FeedbackAnswer)]
+        many = getattr(self.backend, "ask_many", None)
+        answered = iter(many(asks) if many is not None else [self.backend.ask(op, q) for op, q in asks])
+        answers = []
+        for decision in decisions:
+            if isinstance(decision, FeedbackAnswer):
+                answers.append(decision)
+                continue
+            answer = next(answered)
+            self._count(decision.id, answer)
+            answers.append(answer)
+        return answers
+
+    def _count(self, operator_id: str, answer: FeedbackAnswer) -> None:
+        with self._lock:
+            stats = self._stats[operator_id]
             if answer.status is AnswerStatus.OK:
                 stats.answered += 1
             elif answer.status is AnswerStatus.TIMEOUT:
                 stats.timeouts += 1
             else:
                 stats.errors += 1
-        return answer
 
     def reset(self) -> None:
         """A new episode: nobody is busy, nobody is waiting (statistics and rotation are kept)."""

@@ -36,7 +36,7 @@ from envs.campus_delivery.world import World
 from multicas.autonomy import CostModel
 from multicas.campus import Campus
 from multicas.errors import ConfigError, MulticasError
-from multicas.messages import Authority, FeedbackQuery
+from multicas.messages import Authority, FeedbackQuery, request_all
 from multicas.types import ACTIONS, N_LEVELS, AnswerStatus, ResetInfo, StepInfo
 
 logger = logging.getLogger(__name__)
@@ -321,23 +321,20 @@ class CampusDeliveryEnv(ParallelEnv[str, Observation, int]):
         level3 = self._level3_outcome
         domain = DOMAIN_COST
         rewards: dict[str, float] = {}
+        # What each robot senses before acting: the same before anyone acts (a robot's situation changes only
+        # by its own action within a step), so the step's questions are asked together (request_all).
+        sensed = [world.situation_features(world.situation(i)) for _, i, _, _ in decoded]
+        questions = [
+            FeedbackQuery(run=run, robot=name, robot_index=i, episode=episode, step=step_no, action=ACTIONS[a],
+                          level=level, features=dict(features))
+            for (name, i, a, level), features in zip(decoded, sensed, strict=True) if level < 3
+        ]  # fmt: skip
+        answers = iter(request_all(authority, questions))
         # Per robot, in order: what it sensed before acting, who answered, and how its action turned out.
         acted: list[tuple[str, int, int, int, dict[str, str], str | None, Outcome]] = []
-        for name, i, a, level in decoded:
-            features = world.situation_features(world.situation(i))
+        for (name, i, a, level), features in zip(decoded, sensed, strict=True):
             if level < 3:
-                answer = authority.request(
-                    FeedbackQuery(
-                        run=run,
-                        robot=name,
-                        robot_index=i,
-                        episode=episode,
-                        step=step_no,
-                        action=ACTIONS[a],
-                        level=level,
-                        features=dict(features),
-                    )
-                )
+                answer = next(answers)
                 operator = answer.operator
                 status = answer.status
                 outcome = ok_outcomes[level].get(answer.signal) if status is _OK else None

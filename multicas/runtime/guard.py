@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 from multicas.errors import ConfigError, OperatorOutage
 from multicas.messages import FeedbackAnswer, FeedbackQuery
@@ -124,7 +124,21 @@ class OutageGuard:
                     f"and did not come back within {self.grace_s:g} s"
                 )
             log.warning("operators back after %.1f s", self._clock() - started)
-        answer = self.authority.request(query)
+        return self._heard(query, self.authority.request(query))
+
+    def request_many(self, queries: Sequence[FeedbackQuery]) -> list[FeedbackAnswer]:
+        """:meth:`request` of each query, in order; when each has somebody to go to now (the usual case), the
+        pool asks them all at once (if their answers stop the run, the later ones of them were asked too)."""
+        alive = self.alive()
+        if not all(self._needed(q) <= alive if self._needed(q) else alive for q in queries):
+            return [self.request(query) for query in queries]
+        answers = self.authority.request_many(queries)
+        for query, answer in zip(queries, answers, strict=True):
+            self._heard(query, answer)
+        return answers
+
+    def _heard(self, query: FeedbackQuery, answer: FeedbackAnswer) -> FeedbackAnswer:
+        """Count ``answer`` towards ``max_silent`` (OperatorOutage when it is reached); returns it."""
         if answer.status.refuses:
             self.silent += 1
             if self.silent >= self.max_silent:

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import logging
 import threading
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from typing import Protocol, runtime_checkable
 
 import zenoh
@@ -103,16 +103,31 @@ class ZenohBackend:
 
     def ask(self, operator_id: str, query: FeedbackQuery) -> FeedbackAnswer:
         """Send ``query`` to one operator and wait at most ``timeout_s`` for its answer."""
+        return self._answer(operator_id, self._send(operator_id, query))
+
+    def ask_many(self, asks: Sequence[tuple[str, FeedbackQuery]]) -> list[FeedbackAnswer]:
+        """:meth:`ask` of each (operator, query), in order, the queries all sent before any answer is read:
+        a step's questions take as long as the slowest answer, not as long as all of them."""
+        sent = [(operator_id, self._send(operator_id, query)) for operator_id, query in asks]
+        return [self._answer(operator_id, replies) for operator_id, replies in sent]
+
+    def _send(self, operator_id: str, query: FeedbackQuery) -> zenoh.Handler[zenoh.Reply] | FeedbackAnswer:
+        """The replies of ``query``'s get (or the error answer when it could not be sent)."""
         key = keys.operator_feedback(self.run, operator_id)
         try:
-            replies = self._session.get(
+            return self._session.get(
                 key, payload=query.to_json(), encoding=zenoh.Encoding.APPLICATION_JSON, timeout=self.timeout_s
             )
         except zenoh.ZError as err:
             return FeedbackAnswer(status=AnswerStatus.ERROR, operator=operator_id, reason=f"get on {key} failed: {err}")
+
+    def _answer(self, operator_id: str, replies: zenoh.Handler[zenoh.Reply] | FeedbackAnswer) -> FeedbackAnswer:
+        if isinstance(replies, FeedbackAnswer):
+            return replies
         # One queryable per key: the first reply is the answer (no need to wait for the final message).
         for reply in replies:
             return self._answer_from(reply, operator_id)
+        key = keys.operator_feedback(self.run, operator_id)
         reason = f"no reply from operator {operator_id} (not serving {key})"
         return FeedbackAnswer(status=AnswerStatus.TIMEOUT, operator=operator_id, reason=reason)
 

@@ -83,6 +83,34 @@ def test_determinism_over_500_steps(tiny8_campus: Campus) -> None:
     assert not all(data_equivalence(a, b, exact=True) for a, b in zip(first, other, strict=False))
 
 
+class BatchingAuthority(QueryKeyedAuthority):
+    """The same answers, asked a step at a time (``request_many``): records every batch it is given."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.batches: list[list[FeedbackQuery]] = []
+
+    def request_many(self, queries: list[FeedbackQuery]) -> list[FeedbackAnswer]:
+        self.batches.append(list(queries))
+        return [self.request(q) for q in queries]
+
+
+def test_a_step_asks_its_questions_together_and_steps_exactly_as_one_question_at_a_time(reference_campus) -> None:
+    """Eight robots on the reference campus for 600 steps: an authority that takes a step's questions at once
+    sees the same queries (features sensed before anyone acts) and the env steps identically."""
+
+    def make(authority: QueryKeyedAuthority) -> CampusDeliveryEnv:
+        return parallel_env(campus=reference_campus, n_robots=8, max_cycles=150, authority=authority)
+
+    one, many = QueryKeyedAuthority(), BatchingAuthority()
+    first, second = _rollout(make(one), 11, 600), _rollout(make(many), 11, 600)
+    for a, b in zip(first, second, strict=True):
+        assert data_equivalence(a, b, exact=True)
+    assert many.calls == one.calls > 300
+    assert max(len(batch) for batch in many.batches) >= 4  # several robots ask in one step
+    assert all(len({q.step for q in batch}) == 1 for batch in many.batches)
+
+
 def test_reset_without_seed_continues_the_stream(tiny8_campus: Campus) -> None:
     a, b = parallel_env(campus=tiny8_campus, n_robots=3), parallel_env(campus=tiny8_campus, n_robots=3)
     a.reset(seed=3)

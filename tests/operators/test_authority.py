@@ -213,3 +213,35 @@ def test_bad_configuration() -> None:
     with pytest.raises(ConfigError, match="unknown operator 'zz'"):
         pool_ids(make_pool(), ["a", "zz"])
     assert pool_ids(make_pool(), ["c", "a"]) == ["a", "c"]
+
+
+class OneByOne:
+    """A backend without ``ask_many``: the pool falls back to asking one operator after another."""
+
+    def __init__(self, backend: InProcessBackend) -> None:
+        self.backend, self.asked = backend, 0
+
+    def ask(self, operator_id: str, query: FeedbackQuery) -> FeedbackAnswer:
+        self.asked += 1
+        return self.backend.ask(operator_id, query)
+
+    def alive(self) -> set[str]:
+        return self.backend.alive()
+
+
+@pytest.mark.parametrize("assignment", ["round_robin", "least_busy", "fixed"])
+def test_requesting_many_at_once_equals_requesting_them_one_by_one(reference_campus: Campus, assignment: str) -> None:
+    """Batches of a step's queries (four robots, some asking at level 0 or twice) give the same answers, busy
+    refusals, waits and statistics as the same queries requested in order; over a backend with or without
+    ``ask_many``."""
+    pool = load_pool("default", reference_campus)
+    pool = OperatorPool(operators=pool.operators, assignment=assignment, source=pool.source)
+    steps = [[query(robot=r, step=t, level=(r + t) % 3) for r in range(4) if (r * 7 + t) % 5] for t in range(40)]
+    one = PoolAuthority(pool, seed=3)
+    expected = [[one.request(q) for q in batch] for batch in steps]
+    for backend in (None, OneByOne(InProcessBackend(pool, seed=3))):
+        many = PoolAuthority(pool, seed=3, backend=backend)
+        assert [many.request_many(batch) for batch in steps] == expected
+        assert many.stats() == one.stats()
+    statuses = {a.status for batch in expected for a in batch}
+    assert {"ok", "busy"} <= statuses  # the busy model is exercised, not only answers

@@ -130,6 +130,37 @@ def test_a_late_backend_sees_the_operators_already_there_and_notices_one_leaving
             assert "no reply from operator op_paper" in gone.reason
 
 
+def test_asking_many_sends_every_query_before_reading_an_answer(pair, run, fake) -> None:
+    """Two operators that each take 0.3 s: asked together, the answers come in about 0.3 s, in the order
+    asked, the same as asking one after the other (about 0.6 s); a key nobody serves is a timeout in its
+    place."""
+
+    def slow(op: str) -> Callable[[zenoh.Query], None]:
+        def answer(q: zenoh.Query) -> None:
+            time.sleep(0.3)
+            with q:
+                q.reply(q.key_expr, FeedbackAnswer(status=AnswerStatus.OK, signal="approve", operator=op).to_json())
+
+        return answer
+
+    _, client = pair
+    for op in ("op_a", "op_b"):
+        fake(op, slow(op))
+    asks = [("op_b", query(run, step=0)), ("op_absent", query(run, step=1)), ("op_a", query(run, step=2))]
+    with ZenohBackend(client, run, timeout_s=2.0) as backend:
+        assert backend.wait_alive(["op_a", "op_b"], 5.0)
+        start = time.monotonic()
+        together = backend.ask_many(asks)
+        at_once = time.monotonic() - start
+        start = time.monotonic()
+        one_by_one = [backend.ask(op, q) for op, q in asks]
+        in_turn = time.monotonic() - start
+    assert together == one_by_one
+    assert [a.operator for a in together] == ["op_b", "op_absent", "op_a"]
+    assert [a.status for a in together] == [AnswerStatus.OK, AnswerStatus.TIMEOUT, AnswerStatus.OK]
+    assert at_once < 0.55 < in_turn
+
+
 def test_waiting_for_operators_that_never_come_or_never_were_returns_in_time(pair, run) -> None:
     _, client = pair
     with ZenohBackend(client, run) as backend:
