@@ -93,18 +93,20 @@ class WorldMessage:
         return out
 
     def _shared_json(self) -> bytes:
-        body = {
-            "kind": self.kind,
-            "round": self.round,
-            "fleet": list(self.fleet),
-            "episode": self.episode,
-            "trial": self.trial,
-            "number": self.number,
-            "checkpoint": self.checkpoint,
-            "run": self.run,
-            "config": self.config,
-            "procs": {k: list(v) for k, v in self.procs.items()},
-        }
+        """The fields every process gets; those at their default are left out (a step message carries its
+        kind, round and observations only, and is decoded by every agent process every step)."""
+        body: dict[str, Any] = {"kind": self.kind, "round": self.round}
+        if self.fleet:
+            body["fleet"] = list(self.fleet)
+        body.update((k, v) for k, v in (("episode", self.episode), ("trial", self.trial), ("number", self.number)) if v)
+        if self.checkpoint:
+            body["checkpoint"] = True
+        if self.run:
+            body["run"] = self.run
+        if self.config:
+            body["config"] = self.config
+        if self.procs:
+            body["procs"] = {k: list(v) for k, v in self.procs.items()}
         shared = encode_message(WORLD_KIND, body)
         if len(shared) > MAX_MESSAGE_BYTES // 2:  # an agent would refuse it: say so here, once, and stop
             raise ConfigError(
@@ -115,7 +117,8 @@ class WorldMessage:
 
     @staticmethod
     def _own_json(robots: Mapping[str, Any], live: Sequence[str], updates: Mapping[str, Any]) -> bytes:
-        return json.dumps({"robots": robots, "live": list(live), "updates": updates}, separators=(",", ":")).encode()
+        own = {"robots": robots, "live": list(live), **({"updates": updates} if updates else {})}
+        return json.dumps(own, separators=(",", ":")).encode()
 
     @classmethod
     def from_json(cls, payload: bytes | str) -> WorldMessage:
@@ -128,21 +131,21 @@ class WorldMessage:
         data = _decode_message(payload, kind)
         what = _choice(message_field(data, kind, "kind", str), WORLD_KINDS, f"{kind}: kind")
         robots = _mapping(message_field(data, kind, "robots", dict), f"{kind}: robots")
-        updates = _mapping(message_field(data, kind, "updates", dict), f"{kind}: updates")
-        procs = {_id(p, "proc"): _ids(v, f"{kind}: procs") for p, v in message_field(data, kind, "procs", dict).items()}
+        updates = _mapping(_optional(data, kind, "updates", dict, {}), f"{kind}: updates")
+        procs = {_id(p, "proc"): _ids(v, f"{kind}: procs") for p, v in _optional(data, kind, "procs", dict, {}).items()}
         return cls(
             kind=what,
             round=_count(message_field(data, kind, "round", int), f"{kind}: round"),
             robots=robots,
             live=_ids(message_field(data, kind, "live", list), f"{kind}: live"),
-            fleet=check_tables(message_field(data, kind, "fleet", list), f"{kind}: fleet"),
-            episode=_count(message_field(data, kind, "episode", int), f"{kind}: episode"),
-            trial=_count(message_field(data, kind, "trial", int), f"{kind}: trial"),
-            number=_count(message_field(data, kind, "number", int), f"{kind}: number"),
-            checkpoint=message_field(data, kind, "checkpoint", bool),
+            fleet=check_tables(_optional(data, kind, "fleet", list, []), f"{kind}: fleet"),
+            episode=_count(_optional(data, kind, "episode", int, 0), f"{kind}: episode"),
+            trial=_count(_optional(data, kind, "trial", int, 0), f"{kind}: trial"),
+            number=_count(_optional(data, kind, "number", int, 0), f"{kind}: number"),
+            checkpoint=_optional(data, kind, "checkpoint", bool, False),
             updates=updates,
-            run=message_field(data, kind, "run", str),
-            config=message_field(data, kind, "config", dict),
+            run=_optional(data, kind, "run", str, ""),
+            config=_optional(data, kind, "config", dict, {}),
             procs=procs,
         )
 
@@ -165,15 +168,14 @@ class AgentReply:
 
     def to_json(self) -> bytes:
         """Encode (records as their own JSON text)."""
-        body = {
-            "kind": self.kind,
-            "proc": self.proc,
-            "round": self.round,
-            "robots": list(self.robots),
-            "actions": dict(self.actions),
-            "records": [encode_record(r).decode("utf-8") for r in self.records],
-            "starts": reports_field(self.starts),
-        }
+        body: dict[str, Any] = {"kind": self.kind, "proc": self.proc, "round": self.round}
+        if self.robots:
+            body["robots"] = list(self.robots)
+        body["actions"] = dict(self.actions)
+        if self.records:
+            body["records"] = [encode_record(r).decode("utf-8") for r in self.records]
+        if self.starts:
+            body["starts"] = reports_field(self.starts)
         return encode_message(REPLY_KIND, body)
 
     @classmethod
@@ -192,15 +194,15 @@ class AgentReply:
             actions[_id(robot, "robot")] = action
         starts = {
             robot: decode_report(start, f"{kind}: starts.{robot[:40]}")
-            for robot, start in _mapping(message_field(data, kind, "starts", dict), f"{kind}: starts").items()
+            for robot, start in _mapping(_optional(data, kind, "starts", dict, {}), f"{kind}: starts").items()
         }
         return cls(
             kind=_choice(message_field(data, kind, "kind", str), REPLY_KINDS, f"{kind}: kind"),
             proc=_id(message_field(data, kind, "proc", str), "proc"),
             round=_count(message_field(data, kind, "round", int), f"{kind}: round"),
-            robots=_ids(message_field(data, kind, "robots", list), f"{kind}: robots"),
+            robots=_ids(_optional(data, kind, "robots", list, []), f"{kind}: robots"),
             actions=actions,
-            records=_records(message_field(data, kind, "records", list), rules),
+            records=_records(_optional(data, kind, "records", list, []), rules),
             starts=starts,
         )
 
@@ -316,6 +318,11 @@ def _id(value: object, what: str) -> str:
     if not isinstance(value, str):
         return validate_id(value, what)
     return _known_id(value, what)
+
+
+def _optional(data: Mapping[str, Any], kind: str, name: str, types: type, default: Any) -> Any:
+    """:func:`~multicas.messages.message_field`, or ``default`` when the message leaves the field out."""
+    return message_field(data, kind, name, types) if name in data else default
 
 
 def _decode_message(payload: bytes | str, kind: str) -> dict[str, Any]:

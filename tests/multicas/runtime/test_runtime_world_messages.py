@@ -89,6 +89,25 @@ def test_a_world_step_round_trips_with_every_robot_keyed() -> None:
     assert back.updates["robot_0"]["version"] == 2
 
 
+def test_a_step_message_carries_its_round_and_observations_only_and_every_field_may_still_be_sent() -> None:
+    """Fields at their default are left out (every agent process decodes a step message every step); a
+    message that sends them all, as the world did before, decodes to the same message; a field that is
+    there is checked as before."""
+    message = WorldMessage(kind="step", round=12, robots={"robot_0": step_observation(step_info(), -1.5, 17)},
+                           live=("robot_0",))  # fmt: skip
+    wire = json.loads(message.to_json())
+    assert set(wire) == {"schema", "type", "kind", "round", "robots", "live"}
+    full = {**wire, "fleet": [], "episode": 0, "trial": 0, "number": 0, "checkpoint": False, "run": "", "config": {},
+            "procs": {}, "updates": {}}  # fmt: skip
+    assert WorldMessage.from_json(json.dumps(full).encode()) == WorldMessage.from_json(message.to_json()) == message
+    for field, bad in (("episode", "x"), ("checkpoint", 1), ("fleet", {}), ("procs", []), ("run", 3)):
+        with pytest.raises(TransportError, match=f"field '{field}' has the wrong type"):
+            WorldMessage.from_json(json.dumps({**wire, field: bad}).encode())
+    reply = AgentReply(kind="act", proc="robot_0", round=12, actions={"robot_0": 5})
+    assert set(json.loads(reply.to_json())) == {"schema", "type", "kind", "proc", "round", "actions"}
+    assert AgentReply.from_json(reply.to_json()) == reply
+
+
 def test_a_reset_observation_round_trips() -> None:
     obs = reset_observation((0, 1, -1, ""), {"time_of_day": "night"}, ("a", "b"), (4, 5))
     decoded = decode_reset(json.loads(json.dumps(obs)), "reset")
