@@ -54,6 +54,11 @@ class DiscoveryClient:
             FeedbackTimeout: no service, or no reply in time. TransportError: the service refused
                 (e.g. records missing after its own deadline) or replied garbage.
         """
+        return self.ask(episode, expected_records, timeout_s)()
+
+    def ask(self, episode: int, expected_records: int, timeout_s: float = 60.0) -> Callable[[], FeatureUpdate | None]:
+        """:meth:`step` in two halves: send the request now, and return what waits for its reply (so that
+        the caller can do other work while the service runs the step). Raises as :meth:`step`."""
         request = DiscoveryStepRequest(episode=episode, expected_records=expected_records)
         deadline = time.monotonic() + timeout_s
         if not self.wait_service(min(timeout_s, 5.0)):
@@ -65,6 +70,9 @@ class DiscoveryClient:
             )
         except zenoh.ZError as err:
             raise TransportError(f"discovery step on {self._key} failed: {err}") from err
+        return lambda: self._answer(replies, episode, timeout_s)
+
+    def _answer(self, replies: zenoh.Handler[zenoh.Reply], episode: int, timeout_s: float) -> FeatureUpdate | None:
         for reply in replies:
             if reply.ok is not None:
                 return decode_step_reply(reply.ok.payload.to_bytes())

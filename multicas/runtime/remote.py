@@ -3,17 +3,18 @@
 :class:`RemoteRobots` is the :class:`~multicas.runtime.robots.Robots` of ``multicas world``. Every step it
 sends each agent process a :class:`~multicas.runtime.world_messages.WorldMessage` with its robots'
 observations (on ``world/step/{proc}``: a process decodes only its own robots') and waits, until the step
-deadline at most, for each live agent process's reply (decoded as it comes, on Zenoh's thread:
-:mod:`multicas.runtime.inbox`). A robot whose action is missing at the deadline waits that step (``wait``
-alone), logged and counted (``config.json``, ``world.missed_actions``). Agent processes hold liveliness
-tokens: one that leaves is reported by name and its robots wait from then on while the others go on.
+deadline at most, for each live agent process's reply (the joining, the rounds and the liveliness are
+:class:`~multicas.runtime.agent_link.AgentLink`'s). A robot whose action is missing at the deadline waits
+that step (``wait`` alone), logged and counted (``config.json``, ``world.missed_actions``); the robots of a
+process that left wait from then on while the others go on.
 
 The world forwards each robot's records to the discovery service and, with a fleet-wide competence, to the
 fleet (:class:`~multicas.runtime.fleet_wire.FleetSender`, in the run's order), whose profiles it fits once
 and sends to every agent process with the ``end`` and ``reset`` messages. It computes each robot's
 execution statistics from the outcomes it applied (a robot whose process is gone still has its metrics, its
 plan's scores NaN), and scores every start against the truth from the plan the robot's process sends
-(:mod:`multicas.runtime.plan_wire`): the truth stays in the world, one truth cache serves every robot.
+(:mod:`multicas.runtime.plan_wire`), each process's as its reply to the reset comes, while the others still
+plan: the truth stays in the world, one truth cache serves every robot.
 """
 
 from __future__ import annotations
@@ -28,14 +29,14 @@ import zenoh
 
 from multicas.agent import EpisodeStats
 from multicas.campus import Campus
-from multicas.errors import ConfigError, TransportError
+from multicas.errors import ConfigError
 from multicas.feedback import FeedbackRecord
-from multicas.runtime.evaluation import EpisodeStart, Evaluator
+from multicas.runtime.agent_link import AgentLink
+from multicas.runtime.evaluation import EpisodeStart, Evaluator, PlanReport
 from multicas.runtime.fleet_wire import FleetSender
-from multicas.runtime.inbox import Inbox
 from multicas.runtime.outputs import MetricsRow
 from multicas.runtime.robots import FeatureTaker, Starts, robot_index
-from multicas.runtime.world_messages import AgentReply, WorldMessage, reset_observation, step_observation
+from multicas.runtime.world_messages import AgentReply, reset_observation, step_observation
 from multicas.types import N_LEVELS, WAIT, AnswerStatus, ResetInfo, StepInfo
 from multicas.validation import RecordRules
 
@@ -90,197 +91,47 @@ class RemoteRobots:
         join_timeout_s: float = 60.0,
         fleet: FleetSender | None = None,
     ) -> None:
-        self.run, self.names, self.config = run, list(names), dict(config)
-        self.step_deadline_s, self.start_deadline_s = step_deadline_s, start_deadline_s
-        self.join_timeout_s = join_timeout_s
-        self.rules, self.evaluator, self.fleet = RecordRules.for_campus(campus), evaluator, fleet
+        self.run, self.names, self.step_deadline_s = run, list(names), step_deadline_s
+        self.evaluator, self.fleet = evaluator, fleet
+        self.link = AgentLink(
+            session,
+            run,
+            names,
+            config,
+            RecordRules.for_campus(campus),
+            start_deadline_s=start_deadline_s,
+            join_timeout_s=join_timeout_s,
+        )
         #: The complete states each robot visited (the visited-states level-optimality).
         self.visited: dict[str, set[int]] = {a: set() for a in self.names}
-        self.procs: dict[str, tuple[str, ...]] = {}
-        self.owner: dict[str, str] = {}
-        self.dead: set[str] = set()
-        self.lost: list[str] = []
         self.missed: dict[str, int] = dict.fromkeys(self.names, 0)
-        self.bad_replies = 0
         self.updates: dict[str, dict[str, Any]] = {}
+        #: Step rounds: the world publishes a step's observations -> every live robot's action is in.
         self.rounds_ms: list[float] = []
         #: Wall time between consecutive steps of an execution (a round, the env's step and the bookkeeping).
         self.cycles_ms: list[float] = []
         self._last_act: float | None = None
         self.env_steps = 0
-        #: (event, process, the decoded reply or why it did not decode), from Zenoh's threads.
-        self._events: Inbox[tuple[str, str, AgentReply | str | None]] = Inbox()
-        self._round = 0
         self._pending: dict[str, dict[str, Any]] = {}
         self._ready: list[FeedbackRecord] = []
         self._prefetched: dict[str, int] | None = None
         self._stats = {a: EpisodeStats() for a in self.names}
         self._signals = dict.fromkeys(self.names, 0)
         self._started: float | None = None
-        self._closed = False
-        self._prefix = prefix = f"multicas/{run}"
-        self._session = session
-        #: One publisher per agent process (``world/step/{proc}``), declared when the process joins.
-        self._pubs: dict[str, zenoh.Publisher] = {}
-        self._sub = session.declare_subscriber(f"{prefix}/world/action/*", self._on_reply)
-        liveliness = session.liveliness()
-        self._token = liveliness.declare_token(f"{prefix}/world/alive")
-        self._alive = liveliness.declare_subscriber(f"{prefix}/agents/*/alive", self._on_alive, history=True)
 
-    # ------------------------------------------------------------------ events (Zenoh threads)
-    def _on_reply(self, sample: zenoh.Sample) -> None:
-        """Decode a reply here, on the subscriber's thread, as it comes (see :mod:`multicas.runtime.inbox`)."""
-        proc = str(sample.key_expr).rsplit("/", 1)[-1]
-        try:
-            reply = AgentReply.from_json(sample.payload.to_bytes(), self.rules)
-        except TransportError as err:
-            self._events.put(("reply", proc, str(err)))
-            return
-        answers = (reply.kind, reply.proc) == ("act", proc)
-        self._events.put(("reply", proc, reply), (reply.round, proc) if answers else None)
-
-    def _on_alive(self, sample: zenoh.Sample) -> None:
-        proc = str(sample.key_expr).split("/")[-2]
-        self._events.put(("left" if sample.kind == zenoh.SampleKind.DELETE else "alive", proc, None))
-
-    def _next(self, deadline: float) -> tuple[str, str, AgentReply | None] | None:
-        """The next event before ``deadline`` (None when it passed); bad replies counted."""
-        got = self._events.get(deadline)
-        if got is None:
-            return None
-        event, proc, reply = got
-        if event == "left":
-            self._left(proc)
-            return event, proc, None
-        if event != "reply" or reply is None:
-            return event, proc, None
-        if isinstance(reply, str):
-            self._bad(proc, reply)
-            return event, proc, None
-        if reply.proc != proc:
-            self._bad(proc, f"a reply names process {reply.proc!r}")
-            return event, proc, None
-        return event, proc, reply
-
-    def _bad(self, proc: str, reason: str) -> None:
-        self.bad_replies += 1
-        if self.bad_replies <= _LOGGED_MISSES or self.bad_replies % 100 == 0:
-            log.warning("world: bad reply #%d on world/action/%s: %s", self.bad_replies, proc[:40], reason)
-
-    def _left(self, proc: str) -> None:
-        if proc not in self.procs or proc in self.dead:
-            return
-        self.dead.add(proc)
-        self._events.forget(proc)
-        self.lost.append(proc)
-        robots = ", ".join(self.procs[proc])
-        log.error("world: agent process %s (%s) left; its robots wait from now on, the others go on", proc, robots)
-
-    # ------------------------------------------------------------------ start
     def connect(self) -> None:
         """Wait until agent processes offer every robot, send them the run, wait until each is ready.
 
         Raises:
             TransportError: a robot was offered by no process in time, or a process did not get ready.
         """
-        deadline = time.monotonic() + self.join_timeout_s
-        while set(self.names) - set(self.owner):
-            event = self._next(deadline)
-            if event is None:
-                missing = sorted(set(self.names) - set(self.owner))
-                raise TransportError(
-                    f"no agent process offered {', '.join(missing)} within {self.join_timeout_s:g} s "
-                    f"(start `multicas agent --run {self.run} --robot ID`)"
-                )
-            kind, proc, reply = event
-            if kind == "left" and proc in self.procs:
-                for robot in self.procs.pop(proc):
-                    self.owner.pop(robot, None)
-                self._pubs.pop(proc).undeclare()
-                self.dead.discard(proc)
-                self.lost.remove(proc)
-            if reply is not None and reply.kind == "join":
-                self._join(proc, reply.robots)
-        self._round += 1
-        welcome = WorldMessage(kind="welcome", round=self._round, run=self.run, config=self.config, procs=self.procs)
-        payload = welcome.to_json()
-        self._send_all(payload)
-        ready: set[str] = set()
-        deadline = time.monotonic() + self.start_deadline_s
-        resent = time.monotonic()
-        while set(self.procs) - ready - self.dead:
-            event = self._next(min(deadline, time.monotonic() + 0.5))
-            if time.monotonic() >= deadline:
-                waiting = sorted(set(self.procs) - ready - self.dead)
-                raise TransportError(
-                    f"agent processes {', '.join(waiting)} not ready within {self.start_deadline_s:g} s"
-                )
-            reply = None if event is None else event[2]
-            if reply is not None and reply.kind == "ready" and reply.round == self._round:
-                ready.add(reply.proc)
-            elif (event is None or (reply is not None and reply.kind == "join")) and time.monotonic() - resent > 0.2:
-                self._send_all(payload, set(self.procs) - ready)  # one that joined before it subscribed asks again
-                resent = time.monotonic()
-        log.info("world: %d agent processes ready: %s", len(self.procs), ", ".join(self.procs))
-
-    def _join(self, proc: str, robots: Sequence[str]) -> None:
-        if proc in self.procs:
-            return
-        wrong = [r for r in robots if r not in self.names or r in self.owner]
-        if not robots or wrong:
-            self._bad(proc, f"join with unknown or taken robots {', '.join(wrong) or '(none)'}")
-            return
-        self.procs[proc] = tuple(r for r in self.names if r in robots)
-        for robot in robots:
-            self.owner[robot] = proc
-        self._pubs[proc] = self._session.declare_publisher(
-            f"{self._prefix}/world/step/{proc}",
-            congestion_control=zenoh.CongestionControl.BLOCK,
-            reliability=zenoh.Reliability.RELIABLE,
-        )
-        log.info("world: agent process %s drives %s", proc, ", ".join(robots))
-
-    # ------------------------------------------------------------------ rounds
-    def _send_all(self, payload: bytes, procs: set[str] | None = None) -> None:
-        """The same message to every live process (or to ``procs``)."""
-        for proc, publisher in self._pubs.items():
-            if proc not in self.dead and (procs is None or proc in procs):
-                publisher.put(payload)
-
-    def _send(self, message: WorldMessage) -> None:
-        """``message`` to every live process, each with its own robots' part; a step with nothing for a
-        process (none of its robots) is not sent to it."""
-        live = {proc: robots for proc, robots in self.procs.items() if proc not in self.dead}
-        for proc, payload in message.encode_for(live, skip_empty=message.kind == "step").items():
-            self._pubs[proc].put(payload)
-
-    def _exchange(self, message: WorldMessage, robots: Sequence[str], timeout_s: float) -> dict[str, AgentReply]:
-        """Send ``message`` and collect the replies of the live processes of ``robots`` until the deadline."""
-        expected = {self.owner[r] for r in robots} - self.dead
-        begun = time.perf_counter()
-        self._events.expect(message.round, expected)
-        self._send(message)
-        replies: dict[str, AgentReply] = {}
-        deadline = time.monotonic() + timeout_s
-        try:
-            while expected - set(replies) - self.dead:
-                event = self._next(deadline)
-                if event is None:
-                    break
-                reply = event[2]
-                if reply is not None and (reply.kind, reply.round) == ("act", message.round) and reply.proc in expected:
-                    replies[reply.proc] = reply
-        finally:
-            self._events.done()
-        if message.kind == "step" and message.live and replies and not expected - set(replies):
-            self.rounds_ms.append((time.perf_counter() - begun) * 1000.0)
-        return replies
+        self.link.connect()
 
     def _actions(self, replies: Mapping[str, AgentReply], live: Sequence[str], step: int) -> dict[str, int]:
         """Each live robot's action from its process's reply, or a wait (counted) where it is missing."""
         actions = {}
         for robot in live:
-            reply = replies.get(self.owner[robot])
+            reply = replies.get(self.link.owner[robot])
             action = None if reply is None else reply.actions.get(robot)
             if action is None:
                 action = WAIT_ACTION
@@ -294,17 +145,13 @@ class RemoteRobots:
         own_records: dict[str, list[FeedbackRecord]] = {}
         for proc, reply in replies.items():
             for record in reply.records:
-                if record.robot in self.procs[proc]:
+                if record.robot in self.link.procs[proc]:
                     own_records.setdefault(record.robot, []).append(record)
                 else:
-                    self._bad(proc, f"a record of {record.robot!r}, not one of its robots")
+                    self.link.bad(proc, f"a record of {record.robot!r}, not one of its robots")
         for robot in self.names:
             self._ready.extend(own_records.get(robot, ()))
         return actions
-
-    def _message(self, kind: str, **fields: Any) -> WorldMessage:
-        self._round += 1
-        return WorldMessage(kind=kind, round=self._round, **fields)
 
     # ------------------------------------------------------------------ the Robots protocol
     def begin(
@@ -324,27 +171,32 @@ class RemoteRobots:
         updates, self.updates = self.updates, {}
         fields = {"episode": episode, "trial": trial, "number": number, "checkpoint": checkpoint}
         fleet = () if self.fleet is None else self.fleet.at_start()
-        message = self._message("reset", robots=robots, live=tuple(infos), updates=updates, fleet=fleet, **fields)
-        replies = self._exchange(message, list(infos), self.start_deadline_s)
-        self._prefetched = self._actions(replies, list(infos), 0)
+        message = self.link.message("reset", robots=robots, live=tuple(infos), updates=updates, fleet=fleet, **fields)
         here = {a: self.evaluator.complete_state(i["pose"], i["globals"]) for a, i in infos.items()}
         for a, state in here.items():
             self.visited[a].add(state)
+        scored: dict[str, tuple[EpisodeStart, list[MetricsRow]]] = {}
+
+        def score(robot: str, got: PlanReport | None) -> None:
+            task = (episode, robot, robot_index(robot), infos[robot]["goal"], here[robot], self.visited[robot])
+            try:
+                scored[robot] = self.evaluator.start(*task, tasks[robot], got)
+            except ConfigError as err:  # a plan that does not fit the campus: the row is written, with NaN scores
+                self.link.bad(self.link.owner[robot], f"the plan of {robot}: {err}")
+                scored[robot] = self.evaluator.start(*task, tasks[robot], None)
+
+        def on_reply(reply: AgentReply) -> None:  # scored as each process answers, while the others still plan
+            for robot in self.link.procs[reply.proc]:
+                if robot in infos:
+                    score(robot, reply.starts.get(robot))
+
+        replies = self.link.exchange(message, list(infos), self.link.start_deadline_s, None if trial else on_reply)
+        self._prefetched = self._actions(replies, list(infos), 0)
         if trial != 0:
             return {}, []
-        starts: dict[str, EpisodeStart] = {}
-        baselines: list[MetricsRow] = []
-        for a, info in infos.items():
-            reply = replies.get(self.owner[a])
-            got = None if reply is None else reply.starts.get(a)  # None: its process is gone or late
-            task = (episode, a, robot_index(a), info["goal"], here[a], self.visited[a], tasks[a])
-            try:
-                starts[a], rows = self.evaluator.start(*task, got)
-            except ConfigError as err:  # a plan that does not fit the campus: the row is written, with NaN scores
-                self._bad(self.owner[a], f"the plan of {a}: {err}")
-                starts[a], rows = self.evaluator.start(*task, None)
-            baselines.extend(rows)
-        return starts, baselines
+        for robot in infos.keys() - scored.keys():
+            score(robot, None)  # its process is gone or late
+        return {a: scored[a][0] for a in infos}, [row for a in infos for row in scored[a][1]]
 
     def act(self, live: Sequence[str]) -> dict[str, int]:
         """The actions of the first step (fetched with the reset), or one round with the agent processes."""
@@ -358,8 +210,13 @@ class RemoteRobots:
             self.cycles_ms.append((now - self._last_act) * 1000.0)
         self._last_act = now
         pending, self._pending = self._pending, {}
-        message = self._message("step", robots=pending, live=tuple(live))
-        replies = self._exchange(message, sorted(set(pending) | set(live)), self.step_deadline_s)
+        message = self.link.message("step", robots=pending, live=tuple(live))
+        robots = sorted(set(pending) | set(live))
+        expected = {self.link.owner[r] for r in robots} - self.link.dead
+        begun = time.perf_counter()
+        replies = self.link.exchange(message, robots, self.step_deadline_s)
+        if live and replies and not expected - set(replies):
+            self.rounds_ms.append((time.perf_counter() - begun) * 1000.0)
         return self._actions(replies, live, self.env_steps)
 
     def observe(
@@ -393,8 +250,8 @@ class RemoteRobots:
         pending, self._pending = self._pending, {}
         self._last_act = None
         if pending:
-            message = self._message("step", robots=pending, live=())
-            replies = self._exchange(message, sorted(pending), self.step_deadline_s)
+            message = self.link.message("step", robots=pending, live=())
+            replies = self.link.exchange(message, sorted(pending), self.step_deadline_s)
             self._actions(replies, (), self.env_steps)
         return self._take_ready()
 
@@ -408,7 +265,7 @@ class RemoteRobots:
 
     def end_episode(self) -> None:
         """Tell the agent processes the episode is over (they refit and update kappa before the next reset)."""
-        self._send_all(self._message("end", fleet=() if self.fleet is None else self.fleet.at_end()).to_json())
+        self.link.send_all(self.link.message("end", fleet=() if self.fleet is None else self.fleet.at_end()).to_json())
 
     def takers(self) -> Mapping[str, FeatureTaker]:
         """Stand-ins that send feature updates with the next reset."""
@@ -420,11 +277,11 @@ class RemoteRobots:
         rounds = np.asarray(self.rounds_ms) if self.rounds_ms else np.asarray([float("nan")])
         cycles = np.asarray(self.cycles_ms) if self.cycles_ms else np.asarray([float("nan")])
         return {
-            "agent_processes": {p: list(r) for p, r in self.procs.items()},
+            "agent_processes": {p: list(r) for p, r in self.link.procs.items()},
             "missed_actions": sum(self.missed.values()),
             "missed_by_robot": dict(self.missed),
-            "agents_lost": list(self.lost),
-            "bad_replies": self.bad_replies,
+            "agents_lost": list(self.link.lost),
+            "bad_replies": self.link.bad_replies,
             "step_deadline_s": self.step_deadline_s,
             "env_steps": self.env_steps,
             "round_ms_p50": round(float(np.percentile(rounds, 50)), 3),
@@ -436,14 +293,4 @@ class RemoteRobots:
 
     def close(self) -> None:
         """Tell the agent processes the run is over and undeclare (idempotent)."""
-        if self._closed:
-            return
-        self._closed = True
-        try:
-            self._send_all(self._message("finish").to_json())
-            for publisher in self._pubs.values():
-                publisher.undeclare()
-            for entity in (self._alive, self._token, self._sub):
-                entity.undeclare()
-        except zenoh.ZError as err:
-            log.warning("world: closing its Zenoh entities failed: %s", err)
+        self.link.close()

@@ -22,6 +22,7 @@ reason naming what is missing otherwise. Records are checked against the campus 
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import shutil
 import tempfile
@@ -138,6 +139,11 @@ class RunTransport(Protocol):
         """Run the discovery step after ``episode`` once the ``published`` records so far are stored."""
         ...
 
+    def ask_step(self, episode: int, published: int) -> Callable[[], FeatureUpdate | None]:
+        """:meth:`step` in two halves: ask for it now, and return what gives its update (the run fits the fleet
+        meanwhile). ``step(e, n)`` is ``ask_step(e, n)()``."""
+        ...
+
     def close(self) -> None:
         """Release sessions and stores (idempotent)."""
         ...
@@ -163,6 +169,10 @@ class MemoryTransport:
         if self.store is not None:
             self.store.add_many(records)
         return None if self._on_step is None else self._on_step(episode, records)
+
+    def ask_step(self, episode: int, published: int) -> Callable[[], FeatureUpdate | None]:
+        """The step runs when its update is read (in process there is nothing to overlap)."""
+        return functools.partial(self.step, episode, published)
 
     def close(self) -> None:
         """Close the store."""
@@ -289,6 +299,11 @@ class ZenohTransport:
             ServiceFailure: the discovery service gave up. TransportError: records stayed unacknowledged
                 or were rejected (the message names them), or the step failed.
         """
+        return self.ask_step(episode, published)()
+
+    def ask_step(self, episode: int, published: int) -> Callable[[], FeatureUpdate | None]:
+        """:meth:`step` in two halves: the records' acknowledgements are waited for and the step is asked
+        now; the returned function waits for the service's reply. Raises as :meth:`step`."""
         if self.service is not None and self.service.fatal is not None:
             raise ServiceFailure(f"the discovery service gave up: {self.service.fatal}")
         deadline = time.monotonic() + STEP_TIMEOUT_S
@@ -301,9 +316,14 @@ class ZenohTransport:
         rejected = [f"{p.robot}: {p.rejected} ({p.reject_reason})" for p in self._publishers.values() if p.rejected]
         if rejected:
             raise TransportError(f"the discovery service rejected records: {'; '.join(rejected)}")
-        update = self._client.step(episode, expected_records=published, timeout_s=max(deadline - time.monotonic(), 1.0))
-        records, self._unstored = self._unstored, []
-        self.store.add_many(records)
+        reply = self._client.ask(episode, expected_records=published, timeout_s=max(deadline - time.monotonic(), 1.0))
+
+        def update() -> FeatureUpdate | None:
+            got = reply()
+            records, self._unstored = self._unstored, []
+            self.store.add_many(records)
+            return got
+
         return update
 
     def close(self) -> None:

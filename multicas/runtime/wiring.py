@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import logging
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 
 import numpy as np
 
 from multicas.campus import Campus
 from multicas.discovery import DiscoveryEngine
+from multicas.discovery.messages import FeatureUpdate
 from multicas.errors import ConfigError
 from multicas.feedback import FeedbackRecord
 from multicas.profiles import make_profile_factory, screen_for
@@ -101,10 +102,20 @@ class Wiring:
         self._pending.append(record)
         self.records.append(record)
 
-    def discover(self, episode: int, agents: Mapping[str, FeatureTaker]) -> list[MetricsRow]:
-        """Run discovery after an episode and apply any feature update; returns discoveries.csv rows."""
+    def ask_discovery(self, episode: int) -> Callable[[], FeatureUpdate | None]:
+        """Ask for the shared discovery step after ``episode`` now; :meth:`discover` reads its update."""
+        return self.transport.ask_step(episode, self.published)
+
+    def discover(
+        self,
+        episode: int,
+        agents: Mapping[str, FeatureTaker],
+        asked: Callable[[], FeatureUpdate | None] | None = None,
+    ) -> list[MetricsRow]:
+        """Run discovery after an episode (the step :meth:`ask_discovery` asked for, if given) and apply any
+        feature update; returns discoveries.csv rows."""
         rows: list[MetricsRow] = []
-        update = self.transport.step(episode, self.published)
+        update = self.transport.step(episode, self.published) if asked is None else asked()
         if update is not None and update.scope == "shared":
             for agent in agents.values():
                 agent.set_active_features(update.active, update.version)

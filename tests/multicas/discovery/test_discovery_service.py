@@ -55,6 +55,38 @@ def test_every_record_reaches_the_store_exactly_once(pair, run, tmp_path: Path) 
 
 
 @pytest.mark.zenoh
+def test_a_step_asked_ahead_runs_while_the_caller_works_and_answers_as_a_step(pair, run) -> None:
+    """ask() sends the request and returns at once; the service runs the step (0.3 s here) meanwhile, so
+    reading the reply after 0.4 s of other work waits no more; the update is the one step() gives."""
+    server, client = pair
+    algorithm = Algorithm()
+
+    def slow(episode: int, records: list[FeedbackRecord]) -> FeatureUpdate | None:
+        time.sleep(0.3)
+        return algorithm(episode, records)
+
+    with (
+        FeedbackStore(":memory:") as store,
+        DiscoveryService(server, store, run=run, on_step=slow),
+        DiscoveryClient(client, run) as discovery,
+    ):
+        with RecordPublisher(client, run, "robot_0") as publisher:
+            publisher.publish_many(record(i, run=run) for i in range(10))
+            assert publisher.flush(5.0)
+        begun = time.monotonic()
+        reply = discovery.ask(0, expected_records=10, timeout_s=10.0)
+        assert time.monotonic() - begun < 0.2
+        time.sleep(0.4)  # the caller's own work (the robots refitting)
+        read = time.monotonic()
+        update = reply()
+        assert time.monotonic() - read < 0.15
+        assert update is not None
+        assert update.version == 1
+        assert algorithm.calls == [(0, 10)]
+        assert discovery.step(0, expected_records=10) == update  # the same step, from the service's cache
+
+
+@pytest.mark.zenoh
 def test_steps_updates_and_late_joiners(pair, run) -> None:
     server, client = pair
     algorithm = Algorithm()
