@@ -186,11 +186,19 @@ class DomainModel:
         names = kind_features(self.active, kind)
         lookups = [{v: i for i, v in enumerate(self.campus.feature_values(kind, f))} for f in names]
         codes = np.full((self.n_states, len(names)), -1, dtype=np.int16)
-        for s in range(self.n_states):
-            if self.kind(s) != kind:
+        grid = self.campus.grid
+        # The features of a state are its cell's, its dynamic value and its context's: the headings of one
+        # cell share them (one lookup per distinct (context, cell, dynamic value)).
+        known: dict[tuple[tuple[str, ...], int, int, str], list[int]] = {}
+        for s, (ctx, row, col, _, dyn) in enumerate(self.states):
+            if TOKEN_KIND.get(grid[row][col]) != kind:
                 continue
-            values = self.features(s)
-            codes[s] = [lookup.get(values[f], -1) for f, lookup in zip(names, lookups, strict=True)]
+            row_codes = known.get((ctx, row, col, dyn))
+            if row_codes is None:
+                values = self.features(s)
+                row_codes = [lookup.get(values[f], -1) for f, lookup in zip(names, lookups, strict=True)]
+                known[(ctx, row, col, dyn)] = row_codes
+            codes[s] = row_codes
         codes.setflags(write=False)
         self._codes[kind] = (names, codes)
         return names, codes
