@@ -3,9 +3,9 @@
 The world hears from its agent processes on Zenoh's threads: replies (decoded there, as they arrive) and
 liveliness changes. Handing each event to the world's thread on its own (a ``queue.Queue``) woke that
 thread once per reply, a thread switch and a GIL hand-over per agent process per step on a machine whose
-cores the agent processes already fill; measured on 2 cores with 16 agent processes, collecting the
-replies on the callback thread and waking the world once the round is complete took the step round from
-3.1-3.4 ms to 2.5-2.7 ms (p50) and the env steps per second from the first reset up by 15-20%.
+cores the agent processes already fill. Collecting the replies on the callback thread and waking the world
+once the round is complete: in interleaved launches of 16 agent processes on 2 cores, env steps per second
+from the first reset +7-10% (median of the pairs; +15-20% for a first version, on a VM that drifts by 10%).
 
 :meth:`Inbox.expect` names the round and the processes whose replies it waits for; :meth:`Inbox.put`
 wakes the consumer only for an event that is not one of those replies, or for the reply that completes
