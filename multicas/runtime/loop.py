@@ -328,8 +328,8 @@ def _episode(
             wiring.publish(record)
         for a in names:
             totals[a].add(robots.stats(a))
-    # The step is asked for first: the discovery service runs it while the robots refit (the records it
-    # reads are all published; the robots' refit reads none of its result).
+    # The step is asked for first: a discovery service of its own process runs it while the robots refit
+    # (the records it reads are all published; the robots' refit reads none of its result).
     asked = wiring.ask_discovery(episode)
     robots.end_episode()
     discoveries = wiring.discover(episode, robots.takers(), asked)

@@ -303,7 +303,19 @@ class ZenohTransport:
 
     def ask_step(self, episode: int, published: int) -> Callable[[], FeatureUpdate | None]:
         """:meth:`step` in two halves: the records' acknowledgements are waited for and the step is asked
-        now; the returned function waits for the service's reply. Raises as :meth:`step`."""
+        now; the returned function waits for the service's reply. Raises as :meth:`step`.
+
+        With the discovery service in this process the step is asked only when its update is read: asked
+        ahead, the service's thread would compete with the run's for the GIL (the default run over Zenoh
+        measured 21-35% over memory that way, 16% without)."""
+        if self.service is not None:
+            return functools.partial(self._step_now, episode, published)
+        return self._ask_step(episode, published)
+
+    def _step_now(self, episode: int, published: int) -> FeatureUpdate | None:
+        return self._ask_step(episode, published)()
+
+    def _ask_step(self, episode: int, published: int) -> Callable[[], FeatureUpdate | None]:
         if self.service is not None and self.service.fatal is not None:
             raise ServiceFailure(f"the discovery service gave up: {self.service.fatal}")
         deadline = time.monotonic() + STEP_TIMEOUT_S
