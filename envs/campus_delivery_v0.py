@@ -39,8 +39,11 @@ Shared semantics (the world is richer than each robot's model):
   occupied one is a no-op that step (the robot waits); offices and free cells hold any number;
 - global features (e.g. time of day) are drawn uniformly once per episode, the same for all robots.
 
-Levels and the authority: at level 0, 1 or 2 the env calls ``authority.request(FeedbackQuery)``
-exactly once for that robot in that step (never at level 3). The query carries ``run``, ``robot``,
+Levels and the authority: at level 0, 1 or 2 the env asks the authority exactly once for that robot in
+that step (never at level 3): ``authority.request(FeedbackQuery)``, or, when the authority has it,
+``authority.request_many(queries)`` with all the step's questions in robot index order, which must answer
+as requesting each in that order would (:func:`multicas.messages.request_all`; every situation is sensed
+before anyone acts, and only a robot's own action changes it within a step). The query carries ``run``, ``robot``,
 ``robot_index``, ``episode``, ``step`` (0-based, the step being taken), ``action`` (name), ``level``
 and ``features``: the complete feature values of the robot's situation before it acts (its door's or
 crosswalk's features with the current state / traffic, plus every global feature; only the globals on
