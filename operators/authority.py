@@ -159,14 +159,7 @@ class PoolAuthority:
     # --- the Authority protocol ----------------------------------------------------------------
     def request(self, query: FeedbackQuery) -> FeedbackAnswer:
         """Assign ``query`` to an operator and return their answer (or ``busy`` / ``timeout``)."""
-        with self._lock:
-            decision = self._assign(query)
-            if isinstance(decision, FeedbackAnswer):
-                return decision
-            operator = decision
-        answer = self.backend.ask(operator.id, query)
-        self._count(operator.id, answer)
-        return answer
+        return self.request_many([query])[0]
 
     def request_many(self, queries: Sequence[FeedbackQuery]) -> list[FeedbackAnswer]:
         """:meth:`request` of each query, in order, with the operators asked all at once (``ask_many`` of a

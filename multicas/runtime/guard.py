@@ -96,6 +96,11 @@ class OutageGuard:
         """Whether an operator of the pool is gone right now."""
         return bool(set(self.pool.ids) - self.alive())
 
+    def _answerable(self, query: FeedbackQuery, alive: set[str]) -> bool:
+        """Whether ``query`` has somebody to go to among ``alive``."""
+        needed = self._needed(query)
+        return needed <= alive if needed else bool(alive)
+
     def _needed(self, query: FeedbackQuery) -> set[str]:
         """Who must be alive for ``query`` to have somebody to go to (empty set: anybody will do)."""
         if self.pool.assignment == "fixed":
@@ -110,14 +115,9 @@ class OutageGuard:
                 were not answered.
         """
         needed = self._needed(query)
-
-        def answerable() -> bool:
-            alive = self.alive()
-            return needed <= alive if needed else bool(alive)
-
-        if not answerable():
+        if not self._answerable(query, self.alive()):
             started = self._clock()
-            if not wait_until(answerable, self.grace_s):
+            if not wait_until(lambda: self._answerable(query, self.alive()), self.grace_s):
                 who = f"operator {', '.join(sorted(needed))} (fixed assignment)" if needed else "every operator"
                 raise OperatorOutage(
                     f"{who} of pool {self.pool.source} went away at episode {query.episode} step {query.step} "
@@ -130,7 +130,7 @@ class OutageGuard:
         """:meth:`request` of each query, in order; when each has somebody to go to now (the usual case), the
         pool asks them all at once (if their answers stop the run, the later ones of them were asked too)."""
         alive = self.alive()
-        if not all(self._needed(q) <= alive if self._needed(q) else alive for q in queries):
+        if not all(self._answerable(query, alive) for query in queries):
             return [self.request(query) for query in queries]
         answers = self.authority.request_many(queries)
         for query, answer in zip(queries, answers, strict=True):

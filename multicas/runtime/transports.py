@@ -299,7 +299,7 @@ class ZenohTransport:
             ServiceFailure: the discovery service gave up. TransportError: records stayed unacknowledged
                 or were rejected (the message names them), or the step failed.
         """
-        return self.ask_step(episode, published)()
+        return self._ask_step(episode, published)()
 
     def ask_step(self, episode: int, published: int) -> Callable[[], FeatureUpdate | None]:
         """:meth:`step` in two halves: the records' acknowledgements are waited for and the step is asked
@@ -309,11 +309,8 @@ class ZenohTransport:
         ahead, the service's thread would compete with the run's for the GIL (the default run over Zenoh
         measured 21-35% over memory that way, 16% without)."""
         if self.service is not None:
-            return functools.partial(self._step_now, episode, published)
+            return functools.partial(self.step, episode, published)
         return self._ask_step(episode, published)
-
-    def _step_now(self, episode: int, published: int) -> FeatureUpdate | None:
-        return self._ask_step(episode, published)()
 
     def _ask_step(self, episode: int, published: int) -> Callable[[], FeatureUpdate | None]:
         if self.service is not None and self.service.fatal is not None:
