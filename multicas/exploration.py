@@ -61,7 +61,7 @@ from scipy.special import betaincinv
 
 from multicas.domain import DomainModel
 from multicas.errors import ConfigError
-from multicas.feedback import KIND_OF_ACTION, CountsProfile, FeedbackProfile, feedback_array, state_codes
+from multicas.feedback import KIND_OF_ACTION, CountsProfile, FeedbackProfile, context_groups
 from multicas.types import ACTION_INDEX
 
 EXPLORE_MODES: tuple[str, ...] = ("off", "bounds", "optimistic", "directed")
@@ -168,15 +168,10 @@ class FeedbackBelief:
 
 
 def _beta_quantile(mean: np.ndarray, strength: np.ndarray, q: float) -> np.ndarray:
-    """The ``q`` quantile of Beta(mean * strength, (1 - mean) * strength), elementwise.
-
-    Computed once per distinct (mean, strength) pair: the states of one context share both, and the inverse
-    incomplete beta is the dearest part of a belief (the same floats as computing every element)."""
+    """The ``q`` quantile of Beta(mean * strength, (1 - mean) * strength), elementwise (the inverse incomplete
+    beta is the dearest part of a belief: :func:`feedback_belief` calls it once per context, not per state)."""
     m = np.clip(mean, 1e-9, 1.0 - 1e-9)
-    m, strength = np.broadcast_arrays(m, strength)
-    distinct, inverse = np.unique((m + 1j * strength).ravel(), return_inverse=True)  # one sort of both at once
-    dm, ds = distinct.real, distinct.imag
-    return betaincinv(dm * ds, (1.0 - dm) * ds, q)[inverse.reshape(-1)].reshape(m.shape)
+    return betaincinv(m * strength, (1.0 - m) * strength, q)
 
 
 def _beta_bounds(mean: np.ndarray, strength: np.ndarray, low: float, high: float) -> tuple[np.ndarray, np.ndarray]:
@@ -195,28 +190,38 @@ def feedback_belief(
 
     ``counts`` holds, per obstacle action, a :class:`~multicas.feedback.CountsProfile` fitted on the same
     rows and features as the profile; an action without one has seen no answer (strength = the prior).
+    Everything is computed once per context of the features the profile and the counts read
+    (:func:`~multicas.feedback.context_groups`) and spread to its states: the same numbers as state by state.
     """
-    mean = feedback_array(domain, profiles)
+    n_states = domain.n_states
+    mean = np.ones((n_states, len(ACTION_INDEX), 2))
     lower, upper, hopeful = mean.copy(), mean.copy(), mean.copy()
     answers = np.zeros(mean.shape)
-    for action, kind in KIND_OF_ACTION.items():
+    for action in KIND_OF_ACTION:
         a = ACTION_INDEX[action]
-        states = np.flatnonzero(domain.obstacle_action == a)
-        if states.size == 0:
+        profile, counted = profiles.get(action), counts.get(action)
+        read = () if profile is None else tuple(profile.features)
+        counted_features = () if counted is None else tuple(counted.features)
+        added = tuple(f for f in counted_features if f not in read)
+        read += added
+        groups = context_groups(domain, action, read)
+        if groups.states.size == 0:
             continue
-        counted = counts.get(action)
+        states, of_state, n = groups.states, groups.of_state, len(groups.contexts)
+        own = groups.contexts[:, : len(read) - len(added)]  # the profile's features come first in ``read``
+        counted_codes = groups.contexts[:, [read.index(f) for f in counted_features]]
         prior = CountsProfile().prior_strength if counted is None else counted.prior_strength
-        codes = None if counted is None else state_codes(domain, counted.features, states, kind)
         for slot, level in ((0, 1), (1, 2)):
-            if counted is None or codes is None:
-                seen, centre = np.zeros(states.size), np.full(states.size, 0.5)
+            levels = np.full(n, level)
+            estimate = np.full(n, 0.5) if profile is None else profile.predict_yes(own, levels)
+            if counted is None:
+                seen, centre = np.zeros(n), np.full(n, 0.5)
             else:
-                levels = np.full(states.size, level)
-                seen, centre = counted.level_counts(codes, levels), counted.predict_yes(codes, levels)
-            answers[states, a, slot] = seen
-            low, high = _beta_bounds(
-                mean[states, a, slot], seen + prior, settings.raise_credibility, settings.credibility
-            )
-            lower[states, a, slot], upper[states, a, slot] = low, high
-            hopeful[states, a, slot] = _beta_quantile(centre, seen + prior, settings.credibility)
+                seen = counted.level_counts(counted_codes, levels)
+                centre = counted.predict_yes(counted_codes, levels)
+            low, high = _beta_bounds(estimate, seen + prior, settings.raise_credibility, settings.credibility)
+            mean[states, a, slot] = estimate[of_state]
+            answers[states, a, slot] = seen[of_state]
+            lower[states, a, slot], upper[states, a, slot] = low[of_state], high[of_state]
+            hopeful[states, a, slot] = _beta_quantile(centre, seen + prior, settings.credibility)[of_state]
     return FeedbackBelief(mean=mean, lower=lower, upper=upper, answers=answers, hopeful=hopeful)

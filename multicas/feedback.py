@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import uuid
+import weakref
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
@@ -365,23 +366,70 @@ def state_codes(domain: DomainModel, features: Sequence[str], states: np.ndarray
     return codes[np.asarray(states, dtype=np.int64)][:, [names.index(f) for f in features]]
 
 
+#: Per domain (weakly, as the planner's layouts): its :func:`context_groups`, by (action, features).
+_GROUPS: weakref.WeakKeyDictionary[DomainModel, dict[tuple[str, tuple[str, ...]], ContextGroups]] = (
+    weakref.WeakKeyDictionary()
+)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class ContextGroups:
+    """The states of one obstacle action grouped by the values of some features (see :func:`context_groups`)."""
+
+    states: np.ndarray  # the states whose obstacle action it is
+    contexts: np.ndarray  # the distinct codes of the features among them, one row per context
+    of_state: np.ndarray  # per state of ``states``: its row of ``contexts``
+
+
+def context_groups(domain: DomainModel, action: str, features: Sequence[str]) -> ContextGroups:
+    """The states of ``domain`` whose obstacle action is ``action``, grouped by the codes of ``features``.
+
+    A profile over ``features`` answers alike in every state of a context, so whatever is computed from its
+    answers is computed once per context and spread to the states (``values[of_state]``). Read-only arrays,
+    computed once per domain, action and features.
+
+    Raises:
+        ConfigError: a feature the domain does not sense for the action's kind (as :func:`state_codes`).
+    """
+    table = _GROUPS.setdefault(domain, {})
+    key = (action, tuple(features))
+    cached = table.get(key)
+    if cached is not None:
+        return cached
+    states = np.flatnonzero(domain.obstacle_action == ACTION_INDEX[action])
+    if states.size == 0:  # nothing to group (and nothing to check the features against)
+        codes = np.zeros((0, len(key[1])), dtype=np.int16)
+    else:
+        codes = state_codes(domain, key[1], states, KIND_OF_ACTION[action])
+    if codes.shape[1] == 0:  # no feature: one context holds every state
+        contexts, of_state = codes[: min(len(codes), 1)], np.zeros(len(codes), dtype=np.intp)
+    else:
+        contexts, of_state = np.unique(codes, axis=0, return_inverse=True)
+    groups = ContextGroups(states, contexts, np.asarray(of_state, dtype=np.intp).reshape(-1))
+    for array in (groups.states, groups.contexts, groups.of_state):
+        array.flags.writeable = False
+    table[key] = groups
+    return groups
+
+
 def feedback_array(domain: DomainModel, profiles: Mapping[str, FeedbackProfile]) -> np.ndarray:
     """lambda as the CAS needs it: P(approve | l1), P(no override | l2) for every state-action.
 
-    Obstacle state-actions are predicted by the profile of their action (0.5 if none is fitted yet);
-    every other state-action is 1 (nobody weighs in).
+    Obstacle state-actions are predicted by the profile of their action (0.5 if none is fitted yet), once
+    per context of the profile's features (:func:`context_groups`); every other state-action is 1 (nobody
+    weighs in).
     """
     out = np.ones((domain.n_states, len(ACTION_INDEX), 2))
-    for action, kind in KIND_OF_ACTION.items():
+    for action in KIND_OF_ACTION:
         a = ACTION_INDEX[action]
-        states = np.flatnonzero(domain.obstacle_action == a)
-        if states.size == 0:
-            continue
         profile = profiles.get(action)
-        if profile is None:
-            out[states, a, :] = 0.5
+        groups = context_groups(domain, action, () if profile is None else profile.features)
+        if groups.states.size == 0:
             continue
-        codes = state_codes(domain, profile.features, states, kind)
+        if profile is None:
+            out[groups.states, a, :] = 0.5
+            continue
+        n = len(groups.contexts)
         for slot, level in ((0, 1), (1, 2)):
-            out[states, a, slot] = profile.predict_yes(codes, np.full(len(states), level))
+            out[groups.states, a, slot] = profile.predict_yes(groups.contexts, np.full(n, level))[groups.of_state]
     return out

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.special import betaincinv
 
 from multicas.agent import AgentSettings, CASAgent
 from multicas.campus import Campus, load_campus
@@ -11,8 +12,16 @@ from multicas.discovery import DiscoveryEngine
 from multicas.domain import build_domain
 from multicas.errors import ConfigError
 from multicas.exploration import ExploreSettings, feedback_belief
-from multicas.feedback import CountsProfile, FeedbackLog, FeedbackRecord
-from multicas.types import OPEN, signal_for
+from multicas.feedback import (
+    KIND_OF_ACTION,
+    CountsProfile,
+    FeedbackLog,
+    FeedbackRecord,
+    context_groups,
+    feedback_array,
+    state_codes,
+)
+from multicas.types import ACTION_INDEX, CROSS, OPEN, signal_for
 
 
 def _log(campus: Campus, answers: list[bool]) -> FeedbackLog:
@@ -187,3 +196,96 @@ def test_optimism_reads_the_context_s_own_answers_not_the_model_s_extrapolation(
     assert belief.upper[door, OPEN, 0] < 0.2  # the bound around the sure estimate has no hope left
     assert belief.hopeful[door, OPEN, 0] > 0.5  # two refusals do not rule out approval
     assert belief.for_planning(settings)[door, OPEN, 0] == belief.hopeful[door, OPEN, 0]
+
+
+def _random_log(campus: Campus, domain, seed: int, n: int = 300) -> FeedbackLog:
+    """``n`` seeded answers at random obstacle states of ``domain``, at levels 1 and 2."""
+    rng = np.random.default_rng(seed)
+    log = FeedbackLog(campus)
+    action_of = {OPEN: "open", CROSS: "cross"}
+    for i, s in enumerate(rng.choice(domain.obstacle_states, size=n)):
+        level = int(rng.integers(1, 3))
+        log.add(
+            FeedbackRecord(
+                record_id=f"r{i}",
+                robot="robot_0",
+                operator="op",
+                episode=0,
+                step=i,
+                action=action_of[int(domain.obstacle_action[s])],
+                level=level,
+                signal=signal_for(level, bool(rng.random() < 0.6)).value,
+                features=domain.features(int(s)),
+            )
+        )
+    return log
+
+
+def _belief_state_by_state(domain, profiles, counts, settings: ExploreSettings) -> dict[str, np.ndarray]:
+    """The belief of :func:`feedback_belief` computed one state at a time (the definition it must match)."""
+    shape = (domain.n_states, len(ACTION_INDEX), 2)
+    out = {name: np.ones(shape) for name in ("mean", "lower", "upper", "hopeful")}
+    out["answers"] = np.zeros(shape)
+
+    def quantile(mean: float, strength: float, q: float) -> float:
+        m = min(max(mean, 1e-9), 1.0 - 1e-9)
+        return float(betaincinv(m * strength, (1.0 - m) * strength, q))
+
+    for action, kind in KIND_OF_ACTION.items():
+        a = ACTION_INDEX[action]
+        profile, counted = profiles.get(action), counts.get(action)
+        for s in np.flatnonzero(domain.obstacle_action == a):
+            for slot, level in ((0, 1), (1, 2)):
+                lv = np.array([level])
+                mean = 0.5
+                if profile is not None:
+                    mean = float(profile.predict_yes(state_codes(domain, profile.features, [s], kind), lv)[0])
+                seen, centre, prior = 0.0, 0.5, CountsProfile().prior_strength
+                if counted is not None:
+                    codes = state_codes(domain, counted.features, [s], kind)
+                    seen = float(counted.level_counts(codes, lv)[0])
+                    centre, prior = float(counted.predict_yes(codes, lv)[0]), counted.prior_strength
+                out["mean"][s, a, slot], out["answers"][s, a, slot] = mean, seen
+                out["lower"][s, a, slot] = quantile(mean, seen + prior, 1.0 - settings.raise_credibility)
+                out["upper"][s, a, slot] = quantile(mean, seen + prior, settings.credibility)
+                out["hopeful"][s, a, slot] = quantile(centre, seen + prior, settings.credibility)
+    return out
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_belief_computed_per_context_is_the_belief_state_by_state(reference_campus: Campus, seed: int) -> None:
+    # The belief is computed once per context of the features the profile and the counts read, then spread to
+    # the states: it must be, float for float, what computing every state on its own gives, also when the
+    # counts read more features than the profile (a profile over a subset) and for an action with no profile.
+    domain = build_domain(reference_campus)
+    log = _random_log(reference_campus, domain, seed)
+    door = domain.active["door"]
+    profiles = {"open": CountsProfile().fit(log.table("open"), door[:2])}
+    counts = {
+        "open": CountsProfile().fit(log.table("open"), door),
+        "cross": CountsProfile().fit(log.table("cross"), domain.active["crosswalk"]),
+    }
+    settings = ExploreSettings()
+    belief = feedback_belief(domain, profiles, counts, settings)
+    expected = _belief_state_by_state(domain, profiles, counts, settings)
+    for name, want in expected.items():
+        assert np.array_equal(getattr(belief, name), want), name
+    # the lambda the planner reads is the same per state too
+    assert np.array_equal(feedback_array(domain, profiles), expected["mean"])
+
+
+def test_context_groups_partition_an_action_s_states_by_their_codes(reference_campus: Campus) -> None:
+    domain = build_domain(reference_campus)
+    features = domain.active["door"][:2]
+    groups = context_groups(domain, "open", features)
+    assert np.array_equal(groups.states, np.flatnonzero(domain.obstacle_action == OPEN))
+    codes = state_codes(domain, features, groups.states, "door")
+    assert np.array_equal(groups.contexts[groups.of_state], codes)  # each state's row holds its codes
+    assert len(np.unique(groups.contexts, axis=0)) == len(groups.contexts) < len(groups.states)
+    assert context_groups(domain, "open", features) is groups  # once per domain, action and features
+    assert not groups.contexts.flags.writeable
+    whole = context_groups(domain, "open", ())
+    assert len(whole.contexts) == 1  # no feature: one context holds every state
+    assert not whole.of_state.any()
+    with pytest.raises(ConfigError, match="not an active door feature"):
+        context_groups(domain, "open", ("no_such_feature",))
