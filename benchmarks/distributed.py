@@ -18,8 +18,13 @@ discovery service's SQLite store, secure vs insecure.
 Part 3, Zenoh alone (``--acl-only``): a bare ``get`` through the router to a queryable, 1000 after a warm-up,
 with no authentication, authentication only, and authentication with the run's access control (p50/p99).
 
+With ``--cpu``, part 1 also reports where the CPU goes: every launched piece's CPU time (all its threads, from
+``/proc``, sampled every 20 ms) within the world's measured window (``config.json``'s ``world.window_monotonic``),
+per role (agents, world, router, operators, discovery), in ms per env step (``cpu_ms_per_step_*``). Sampling
+costs a little CPU itself, so the throughput of such runs is not comparable with runs without it.
+
 Usage: ``python benchmarks/distributed.py [--episodes 6] [--repeats 2] [--warmup 1] [--requests 2000]
-[--records 20000] [--agent-processes 16]``. Before the measured pairs, ``--warmup`` unmeasured one-episode
+[--records 20000] [--agent-processes 16] [--cpu]``. Before the measured pairs, ``--warmup`` unmeasured one-episode
 launches of each mode warm the caches: in a process that launched nine runs, the first was the slowest of all
 (39.7 world steps/s against 58.9 and 67.0 for the next two of the same mode), and the first measured launch
 used to be a secure one, which biased the ratio against security.
@@ -31,8 +36,10 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import os
 import statistics
 import tempfile
+import threading
 import time
 from collections import defaultdict
 from dataclasses import replace
@@ -68,7 +75,54 @@ DOOR = {
 }
 
 
-def whole_run(folder: Path, *, secure: bool, episodes: int, tag: str, processes: int = ROBOTS) -> dict[str, float]:
+class CpuSampler(threading.Thread):
+    """The CPU time (user + system, every thread) of a launch's pieces, sampled on the monotonic clock (Linux)."""
+
+    TICKS = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+
+    def __init__(self, job: Launch, every_s: float = 0.02) -> None:
+        super().__init__(daemon=True)
+        self.job, self.every_s = job, every_s
+        self.samples: dict[int, tuple[str, list[float], list[float]]] = {}  # pid -> (role, times, cpu seconds)
+        self.stopped = threading.Event()
+
+    @staticmethod
+    def role(name: str) -> str:
+        return "agents" if name.startswith("agent") else name.split("-")[0]
+
+    def _cpu(self, pid: int) -> float | None:
+        try:
+            text = Path(f"/proc/{pid}/stat").read_text()
+        except OSError:
+            return None
+        fields = text[text.rfind(")") + 2 :].split()  # the command name may hold spaces and brackets
+        return (int(fields[11]) + int(fields[12])) / self.TICKS
+
+    def run(self) -> None:
+        while not self.stopped.is_set():
+            pieces = [(self.role(n), p.pid) for n, p in list(self.job.pieces.items())]
+            if self.job.run is not None:
+                pieces.append(("world", self.job.run.pid))
+            for role, pid in pieces:
+                cpu = self._cpu(pid)
+                if cpu is not None:
+                    _, times, values = self.samples.setdefault(pid, (role, [], []))
+                    times.append(time.monotonic())
+                    values.append(cpu)
+            self.stopped.wait(self.every_s)
+
+    def between(self, start: float, end: float) -> dict[str, float]:
+        """CPU seconds per role from ``start`` to ``end`` (interpolated between samples)."""
+        out: dict[str, float] = defaultdict(float)
+        for role, times, values in self.samples.values():
+            at = np.interp([start, end], times, values, left=values[0], right=values[-1])
+            out[role] += float(at[1] - at[0])
+        return dict(out)
+
+
+def whole_run(
+    folder: Path, *, secure: bool, episodes: int, tag: str, processes: int = ROBOTS, cpu: bool = False
+) -> dict[str, float]:
     out = folder / tag
     config = RunConfig(
         campus=CAMPUS,
@@ -84,10 +138,16 @@ def whole_run(folder: Path, *, secure: bool, episodes: int, tag: str, processes:
     )
     topology = Topology(run=config, operators=tuple((f"op_{k}",) for k in range(4)), agent_processes=processes)
     job = Launch(topology)
+    sampler = CpuSampler(job) if cpu else None
     try:
+        if sampler is not None:
+            sampler.start()
         job.start()
         code = job.supervise()
     finally:
+        if sampler is not None:
+            sampler.stopped.set()
+            sampler.join()
         job.stop()
     if code != 0:
         raise SystemExit(f"{tag}: the launched run exited {code}")
@@ -99,7 +159,15 @@ def whole_run(folder: Path, *, secure: bool, episodes: int, tag: str, processes:
             per_episode[row["episode"]].append(int(row["steps"]))
     env_steps = sum(max(v) for v in per_episode.values())
     robot_steps = sum(sum(v) for v in per_episode.values())
+    used: dict[str, float] = {}
+    if sampler is not None:
+        start, end = world["window_monotonic"]
+        used = {
+            f"cpu_ms_per_step_{role}": 1000 * cpu_s / env_steps for role, cpu_s in sampler.between(start, end).items()
+        }
+        used["cpu_ms_per_step_all"] = sum(used.values())
     return {
+        **used,
         "wall_s": wall,
         "env_steps": env_steps,
         "env_steps_per_s": env_steps / wall,
@@ -227,6 +295,7 @@ def main() -> None:
         "--agent-processes", type=int, default=ROBOTS, help="agent processes the 16 robots are split across"
     )
     parser.add_argument("--warmup", type=int, default=1, help="unmeasured launches of each mode before the pairs")
+    parser.add_argument("--cpu", action="store_true", help="also report each role's CPU per env step (from /proc)")
     parser.add_argument("--transport-only", action="store_true", help="skip part 1 (the launched runs)")
     parser.add_argument("--acl-only", action="store_true", help="only part 3 (bare gets: none, auth, auth + ACL)")
     args = parser.parse_args()
@@ -258,7 +327,12 @@ def main() -> None:
                     secure = mode == "secure"
                     tag = f"{mode}-{rep}"
                     result = whole_run(
-                        folder, secure=secure, episodes=args.episodes, tag=tag, processes=args.agent_processes
+                        folder,
+                        secure=secure,
+                        episodes=args.episodes,
+                        tag=tag,
+                        processes=args.agent_processes,
+                        cpu=args.cpu,
                     )
                     runs[mode].append(result)
                     print(mode, "run", json.dumps(result))
@@ -282,6 +356,7 @@ def main() -> None:
                     "action_round_ms_p50",
                     "action_round_ms_p99",
                     "missed_actions",
+                    *(k for k in (runs["secure"] or [{}])[0] if k.startswith("cpu_ms_per_step_")),
                 ),
             ),
             (parts, ("rtt_p50_ms", "rtt_p99_ms", "records_per_s")),

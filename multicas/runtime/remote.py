@@ -118,6 +118,7 @@ class RemoteRobots:
         self._stats = {a: EpisodeStats() for a in self.names}
         self._signals = dict.fromkeys(self.names, 0)
         self._started: float | None = None
+        self._started_monotonic: float | None = None
 
     def connect(self) -> None:
         """Wait until agent processes offer every robot, send them the run, wait until each is ready.
@@ -166,6 +167,7 @@ class RemoteRobots:
         """Send the reset, wait for the starts and the first actions (start deadline)."""
         if self._started is None:
             self._started = time.perf_counter()
+            self._started_monotonic = time.monotonic()
         self._stats = {a: EpisodeStats() for a in self.names}
         robots = {a: reset_observation(i["pose"], i["globals"], tasks[a], i["goal"]) for a, i in infos.items()}
         updates, self.updates = self.updates, {}
@@ -289,6 +291,8 @@ class RemoteRobots:
             "stepping_steps_per_s": round(1000.0 / float(np.mean(cycles)), 2),
             "step_cycle_ms_p50": round(float(np.percentile(cycles, 50)), 3),
             "steps_per_s": round(self.env_steps / max(time.perf_counter() - (self._started or 0.0), 1e-9), 2),
+            # The window of steps_per_s on the machine's monotonic clock (a benchmark reads other processes' CPU in it).
+            "window_monotonic": None if (began := self._started_monotonic) is None else [began, time.monotonic()],
         }
 
     def close(self) -> None:

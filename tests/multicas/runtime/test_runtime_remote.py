@@ -127,9 +127,13 @@ def test_every_robot_acts_when_its_process_answers_in_time(pair, small: Campus) 
     try:
         assert start(robots) == {"robot_0": 23, "robot_1": 23}
         assert robots.act(NAMES) == {"robot_0": 23, "robot_1": 23}
+        before = time.monotonic()
         report = robots.report()
         assert report["missed_actions"] == 0
         assert report["agents_lost"] == []
+        # steps_per_s's window, on the monotonic clock other processes share: from the first reset to the report
+        began, ended = report["window_monotonic"]
+        assert began < before <= ended <= time.monotonic()
         assert report["agent_processes"] == {"robot_0": ["robot_0"], "robot_1": ["robot_1"]}
     finally:
         robots.close()
