@@ -117,8 +117,7 @@ class RemoteRobots:
         self._prefetched: dict[str, int] | None = None
         self._stats = {a: EpisodeStats() for a in self.names}
         self._signals = dict.fromkeys(self.names, 0)
-        self._started: float | None = None
-        self._started_monotonic: float | None = None
+        self._started: float | None = None  # the first reset, on the monotonic clock every process shares
 
     def connect(self) -> None:
         """Wait until agent processes offer every robot, send them the run, wait until each is ready.
@@ -166,8 +165,7 @@ class RemoteRobots:
     ) -> Starts:
         """Send the reset, wait for the starts and the first actions (start deadline)."""
         if self._started is None:
-            self._started = time.perf_counter()
-            self._started_monotonic = time.monotonic()
+            self._started = time.monotonic()
         self._stats = {a: EpisodeStats() for a in self.names}
         robots = {a: reset_observation(i["pose"], i["globals"], tasks[a], i["goal"]) for a, i in infos.items()}
         updates, self.updates = self.updates, {}
@@ -278,6 +276,7 @@ class RemoteRobots:
         robot's action in) and the step cycles (``config.json``'s ``world``)."""
         rounds = np.asarray(self.rounds_ms) if self.rounds_ms else np.asarray([float("nan")])
         cycles = np.asarray(self.cycles_ms) if self.cycles_ms else np.asarray([float("nan")])
+        now = time.monotonic()
         return {
             "agent_processes": {p: list(r) for p, r in self.link.procs.items()},
             "missed_actions": sum(self.missed.values()),
@@ -290,9 +289,9 @@ class RemoteRobots:
             "round_ms_p99": round(float(np.percentile(rounds, 99)), 3),
             "stepping_steps_per_s": round(1000.0 / float(np.mean(cycles)), 2),
             "step_cycle_ms_p50": round(float(np.percentile(cycles, 50)), 3),
-            "steps_per_s": round(self.env_steps / max(time.perf_counter() - (self._started or 0.0), 1e-9), 2),
-            # The window of steps_per_s on the machine's monotonic clock (a benchmark reads other processes' CPU in it).
-            "window_monotonic": None if (began := self._started_monotonic) is None else [began, time.monotonic()],
+            "steps_per_s": round(self.env_steps / max(now - (self._started or 0.0), 1e-9), 2),
+            # The window of steps_per_s (a benchmark reads the other processes' CPU in it).
+            "window_monotonic": None if self._started is None else [self._started, now],
         }
 
     def close(self) -> None:
