@@ -80,12 +80,18 @@ READY_TIMEOUT_S = 60.0
 #: -> 78-96 env steps/s (medians 80 -> 89), better in 5 of 6; a bare fan-out to 16 processes and back:
 #: 488-494 -> 537-540 rounds/s, p99 3.4-3.7 -> 2.8 ms.
 PIECE_RUNTIME = "(rx: (handover: app), tx: (handover: app), acc: (handover: app), net: (handover: app))"
+#: The router's: the same, but transmission keeps its own thread. A router forwards from its receiving task, and
+#: a message of more than one batch (64 KiB) waits there until transmission frees a batch: on one shared
+#: thread, for good (measured: through a router on PIECE_RUNTIME a 100 KB message never arrived, a 60 KB one
+#: did; through this one 1 MB did, the largest world message or reply there is).
+ROUTER_RUNTIME = "(rx: (handover: app), acc: (handover: app), net: (handover: app))"
 
 
-def piece_environment() -> dict[str, str]:
-    """The environment of a launched piece: this process's, with :data:`PIECE_RUNTIME` as a default."""
+def piece_environment(runtime: str = PIECE_RUNTIME) -> dict[str, str]:
+    """The environment of a launched piece: this process's, with ``runtime`` (:data:`PIECE_RUNTIME`, or
+    :data:`ROUTER_RUNTIME` for the router) as a default."""
     env = dict(os.environ)
-    env.setdefault("ZENOH_RUNTIME", PIECE_RUNTIME)
+    env.setdefault("ZENOH_RUNTIME", runtime)
     return env
 
 
@@ -238,7 +244,7 @@ class Launch:
             own["router"] = ["--credentials", str(path)]
         router = self.topology.router or loopback_endpoint(free_port())
         common = ["--run", run_id, "--campus", config.campus]
-        self._start({"router": ["router", "--listen", router, "--run", run_id, *own["router"]]})
+        self._start({"router": ["router", "--listen", router, "--run", run_id, *own["router"]]}, ROUTER_RUNTIME)
         services: dict[str, list[str]] = {}
         for n, ids in enumerate(self.topology.operators):
             chosen = [x for i in ids for x in ("--operator", i)]
@@ -271,13 +277,13 @@ class Launch:
         log.info("starting the world: %s", " ".join(argv[3:]))
         self.run = subprocess.Popen(argv, stdin=subprocess.DEVNULL, env=piece_environment())
 
-    def _start(self, pieces: Mapping[str, list[str]]) -> None:
+    def _start(self, pieces: Mapping[str, list[str]], runtime: str = PIECE_RUNTIME) -> None:
         """Start ``pieces`` (name -> ``multicas`` arguments) side by side and wait until each is ready."""
         log.info("starting %s", ", ".join(pieces))
 
         def start(args: list[str]) -> ServiceProcess:
             return ServiceProcess(
-                ["-m", "multicas.cli", *args], ready_timeout_s=READY_TIMEOUT_S, env=piece_environment()
+                ["-m", "multicas.cli", *args], ready_timeout_s=READY_TIMEOUT_S, env=piece_environment(runtime)
             )
 
         with ThreadPoolExecutor(max_workers=max(len(pieces), 1)) as pool:

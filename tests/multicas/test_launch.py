@@ -2,13 +2,30 @@
 
 from __future__ import annotations
 
+import threading
 from pathlib import Path
 
 import pytest
+import zenoh
 
 from multicas.runtime import RunConfig, run
-from multicas.runtime.launch import PIECE_RUNTIME, Launch, launch_main, load_topology, piece_environment
-from multicas.transport.config import wait_until
+from multicas.runtime.launch import (
+    PIECE_RUNTIME,
+    ROUTER_RUNTIME,
+    Launch,
+    launch_main,
+    load_topology,
+    piece_environment,
+)
+from multicas.transport.config import (
+    TransportConfig,
+    free_port,
+    is_matched,
+    loopback_endpoint,
+    open_session,
+    wait_until,
+)
+from multicas.transport.process import ServiceProcess
 
 pytestmark = pytest.mark.zenoh
 
@@ -124,3 +141,27 @@ def test_launched_pieces_share_one_zenoh_thread_pool_unless_the_caller_chose(mon
     assert piece_environment()["ZENOH_RUNTIME"] == "(rx: (worker_threads: 3))"
     monkeypatch.setenv("MULTICAS_SOMETHING", "kept")
     assert piece_environment()["MULTICAS_SOMETHING"] == "kept"
+
+
+@pytest.mark.parametrize("size", [100_000, 1024 * 1024])
+def test_a_message_of_many_batches_passes_a_launched_router(size: int) -> None:
+    """A router on the launched pieces' runtime forwards a world message or reply of up to the 1 MiB limit (on
+    PIECE_RUNTIME itself, measured: a 100 KB message never arrived)."""
+    endpoint = loopback_endpoint(free_port())
+    args = ["-m", "multicas.cli", "router", "--listen", endpoint, "--run", "big", "--insecure"]
+    got = threading.Event()
+    with ServiceProcess(args, env=piece_environment(ROUTER_RUNTIME)) as router:
+        client = TransportConfig(mode="client", connect=(endpoint,))
+        with open_session(client) as sender, open_session(client) as receiver:
+
+            def heard(sample: zenoh.Sample) -> None:
+                if len(sample.payload.to_bytes()) == size:
+                    got.set()
+
+            sub = receiver.declare_subscriber("multicas/big/t", heard)
+            publisher = sender.declare_publisher("multicas/big/t", congestion_control=zenoh.CongestionControl.BLOCK)
+            assert wait_until(lambda: is_matched(publisher), 5.0)
+            publisher.put(b"x" * size)
+            assert got.wait(10.0)
+            sub.undeclare()
+        assert router.stop() == 0
