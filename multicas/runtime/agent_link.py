@@ -21,6 +21,7 @@ import zenoh
 from multicas.errors import TransportError
 from multicas.runtime.inbox import Inbox
 from multicas.runtime.world_messages import AgentReply, WorldMessage
+from multicas.transport.direct import on_zenoh_thread
 from multicas.validation import RecordRules
 
 log = logging.getLogger(__name__)
@@ -69,14 +70,15 @@ class AgentLink:
         self._session = session
         #: One publisher per agent process (``world/step/{proc}``), declared when the process joins.
         self._pubs: dict[str, zenoh.Publisher] = {}
-        self._sub = session.declare_subscriber(f"{prefix}/world/action/*", self._on_reply)
+        self._sub = session.declare_subscriber(f"{prefix}/world/action/*", on_zenoh_thread(self._on_reply))
         liveliness = session.liveliness()
         self._token = liveliness.declare_token(f"{prefix}/world/alive")
         self._alive = liveliness.declare_subscriber(f"{prefix}/agents/*/alive", self._on_alive, history=True)
 
     # ------------------------------------------------------------------ events (Zenoh threads)
     def _on_reply(self, sample: zenoh.Sample) -> None:
-        """Decode a reply here, on the subscriber's thread, as it comes (see :mod:`multicas.runtime.inbox`)."""
+        """Decode a reply here, on Zenoh's thread, as it comes (:mod:`multicas.runtime.inbox`,
+        :mod:`multicas.transport.direct`)."""
         proc = str(sample.key_expr).rsplit("/", 1)[-1]
         try:
             reply = AgentReply.from_json(sample.payload.to_bytes(), self.rules)

@@ -39,6 +39,7 @@ from multicas.runtime.fleet_wire import decode_tables
 from multicas.runtime.robots import LocalRobots, build_local, robot_index
 from multicas.runtime.world_messages import AgentReply, WorldMessage, decode_reset, decode_step
 from multicas.transport.config import TransportConfig, add_security_arguments, auth_from_args, open_session
+from multicas.transport.direct import CallbackPublisher, on_zenoh_thread
 from multicas.transport.process import run_service, service_parser
 from multicas.validation import validate_id
 from operators.pool import load_pool
@@ -79,22 +80,26 @@ class AgentProcess:
         self.bad_messages = 0
         self._outcome = threading.Event()
         self._failure: Exception | None = None
+        #: The latest welcome, for the main thread (building the agents takes long; Zenoh's thread must not).
+        self._welcome: WorldMessage | None = None
+        self._wake = threading.Event()  # the outcome or a welcome
         self._heard = time.monotonic()
         self._world_left: float | None = None
         prefix = f"multicas/{validate_id(run, 'run')}"
-        self._pub = session.declare_publisher(
+        publisher = session.declare_publisher(
             f"{prefix}/world/action/{self.proc}",
             congestion_control=zenoh.CongestionControl.BLOCK,
             reliability=zenoh.Reliability.RELIABLE,
         )
-        self._sub = session.declare_subscriber(f"{prefix}/world/step/{self.proc}", self._on_message)
+        self._pub = CallbackPublisher(publisher, f"agent {self.proc}")
+        self._sub = session.declare_subscriber(f"{prefix}/world/step/{self.proc}", on_zenoh_thread(self._on_message))
         liveliness = session.liveliness()
         self._world = liveliness.declare_subscriber(f"{prefix}/world/alive", self._on_world, history=True)
         self._token = liveliness.declare_token(f"{prefix}/agents/{self.proc}/alive")
 
     def _on_message(self, sample: zenoh.Sample) -> None:
-        """Handle one world message on the subscriber's own thread (messages come one at a time, in order;
-        handling them here saves a hand-over to the main thread on every step)."""
+        """Handle one world message on Zenoh's thread (messages come one at a time, in order; handling them
+        here saves a hand-over to another thread on every step; :mod:`multicas.transport.direct`)."""
         if self._outcome.is_set():
             return
         try:
@@ -102,6 +107,7 @@ class AgentProcess:
         except Exception as err:  # handed to the main thread, which raises it (serve's Raises)
             self._failure = err
             self._outcome.set()
+            self._wake.set()
 
     def _on_world(self, sample: zenoh.Sample) -> None:
         self._world_left = time.monotonic() if sample.kind == zenoh.SampleKind.DELETE else None
@@ -119,6 +125,11 @@ class AgentProcess:
         if message.kind == "finish" and self.local is not None:
             log.info("agent %s: the world finished the run", self.proc)
             self._outcome.set()
+            self._wake.set()
+            return
+        if message.kind == "welcome":  # handled by the main thread: Zenoh's thread sends no keep-alives meanwhile
+            self._welcome = message
+            self._wake.set()
             return
         self._handle(message)
 
@@ -130,10 +141,15 @@ class AgentProcess:
         """
         offered = 0.0
         while not stop.is_set():
-            if self._outcome.wait(0.1):
+            self._wake.wait(0.1)
+            self._wake.clear()
+            if self._outcome.is_set():
                 if self._failure is not None:
                     raise self._failure
                 return
+            welcome, self._welcome = self._welcome, None
+            if welcome is not None:
+                self._handle(welcome)
             now = time.monotonic()
             left = self._world_left
             if left is not None and self.local is not None and now - left > WORLD_GRACE_S:
