@@ -6,6 +6,7 @@
 * :mod:`multicas.transport.operator_client` - :class:`OperatorBackend`, :class:`ZenohBackend`.
 * :mod:`multicas.transport.records` - :class:`RecordPublisher` (reliable, CongestionControl.BLOCK).
 * :mod:`multicas.transport.memory` - the in-memory stand-in for unit tests (import it explicitly).
+* :mod:`multicas.transport.direct` - callbacks on Zenoh's own thread, :class:`CallbackPublisher` for their puts.
 * :mod:`multicas.transport.router` - ``multicas router`` (:func:`router_main`).
 
 The discovery service itself lives in :mod:`multicas.discovery`, the operator service in

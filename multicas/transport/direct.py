@@ -4,7 +4,8 @@ A plain callable as a subscriber's handler runs on a Python thread of its own: e
 Zenoh's thread to it, a thread switch per message. :func:`on_zenoh_thread` runs the callback on Zenoh's
 thread itself (``indirect=False``): for the agent processes, which answer every world message from their
 callback, and the world, which decodes every reply in its callback, 16 agent processes on 2 cores spent
-about 10% less CPU per env step (interleaved launches; ``benchmarks/distributed.py``).
+9-13% less CPU per env step and ran 8-14% more env steps per second (pair medians of three sets of
+interleaved launches; ``benchmarks/distributed.py --cpu``).
 
 The catch: a launched piece runs all of Zenoh's tasks on one thread (``PIECE_RUNTIME``'s handover), so a
 put from such a callback of more than one batch (64 KiB) never returns: it waits for the transmission
