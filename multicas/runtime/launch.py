@@ -83,7 +83,8 @@ PIECE_RUNTIME = "(rx: (handover: app), tx: (handover: app), acc: (handover: app)
 #: The router's: the same, but transmission keeps its own thread. A router forwards from its receiving task, and
 #: a message of more than one batch (64 KiB) waits there until transmission frees a batch: on one shared
 #: thread, for good (measured: through a router on PIECE_RUNTIME a 100 KB message never arrived, a 60 KB one
-#: did; through this one 1 MB did, the largest world message or reply there is).
+#: did; through this one 1 MB did, the largest world message or reply there is). Its cost, interleaved launches of
+#: ``benchmarks/distributed.py``: the router's CPU per env step 0.76 -> 0.92 ms, env steps/s 0.99x.
 ROUTER_RUNTIME = "(rx: (handover: app), acc: (handover: app), net: (handover: app))"
 
 
