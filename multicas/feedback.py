@@ -397,10 +397,7 @@ def context_groups(domain: DomainModel, action: str, features: Sequence[str]) ->
     if cached is not None:
         return cached
     states = np.flatnonzero(domain.obstacle_action == ACTION_INDEX[action])
-    if states.size == 0:  # nothing to group (and nothing to check the features against)
-        codes = np.zeros((0, len(key[1])), dtype=np.int16)
-    else:
-        codes = state_codes(domain, key[1], states, KIND_OF_ACTION[action])
+    codes = state_codes(domain, key[1], states, KIND_OF_ACTION[action])
     if codes.shape[1] == 0:  # no feature: one context holds every state
         contexts, of_state = codes[: min(len(codes), 1)], np.zeros(len(codes), dtype=np.intp)
     else:

@@ -38,17 +38,15 @@ from multicas.campus import Campus
 from multicas.domain import DomainModel
 from multicas.errors import ConfigError
 from multicas.feedback import (
-    KIND_OF_ACTION,
     CountsProfile,
     FeedbackLog,
     FeedbackProfile,
     FeedbackRecord,
     FeedbackTable,
+    context_groups,
     mixed_radix,
-    state_codes,
 )
 from multicas.profiles import carry_hyperparameters
-from multicas.types import ACTION_INDEX
 
 #: Beliefs kept by :meth:`FleetCompetence.belief` (robots on more feature sets recompute theirs).
 BELIEF_CACHE_SIZE = 4
@@ -187,9 +185,7 @@ class FleetCompetence(FleetBeliefs):
 def fleet_contexts(complete: DomainModel, action: str, features: Sequence[str]) -> np.ndarray:
     """The distinct codes of ``features`` over the states of ``complete`` where ``action`` is the obstacle
     action: every context a robot sensing ``features`` can meet there (its states refine no further)."""
-    states = np.flatnonzero(complete.obstacle_action == ACTION_INDEX[action])
-    codes = state_codes(complete, features, states, KIND_OF_ACTION[action])
-    return np.unique(codes, axis=0).astype(np.int16)
+    return context_groups(complete, action, features).contexts.astype(np.int16)
 
 
 @dataclass(frozen=True, eq=False)
