@@ -30,6 +30,10 @@ from multicas.validation import (
     validate_id,
 )
 
+#: ``json.dumps(..., separators=(",", ":"))`` without building an encoder per call (messages are encoded
+#: every step by every piece of a run).
+COMPACT_JSON = json.JSONEncoder(separators=(",", ":"))
+
 SCHEMA_VERSION = 1
 _VALID_SIGNALS = frozenset(s.value for s in Signal)
 MAX_PAYLOAD_BYTES = 64 * 1024
@@ -128,7 +132,7 @@ def _features(data: Mapping[str, Any], kind: str) -> dict[str, str]:
 
 def encode_message(kind: str, body: Mapping[str, Any]) -> bytes:
     """Encode ``body`` as a message of type ``kind`` with the schema version."""
-    return json.dumps({"schema": SCHEMA_VERSION, "type": kind, **body}, separators=(",", ":")).encode("utf-8")
+    return COMPACT_JSON.encode({"schema": SCHEMA_VERSION, "type": kind, **body}).encode("utf-8")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

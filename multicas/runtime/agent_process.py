@@ -36,8 +36,9 @@ from multicas.fleet import RelayedFleet
 from multicas.planning import warm_up
 from multicas.runtime.config import RunConfig
 from multicas.runtime.fleet_wire import decode_tables
+from multicas.runtime.observations import decode_reset, decode_step
 from multicas.runtime.robots import LocalRobots, build_local, robot_index
-from multicas.runtime.world_messages import AgentReply, WorldMessage, decode_reset, decode_step
+from multicas.runtime.world_messages import AgentReply, WorldMessage
 from multicas.transport.config import TransportConfig, add_security_arguments, auth_from_args, open_session
 from multicas.transport.direct import CallbackPublisher, on_zenoh_thread
 from multicas.transport.process import run_service, service_parser

@@ -34,9 +34,10 @@ from multicas.feedback import FeedbackRecord
 from multicas.runtime.agent_link import AgentLink
 from multicas.runtime.evaluation import EpisodeStart, Evaluator, PlanReport
 from multicas.runtime.fleet_wire import FleetSender
+from multicas.runtime.observations import reset_observation, step_observation
 from multicas.runtime.outputs import MetricsRow
 from multicas.runtime.robots import FeatureTaker, Starts, robot_index
-from multicas.runtime.world_messages import AgentReply, reset_observation, step_observation
+from multicas.runtime.world_messages import AgentReply
 from multicas.types import N_LEVELS, WAIT, AnswerStatus, ResetInfo, StepInfo
 from multicas.validation import RecordRules
 

@@ -15,26 +15,29 @@ last step and who acts next), ``end`` (the episode is over: refit and update kap
 is over). Kinds of reply: ``join`` (a process offers its robots), ``ready``, ``act``.
 
 Every decoder is total: any bytes decode or raise :class:`~multicas.errors.TransportError` with a one-line
-reason (the receiver counts it and goes on).
+reason (the receiver counts it and goes on). The observations a message carries are
+:mod:`multicas.runtime.observations`. Every agent process decodes a step message and the world an act reply
+of every process each step: those of the usual shape (a step with its round, observations and live robots
+only; an act without records or starts) are checked in line (:func:`_plain_step`, :func:`_plain_act`), with
+the full decoder's result; anything else, a bad message included, goes to the full decoder and its reasons.
 """
 
 from __future__ import annotations
 
-import functools
 import json
-import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, TypeVar, cast
+from typing import Any
 
 from multicas.errors import ConfigError, TransportError
-from multicas.feedback import KIND_OF_ACTION, FeedbackRecord
-from multicas.messages import SCHEMA_VERSION, decode_record, encode_message, encode_record, message_field
+from multicas.feedback import FeedbackRecord
+from multicas.messages import COMPACT_JSON, SCHEMA_VERSION, decode_record, encode_message, encode_record, message_field
 from multicas.runtime.evaluation import PlanReport
 from multicas.runtime.fleet_wire import check_tables
+from multicas.runtime.observations import checked_id, known_id, total
 from multicas.runtime.plan_wire import decode_report, reports_field
-from multicas.types import ACTIONS, N_ACTIONS, N_LEVELS, AnswerStatus, Signal, StepInfo
-from multicas.validation import MAX_COUNTER, RecordRules, is_clean, text_map, validate_id
+from multicas.types import N_ACTIONS, N_LEVELS
+from multicas.validation import MAX_COUNTER, RecordRules
 
 WORLD_KIND = "world_step"
 REPLY_KIND = "agent_reply"
@@ -42,9 +45,10 @@ WORLD_KINDS = ("welcome", "reset", "step", "end", "finish")
 REPLY_KINDS = ("join", "ready", "act")
 #: The env actions: domain action x levels.
 N_ENV_ACTIONS = N_ACTIONS * N_LEVELS
-_STATUSES = frozenset(s.value for s in AnswerStatus)
-_SIGNALS = frozenset(s.value for s in Signal)
-T = TypeVar("T")
+#: The keys of a step message as the world sends most of them (:func:`_plain_step`), and of an act reply
+#: without records or starts (:func:`_plain_act`).
+_STEP_KEYS = frozenset({"schema", "type", "kind", "round", "robots", "live"})
+_ACT_KEYS = frozenset({"schema", "type", "kind", "proc", "round", "actions"})
 #: The largest world message or reply (a step message carries about 350 bytes per robot).
 MAX_MESSAGE_BYTES = 1024 * 1024
 
@@ -82,13 +86,13 @@ class WorldMessage:
         ``skip_empty``: leave out a process with nothing in its part and no tables."""
         shared = self._shared_json()[:-1] + b","
         out = {}
+        live_ones = set(self.live)
         for proc, robots in procs.items():
-            mine = set(robots)
-            own = {a: o for a, o in self.robots.items() if a in mine}
-            live = [a for a in self.live if a in mine]
+            own = {a: self.robots[a] for a in robots if a in self.robots}
+            live = [a for a in robots if a in live_ones]
             if skip_empty and not (own or live or self.fleet):
                 continue
-            updates = {a: u for a, u in self.updates.items() if a in mine}
+            updates = {a: self.updates[a] for a in robots if a in self.updates}
             out[proc] = shared + self._own_json(own, live, updates)[1:]
         return out
 
@@ -118,21 +122,27 @@ class WorldMessage:
     @staticmethod
     def _own_json(robots: Mapping[str, Any], live: Sequence[str], updates: Mapping[str, Any]) -> bytes:
         own = {"robots": robots, "live": list(live), **({"updates": updates} if updates else {})}
-        return json.dumps(own, separators=(",", ":")).encode()
+        return COMPACT_JSON.encode(own).encode()
 
     @classmethod
     def from_json(cls, payload: bytes | str) -> WorldMessage:
         """Decode a world message; TransportError with the reason."""
-        return _total(WORLD_KIND, lambda: cls._decode(payload))
+        return total(WORLD_KIND, cls._decode, payload)
 
     @classmethod
     def _decode(cls, payload: bytes | str) -> WorldMessage:
         kind = WORLD_KIND
         data = _decode_message(payload, kind)
+        plain = _plain_step(data)
+        if plain is not None:
+            return plain
         what = _choice(message_field(data, kind, "kind", str), WORLD_KINDS, f"{kind}: kind")
         robots = _mapping(message_field(data, kind, "robots", dict), f"{kind}: robots")
         updates = _mapping(_optional(data, kind, "updates", dict, {}), f"{kind}: updates")
-        procs = {_id(p, "proc"): _ids(v, f"{kind}: procs") for p, v in _optional(data, kind, "procs", dict, {}).items()}
+        procs = {
+            checked_id(p, "proc"): _ids(v, f"{kind}: procs")
+            for p, v in _optional(data, kind, "procs", dict, {}).items()
+        }
         return cls(
             kind=what,
             round=_count(message_field(data, kind, "round", int), f"{kind}: round"),
@@ -181,143 +191,33 @@ class AgentReply:
     @classmethod
     def from_json(cls, payload: bytes | str, rules: RecordRules | None = None) -> AgentReply:
         """Decode and check a reply (records against ``rules`` too); TransportError with the reason."""
-        return _total(REPLY_KIND, lambda: cls._decode(payload, rules))
+        return total(REPLY_KIND, cls._decode, payload, rules)
 
     @classmethod
     def _decode(cls, payload: bytes | str, rules: RecordRules | None) -> AgentReply:
         kind = REPLY_KIND
         data = _decode_message(payload, kind)
+        plain = _plain_act(data)
+        if plain is not None:
+            return plain
         actions = {}
         for robot, action in message_field(data, kind, "actions", dict).items():
             if type(action) is not int or not 0 <= action < N_ENV_ACTIONS:
                 raise TransportError(f"{kind}: action of {robot!r} must be an integer in 0..{N_ENV_ACTIONS - 1}")
-            actions[_id(robot, "robot")] = action
+            actions[checked_id(robot, "robot")] = action
         starts = {
             robot: decode_report(start, f"{kind}: starts.{robot[:40]}")
             for robot, start in _mapping(_optional(data, kind, "starts", dict, {}), f"{kind}: starts").items()
         }
         return cls(
             kind=_choice(message_field(data, kind, "kind", str), REPLY_KINDS, f"{kind}: kind"),
-            proc=_id(message_field(data, kind, "proc", str), "proc"),
+            proc=checked_id(message_field(data, kind, "proc", str), "proc"),
             round=_count(message_field(data, kind, "round", int), f"{kind}: round"),
             robots=_ids(_optional(data, kind, "robots", list, []), f"{kind}: robots"),
             actions=actions,
             records=_records(_optional(data, kind, "records", list, []), rules),
             starts=starts,
         )
-
-
-def reset_observation(pose: Sequence[Any], globals_: Mapping[str, str], task: tuple[str, str], goal: Any) -> dict:
-    """A robot's observation at a reset, as a world message carries it."""
-    return {"pose": _pose_out(pose), "globals": dict(globals_), "task": list(task), "goal": [int(g) for g in goal]}
-
-
-def step_observation(info: Mapping[str, Any], reward: float, executed: int) -> dict:
-    """A robot's observation after a step (``executed``: the env action the world applied for it).
-
-    The episode's globals came with the reset (they do not change within an episode); the features where
-    the robot acted come only with an obstacle action (``open``, ``cross``: the only ones a record holds).
-    """
-    status = info["status"]
-    return {
-        "pose": _pose_out(info["pose"]),
-        "status": None if status is None else str(status.value),
-        "signal": None if info["signal"] is None else str(info["signal"]),
-        "operator": info["operator"],
-        "action": info["action"],
-        "level": int(info["level"]),
-        "features": dict(info["features"]) if info["action"] in KIND_OF_ACTION else {},
-        "step": int(info["step"]),
-        "waited": bool(info["waited"]),
-        "at_goal": bool(info["at_goal"]),
-        "reward": float(reward),
-        "executed": int(executed),
-    }
-
-
-def decode_reset(data: Mapping[str, Any], where: str) -> dict[str, Any]:
-    """A reset observation as the agent's ResetInfo (plus ``task``); TransportError with the reason."""
-    return _total(where, lambda: _decode_reset(data, where))
-
-
-def _decode_reset(data: Mapping[str, Any], where: str) -> dict[str, Any]:
-    task = data.get("task")
-    goal = data.get("goal")
-    if not isinstance(task, list) or len(task) != 2 or not all(isinstance(t, str) and is_clean(t) for t in task):
-        raise TransportError(f"{where}: task must be [start office, goal office]")
-    if not isinstance(goal, list) or len(goal) != 2 or not all(type(g) is int and 0 <= g < 10_000 for g in goal):
-        raise TransportError(f"{where}: goal must be [row, col]")
-    return {
-        "pose": _pose_in(data.get("pose"), where),
-        "globals": text_map(data.get("globals"), f"{where}: globals"),
-        "task": (task[0], task[1]),
-        "goal": (goal[0], goal[1]),
-    }
-
-
-def decode_step(
-    data: Mapping[str, Any], where: str, globals_: Mapping[str, str] | None = None
-) -> tuple[StepInfo, float]:
-    """A step observation as the agent's StepInfo (with the episode's ``globals_``) and the reward;
-    TransportError with the reason."""
-    return _total(where, lambda: _decode_step(data, where, globals_ or {}))
-
-
-def _decode_step(data: Mapping[str, Any], where: str, globals_: Mapping[str, str]) -> tuple[StepInfo, float]:
-    status, signal, operator, action = (data.get(k) for k in ("status", "signal", "operator", "action"))
-    if status is not None and status not in _STATUSES:
-        raise TransportError(f"{where}: unknown status {status!r}")
-    if signal is not None and signal not in _SIGNALS:
-        raise TransportError(f"{where}: unknown signal {signal!r}")
-    if operator is not None:
-        operator = _id(operator, "operator")
-    if action not in ACTIONS:
-        raise TransportError(f"{where}: unknown action {action!r}")
-    ints = {k: data.get(k) for k in ("level", "step", "executed")}
-    for k, v in ints.items():
-        if type(v) is not int or not 0 <= v <= MAX_COUNTER:
-            raise TransportError(f"{where}: {k} must be a counter")
-    flags = {k: data.get(k) for k in ("waited", "at_goal")}
-    if not all(isinstance(v, bool) for v in flags.values()):
-        raise TransportError(f"{where}: waited and at_goal must be booleans")
-    info = {
-        "pose": _pose_in(data.get("pose"), where),
-        "globals": dict(globals_),
-        "status": None if status is None else AnswerStatus(status),
-        "signal": None if signal is None else Signal(signal),
-        "operator": operator,
-        "action": action,
-        "level": ints["level"],
-        "cost": {"domain": 0.0, "autonomy": 0.0, "human": 0.0},
-        "features": text_map(data.get("features"), f"{where}: features"),
-        "step": ints["step"],
-        "executed": ints["executed"],
-        **flags,
-    }
-    # Every key of StepInfo is set above (with its value checked), plus the step's `executed` count.
-    return cast(StepInfo, info), _number(data.get("reward"), f"{where}: reward")
-
-
-def _total(kind: str, decode: Callable[[], T]) -> T:
-    """``decode()``, with every error of a malformed value turned into a one-line TransportError."""
-    try:
-        return decode()
-    except TransportError:
-        raise
-    except (ValueError, TypeError, AttributeError, KeyError, IndexError, RecursionError) as err:
-        raise TransportError(f"{kind}: {type(err).__name__}: {str(err)[:200]}") from None
-
-
-@functools.lru_cache(maxsize=4096)
-def _known_id(value: str, what: str) -> str:
-    return validate_id(value, what)
-
-
-def _id(value: object, what: str) -> str:
-    """:func:`~multicas.validation.validate_id`, remembered for the ids that come back every step."""
-    if not isinstance(value, str):
-        return validate_id(value, what)
-    return _known_id(value, what)
 
 
 def _optional(data: Mapping[str, Any], kind: str, name: str, types: type, default: Any) -> Any:
@@ -355,20 +255,50 @@ def _decode_message(payload: bytes | str, kind: str) -> dict[str, Any]:
     return data
 
 
-def _pose_out(pose: Sequence[Any]) -> list[Any]:
-    return [int(pose[0]), int(pose[1]), int(pose[2]), str(pose[3])]
+def _plain_step(data: dict[str, Any]) -> WorldMessage | None:
+    """A step message of the usual shape (kind, round, robots and live, nothing else) decoded in line, or None
+    for any other message and for anything the full decoder might refuse (it then decides, with its reason).
+    Every agent process decodes one every step: this is the same result without a call per field."""
+    if data.keys() != _STEP_KEYS:
+        return None
+    number, robots, live = data["round"], data["robots"], data["live"]
+    if data["kind"] != "step" or type(number) is not int or not 0 <= number <= MAX_COUNTER:
+        return None
+    if type(robots) is not dict or type(live) is not list:
+        return None
+    try:
+        for robot, item in robots.items():
+            if type(item) is not dict or type(robot) is not str:
+                return None
+            known_id(robot, "robot")
+        for robot in live:
+            if type(robot) is not str:
+                return None
+            known_id(robot, "id")
+    except ValueError:
+        return None
+    return WorldMessage(kind="step", round=number, robots=robots, live=tuple(live))
 
 
-def _pose_in(value: object, where: str) -> tuple[int, int, int, str]:
-    if (
-        not isinstance(value, list)
-        or len(value) != 4
-        or not all(type(v) is int and -1 <= v < 10_000 for v in value[:3])
-        or not isinstance(value[3], str)
-        or not is_clean(value[3])
-    ):
-        raise TransportError(f"{where}: pose must be [row, col, heading, dynamic value]")
-    return (value[0], value[1], value[2], value[3])
+def _plain_act(data: dict[str, Any]) -> AgentReply | None:
+    """An act reply without records or starts decoded in line, or None (as :func:`_plain_step`): the world
+    decodes one per agent process every step."""
+    if data.keys() != _ACT_KEYS:
+        return None
+    proc, number, actions = data["proc"], data["round"], data["actions"]
+    if data["kind"] != "act" or type(number) is not int or not 0 <= number <= MAX_COUNTER:
+        return None
+    if type(proc) is not str or type(actions) is not dict:
+        return None
+    try:
+        known_id(proc, "proc")
+        for robot, action in actions.items():
+            if type(robot) is not str or type(action) is not int or not 0 <= action < N_ENV_ACTIONS:
+                return None
+            known_id(robot, "robot")
+    except ValueError:
+        return None
+    return AgentReply(kind="act", proc=proc, round=number, actions=actions)
 
 
 def _choice(value: str, allowed: Sequence[str], where: str) -> str:
@@ -383,18 +313,9 @@ def _count(value: int, where: str) -> int:
     return value
 
 
-def _number(value: object, where: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise TransportError(f"{where} must be a number")
-    number = float(value)
-    if math.isinf(number) and number < 0:
-        raise TransportError(f"{where} must not be -inf")
-    return number
-
-
 def _ids(value: list[Any], where: str) -> tuple[str, ...]:
     try:
-        return tuple(_id(v, "id") for v in value)
+        return tuple(checked_id(v, "id") for v in value)
     except ValueError as err:
         raise TransportError(f"{where}: {err}") from None
 
@@ -405,7 +326,7 @@ def _mapping(value: dict[str, Any], where: str) -> dict[str, dict[str, Any]]:
         if not isinstance(item, dict):
             raise TransportError(f"{where}: the entry of {key[:40]!r} must be an object")
         try:
-            out[_id(key, "robot")] = item
+            out[checked_id(key, "robot")] = item
         except ValueError as err:
             raise TransportError(f"{where}: {err}") from None
     return out

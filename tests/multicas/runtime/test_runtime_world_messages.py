@@ -6,6 +6,7 @@ import base64
 import contextlib
 import json
 import zlib
+from unittest import mock
 
 import numpy as np
 import pytest
@@ -16,17 +17,11 @@ from service_helpers import json_values
 from multicas.competence import PlanPolicy
 from multicas.errors import ConfigError, TransportError
 from multicas.feedback import FeedbackRecord
+from multicas.runtime import world_messages
 from multicas.runtime.evaluation import PlanReport
+from multicas.runtime.observations import decode_reset, decode_step, reset_observation, step_observation
 from multicas.runtime.plan_wire import decode_report, encode_policy
-from multicas.runtime.world_messages import (
-    MAX_MESSAGE_BYTES,
-    AgentReply,
-    WorldMessage,
-    decode_reset,
-    decode_step,
-    reset_observation,
-    step_observation,
-)
+from multicas.runtime.world_messages import MAX_MESSAGE_BYTES, AgentReply, WorldMessage
 from multicas.types import AnswerStatus, Signal
 
 #: A fleet table as the message layer sees it (a JSON object; its contents are the agent's to check).
@@ -277,3 +272,53 @@ def test_a_world_message_an_agent_would_refuse_is_refused_by_the_world_with_its_
     with pytest.raises(ConfigError, match=r"would be \d+ bytes .*1 fleet tables") as err:
         WorldMessage(kind="end", round=3, fleet=(table,)).to_json()
     assert "\n" not in str(err.value)
+
+
+_IDS = st.sampled_from(["robot_0", "robot_12", "op_paper", "robot/1", "", "@robot", "robot 2", "x" * 300])
+_ROUNDS = st.one_of(st.integers(-2, 5), st.sampled_from([2**31 - 1, 2**31]), st.booleans(), st.floats(0, 2), st.text())
+_PLAIN = {
+    "kind": st.sampled_from(["step", "act", "reset", "end"]) | st.integers(),
+    "round": _ROUNDS,
+    "robots": st.dictionaries(
+        _IDS, st.one_of(st.just({"pose": [1, 2, 3, ""]}), st.lists(st.integers()), st.integers())
+    ),
+    "live": st.lists(st.one_of(_IDS, st.integers())) | st.text(),
+    "proc": st.one_of(_IDS, st.integers()),
+    "actions": st.dictionaries(_IDS, st.one_of(st.integers(-2, 30), st.booleans(), st.floats(0, 3))) | st.lists(_IDS),
+}
+
+
+def _decoded(decode, payload: bytes) -> object:
+    try:
+        return decode(payload)
+    except TransportError:
+        return TransportError
+
+
+@settings(max_examples=400, deadline=None)
+@given(
+    st.fixed_dictionaries({}, optional=_PLAIN),
+    st.sampled_from([("world_step", WorldMessage.from_json), ("agent_reply", AgentReply.from_json)]),
+)
+def test_the_in_line_step_and_act_decoders_give_what_the_full_decoders_give(body, decoder) -> None:
+    """Bodies around the usual shapes of a step message and an act reply, with and without the in-line path."""
+    kind, decode = decoder
+    payload = json.dumps({"schema": 1, "type": kind, **body}).encode()
+    fast = _decoded(decode, payload)
+    with (
+        mock.patch.object(world_messages, "_plain_step", return_value=None),
+        mock.patch.object(world_messages, "_plain_act", return_value=None),
+    ):
+        full = _decoded(decode, payload)
+    assert fast == full
+
+
+def test_the_usual_step_message_and_act_reply_take_the_in_line_path() -> None:
+    """The shapes the world and the agents send every step are the ones the in-line decoders take."""
+    step = WorldMessage(
+        kind="step", round=4, robots={"robot_0": step_observation(step_info(), -1.0, 9)}, live=("robot_0",)
+    )
+    payload = step.encode_for({"robot_0": ("robot_0",)}, skip_empty=True)["robot_0"]
+    assert world_messages._plain_step(json.loads(payload)) == WorldMessage.from_json(payload) == step
+    reply = AgentReply(kind="act", proc="robot_0", round=4, actions={"robot_0": 9})
+    assert world_messages._plain_act(json.loads(reply.to_json())) == AgentReply.from_json(reply.to_json()) == reply
