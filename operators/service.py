@@ -34,8 +34,6 @@ from collections.abc import Iterable, Sequence
 
 import zenoh
 
-from multicas.transport.direct import on_zenoh_thread
-
 from multicas.campus import Campus, load_campus
 from multicas.errors import ConfigError, TransportError
 from multicas.messages import FeedbackQuery
@@ -100,9 +98,7 @@ class OperatorService:
         key = keys.operator_feedback(self.run, operator.id)
         self._by_operator.setdefault(operator.id, [0, 0])
         try:
-            queryable = self._session.declare_queryable(
-                key, on_zenoh_thread(functools.partial(self._on_query, operator)), complete=True
-            )
+            queryable = self._session.declare_queryable(key, functools.partial(self._on_query, operator), complete=True)
             token = self._session.liveliness().declare_token(keys.operator_alive(self.run, operator.id))
         except zenoh.ZError as err:
             raise TransportError(f"operator {operator.id}: declaring {key} failed: {err}") from err
