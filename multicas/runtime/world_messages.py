@@ -255,15 +255,19 @@ def _decode_message(payload: bytes | str, kind: str) -> dict[str, Any]:
     return data
 
 
+def _usual(data: dict[str, Any], keys: frozenset[str], kind: str) -> bool:
+    """Whether ``data`` has exactly ``keys``, is of ``kind`` and has a round the full decoder accepts."""
+    number = data.get("round")
+    return data.keys() == keys and data["kind"] == kind and type(number) is int and 0 <= number <= MAX_COUNTER
+
+
 def _plain_step(data: dict[str, Any]) -> WorldMessage | None:
     """A step message of the usual shape (kind, round, robots and live, nothing else) decoded in line, or None
     for any other message and for anything the full decoder might refuse (it then decides, with its reason).
     Every agent process decodes one every step: this is the same result without a call per field."""
-    if data.keys() != _STEP_KEYS:
+    if not _usual(data, _STEP_KEYS, "step"):
         return None
-    number, robots, live = data["round"], data["robots"], data["live"]
-    if data["kind"] != "step" or type(number) is not int or not 0 <= number <= MAX_COUNTER:
-        return None
+    robots, live = data["robots"], data["live"]
     if type(robots) is not dict or type(live) is not list:
         return None
     try:
@@ -277,17 +281,15 @@ def _plain_step(data: dict[str, Any]) -> WorldMessage | None:
             known_id(robot, "id")
     except ValueError:
         return None
-    return WorldMessage(kind="step", round=number, robots=robots, live=tuple(live))
+    return WorldMessage(kind="step", round=data["round"], robots=robots, live=tuple(live))
 
 
 def _plain_act(data: dict[str, Any]) -> AgentReply | None:
     """An act reply without records or starts decoded in line, or None (as :func:`_plain_step`): the world
     decodes one per agent process every step."""
-    if data.keys() != _ACT_KEYS:
+    if not _usual(data, _ACT_KEYS, "act"):
         return None
-    proc, number, actions = data["proc"], data["round"], data["actions"]
-    if data["kind"] != "act" or type(number) is not int or not 0 <= number <= MAX_COUNTER:
-        return None
+    proc, actions = data["proc"], data["actions"]
     if type(proc) is not str or type(actions) is not dict:
         return None
     try:
@@ -298,7 +300,7 @@ def _plain_act(data: dict[str, Any]) -> AgentReply | None:
             known_id(robot, "robot")
     except ValueError:
         return None
-    return AgentReply(kind="act", proc=proc, round=number, actions=actions)
+    return AgentReply(kind="act", proc=proc, round=data["round"], actions=actions)
 
 
 def _choice(value: str, allowed: Sequence[str], where: str) -> str:
