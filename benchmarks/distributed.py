@@ -23,6 +23,10 @@ With ``--cpu``, part 1 also reports where the CPU goes: every launched piece's C
 per role (agents, world, router, operators, discovery), in ms per env step (``cpu_ms_per_step_*``). Sampling
 costs a little CPU itself, so the throughput of such runs is not comparable with runs without it.
 
+Every launch also reports ``loop_s``, the seconds of a fixed pure-Python loop timed just before it (2 million
+additions): this VM's speed moved by up to 1.6x within an hour, and the same code's figures with it, so a rate is
+only comparable with another next to its ``loop_s``.
+
 Usage: ``python benchmarks/distributed.py [--episodes 6] [--repeats 2] [--warmup 1] [--requests 2000]
 [--records 20000] [--agent-processes 16] [--cpu]``. Before the measured pairs, ``--warmup`` unmeasured one-episode
 launches of each mode warm the caches: in a process that launched nine runs, the first was the slowest of all
@@ -120,6 +124,15 @@ class CpuSampler(threading.Thread):
         return dict(out)
 
 
+def loop_seconds(iterations: int = 2_000_000) -> float:
+    """Seconds of a fixed pure-Python loop: how fast the machine is at the moment (see the module docstring)."""
+    start = time.perf_counter()
+    total = 0
+    for i in range(iterations):
+        total += i
+    return time.perf_counter() - start
+
+
 def whole_run(
     folder: Path, *, secure: bool, episodes: int, tag: str, processes: int = ROBOTS, cpu: bool = False
 ) -> dict[str, float]:
@@ -139,6 +152,7 @@ def whole_run(
     topology = Topology(run=config, operators=tuple((f"op_{k}",) for k in range(4)), agent_processes=processes)
     job = Launch(topology)
     sampler = CpuSampler(job) if cpu else None
+    loop_s = loop_seconds()
     try:
         if sampler is not None:
             sampler.start()
@@ -178,6 +192,7 @@ def whole_run(
         "missed_actions": float(world["missed_actions"]),
         "stepping_steps_per_s": float(world["stepping_steps_per_s"]),
         "agent_processes": float(len(world["agent_processes"])),
+        "loop_s": loop_s,
     }
 
 
@@ -356,6 +371,7 @@ def main() -> None:
                     "action_round_ms_p50",
                     "action_round_ms_p99",
                     "missed_actions",
+                    "loop_s",
                     *(k for k in (runs["secure"] or [{}])[0] if k.startswith("cpu_ms_per_step_")),
                 ),
             ),

@@ -274,17 +274,27 @@ def test_a_world_message_an_agent_would_refuse_is_refused_by_the_world_with_its_
     assert "\n" not in str(err.value)
 
 
-_IDS = st.sampled_from(["robot_0", "robot_12", "op_paper", "robot/1", "", "@robot", "robot 2", "x" * 300])
-_ROUNDS = st.one_of(st.integers(-2, 5), st.sampled_from([2**31 - 1, 2**31]), st.booleans(), st.floats(0, 2), st.text())
+def _mostly(valid: st.SearchStrategy, invalid: st.SearchStrategy) -> st.SearchStrategy:
+    """``valid`` three times in four: bodies that the in-line decoders take, and ones they must give up on."""
+    return st.sampled_from([True, True, True, False]).flatmap(lambda ok: valid if ok else invalid)
+
+
+_IDS = _mostly(
+    st.sampled_from(["robot_0", "robot_12", "op_paper"]), st.sampled_from(["robot/1", "", "@robot", "a b", "x" * 300])
+)
 _PLAIN = {
-    "kind": st.sampled_from(["step", "act", "reset", "end"]) | st.integers(),
-    "round": _ROUNDS,
-    "robots": st.dictionaries(
-        _IDS, st.one_of(st.just({"pose": [1, 2, 3, ""]}), st.lists(st.integers()), st.integers())
+    "kind": _mostly(st.sampled_from(["step", "act"]), st.sampled_from(["reset", "end", "join"]) | st.integers()),
+    "round": _mostly(st.integers(0, 9), st.sampled_from([-1, 2**31, True, 1.0, "1"])),
+    "robots": _mostly(
+        st.dictionaries(_IDS, _mostly(st.just({"pose": [1, 2, 3, ""]}), st.lists(st.integers())), max_size=3),
+        st.lists(_IDS),
     ),
-    "live": st.lists(st.one_of(_IDS, st.integers())) | st.text(),
-    "proc": st.one_of(_IDS, st.integers()),
-    "actions": st.dictionaries(_IDS, st.one_of(st.integers(-2, 30), st.booleans(), st.floats(0, 3))) | st.lists(_IDS),
+    "live": _mostly(st.lists(_IDS, max_size=3), st.lists(st.integers(), min_size=1) | st.text()),
+    "proc": _mostly(_IDS, st.integers()),
+    "actions": _mostly(
+        st.dictionaries(_IDS, _mostly(st.integers(0, 27), st.sampled_from([-1, 28, True, 1.5])), max_size=3),
+        st.lists(_IDS),
+    ),
 }
 
 
@@ -295,14 +305,28 @@ def _decoded(decode, payload: bytes) -> object:
         return TransportError
 
 
-@settings(max_examples=400, deadline=None)
-@given(
-    st.fixed_dictionaries({}, optional=_PLAIN),
-    st.sampled_from([("world_step", WorldMessage.from_json), ("agent_reply", AgentReply.from_json)]),
-)
-def test_the_in_line_step_and_act_decoders_give_what_the_full_decoders_give(body, decoder) -> None:
+#: Each message type with the fields of its usual shape required (so that the in-line path is taken often)
+#: and every other field of either shape optional.
+_SHAPES = {
+    ("world_step", "step"): ("kind", "round", "robots", "live"),
+    ("agent_reply", "act"): ("kind", "proc", "round", "actions"),
+}
+
+
+def _around(shape: tuple[str, str]) -> st.SearchStrategy[tuple[str, dict[str, object]]]:
+    required = _SHAPES[shape]
+    body = st.fixed_dictionaries(
+        {k: _PLAIN[k] for k in required}, optional={k: v for k, v in _PLAIN.items() if k not in required}
+    )
+    return body.map(lambda b: (shape[0], b))
+
+
+@settings(max_examples=600, deadline=None)
+@given(st.one_of(*(_around(shape) for shape in _SHAPES)))
+def test_the_in_line_step_and_act_decoders_give_what_the_full_decoders_give(case) -> None:
     """Bodies around the usual shapes of a step message and an act reply, with and without the in-line path."""
-    kind, decode = decoder
+    kind, body = case
+    decode = WorldMessage.from_json if kind == "world_step" else AgentReply.from_json
     payload = json.dumps({"schema": 1, "type": kind, **body}).encode()
     fast = _decoded(decode, payload)
     with (
