@@ -10,6 +10,7 @@ module             what
 ``world``          ``multicas world``: the loop with its robots in agent processes
 ``agent_process``  ``multicas agent``: one or several robots' agents as a process
 ``world_messages`` the world/agent messages and their total decoders
+``observations``   a robot's reset and step observations in those messages, and their decoders
 ``launch``         ``multicas launch``: a topology of processes over one router
 ``evaluation``     truth-side metrics (level-optimality against the operators' competence)
 ``wiring``         the operator pool as an authority, the discovery engines, the transport
