@@ -55,6 +55,13 @@ def agent() -> Iterator[tuple[zenoh.Session, AgentProcess, list[AgentReply], dic
             process.close()
 
 
+def to_agent(world: zenoh.Session, payload: bytes) -> None:
+    """Put to the agent as the world's publishers do: blocking when the agent's side is busy, never dropped
+    (a plain put drops under congestion: a 100 KB message behind four others on the agent's callback thread
+    went missing once in CI)."""
+    world.put(STEP, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+
+
 def welcome(config: dict[str, object]) -> bytes:
     return WorldMessage(kind="welcome", round=1, run=RUN, config=config, procs={"robot_0": ("robot_0",)}).to_json()
 
@@ -63,7 +70,7 @@ def test_it_offers_its_robots_and_counts_garbage_without_dying(agent) -> None:
     world, process, replies, outcome = agent
     assert wait_until(lambda: any(r.kind == "join" and r.robots == ("robot_0",) for r in replies), 10.0)
     for payload in (b"\xff", b"{}", b"[]", b'{"schema":1,"type":"world_step","kind":"step"}', b"x" * 100_000):
-        world.put(STEP, payload)
+        to_agent(world, payload)
     assert wait_until(lambda: process.bad_messages == 5, 10.0)
     assert outcome["error"] is None
     assert wait_until(lambda: sum(r.kind == "join" for r in replies) >= 3, 10.0)  # still offering
@@ -73,7 +80,7 @@ def test_bad_run_settings_end_it_with_one_line(agent) -> None:
     world, _, replies, outcome = agent
     assert wait_until(lambda: bool(replies), 10.0)
     for _ in range(20):
-        world.put(STEP, welcome({"campus": "no-such-campus", "robots": 1}))
+        to_agent(world, welcome({"campus": "no-such-campus", "robots": 1}))
         if wait_until(lambda: outcome["error"] is not None, 0.5):
             break
     assert isinstance(outcome["error"], ConfigError)
@@ -86,7 +93,7 @@ def test_a_world_that_leaves_before_the_finish_ends_it(agent) -> None:
     token = world.liveliness().declare_token(f"multicas/{RUN}/world/alive")
     config = dataclasses.asdict(RunConfig(campus="small", robots=1, profile="counts"))
     for _ in range(120):  # the world welcomes again while the process is not ready (as RemoteRobots does)
-        world.put(STEP, welcome(config))
+        to_agent(world, welcome(config))
         if wait_until(lambda: any(r.kind == "ready" for r in replies), 0.5):
             break
     assert any(r.kind == "ready" for r in replies)
@@ -116,7 +123,7 @@ def test_a_bad_fleet_table_is_a_bad_message_and_a_good_one_is_taken(agent) -> No
     world, process, replies, outcome = agent
     config = dataclasses.asdict(RunConfig(campus="small", robots=1, profile="counts"))
     for _ in range(120):
-        world.put(STEP, welcome(config))
+        to_agent(world, welcome(config))
         if wait_until(lambda: any(r.kind == "ready" for r in replies), 0.5):
             break
     assert process.local is not None
@@ -131,10 +138,10 @@ def test_a_bad_fleet_table_is_a_bad_message_and_a_good_one_is_taken(agent) -> No
     )])  # fmt: skip
     good = sender.at_end()
     bad = ({**good[0], "cardinality": [1, 1]},)
-    world.put(STEP, WorldMessage(kind="end", round=2, fleet=bad).to_json())
+    to_agent(world, WorldMessage(kind="end", round=2, fleet=bad).to_json())
     assert wait_until(lambda: process.bad_messages == 1, 10.0)
     assert fleet.fitted("open", ("region", "state")) is None
-    world.put(STEP, WorldMessage(kind="end", round=3, fleet=good).to_json())
+    to_agent(world, WorldMessage(kind="end", round=3, fleet=good).to_json())
     assert wait_until(lambda: fleet.fitted("open", ("region", "state")) is not None, 10.0)
     assert process.bad_messages == 1
     assert outcome["error"] is None
