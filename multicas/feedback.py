@@ -32,6 +32,9 @@ KIND_OF_ACTION: dict[str, str] = {action: kind for kind, action in OBSTACLE_ACTI
 
 _SIGNAL_VALUES = frozenset(s.value for s in Signal)
 #: The columns of a stored record (:meth:`FeedbackRecord.to_row`), in order.
+#: ``json.dumps(..., separators=(",", ":"))`` without building an encoder per call: a stored record's features
+#: (:meth:`FeedbackRecord.to_row`, :func:`multicas.messages.decode_record_row`) and every message of a run.
+COMPACT_JSON = json.JSONEncoder(separators=(",", ":"))
 RECORD_COLUMNS = ("record_id", "run", "robot", "operator", "episode", "step", "action", "level", "signal", "features")
 
 
@@ -79,7 +82,7 @@ class FeedbackRecord:
             self.action,
             self.level,
             self.signal,
-            json.dumps(dict(self.features), separators=(",", ":")),
+            COMPACT_JSON.encode(dict(self.features)),
         )
 
     @staticmethod

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
 from multicas.errors import TransportError
-from multicas.feedback import FeedbackRecord
+from multicas.feedback import COMPACT_JSON, FeedbackRecord
 from multicas.types import ACTIONS, AnswerStatus, Signal, shallow_fields
 from multicas.validation import (
     MAX_COUNTER,
@@ -29,10 +29,6 @@ from multicas.validation import (
     text_map,
     validate_id,
 )
-
-#: ``json.dumps(..., separators=(",", ":"))`` without building an encoder per call (messages are encoded
-#: every step by every piece of a run).
-COMPACT_JSON = json.JSONEncoder(separators=(",", ":"))
 
 SCHEMA_VERSION = 1
 _VALID_SIGNALS = frozenset(s.value for s in Signal)
@@ -348,7 +344,7 @@ def decode_record_row(payload: bytes, robot: str | None, rules: RecordRules | No
         data["action"],
         data["level"],
         data["signal"],
-        json.dumps(features, separators=(",", ":")),
+        COMPACT_JSON.encode(features),
     )
 
 

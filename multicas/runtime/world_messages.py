@@ -30,8 +30,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from multicas.errors import ConfigError, TransportError
-from multicas.feedback import FeedbackRecord
-from multicas.messages import COMPACT_JSON, SCHEMA_VERSION, decode_record, encode_message, encode_record, message_field
+from multicas.feedback import COMPACT_JSON, FeedbackRecord
+from multicas.messages import SCHEMA_VERSION, decode_record, encode_message, encode_record, message_field
 from multicas.runtime.evaluation import PlanReport
 from multicas.runtime.fleet_wire import check_tables
 from multicas.runtime.observations import checked_id, known_id, total
